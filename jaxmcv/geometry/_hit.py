@@ -1,0 +1,40 @@
+"""The result of a closest-hit query."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+
+class Hit(eqx.Module):
+    """Closest hit of a batch of rays; every field has the rays' batch shape ``(...)`` in front.
+
+    t: ray parameter of the hit (world units when the direction is unit length); +inf on a miss.
+    primitive: primitive id (triangles 0..T-1, then analytic shapes T..T+A-1); -1 on a miss.
+    barycentrics (..., 2): (b1, b2) with p = (1 - b1 - b2) p0 + b1 p1 + b2 p2 for triangles;
+        zeros for analytic shapes and misses.
+    normal (..., 3): unit geometric normal of the primitive (the winding's / shape's orientation,
+        not flipped towards the ray); zeros on a miss.
+    material: material id; -1 on a miss.
+    """
+
+    t: Float[Array, "..."]
+    primitive: Int[Array, "..."]
+    barycentrics: Float[Array, "... 2"]
+    normal: Float[Array, "... 3"]
+    material: Int[Array, "..."]
+
+    @property
+    def valid(self):
+        return self.primitive >= 0
+
+
+def miss(shape=()) -> Hit:
+    return Hit(
+        t=jnp.full(shape, jnp.inf, jnp.float32),
+        primitive=jnp.full(shape, -1, jnp.int32),
+        barycentrics=jnp.zeros(shape + (2,), jnp.float32),
+        normal=jnp.zeros(shape + (3,), jnp.float32),
+        material=jnp.full(shape, -1, jnp.int32),
+    )

@@ -1,0 +1,288 @@
+"""RawScene (host, NumPy) -> Scene (device pytree): validation, culling, tables, BVH.
+
+This is the one place that checks a scene, whatever loader produced it:
+- NaN or infinite vertices, and indices out of range, are errors naming the source and the row;
+- zero-area triangles are dropped, with a warning that gives their count;
+- materials, textures, analytic shapes and the light table (DESIGN §1: one light per emissive
+  triangle, sphere or disk) are packed into fixed-size arrays;
+- the BVH is built over the surviving triangles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import SceneError
+from . import _model as m
+from ._raw import RawCamera, RawScene, look_at
+
+_DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+
+
+def _mesh_arrays(raw: RawScene):
+    """Concatenate every mesh into per-triangle arrays, checking each mesh on the way."""
+    verts, normals, uvs, mats, emission, two_sided = [], [], [], [], [], []
+    for mesh in raw.meshes:
+        where = mesh.source or raw.source or "<mesh>"
+        P = np.asarray(mesh.positions, dtype=np.float64)
+        F = np.asarray(mesh.indices)
+        if P.ndim != 2 or P.shape[1] != 3:
+            raise SceneError(where, f"positions must have shape (V, 3), got {P.shape}")
+        if F.size == 0:
+            continue
+        if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
+            raise SceneError(where, f"indices must be integer triples, got shape {F.shape} of {F.dtype}")
+        bad = ~np.isfinite(P).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise SceneError(where, f"vertex {i} is {P[i].tolist()}; expected finite coordinates "
+                                    f"({int(bad.sum())} non-finite vertices in all)")
+        if F.min() < 0 or F.max() >= len(P):
+            i = int(np.flatnonzero((F < 0).any(1) | (F >= len(P)).any(1))[0])
+            raise SceneError(where, f"triangle {i} has indices {F[i].tolist()}; expected 0 <= index < {len(P)}")
+        if not 0 <= mesh.material < len(raw.materials):
+            raise SceneError(where, f"material index {mesh.material} out of range 0..{len(raw.materials) - 1}")
+        tri = P[F]
+        verts.append(tri)
+        ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        if mesh.normals is not None:
+            N = np.asarray(mesh.normals, dtype=np.float64)
+            if N.shape != P.shape or not np.isfinite(N).all():
+                raise SceneError(where, f"normals must be finite with shape {P.shape}, got {N.shape}")
+            n = N[F]
+        else:
+            n = np.repeat(ng[:, None, :], 3, axis=1)
+        normals.append(n)
+        if mesh.uvs is not None:
+            UV = np.asarray(mesh.uvs, dtype=np.float64)
+            if UV.shape != (len(P), 2) or not np.isfinite(UV).all():
+                raise SceneError(where, f"uvs must be finite with shape ({len(P)}, 2), got {UV.shape}")
+            uvs.append(UV[F])
+        else:
+            uvs.append(np.broadcast_to(_DEFAULT_UV, (len(F), 3, 2)))
+        mats.append(np.full(len(F), mesh.material))
+        L = np.zeros(3) if mesh.emission is None else _check_emission(mesh.emission, where)
+        emission.append(np.broadcast_to(L, (len(F), 3)))
+        two_sided.append(np.full(len(F), bool(mesh.two_sided)))
+    if not verts:
+        z = np.zeros
+        return z((0, 3, 3)), z((0, 3, 3)), z((0, 3, 2)), z(0, int), z((0, 3)), z(0, bool)
+    return tuple(np.concatenate(a) for a in (verts, normals, uvs, mats, emission, two_sided))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _check_emission(L, where: str):
+    L = np.asarray(L, dtype=np.float64)
+    if L.shape != (3,) or not np.isfinite(L).all() or (L < 0).any():
+        raise SceneError(where, f"emission must be 3 finite non-negative values, got {L.tolist()}")
+    return L
+
+
+def _materials(raw: RawScene) -> m.Materials:
+    if not raw.materials:
+        raise SceneError(raw.source, "scene has no materials")
+    rows = []
+    for i, mat in enumerate(raw.materials):
+        if mat.kind not in m.MATERIAL_KINDS:
+            raise SceneError(mat.source or raw.source, f"material {mat.name!r} has kind {mat.kind!r}; "
+                                                       f"expected one of {sorted(m.MATERIAL_KINDS)}")
+        if not -1 <= mat.reflectance_texture < len(raw.textures):
+            raise SceneError(mat.source or raw.source, f"material {mat.name!r} refers to texture "
+                                                       f"{mat.reflectance_texture}, but there are {len(raw.textures)}")
+        rows.append((m.MATERIAL_KINDS[mat.kind], mat.reflectance, mat.reflectance_texture, mat.alpha,
+                     mat.eta, mat.k))
+    kind, refl, tex, alpha, eta, k = zip(*rows)
+    f32 = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), jnp.float32)  # noqa: E731
+    return m.Materials(kind=jnp.asarray(kind, jnp.int32), reflectance=f32(refl), texture=jnp.asarray(tex, jnp.int32),
+                       alpha=f32(alpha), eta=f32(eta), k=f32(k), names=tuple(x.name for x in raw.materials))
+
+
+def _textures(raw: RawScene) -> m.Textures:
+    imgs = [np.asarray(t.image, dtype=np.float32) for t in raw.textures]
+    for t, img in zip(raw.textures, imgs):
+        if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
+            raise SceneError(t.source, f"texture must be an (H, W, 3) RGB image, got shape {img.shape}")
+        if not np.isfinite(img).all():
+            raise SceneError(t.source, "texture has non-finite texels")
+    sizes = [img.shape[0] * img.shape[1] for img in imgs]
+    offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32) if imgs else np.zeros(0, np.int32)
+    texel = np.concatenate([img.reshape(-1, 3) for img in imgs]) if imgs else np.zeros((1, 3), np.float32)
+    return m.Textures(texel=jnp.asarray(texel), offset=jnp.asarray(offset),
+                      width=jnp.asarray([img.shape[1] for img in imgs], jnp.int32),
+                      height=jnp.asarray([img.shape[0] for img in imgs], jnp.int32))
+
+
+def _shapes(raw: RawScene):
+    """Analytic shapes -> (Shapes, emission (A, 3), two_sided (A,), bounds lo/hi (A, 3))."""
+    kind, center, normal, radius, material, L, two = [], [], [], [], [], [], []
+    for s in raw.spheres:
+        where = s.source or raw.source
+        c = np.asarray(s.center, dtype=np.float64)
+        if not (np.isfinite(c).all() and math.isfinite(s.radius) and s.radius > 0):
+            raise SceneError(where, f"sphere needs a finite centre and radius > 0, got {c.tolist()}, {s.radius}")
+        kind.append(m.SPHERE), center.append(c), radius.append(s.radius)
+        normal.append([-1.0 if s.flip_normal else 1.0, 0.0, 0.0])
+        material.append(s.material), two.append(s.two_sided)
+        L.append(np.zeros(3) if s.emission is None else _check_emission(s.emission, where))
+    for d in raw.disks:
+        where = d.source or raw.source
+        c, n = np.asarray(d.center, dtype=np.float64), np.asarray(d.normal, dtype=np.float64)
+        if not (np.isfinite(c).all() and np.isfinite(n).all() and np.linalg.norm(n) > 0
+                and math.isfinite(d.radius) and d.radius > 0):
+            raise SceneError(where, f"disk needs finite centre, non-zero normal and radius > 0")
+        kind.append(m.DISK), center.append(c), normal.append(_unit(n)), radius.append(d.radius)
+        material.append(d.material), two.append(d.two_sided)
+        L.append(np.zeros(3) if d.emission is None else _check_emission(d.emission, where))
+    A = len(kind)
+    for i, mat in enumerate(material):
+        if not 0 <= mat < len(raw.materials):
+            raise SceneError(raw.source, f"shape {i} has material {mat} out of range")
+    center = np.asarray(center, dtype=np.float64).reshape(A, 3)
+    normal = np.asarray(normal, dtype=np.float64).reshape(A, 3)
+    radius = np.asarray(radius, dtype=np.float64).reshape(A)
+    kind = np.asarray(kind, dtype=np.int32).reshape(A)
+    # Disk extent along axis i is r * sqrt(1 - n_i^2); a sphere's is r.
+    ext = np.where((kind == m.DISK)[:, None], radius[:, None] * np.sqrt(np.clip(1 - normal**2, 0, 1)),
+                   radius[:, None])
+    shapes = m.Shapes(kind=jnp.asarray(kind), center=jnp.asarray(center, jnp.float32),
+                      normal=jnp.asarray(normal, jnp.float32), radius=jnp.asarray(radius, jnp.float32),
+                      material=jnp.asarray(np.asarray(material, np.int32).reshape(A)))
+    return (shapes, np.asarray(L, np.float64).reshape(A, 3), np.asarray(two, bool).reshape(A),
+            center, normal, radius, kind, center - ext, center + ext)
+
+
+def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
+    """The light table (DESIGN §1) and light_of (P,): primitive id -> light index or -1."""
+    _, L_s, two_s, center, normal, radius, kind, lo_s, hi_s = shape_data
+    T, A = len(tri), len(kind)
+    emit_t = np.flatnonzero((L_tri > 0).any(axis=1))
+    emit_s = np.flatnonzero((L_s > 0).any(axis=1))
+    n_t, n_s = len(emit_t), len(emit_s)
+    N = n_t + n_s
+    t = tri[emit_t]
+    cross = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    area_t = 0.5 * np.linalg.norm(cross, axis=1)
+    p = np.zeros((N, 3, 3))
+    p[:n_t] = t
+    p[n_t:, 0] = center[emit_s]
+    p[n_t:, 1] = normal[emit_s]
+    r = np.concatenate([np.zeros(n_t), radius[emit_s]])
+    ks = kind[emit_s]
+    area_s = np.where(ks == m.SPHERE, 4 * np.pi * radius[emit_s] ** 2, np.pi * radius[emit_s] ** 2)
+    area = np.concatenate([area_t, area_s])
+    L = np.concatenate([L_tri[emit_t], L_s[emit_s]])
+    two = np.concatenate([two_tri[emit_t], two_s[emit_s]])
+    power = np.pi * L.mean(axis=1) * area * np.where(two, 2.0, 1.0)
+    axis = np.concatenate([_unit(cross), np.where((ks == m.DISK)[:, None], normal[emit_s], [0.0, 0.0, 1.0])])
+    # Normal cones (Conty Estevez & Kulla 2018): flat emitters theta_o = 0 (pi when two-sided),
+    # spheres emit in every direction (theta_o = pi); every diffuse emitter has theta_e = pi/2.
+    theta_o = np.where(two | (np.concatenate([np.full(n_t, m.TRIANGLE), ks]) == m.SPHERE), np.pi, 0.0)
+    lo = np.concatenate([t.min(axis=1), lo_s[emit_s]])
+    hi = np.concatenate([t.max(axis=1), hi_s[emit_s]])
+    prim = np.concatenate([emit_t, T + emit_s]).astype(np.int32)
+    light_of = np.full(T + A, -1, np.int32)
+    light_of[prim] = np.arange(N, dtype=np.int32)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    lights = m.Lights(kind=jnp.asarray(np.concatenate([np.full(n_t, m.TRIANGLE), ks]).astype(np.int32)),
+                      p=f32(p), radius=f32(r), area=f32(area), L=f32(L), power=f32(power), axis=f32(axis),
+                      theta_o=f32(theta_o), theta_e=f32(np.full(N, np.pi / 2)), two_sided=jnp.asarray(two),
+                      lo=f32(lo), hi=f32(hi), primitive=jnp.asarray(prim))
+    return lights, light_of
+
+
+def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None, bounds=None,
+                   where: str = "") -> RawCamera:
+    """Apply the `camera=` and `resolution=` overrides that every spec accepts.
+
+    camera: a RawCamera, or a dict with eye, target, up (default +y) and fov (degrees, default the
+    scene's or 40). With neither a camera in the scene nor an override, frame the bounds: look at
+    their centre along -z from far enough that the bounding sphere fills the fov.
+    """
+    cam = raw_camera
+    if isinstance(camera, RawCamera):
+        cam = camera
+    elif camera is not None:
+        try:
+            eye, target = camera["eye"], camera["target"]
+        except (TypeError, KeyError):
+            raise SceneError(where, f"camera= must be a RawCamera or dict(eye=, target=, up=, fov=), got {camera!r}")
+        fov = float(camera.get("fov", cam.fov if cam else 40.0))
+        res = cam.resolution if cam else (512, 512)
+        cam = RawCamera(look_at(eye, target, camera.get("up", (0, 1, 0))), fov, res, source="camera=")
+    if cam is None:
+        lo, hi = bounds if bounds is not None else (np.zeros(3), np.ones(3))
+        c, radius = (lo + hi) / 2, max(np.linalg.norm(hi - lo) / 2, 1e-3)
+        fov = 40.0
+        dist = radius / math.sin(math.radians(fov) / 2)
+        cam = RawCamera(look_at(c + [0, 0, dist], c, (0, 1, 0)), fov, (512, 512), source="auto-framing")
+    if resolution is not None:
+        try:
+            W, H = (int(v) for v in resolution)
+        except (TypeError, ValueError):
+            raise SceneError(where, f"resolution must be (W, H), got {resolution!r}")
+        if W < 1 or H < 1 or W * H > 2**28:
+            raise SceneError(where, f"resolution must be positive and at most 2^28 pixels, got {W}x{H}")
+        cam = RawCamera(cam.camera_to_world, cam.fov, (W, H), cam.source)
+    if not 0 < cam.fov < 180:
+        raise SceneError(cam.source or where, f"fov must be in (0, 180) degrees, got {cam.fov}")
+    M = np.asarray(cam.camera_to_world, dtype=np.float64)
+    if M.shape != (4, 4) or not np.isfinite(M).all() or abs(np.linalg.det(M[:3, :3])) < 1e-12:
+        raise SceneError(cam.source or where, "camera transform must be a finite, invertible 4x4 matrix")
+    return cam
+
+
+def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "jax") -> m.Scene:
+    """Validate a RawScene and assemble the device Scene (see module docstring).
+
+    camera / resolution: overrides, see `resolve_camera`. tracer: "jax" (default; the one that runs
+    on GPU) or "embree" (CPU, `pip install 'jaxmcv[embree]'`).
+    """
+    if tracer not in ("jax", "embree"):
+        raise SceneError(raw.source, f"tracer={tracer!r}; expected 'jax' or 'embree'")
+    warnings = list(raw.warnings)
+    tri, ns, uv, mat, L_tri, two_tri = _mesh_arrays(raw)
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    keep = area2 > 0
+    if not keep.all():
+        warnings.append(f"{raw.source}: dropped {int((~keep).sum())} zero-area triangles")
+        tri, ns, uv, mat, L_tri, two_tri = (a[keep] for a in (tri, ns, uv, mat, L_tri, two_tri))
+    # Shading normals: unit length, and the geometric normal where the file gave a zero normal.
+    ng = np.repeat(_unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))[:, None], 3, axis=1)
+    ns = _unit(ns)
+    ns = np.where((np.linalg.norm(ns, axis=-1, keepdims=True) > 0), ns, ng)
+    shape_data = _shapes(raw)
+    shapes, lo_s, hi_s = shape_data[0], shape_data[7], shape_data[8]
+    lights, light_of = _lights(tri, L_tri, two_tri, shape_data)
+    if lights.area.shape[0] == 0:
+        warnings.append(f"{raw.source}: the scene has no lights; it loads, but rendering it is an error")
+    pts = [tri.reshape(-1, 3), lo_s, hi_s]
+    allp = np.concatenate([p for p in pts if len(p)]) if any(len(p) for p in pts) else np.zeros((1, 3))
+    bounds = (allp.min(axis=0), allp.max(axis=0))
+    cam = resolve_camera(raw.camera, camera=camera, resolution=resolution, bounds=bounds, where=raw.source)
+    M = np.asarray(cam.camera_to_world, dtype=np.float64)
+
+    from ..geometry import build_bvh  # local import: geometry depends on scene's model only
+
+    tri32 = tri.astype(np.float32)
+    handle = -1
+    if tracer == "embree":
+        from ..geometry import _embree
+
+        handle = _embree.register(tri32)
+    info = m.SceneInfo(name=raw.name, source=str(raw.source), warnings=tuple(warnings),
+                       bounds=(tuple(map(float, bounds[0])), tuple(map(float, bounds[1]))), handle=handle)
+    return m.Scene(
+        vertices=jnp.asarray(tri32), normals=jnp.asarray(ns, jnp.float32), uvs=jnp.asarray(uv, jnp.float32),
+        material=jnp.asarray(mat, jnp.int32), shapes=shapes, materials=_materials(raw), textures=_textures(raw),
+        lights=lights, light_of=jnp.asarray(light_of),
+        camera=m.Camera(camera_to_world=jnp.asarray(M, jnp.float32),
+                        tan_half_fov=jnp.asarray(math.tan(math.radians(cam.fov) / 2), jnp.float32),
+                        resolution=tuple(cam.resolution)),
+        bvh=build_bvh(tri32), tracer=tracer, info=info)

@@ -1,0 +1,63 @@
+"""`load_scene(spec, **options)`: one entry point for files and built-ins."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import SceneError
+from ._build import build_scene
+from ._model import Scene
+
+MESH_SUFFIXES = (".obj", ".ply", ".gltf", ".glb")
+SUFFIXES = (".pbrt",) + MESH_SUFFIXES
+
+
+def _is_path(spec) -> bool:
+    if isinstance(spec, Path):
+        return True
+    s = str(spec)
+    return "/" in s or "\\" in s or s.lower().endswith(SUFFIXES)
+
+
+def load_raw(spec, **options):
+    """Parse a spec into a RawScene (no validation or device arrays yet).
+
+    spec: a path to a .pbrt, .obj, .ply, .gltf or .glb file, or a built-in name with options,
+    e.g. "cornell-box:lights=1494,seed=2". Keyword options go to the loader (built-in options;
+    resolution=(W, H) for every spec).
+    """
+    if _is_path(spec):
+        path = Path(spec)
+        if not path.is_file():
+            raise SceneError(str(path), "no such file" if not path.exists() else "not a regular file")
+        suffix = path.suffix.lower()
+        if suffix == ".pbrt":
+            from ._pbrt import load_pbrt
+
+            return load_pbrt(path, **options)
+        if suffix in MESH_SUFFIXES:
+            from ._trimesh import load_mesh_file
+
+            return load_mesh_file(path, **options)
+        raise SceneError(str(path), f"unsupported file type {suffix!r}; expected one of {', '.join(SUFFIXES)}")
+    from ._builtins import load_builtin, parse_spec
+
+    name, spec_options = parse_spec(str(spec))
+    return load_builtin(name, **{**spec_options, **options})
+
+
+def load_scene(spec, *, camera=None, tracer: str = "jax", **options) -> Scene:
+    """Load a scene file or built-in and build the device `Scene`.
+
+    Args:
+      spec: path or built-in spec (see `load_raw`); built-ins are "cornell-box" (lights=N),
+        "veach-mis" and "lit-plane" (lights=N, seed=S).
+      camera: override, a RawCamera or dict(eye=, target=, up=, fov=) (degrees, shorter axis).
+      tracer: "jax" (default) or "embree" (needs `pip install 'jaxmcv[embree]'`).
+      resolution: (W, H) override, accepted for every spec; other options go to the loader.
+
+    Raises SceneError (a ValueError) naming the file and line, or the option, on bad input.
+    """
+    resolution = options.get("resolution")
+    raw = load_raw(spec, **options)
+    return build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)

@@ -1,0 +1,149 @@
+"""Host-side scene description that every loader produces.
+
+Loaders (pbrt-v4, trimesh, built-ins) only fill these plain NumPy dataclasses; `build_scene`
+(``_build.py``) validates them and turns them into the device `Scene` pytree. Keeping one
+intermediate form means validation, zero-area culling, the light table and the BVH are written
+once, whatever the file format.
+
+Units and conventions
+- Positions are world space, float64 on the host (cast to float32 on the device).
+- A light is what pbrt-v4 makes a light (DESIGN §1): every triangle of an emissive mesh, and every
+  emissive sphere or disk.
+- Emission ``L`` is linear RGB radiance (W sr⁻¹ m⁻² per channel, unitless scale). One-sided area
+  lights emit on the side their geometric normal points to (pbrt's convention: the side of the
+  triangle's ``cross(p1 - p0, p2 - p0)``; the sphere's outward normal; the disk's +z in object space).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+
+MaterialKind = Literal["diffuse", "conductor", "coateddiffuse", "dielectric"]
+
+
+@dataclasses.dataclass
+class RawTexture:
+    """An RGB image texture, linear values in [0, inf), shape (H, W, 3), row 0 at the top (v = 1)."""
+
+    image: np.ndarray
+    source: str  # file the pixels came from, for messages
+
+
+@dataclasses.dataclass
+class RawMaterial:
+    """One row of the material table.
+
+    kind
+      - "diffuse": Lambertian, ``reflectance`` (RGB) or ``reflectance_texture``.
+      - "conductor": GGX (Trowbridge–Reitz) microfacet conductor with complex IOR ``eta`` + i ``k``
+        (RGB each) and ``alpha`` = (alpha_u, alpha_v), already remapped from roughness if asked.
+      - "coateddiffuse": a dielectric coat of IOR ``eta`` and roughness ``alpha`` over a diffuse
+        base of ``reflectance``/``reflectance_texture``.
+      - "dielectric": glass; contributes no direct lighting (pbrt's direct-lighting integrator).
+    """
+
+    kind: MaterialKind
+    name: str = ""
+    reflectance: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    reflectance_texture: int = -1  # index into RawScene.textures, -1 for none
+    alpha: tuple[float, float] = (0.0, 0.0)
+    eta: tuple[float, float, float] = (1.5, 1.5, 1.5)
+    k: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    source: str = ""
+
+
+@dataclasses.dataclass
+class RawMesh:
+    """A triangle mesh in world space.
+
+    positions (V, 3), indices (F, 3) int. ``normals`` (V, 3) and ``uvs`` (V, 2) are optional
+    per-vertex attributes. ``emission`` is the RGB radiance of a diffuse area light attached to
+    every triangle, or None. ``source`` names the file and line for error messages.
+    """
+
+    positions: np.ndarray
+    indices: np.ndarray
+    material: int
+    normals: np.ndarray | None = None
+    uvs: np.ndarray | None = None
+    emission: tuple[float, float, float] | None = None
+    two_sided: bool = False
+    source: str = ""
+
+
+@dataclasses.dataclass
+class RawSphere:
+    """A full sphere (world-space centre and radius); emissive spheres are lights."""
+
+    center: tuple[float, float, float]
+    radius: float
+    material: int
+    emission: tuple[float, float, float] | None = None
+    two_sided: bool = False
+    flip_normal: bool = False  # pbrt ReverseOrientation: emit inwards
+    source: str = ""
+
+
+@dataclasses.dataclass
+class RawDisk:
+    """A flat disk: world-space centre, unit normal (the emitting side) and radius."""
+
+    center: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    radius: float
+    material: int
+    emission: tuple[float, float, float] | None = None
+    two_sided: bool = False
+    source: str = ""
+
+
+@dataclasses.dataclass
+class RawCamera:
+    """Pinhole perspective camera.
+
+    ``camera_to_world`` (4, 4) maps pbrt camera space (looking down +z, +y up, +x to the right of
+    the image) to world space. ``fov`` is in degrees and spans the shorter image axis (pbrt).
+    ``resolution`` is (W, H) in pixels.
+    """
+
+    camera_to_world: np.ndarray
+    fov: float
+    resolution: tuple[int, int]
+    source: str = ""
+
+
+@dataclasses.dataclass
+class RawScene:
+    meshes: list[RawMesh]
+    materials: list[RawMaterial]
+    camera: RawCamera | None
+    spheres: list[RawSphere] = dataclasses.field(default_factory=list)
+    disks: list[RawDisk] = dataclasses.field(default_factory=list)
+    textures: list[RawTexture] = dataclasses.field(default_factory=list)
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    name: str = ""
+    source: str = ""  # the file or built-in spec it came from
+
+
+def look_at(eye, target, up) -> np.ndarray:
+    """Camera-to-world matrix (4, 4) of a pbrt-style LookAt (camera looks down +z, +y up).
+
+    pbrt-v4's LookAt builds a left-handed frame: right = normalize(cross(up, dir)), so +x in camera
+    space is the right side of the image.
+    """
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    d = target - eye
+    if not np.linalg.norm(d) > 0:
+        raise ValueError(f"look-at: eye {eye.tolist()} and target {target.tolist()} coincide")
+    d = d / np.linalg.norm(d)
+    right = np.cross(up / max(np.linalg.norm(up), 1e-30), d)
+    if not np.linalg.norm(right) > 1e-12:
+        raise ValueError(f"look-at: up {up.tolist()} is parallel to the view direction")
+    right /= np.linalg.norm(right)
+    new_up = np.cross(d, right)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, new_up, d, eye
+    return m
