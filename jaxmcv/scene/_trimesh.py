@@ -1,0 +1,438 @@
+"""Triangle-mesh files (OBJ+MTL, PLY, glTF/GLB) → `RawScene`, through trimesh.
+
+Files are loaded with ``trimesh.load(..., force="scene", process=False)``: vertices and face winding
+stay as written, and a multi-material OBJ or a multi-primitive glTF keeps one geometry per material.
+Every geometry instance of the scene graph becomes one world-space `RawMesh`.
+
+Materials (all become "diffuse"; DESIGN §7)
+- OBJ+MTL: reflectance = ``Kd`` as floats (``material.kwargs['kd']``, not trimesh's 8-bit
+  ``diffuse``); emission = ``Ke``: a material with a non-zero ``Ke`` makes each of its triangles a
+  light. ``map_Kd`` becomes a `RawTexture` (sRGB-decoded to linear) that replaces ``Kd``. A
+  material with a non-zero ``Ks`` (Phong specular, with ``Ns``) is treated as diffuse, with a warning.
+- PLY: diffuse 0.5; per-vertex normals (nx, ny, nz) and uvs (s, t / u, v) are kept when present.
+- glTF: reflectance = ``baseColorFactor`` (rgb, linear; read from the file's JSON, not trimesh's
+  8-bit copy), or ``baseColorTexture`` (sRGB-decoded) which replaces the factor; emission =
+  ``emissiveFactor`` × ``KHR_materials_emissive_strength.emissiveStrength``. Metallic/roughness
+  are ignored (warning when metallicFactor > 0 is written explicitly). ``doubleSided`` emitters
+  emit on both sides.
+- Geometry without any material: diffuse 0.5.
+
+Orientation: OBJ and glTF are right-handed with +y up. A node transform with a negative
+determinant reverses the world-space winding, so its triangles are re-wound (glTF's rule) to keep
+the emitting side of ``cross(p1 - p0, p2 - p0)`` the one the file meant.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from jaxmcv.errors import SceneError
+from jaxmcv.scene._raw import RawCamera, RawMaterial, RawMesh, RawScene, RawTexture, look_at
+
+SUPPORTED_EXTENSIONS = (".obj", ".ply", ".gltf", ".glb")
+DEFAULT_FOV = 40.0  # degrees, shorter image axis
+_DEFAULT_REFLECTANCE = (0.5, 0.5, 0.5)
+
+# Statements of the OBJ format (geometry, grouping, display, free-form); anything else is garbage.
+_OBJ_KEYWORDS = frozenset(
+    "v vt vn vp f l p o g s mg usemtl mtllib usemap maplib cstype deg bmat step curv curv2 surf "
+    "parm trim hole scrv sp end con lod shadow_obj trace_obj bevel c_interp d_interp ctech stech "
+    "call csh".split()
+)
+_PLY_HEADER_WORDS = ("element", "property", "comment", "obj_info")
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry point
+# --------------------------------------------------------------------------------------------
+
+
+def load_mesh_file(path, *, camera=None, resolution=(512, 512), fov=None) -> RawScene:
+    """Load an OBJ(+MTL), PLY, glTF or GLB file into a `RawScene`.
+
+    camera
+      - a `RawCamera`: used as is;
+      - a dict ``eye, target[, up=(0, 1, 0)][, fov]``: a right-handed look-at (see `look_at_rh`);
+      - None: auto-framing. Let c be the centre of the world bounding box and r its half diagonal
+        (the bounding sphere). The eye is at ``c + (0, 0, d)`` with ``d = r / sin(fov / 2)``,
+        looking at c with +y up, so the bounding sphere just fits the fov on the shorter image axis
+        and world +x is on the right of the image.
+    resolution: (W, H) pixels.  fov: degrees on the shorter axis (default 40) for auto-framing or
+    a camera dict without one.
+
+    Raises `SceneError` ("file[:line]: what was found, what was expected") for a missing file, an
+    unsupported extension, a malformed file, or a file without triangles.
+    """
+    path = Path(path)
+    where = str(path)
+    ext = path.suffix.lower()
+    if not path.is_file():
+        raise SceneError(where, "file not found" if not path.exists() else "not a regular file")
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise SceneError(
+            where,
+            f"unsupported extension '{path.suffix}'; supported: {', '.join(SUPPORTED_EXTENSIONS)}",
+        )
+    warnings: list[str] = []
+    obj_text = _check_obj_text(path) if ext == ".obj" else None
+    if ext == ".ply":
+        _check_ply_header(path)
+    gltf_mats = _gltf_materials(path) if ext in (".gltf", ".glb") else None
+
+    tscene = _trimesh_load(path, obj_text)
+    materials: list[RawMaterial] = []
+    textures: list[RawTexture] = []
+    by_material: dict[int, tuple[int, tuple | None, bool]] = {}  # id(trimesh material) → row
+    meshes: list[RawMesh] = []
+    for node in tscene.graph.nodes_geometry:
+        transform, geom_name = tscene.graph[node]
+        geom = tscene.geometry[geom_name]
+        faces = getattr(geom, "faces", None)
+        if faces is None or len(faces) == 0:
+            continue  # point clouds, line sets
+        src = f"{where} ({geom_name})"
+        key = id(getattr(geom.visual, "material", None))
+        if key not in by_material:
+            mat, emission, two_sided = _convert_material(geom, ext, src, gltf_mats, textures, warnings)
+            by_material[key] = (len(materials), emission, two_sided)
+            materials.append(mat)
+        m, emission, two_sided = by_material[key]
+        mesh = _convert_mesh(geom, np.asarray(transform, float), m, src)
+        mesh.emission, mesh.two_sided = emission, two_sided
+        meshes.append(mesh)
+    if not meshes:
+        raise SceneError(where, "no triangles found; expected at least one triangle or polygon face")
+
+    lo = np.min([mm.positions.min(axis=0) for mm in meshes], axis=0)
+    hi = np.max([mm.positions.max(axis=0) for mm in meshes], axis=0)
+    cam = _camera_from_arg(camera, lo, hi, resolution, fov)
+    return RawScene(meshes=meshes, materials=materials, camera=cam, textures=textures,
+                    warnings=warnings, name=path.stem, source=where)
+
+
+# --------------------------------------------------------------------------------------------
+# Cameras
+# --------------------------------------------------------------------------------------------
+
+
+def look_at_rh(eye, target, up) -> np.ndarray:
+    """Camera-to-world (4, 4) for a right-handed world (OBJ, glTF, Mitsuba): not mirrored.
+
+    pbrt's `look_at` puts ``cross(up, dir)`` on the image's right, which in a right-handed world is
+    the viewer's left. Here camera +x (the image's right) is ``cross(dir, up)``: looking down -z
+    with +y up, world +x is on the right of the image.
+    """
+    m = look_at(eye, target, up)
+    m[:3, 0] = -m[:3, 0]
+    return m
+
+
+def frame_bounds(lo, hi, *, fov=DEFAULT_FOV, resolution=(512, 512), source="auto-framing") -> RawCamera:
+    """Camera that sees the bounding sphere of the box [lo, hi] (3,) from +z; rule in `load_mesh_file`."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    c = 0.5 * (lo + hi)
+    r = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-6)
+    d = r / math.sin(math.radians(fov) / 2)
+    m = look_at_rh(c + np.array([0.0, 0.0, d]), c, (0.0, 1.0, 0.0))
+    return RawCamera(m, float(fov), _resolution(resolution), source)
+
+
+def _resolution(resolution) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in resolution)
+    except (TypeError, ValueError):
+        raise SceneError("resolution", f"expected (W, H) positive integers, got {resolution!r}") from None
+    if w < 1 or h < 1:
+        raise SceneError("resolution", f"expected (W, H) positive integers, got {resolution!r}")
+    return w, h
+
+
+def _camera_from_arg(camera, lo, hi, resolution, fov) -> RawCamera:
+    fov = DEFAULT_FOV if fov is None else float(fov)
+    if camera is None:
+        return frame_bounds(lo, hi, fov=fov, resolution=resolution)
+    if isinstance(camera, RawCamera):
+        return camera
+    if isinstance(camera, dict):
+        unknown = set(camera) - {"eye", "target", "up", "fov"}
+        if unknown or not {"eye", "target"} <= set(camera):
+            raise SceneError("camera", f"expected a dict with eye, target[, up, fov], got keys {sorted(camera)}")
+        try:
+            m = look_at_rh(camera["eye"], camera["target"], camera.get("up", (0.0, 1.0, 0.0)))
+        except ValueError as e:
+            raise SceneError("camera", str(e)) from None
+        return RawCamera(m, float(camera.get("fov", fov)), _resolution(resolution), "camera argument")
+    raise SceneError("camera", f"expected a RawCamera, a dict or None, got {type(camera).__name__}")
+
+
+# --------------------------------------------------------------------------------------------
+# Validation before trimesh (trimesh's own errors carry no line numbers)
+# --------------------------------------------------------------------------------------------
+
+
+def _check_obj_text(path: Path) -> bytes | None:
+    """Check an OBJ file; return its text with relative (negative) face indices made absolute, or
+    None when it has none.
+
+    Raises SceneError "file:line" on a non-text line, an unknown statement, a bad number, or a face
+    index 0 / out of range (OBJ indices are 1-based; -k is the k-th element defined before the
+    face). trimesh 5 resolves -k against the end of the file instead (mikedh/trimesh#2364), which
+    scrambles files such as McGuire's Cornell box; hence the rewrite.
+    """
+    counts = {"v": 0, "vt": 0, "vn": 0}
+    forward: list[tuple[int, int, str]] = []  # (line, index, kind) of positive indices, checked at EOF
+    lines = path.read_bytes().split(b"\n")
+    rewritten = False
+    for no, raw in enumerate(lines, start=1):
+        where = f"{path}:{no}"
+        try:
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise SceneError(where, "binary data in an OBJ file; expected text") from None
+        if "\x00" in line:
+            raise SceneError(where, "binary data in an OBJ file; expected text")
+        tok = line.split("#", 1)[0].split()
+        if not tok:
+            continue
+        key = tok[0]
+        if key not in _OBJ_KEYWORDS:
+            raise SceneError(where, f"unknown OBJ statement '{key[:40]}'; expected v, vt, vn, f, o, g, usemtl, mtllib, ...")
+        if key in counts:
+            need = {"v": 3, "vt": 1, "vn": 3}[key]
+            try:
+                vals = [float(x) for x in tok[1:]]
+            except ValueError:
+                vals = []
+            if len(vals) < need or not np.all(np.isfinite(vals)):
+                raise SceneError(where, f"'{key}' expects {need} or more finite numbers, got '{line.strip()[:80]}'")
+            counts[key] += 1
+        elif key == "f":
+            if len(tok) < 4:
+                raise SceneError(where, f"a face needs 3 or more vertices, got '{line.strip()[:80]}'")
+            corners = [_obj_corner(c, counts, no, where, forward) for c in tok[1:]]
+            if any(c != t for c, t in zip(corners, tok[1:])):
+                lines[no - 1] = ("f " + " ".join(corners)).encode()
+                rewritten = True
+    for no, i, kind in forward:
+        if i > counts[kind]:
+            raise SceneError(f"{path}:{no}", f"face references {kind} {i}, but the file defines only {counts[kind]}")
+    return b"\n".join(lines) if rewritten else None
+
+
+def _obj_corner(corner: str, counts: dict, no: int, where: str, forward: list) -> str:
+    """One face corner "v[/vt][/vn]" checked, with negative indices made absolute."""
+    parts = corner.split("/")
+    if len(parts) > 3:
+        raise SceneError(where, f"face index '{corner}' is not v, v/vt, v//vn or v/vt/vn")
+    out = []
+    for kind, s in zip(("v", "vt", "vn"), parts):
+        if s == "" and kind != "v":
+            out.append(s)
+            continue
+        if not re.fullmatch(r"[+-]?\d+", s):
+            raise SceneError(where, f"face index '{corner}' is not v, v/vt, v//vn or v/vt/vn integers")
+        i = int(s)
+        if i == 0 or -i > counts[kind]:
+            raise SceneError(where, f"face references {kind} {i}, but only {counts[kind]} {kind} are defined before it (indices are 1-based)")
+        if i > 0:
+            forward.append((no, i, kind))
+        out.append(str(i if i > 0 else counts[kind] + i + 1))
+    return "/".join(out)
+
+
+def _check_ply_header(path: Path) -> None:
+    """Raise SceneError "file:line" unless the header reads ply / format ... 1.0 / ... / end_header."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    lines = head.split(b"\n")
+    if not lines or lines[0].strip() != b"ply":
+        raise SceneError(f"{path}:1", "not a PLY file: expected the first line 'ply'")
+    for no, raw in enumerate(lines[1:], start=2):
+        line = raw.decode("ascii", errors="replace").strip()
+        tok = line.split()
+        if no == 2:
+            if len(tok) != 3 or tok[0] != "format" or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise SceneError(f"{path}:2", f"expected 'format ascii|binary_little_endian|binary_big_endian 1.0', got '{line[:60]}'")
+        elif line == "end_header":
+            return
+        elif tok and tok[0] not in _PLY_HEADER_WORDS:
+            raise SceneError(f"{path}:{no}", f"bad PLY header line '{line[:60]}'; expected element, property, comment or end_header")
+        elif tok and tok[0] == "element" and (len(tok) != 3 or not tok[2].isdigit()):
+            raise SceneError(f"{path}:{no}", f"expected 'element <name> <count>', got '{line[:60]}'")
+    raise SceneError(str(path), "PLY header has no 'end_header' line")
+
+
+def _trimesh_load(path: Path, obj_text: bytes | None = None):
+    """trimesh.Scene of the file (or of the rewritten OBJ text, with the MTL resolved beside it)."""
+    import io
+
+    import trimesh
+
+    try:
+        if obj_text is None:
+            scene = trimesh.load(str(path), force="scene", process=False)
+        else:
+            resolver = trimesh.resolvers.FilePathResolver(str(path))
+            scene = trimesh.load(io.BytesIO(obj_text), file_type="obj", resolver=resolver,
+                                 force="scene", process=False)
+    except Exception as e:  # trimesh raises anything from IndexError to KeyError on bad input
+        hint = {
+            ".ply": "the data after the header must match the declared elements (truncated file?)",
+            ".obj": "v/vt/vn/f statements with valid 1-based indices",
+        }.get(path.suffix.lower(), "a valid glTF 2.0 file")
+        raise SceneError(str(path), f"cannot be read ({type(e).__name__}: {e}); expected {hint}") from None
+    return scene
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry and materials
+# --------------------------------------------------------------------------------------------
+
+
+def _convert_mesh(geom, transform: np.ndarray, material: int, src: str) -> RawMesh:
+    """World-space RawMesh of one geometry instance; transform (4, 4) object-to-world."""
+    v = np.asarray(geom.vertices, dtype=np.float64)
+    f = np.asarray(geom.faces, dtype=np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise SceneError(src, f"face indices span [{f.min()}, {f.max()}], expected [0, {len(v) - 1}]")
+    if not np.all(np.isfinite(v)):
+        raise SceneError(src, "non-finite vertex positions; expected finite numbers")
+    lin = transform[:3, :3]
+    positions = v @ lin.T + transform[:3, 3]
+    normals = None
+    if "vertex_normals" in geom._cache and len(geom.vertex_normals) == len(v):
+        n = np.asarray(geom.vertex_normals, np.float64) @ np.linalg.inv(lin)  # inverse transpose
+        normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    uv = getattr(geom.visual, "uv", None)
+    uvs = None if uv is None or len(uv) != len(v) else np.asarray(uv, np.float64)
+    if np.linalg.det(lin) < 0:
+        f = f[:, [0, 2, 1]]
+    return RawMesh(positions, f, material, normals=normals, uvs=uvs, source=src)
+
+
+def _convert_material(geom, ext, src, gltf_mats, textures, warnings):
+    """(RawMaterial, emission RGB or None, two_sided) of one trimesh geometry."""
+    from trimesh.visual.material import PBRMaterial, SimpleMaterial
+
+    mat = getattr(geom.visual, "material", None)
+    if ext == ".ply" or mat is None:
+        return RawMaterial("diffuse", name="default", reflectance=_DEFAULT_REFLECTANCE, source=src), None, False
+    name = mat.name or ""
+    if isinstance(mat, PBRMaterial):
+        return _pbr_material(mat, name, src, gltf_mats, textures, warnings)
+    if isinstance(mat, SimpleMaterial) and mat.kwargs:
+        return _mtl_material(mat, name, src, textures, warnings)
+    return RawMaterial("diffuse", name=name, reflectance=_DEFAULT_REFLECTANCE, source=src), None, False
+
+
+def _floats(value, n=3) -> tuple[float, ...] | None:
+    """MTL value (float, list of floats or strings, possibly with a trailing comment) → n floats."""
+    if value is None:
+        return None
+    seq = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+    out = []
+    for x in seq:
+        if isinstance(x, str) and x.startswith("#"):
+            break
+        out.append(float(x))
+    if len(out) == 1:
+        out = out * n
+    return tuple(out[:n]) if len(out) >= n else None
+
+
+def _mtl_material(mat, name, src, textures, warnings):
+    kw = mat.kwargs
+    try:
+        kd, ke, ks = (_floats(kw.get(k)) for k in ("kd", "ke", "ks"))
+    except ValueError as e:
+        raise SceneError(src, f"material '{name}': bad MTL colour ({e}); expected 3 numbers") from None
+    if kd is None:
+        kd = tuple(float(c) / 255 for c in np.asarray(mat.diffuse)[:3])
+        warnings.append(f"{src}: material '{name}' has no readable Kd; using its 8-bit diffuse colour")
+    if ks is not None and max(ks) > 0:
+        warnings.append(f"{src}: material '{name}' has Ks {ks} (Ns {kw.get('ns')}); treated as diffuse")
+    tex = _add_texture(getattr(mat, "image", None), f"{src} map_Kd", textures)
+    emission = ke if ke is not None and max(ke) > 0 else None
+    return RawMaterial("diffuse", name=name, reflectance=kd, reflectance_texture=tex, source=src), emission, False
+
+
+def _pbr_material(mat, name, src, gltf_mats, textures, warnings):
+    info = _match_gltf_material(mat, gltf_mats or [])
+    base = info["base"] if info else tuple(float(c) / 255 for c in np.asarray(mat.baseColorFactor if mat.baseColorFactor is not None else [255] * 3)[:3])
+    emissive = info["emission"] if info else tuple(np.asarray(mat.emissiveFactor if mat.emissiveFactor is not None else [0, 0, 0], float))
+    if info and info["metallic"] is not None and info["metallic"] > 0:
+        warnings.append(f"{src}: material '{name}' has metallicFactor {info['metallic']}; treated as diffuse")
+    tex = _add_texture(getattr(mat, "baseColorTexture", None), f"{src} baseColorTexture", textures)
+    if tex >= 0 and not np.allclose(base, 1.0):
+        warnings.append(f"{src}: material '{name}': baseColorFactor {base} ignored, the texture replaces it")
+    emission = tuple(float(e) for e in emissive) if max(emissive) > 0 else None
+    mat_out = RawMaterial("diffuse", name=name, reflectance=tuple(float(b) for b in base),
+                          reflectance_texture=tex, source=src)
+    return mat_out, emission, bool(getattr(mat, "doubleSided", False))
+
+
+def _add_texture(image, source, textures) -> int:
+    """Append the sRGB-decoded PIL image as a RawTexture; return its index (-1 for no image)."""
+    if image is None:
+        return -1
+    rgb = np.asarray(image.convert("RGB"), dtype=np.float64) / 255.0
+    textures.append(RawTexture(srgb_to_linear(rgb), source))
+    return len(textures) - 1
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] → linear (IEC 61966-2-1), any shape."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+# --------------------------------------------------------------------------------------------
+# glTF material factors, read from the JSON (trimesh keeps 8-bit colours and drops extensions)
+# --------------------------------------------------------------------------------------------
+
+
+def _gltf_json(path: Path) -> dict:
+    data = path.read_bytes()
+    try:
+        if path.suffix.lower() == ".glb":
+            if data[:4] != b"glTF" or len(data) < 20 or data[16:20] != b"JSON":
+                raise ValueError("expected the 'glTF' magic and a JSON first chunk")
+            n = int.from_bytes(data[12:16], "little")
+            return json.loads(data[20 : 20 + n].decode("utf-8"))
+        return json.loads(data.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as e:
+        line = f":{e.lineno}" if isinstance(e, json.JSONDecodeError) and path.suffix.lower() == ".gltf" else ""
+        raise SceneError(f"{path}{line}", f"malformed glTF ({e}); expected glTF 2.0 JSON / GLB") from None
+
+
+def _gltf_materials(path: Path) -> list[dict]:
+    """Per glTF material: name, base (linear rgb), emission (rgb × strength), metallic (or None)."""
+    out = []
+    for m in _gltf_json(path).get("materials", []):
+        pbr = m.get("pbrMetallicRoughness", {})
+        base = tuple(float(x) for x in pbr.get("baseColorFactor", [1.0, 1.0, 1.0, 1.0])[:3])
+        strength = m.get("extensions", {}).get("KHR_materials_emissive_strength", {}).get("emissiveStrength", 1.0)
+        emission = tuple(float(x) * float(strength) for x in m.get("emissiveFactor", [0.0, 0.0, 0.0]))
+        out.append(dict(name=m.get("name"), base=base, emission=emission, metallic=pbr.get("metallicFactor"),
+                        raw_emissive=tuple(m.get("emissiveFactor", [0.0, 0.0, 0.0]))))
+    return out
+
+
+def _match_gltf_material(mat, gltf_mats: list[dict]) -> dict | None:
+    """The glTF JSON material that trimesh's PBRMaterial was made from: same name, same 8-bit base
+    colour and same emissiveFactor (first match; None when the file has no such material)."""
+    from trimesh.visual.material import PBRMaterial
+
+    def q(rgb):
+        return tuple(np.asarray(PBRMaterial(baseColorFactor=list(rgb) + [1.0]).baseColorFactor)[:3])
+
+    want_base = tuple(np.asarray(mat.baseColorFactor)[:3]) if mat.baseColorFactor is not None else q((1, 1, 1))
+    want_em = tuple(np.asarray(mat.emissiveFactor, float)) if mat.emissiveFactor is not None else (0.0, 0.0, 0.0)
+    close = [g for g in gltf_mats if q(g["base"]) == want_base and np.allclose(g["raw_emissive"], want_em)]
+    named = [g for g in close if g["name"] == mat.name]
+    return (named or close or [None])[0]
