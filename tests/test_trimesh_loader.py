@@ -355,3 +355,11 @@ def test_malformed_glb(tmp_path):
     with pytest.raises(SceneError, match="glTF") as e:
         load_mesh_file(f)
     assert "bad.glb" in e.value.where
+
+
+@pytest.mark.scenes
+@pytest.mark.skipif(not MCGUIRE.exists(), reason=f"public scenes not found at {SCENES}")
+def test_mcguire_glossy_warns_and_stays_diffuse():
+    scene = load_mesh_file(MCGUIRE.with_name("CornellBox-Glossy.obj"))
+    assert n_lights(scene) == 2 and all(m.kind == "diffuse" for m in scene.materials)
+    assert any("Ks" in w and "treated as diffuse" in w for w in scene.warnings)

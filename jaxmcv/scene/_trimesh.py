@@ -62,7 +62,7 @@ def load_mesh_file(path, *, camera=None, resolution=(512, 512), fov=None) -> Raw
         (the bounding sphere). The eye is at ``c + (0, 0, d)`` with ``d = r / sin(fov / 2)``,
         looking at c with +y up, so the bounding sphere just fits the fov on the shorter image axis
         and world +x is on the right of the image.
-    resolution: (W, H) pixels.  fov: degrees on the shorter axis (default 40) for auto-framing or
+    resolution: (W, H) pixels (None: 512x512).  fov: degrees on the shorter axis (default 40) for auto-framing or
     a camera dict without one.
 
     Raises `SceneError` ("file[:line]: what was found, what was expected") for a missing file, an
@@ -143,6 +143,8 @@ def frame_bounds(lo, hi, *, fov=DEFAULT_FOV, resolution=(512, 512), source="auto
 
 
 def _resolution(resolution) -> tuple[int, int]:
+    if resolution is None:
+        return (512, 512)
     try:
         w, h = (int(x) for x in resolution)
     except (TypeError, ValueError):
@@ -363,17 +365,21 @@ def _mtl_material(mat, name, src, textures, warnings):
 
 def _pbr_material(mat, name, src, gltf_mats, textures, warnings):
     info = _match_gltf_material(mat, gltf_mats or [])
-    base = info["base"] if info else tuple(float(c) / 255 for c in np.asarray(mat.baseColorFactor if mat.baseColorFactor is not None else [255] * 3)[:3])
-    emissive = info["emission"] if info else tuple(np.asarray(mat.emissiveFactor if mat.emissiveFactor is not None else [0, 0, 0], float))
-    if info and info["metallic"] is not None and info["metallic"] > 0:
+    if info is None:  # not in the JSON (should not happen): trimesh's 8-bit copy
+        info = dict(base=tuple(np.asarray(_or(mat.baseColorFactor, [255] * 3))[:3] / 255.0),
+                    emission=tuple(np.asarray(_or(mat.emissiveFactor, [0.0] * 3), float)), metallic=None)
+    base, emissive = tuple(float(b) for b in info["base"]), tuple(float(e) for e in info["emission"])
+    if info["metallic"] is not None and info["metallic"] > 0:
         warnings.append(f"{src}: material '{name}' has metallicFactor {info['metallic']}; treated as diffuse")
     tex = _add_texture(getattr(mat, "baseColorTexture", None), f"{src} baseColorTexture", textures)
     if tex >= 0 and not np.allclose(base, 1.0):
         warnings.append(f"{src}: material '{name}': baseColorFactor {base} ignored, the texture replaces it")
-    emission = tuple(float(e) for e in emissive) if max(emissive) > 0 else None
-    mat_out = RawMaterial("diffuse", name=name, reflectance=tuple(float(b) for b in base),
-                          reflectance_texture=tex, source=src)
-    return mat_out, emission, bool(getattr(mat, "doubleSided", False))
+    out = RawMaterial("diffuse", name=name, reflectance=base, reflectance_texture=tex, source=src)
+    return out, (emissive if max(emissive) > 0 else None), bool(getattr(mat, "doubleSided", False))
+
+
+def _or(value, default):
+    return default if value is None else value
 
 
 def _add_texture(image, source, textures) -> int:
@@ -432,7 +438,7 @@ def _match_gltf_material(mat, gltf_mats: list[dict]) -> dict | None:
         return tuple(np.asarray(PBRMaterial(baseColorFactor=list(rgb) + [1.0]).baseColorFactor)[:3])
 
     want_base = tuple(np.asarray(mat.baseColorFactor)[:3]) if mat.baseColorFactor is not None else q((1, 1, 1))
-    want_em = tuple(np.asarray(mat.emissiveFactor, float)) if mat.emissiveFactor is not None else (0.0, 0.0, 0.0)
+    want_em = np.asarray(_or(mat.emissiveFactor, [0.0] * 3), float)
     close = [g for g in gltf_mats if q(g["base"]) == want_base and np.allclose(g["raw_emissive"], want_em)]
     named = [g for g in close if g["name"] == mat.name]
     return (named or close or [None])[0]
