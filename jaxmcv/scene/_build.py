@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import SceneError
 from . import _model as m
-from ._raw import RawCamera, RawScene, look_at
+from ._raw import RawCamera, RawScene, look_at, look_at_rh
 
 _DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
 
@@ -198,13 +198,16 @@ def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
 
 
 def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None, bounds=None,
-                   where: str = "") -> RawCamera:
+                   where: str = "", left_handed: bool = False) -> RawCamera:
     """Apply the `camera=` and `resolution=` overrides that every spec accepts.
 
     camera: a RawCamera, or a dict with eye, target, up (default +y) and fov (degrees, default the
-    scene's or 40). With neither a camera in the scene nor an override, frame the bounds: look at
-    their centre along -z from far enough that the bounding sphere fills the fov.
+    scene's or 40). The dict is a look-at in the scene's own handedness: pbrt's left-handed LookAt
+    for pbrt files (`left_handed`), the unmirrored right-handed one for everything else. With
+    neither a camera in the scene nor an override, frame the bounds: look at their centre along -z
+    from far enough that the bounding sphere fills the fov.
     """
+    look = look_at if left_handed else look_at_rh
     cam = raw_camera
     if isinstance(camera, RawCamera):
         cam = camera
@@ -215,13 +218,13 @@ def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None
             raise SceneError(where, f"camera= must be a RawCamera or dict(eye=, target=, up=, fov=), got {camera!r}")
         fov = float(camera.get("fov", cam.fov if cam else 40.0))
         res = cam.resolution if cam else (512, 512)
-        cam = RawCamera(look_at(eye, target, camera.get("up", (0, 1, 0))), fov, res, source="camera=")
+        cam = RawCamera(look(eye, target, camera.get("up", (0, 1, 0))), fov, res, source="camera=")
     if cam is None:
         lo, hi = bounds if bounds is not None else (np.zeros(3), np.ones(3))
         c, radius = (lo + hi) / 2, max(np.linalg.norm(hi - lo) / 2, 1e-3)
         fov = 40.0
         dist = radius / math.sin(math.radians(fov) / 2)
-        cam = RawCamera(look_at(c + [0, 0, dist], c, (0, 1, 0)), fov, (512, 512), source="auto-framing")
+        cam = RawCamera(look(c + [0, 0, dist], c, (0, 1, 0)), fov, (512, 512), source="auto-framing")
     if resolution is not None:
         try:
             W, H = (int(v) for v in resolution)
@@ -265,7 +268,8 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     pts = [tri.reshape(-1, 3), lo_s, hi_s]
     allp = np.concatenate([p for p in pts if len(p)]) if any(len(p) for p in pts) else np.zeros((1, 3))
     bounds = (allp.min(axis=0), allp.max(axis=0))
-    cam = resolve_camera(raw.camera, camera=camera, resolution=resolution, bounds=bounds, where=raw.source)
+    cam = resolve_camera(raw.camera, camera=camera, resolution=resolution, bounds=bounds, where=raw.source,
+                         left_handed=str(raw.source).lower().endswith(".pbrt"))
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
 
     from ..geometry import build_bvh  # local import: geometry depends on scene's model only

@@ -22,7 +22,7 @@ import numpy as np
 
 from jaxmcv.errors import SceneError
 from jaxmcv.scene._raw import RawCamera, RawMaterial, RawMesh, RawScene, RawSphere
-from jaxmcv.scene._trimesh import look_at_rh
+from jaxmcv.scene._raw import look_at_rh
 
 MAX_LIGHTS = 100_000
 _LUMA = np.array([0.2126, 0.7152, 0.0722])

@@ -147,3 +147,15 @@ def look_at(eye, target, up) -> np.ndarray:
     m = np.eye(4)
     m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, new_up, d, eye
     return m
+
+
+def look_at_rh(eye, target, up) -> np.ndarray:
+    """Camera-to-world (4, 4) for a right-handed world (OBJ, glTF, Mitsuba): not mirrored.
+
+    pbrt's `look_at` puts ``cross(up, dir)`` on the image's right, which in a right-handed world is
+    the viewer's left. Here camera +x (the image's right) is ``cross(dir, up)``: looking down -z
+    with +y up, world +x is on the right of the image.
+    """
+    m = look_at(eye, target, up)
+    m[:3, 0] = -m[:3, 0]
+    return m

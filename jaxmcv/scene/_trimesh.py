@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxmcv.errors import SceneError
-from jaxmcv.scene._raw import RawCamera, RawMaterial, RawMesh, RawScene, RawTexture, look_at
+from jaxmcv.scene._raw import RawCamera, RawMaterial, RawMesh, RawScene, RawTexture, look_at_rh
 
 SUPPORTED_EXTENSIONS = (".obj", ".ply", ".gltf", ".glb")
 DEFAULT_FOV = 40.0  # degrees, shorter image axis
@@ -118,18 +118,6 @@ def load_mesh_file(path, *, camera=None, resolution=(512, 512), fov=None) -> Raw
 # --------------------------------------------------------------------------------------------
 # Cameras
 # --------------------------------------------------------------------------------------------
-
-
-def look_at_rh(eye, target, up) -> np.ndarray:
-    """Camera-to-world (4, 4) for a right-handed world (OBJ, glTF, Mitsuba): not mirrored.
-
-    pbrt's `look_at` puts ``cross(up, dir)`` on the image's right, which in a right-handed world is
-    the viewer's left. Here camera +x (the image's right) is ``cross(dir, up)``: looking down -z
-    with +y up, world +x is on the right of the image.
-    """
-    m = look_at(eye, target, up)
-    m[:3, 0] = -m[:3, 0]
-    return m
 
 
 def frame_bounds(lo, hi, *, fov=DEFAULT_FOV, resolution=(512, 512), source="auto-framing") -> RawCamera:

@@ -1,0 +1,78 @@
+"""The primary sample space, and the samplers that fill it (DESIGN §1–2).
+
+Every estimator maps a point u of the unit cube to a path in the same way (jaxmcv.integrand). The
+dimensions of u, by name:
+
+    u[JITTER]        (2)  sub-pixel position: raster = pixel + u[JITTER]
+    u[LIGHT_CHOICE]  (1)  the light choice (over all lights for MC; inside a cluster for MCV)
+    u[LIGHT_POS]     (2)  the position on the chosen light (uniform by area)
+    u[BSDF_LOBE]     (1)  the lobe of a BSDF sample (MIS only)
+    u[BSDF_DIR]      (2)  the direction of a BSDF sample (MIS only)
+
+Randomness is counter-based: a pixel's samples come from fold_in(key, pixel) only, so an image
+does not depend on the tile size, the batch size or the device count.
+
+Samplers (per pixel, n samples):
+- "independent": i.i.d. uniforms; the default for unbiasedness tests.
+- "stratified": jittered strata with shuffled dimensions. Each 2-D pair (jitter, light position,
+  BSDF direction) is stratified on a k x k grid when n = k² (otherwise each coordinate of the pair
+  is Latin-hypercube stratified); each 1-D dimension is stratified into n intervals; the strata of
+  different dimensions are paired by independent random permutations (pbrt's "padded" strategy).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Key
+
+JITTER = slice(0, 2)
+LIGHT_CHOICE = 2
+LIGHT_POS = slice(3, 5)
+BSDF_LOBE = 5
+BSDF_DIR = slice(6, 8)
+DIM = 8
+
+SAMPLERS = ("independent", "stratified")
+_PAIRS = (JITTER, LIGHT_POS, BSDF_DIR)
+_SINGLES = (LIGHT_CHOICE, BSDF_LOBE)
+
+
+def one_minus_epsilon(dtype=jnp.float32):
+    """The largest float below 1: uniforms are clamped to it so that u < 1 always holds."""
+    return jnp.nextafter(jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype))
+
+
+def _stratified_1d(key, n: int):
+    k1, k2 = jax.random.split(key)
+    u = (jnp.arange(n) + jax.random.uniform(k1, (n,))) / n
+    return jax.random.permutation(k2, u)
+
+
+def _stratified_2d(key, n: int):
+    k = math.isqrt(n)
+    k1, k2, k3 = jax.random.split(key, 3)
+    if k * k == n:
+        i = jnp.arange(n)
+        cells = jnp.stack([i % k, i // k], axis=-1)
+        u = (cells + jax.random.uniform(k1, (n, 2))) / k
+        return jax.random.permutation(k2, u, axis=0)
+    return jnp.stack([_stratified_1d(k1, n), _stratified_1d(k3, n)], axis=-1)
+
+
+def pixel_samples(key: Key[Array, ""], n: int, sampler: str = "independent") -> Float[Array, "n 8"]:
+    """The n primary samples of one pixel, shape (n, DIM), each in [0, 1)."""
+    if sampler == "independent":
+        u = jax.random.uniform(key, (n, DIM))
+    elif sampler == "stratified":
+        keys = jax.random.split(key, len(_PAIRS) + len(_SINGLES))
+        u = jnp.zeros((n, DIM))
+        for kk, sl in zip(keys, _PAIRS):
+            u = u.at[:, sl].set(_stratified_2d(kk, n))
+        for kk, d in zip(keys[len(_PAIRS):], _SINGLES):
+            u = u.at[:, d].set(_stratified_1d(kk, n))
+    else:
+        raise ValueError(f"sampler={sampler!r}; expected one of {SAMPLERS}")
+    return jnp.minimum(u, one_minus_epsilon(u.dtype))
