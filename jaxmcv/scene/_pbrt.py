@@ -705,13 +705,13 @@ class _Loader:
     def directive(self, lex: _Lexer, tok: _Tok):
         where = lex.where(tok.line)
         name = tok.value
-        if tok.kind != "word":
+        if tok.kind != "word" or _number(tok) is not None:
             raise SceneError(where, f"expected a directive (Shape, Material, AttributeBegin, ...); "
                                     f"got {tok.show()}")
         handler = getattr(self, "d_" + name, None)
         if handler is None or not name[:1].isupper():
             raise SceneError(where, f'unknown directive "{name}"; expected a pbrt-v4 directive '
-                                    "(see DESIGN §7 for the subset jaxmcv reads)")
+                                    "such as Shape, Material, Texture, AttributeBegin")
         handler(lex, tok, where)
 
     # -- transforms ------------------------------------------------------------------------
