@@ -1,0 +1,313 @@
+"""Regression control variates for one pixel: C polynomial CVs (C = 1 is RMC, C > 1 is MCV).
+
+A sample is (φ_i, y_i, cluster_i): the basis features of its primary sample u_i (see `_basis`), the
+integrand value f̂(u_i) and the stratum / light cluster it was drawn in. Every function here is a
+kernel for ONE pixel, pure and jittable (C, K, passes, batch sizes and `refine` are static); callers
+vmap it over pixels. Nothing NaNs on degenerate input.
+
+- Fit (Eqs. 6–8): minimise the sample residual ⟨R⟩(c) = 1/n Σ (y_i − c·φ_i)² per cluster, either by
+  the normal equations from streamed sufficient statistics (`Stats`, `solve_ls`) or by SGD (`sgd_fit`).
+- Estimate (Eqs. 4, 14, with G = ∫g = c[0]): ⟨F_c⟩* = α_c G_c + mean_{i∈c}(y_i − α_c g_c(u_i)).
+  The per-cluster results are combined by the caller as Σ_c v_c ⟨F_c⟩* (Eq. 16).
+- α: 1 (Salaün et al.'s default) or the sample estimate Cov(y, g)/Var(g) (Eq. 5, 15).
+- Bias: fitting and evaluating on the same samples is slightly biased (paper §7); `crossfit_estimate`
+  fits on one half of each cluster's samples and evaluates on the other, then swaps.
+
+Ridge rule (`solve_ls`): with A = XᵀX/W and b = Xᵀy/W (W = Σ weights) we solve
+(A + λ s I) c = b, s = tr(A)/K, by Cholesky, then `refine` steps of c ← c + (A + λsI)⁻¹(b − A c)
+(iterated Tikhonov). Scaling by s makes λ relative to the data, so it does not depend on the units
+of the features or weights. It is needed because A is singular whenever a cluster has fewer distinct
+samples than coefficients (n < K, or identical / collinear samples), where a plain Cholesky returns
+NaN. λ = 1e-4 keeps the factorisation safely positive definite in float32 (λ/K ≫ ε) for K up to
+a few hundred; the refinement steps remove the ridge bias in every well-determined direction
+(factor (λ/(σ+λ))^(refine+1) for an eigenvalue σ of A), so exact polynomial data is fitted to float
+precision, while directions with σ ≲ λ stay damped. y needs no internal rescaling: the system is
+linear in y and A, s, λ do not depend on y, so scaling y scales c; float32 holds y² for |y| ≤ 1e19.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+from jax.scipy.linalg import cho_solve
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._basis import Basis, integral
+
+__all__ = ["Stats", "stats_init", "stats_update", "stats_merge", "solve_ls", "fit_mask", "fit_ls",
+           "sgd_fit", "cv_estimate", "optimal_alpha", "stats_mean", "stats_cv_estimate",
+           "stats_optimal_alpha", "crossfit_masks", "crossfit_estimate", "DEFAULT_RIDGE"]
+
+DEFAULT_RIDGE = 1e-4
+
+
+class Stats(eqx.Module):
+    """Per-cluster sufficient statistics of a weighted sample stream (all sums over valid samples).
+
+    n (C,): sample count; sum_w (C,): Σw; sum_phi (C,K): Σwφ; sum_y (C,): Σwy; sum_y2 (C,): Σwy²;
+    XtX (C,K,K): Σwφφᵀ; Xty (C,K): Σwφy. Merging two streams adds them (`stats_merge`).
+    """
+
+    n: Float[Array, " C"]
+    sum_w: Float[Array, " C"]
+    sum_phi: Float[Array, "C K"]
+    sum_y: Float[Array, " C"]
+    sum_y2: Float[Array, " C"]
+    XtX: Float[Array, "C K K"]
+    Xty: Float[Array, "C K"]
+
+    @property
+    def num_clusters(self) -> int:
+        return self.Xty.shape[0]
+
+    @property
+    def num_coeffs(self) -> int:
+        return self.Xty.shape[1]
+
+
+def stats_init(num_clusters: int, num_coeffs: int, dtype=None) -> Stats:
+    """Empty statistics for C clusters and K coefficients (default float dtype unless given)."""
+    C, K = num_clusters, num_coeffs
+    z = lambda *shape: jnp.zeros(shape, dtype or jnp.result_type(float))
+    return Stats(z(C), z(C), z(C, K), z(C), z(C), z(C, K, K), z(C, K))
+
+
+def _valid(n: int, C: int, cluster, mask):
+    """(valid (n,), cluster ids (n,) in range): padding, masked or out-of-range samples are invalid."""
+    cl = jnp.zeros((n,), jnp.int32) if cluster is None else jnp.asarray(cluster)
+    valid = (cl >= 0) & (cl < C)
+    if mask is not None:
+        valid = valid & jnp.asarray(mask, bool)
+    return valid, jnp.where(valid, cl, 0)
+
+
+def stats_update(stats: Stats, phi: Float[Array, "B K"], y: Float[Array, " B"],
+                 cluster: Int[Array, " B"] | None = None, weight: Float[Array, " B"] | None = None,
+                 mask: Bool[Array, " B"] | None = None) -> Stats:
+    """Add a batch of samples (segment sums by cluster). Masked / padded entries may hold garbage."""
+    C = stats.num_clusters
+    valid, cl = _valid(y.shape[0], C, cluster, mask)
+    phi = jnp.where(valid[:, None], phi, 0).astype(stats.Xty.dtype)
+    y = jnp.where(valid, y, 0).astype(stats.Xty.dtype)
+    w = valid.astype(y.dtype) if weight is None else jnp.where(valid, weight, 0).astype(y.dtype)
+    seg = lambda x: jax.ops.segment_sum(x, cl, num_segments=C)
+    wphi = w[:, None] * phi
+    return Stats(
+        n=stats.n + seg(valid.astype(y.dtype)),
+        sum_w=stats.sum_w + seg(w),
+        sum_phi=stats.sum_phi + seg(wphi),
+        sum_y=stats.sum_y + seg(w * y),
+        sum_y2=stats.sum_y2 + seg(w * y * y),
+        XtX=stats.XtX + seg(wphi[:, :, None] * phi[:, None, :]),
+        Xty=stats.Xty + seg(wphi * y[:, None]),
+    )
+
+
+def stats_merge(a: Stats, b: Stats) -> Stats:
+    """Statistics of the union of two sample streams."""
+    return jax.tree.map(jnp.add, a, b)
+
+
+def _safe_div(x, d):
+    """x / d where d > 0, else 0 (with a gradient-safe denominator)."""
+    ok = d > 0
+    return jnp.where(ok, x / jnp.where(ok, d, 1), 0)
+
+
+def _solve_one(XtX, Xty, W, ridge, refine):
+    K = Xty.shape[-1]
+    A, b = _safe_div(XtX, W), _safe_div(Xty, W)
+    s = jnp.trace(A) / K
+    s = jnp.where((s > 0) & jnp.isfinite(s), s, 1)
+    L = jnp.linalg.cholesky(A + ridge * s * jnp.eye(K, dtype=A.dtype))
+    c = cho_solve((L, True), b)
+    for _ in range(refine):                      # iterated Tikhonov: removes the ridge bias
+        c = c + cho_solve((L, True), b - A @ c)
+    ok = (W > 0) & jnp.all(jnp.isfinite(c))
+    return jnp.where(ok, c, 0)
+
+
+def solve_ls(stats: Stats, ridge: float = DEFAULT_RIDGE, refine: int = 2) -> Float[Array, "C K"]:
+    """Least-squares coefficients per cluster (Eqs. 7–8) from the normal equations (ridge: module doc).
+
+    A cluster without samples (or with a non-finite solve) gets coefficients 0, i.e. g = 0 and the
+    CV estimate falls back to the plain mean.
+    """
+    return jax.vmap(_solve_one, in_axes=(0, 0, 0, None, None))(stats.XtX, stats.Xty, stats.sum_w,
+                                                                 ridge, refine)
+
+
+def fit_mask(stats: Stats, min_samples: float) -> Bool[Array, " C"]:
+    """Which clusters may be fitted: n_c ≥ min_samples (DESIGN §2: about 3K); others use the mean."""
+    return stats.n >= min_samples
+
+
+def fit_ls(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array, " n"] | None,
+           num_clusters: int, mask: Bool[Array, " n"] | None = None,
+           weight: Float[Array, " n"] | None = None, *, ridge: float = DEFAULT_RIDGE, refine: int = 2,
+           min_samples: float = 0) -> Float[Array, "C K"]:
+    """Direct LS fit of a sample set; clusters below `min_samples` get coefficients 0 (plain mean)."""
+    stats = stats_update(stats_init(num_clusters, phi.shape[-1], jnp.result_type(phi, y)),
+                         phi, y, cluster, weight, mask)
+    return jnp.where(fit_mask(stats, min_samples)[:, None], solve_ls(stats, ridge, refine), 0)
+
+
+def sgd_fit(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array, " n"] | None,
+            num_clusters: int, lr: float | Float[ArrayLike, ""] = 0.01, passes: int = 1,
+            batch_size: int = 1, mask: Bool[Array, " n"] | None = None,
+            coeffs0: Float[Array, "C K"] | None = None, min_samples: float = 0) -> Float[Array, "C K"]:
+    """Plain SGD (optax.sgd) on ½(c·φ − y)² per sample, in stream order (Salaün et al.'s solver).
+
+    The n samples are cut into consecutive batches of `batch_size` (the tail padded and masked); each
+    step averages the loss over each cluster's own samples in the batch, so a sample only moves its
+    own cluster's coefficients and batch_size = 1 is one update per sample (the paper: one pass,
+    lr 0.01). Coefficients start at `coeffs0` (default 0), so a stream can be continued batch by batch.
+    `lr` may be traced: the result is differentiable with respect to it. Clusters with fewer than
+    `min_samples` valid samples get 0.
+    """
+    n, K = phi.shape
+    C, B = num_clusters, batch_size
+    dtype = jnp.result_type(phi, y)
+    valid, cl = _valid(n, C, cluster, mask)
+    nb = -(-n // B)
+    pad = nb * B - n
+    padded = lambda x: jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1)).reshape((nb, B) + x.shape[1:])
+    batches = (padded(jnp.where(valid[:, None], phi, 0).astype(dtype)),
+               padded(jnp.where(valid, y, 0).astype(dtype)), padded(cl), padded(valid))
+
+    def loss(c, batch):
+        phi_b, y_b, cl_b, m_b = batch
+        r = jnp.sum(c[cl_b] * phi_b, axis=-1) - y_b
+        per_cluster = jax.ops.segment_sum(jnp.where(m_b, 0.5 * r * r, 0), cl_b, num_segments=C)
+        count = jax.ops.segment_sum(m_b.astype(dtype), cl_b, num_segments=C)
+        return jnp.sum(_safe_div(per_cluster, count))
+
+    opt = optax.sgd(lr)
+    c0 = jnp.zeros((C, K), dtype) if coeffs0 is None else jnp.asarray(coeffs0, dtype)
+
+    def step(carry, batch):
+        c, state = carry
+        updates, state = opt.update(jax.grad(loss)(c, batch), state, c)
+        return (optax.apply_updates(c, updates), state), None
+
+    def one_pass(carry, _):
+        return jax.lax.scan(step, carry, batches)[0], None
+
+    (c, _), _ = jax.lax.scan(one_pass, (c0, opt.init(c0)), None, length=passes)
+    count = jax.ops.segment_sum(valid.astype(dtype), cl, num_segments=C)
+    return jnp.where((count >= min_samples)[:, None], c, 0)
+
+
+def _per_cluster(C, cl, valid, *values):
+    n = jax.ops.segment_sum(valid.astype(values[0].dtype), cl, num_segments=C)
+    sums = [jax.ops.segment_sum(jnp.where(valid, v, 0), cl, num_segments=C) for v in values]
+    return n, [_safe_div(s, n) for s in sums]
+
+
+def cv_estimate(coeffs: Float[Array, "C K"], basis: Basis, phi: Float[Array, "n K"],
+                y: Float[Array, " n"], alpha: Float[ArrayLike, "*C"] = 1.0,
+                cluster: Int[Array, " n"] | None = None,
+                mask: Bool[Array, " n"] | None = None) -> Float[Array, " C"]:
+    """Per-cluster CV estimate ⟨F_c⟩* = α G + mean_{i∈c}(y_i − α g(u_i)), G = ∫g = c[0] (Eqs. 4, 14).
+
+    α multiplies G as well (Eq. 4), so the estimate is unbiased for any α fixed beforehand; for α = 1
+    it is G + mean(y − g). Zero coefficients give the plain mean. A cluster without samples returns
+    α G (zero when it was not fitted).
+    """
+    C = coeffs.shape[0]
+    valid, cl = _valid(y.shape[0], C, cluster, mask)
+    g = jnp.sum(coeffs[cl] * phi, axis=-1)
+    _, (mean_y, mean_g) = _per_cluster(C, cl, valid, y, g)
+    alpha = jnp.broadcast_to(jnp.asarray(alpha, coeffs.dtype), (C,))
+    return alpha * integral(basis, coeffs) + mean_y - alpha * mean_g
+
+
+def _alpha(cov, var, scale2):
+    eps = jnp.finfo(var.dtype).eps
+    ok = var > jnp.maximum((64 * eps) ** 2 * scale2, jnp.finfo(var.dtype).tiny)
+    return jnp.where(ok, cov / jnp.where(ok, var, 1), 1)
+
+
+def optimal_alpha(coeffs: Float[Array, "C K"], phi: Float[Array, "n K"], y: Float[Array, " n"],
+                  cluster: Int[Array, " n"] | None = None,
+                  mask: Bool[Array, " n"] | None = None) -> Float[Array, " C"]:
+    """α_c = Cov(y, g)/Var(g) over the cluster's samples (Eqs. 5, 15); 1 where Var(g) ≈ 0.
+
+    Two-pass (centred) moments of g − c[0] (the constant does not change either moment and would
+    only cost precision). Var(g) counts as zero below (64ε)² times the squared mean of g − c[0].
+    """
+    C = coeffs.shape[0]
+    valid, cl = _valid(y.shape[0], C, cluster, mask)
+    g = jnp.sum(coeffs[cl, 1:] * phi[:, 1:], axis=-1)
+    _, (mean_y, mean_g) = _per_cluster(C, cl, valid, y, g)
+    dy, dg = y - mean_y[cl], g - mean_g[cl]
+    _, (cov, var) = _per_cluster(C, cl, valid, dy * dg, dg * dg)
+    return _alpha(cov, var, mean_g ** 2)
+
+
+def stats_mean(stats: Stats) -> Float[Array, " C"]:
+    """Plain (weighted) mean of y per cluster, Eq. 9; 0 for a cluster without samples."""
+    return _safe_div(stats.sum_y, stats.sum_w)
+
+
+def stats_cv_estimate(stats: Stats, coeffs: Float[Array, "C K"],
+                      alpha: Float[ArrayLike, "*C"] = 1.0) -> Float[Array, " C"]:
+    """`cv_estimate` from streamed statistics: α c[0] + (Σwy − α c·Σwφ)/Σw (needs φ_0 = 1)."""
+    alpha = jnp.broadcast_to(jnp.asarray(alpha, coeffs.dtype), coeffs.shape[:1])
+    mean_g = _safe_div(jnp.sum(coeffs * stats.sum_phi, axis=-1), stats.sum_w)
+    return alpha * coeffs[:, 0] + stats_mean(stats) - alpha * mean_g
+
+
+def stats_optimal_alpha(stats: Stats, coeffs: Float[Array, "C K"]) -> Float[Array, " C"]:
+    """`optimal_alpha` from streamed (weighted) statistics, one-pass moments of g − c[0]."""
+    W = stats.sum_w[:, None]
+    mean_phi = _safe_div(stats.sum_phi[:, 1:], W)                     # (C, K-1)
+    cov_phi = _safe_div(stats.XtX[:, 1:, 1:], W[:, :, None]) - mean_phi[:, :, None] * mean_phi[:, None, :]
+    c = coeffs[:, 1:]
+    var = jnp.einsum("ck,ckl,cl->c", c, cov_phi, c)
+    cov = jnp.sum(c * (_safe_div(stats.Xty[:, 1:], W) - stats_mean(stats)[:, None] * mean_phi), -1)
+    return _alpha(cov, var, jnp.sum(c * mean_phi, -1) ** 2)
+
+
+def crossfit_masks(cluster: Int[Array, " n"] | None, num_clusters: int, n: int,
+                   mask: Bool[Array, " n"] | None = None) -> tuple[Bool[Array, " n"], Bool[Array, " n"]]:
+    """Split each cluster's valid samples by the parity of their rank within the cluster.
+
+    Returns (even, odd) masks: the halves differ by at most one sample in every cluster.
+    """
+    valid, cl = _valid(n, num_clusters, cluster, mask)
+    onehot = (cl[:, None] == jnp.arange(num_clusters)) & valid[:, None]
+    rank = jnp.take_along_axis(jnp.cumsum(onehot, axis=0), cl[:, None], axis=1)[:, 0] - 1
+    even = valid & (rank % 2 == 0)
+    return even, valid & ~even
+
+
+def crossfit_estimate(fit: Callable, basis: Basis, phi: Float[Array, "n K"], y: Float[Array, " n"],
+                      cluster: Int[Array, " n"] | None, num_clusters: int,
+                      mask: Bool[Array, " n"] | None = None,
+                      alpha: float | Float[ArrayLike, "*C"] | str = 1.0) -> Float[Array, " C"]:
+    """Cross-fitted CV estimate per cluster: fit on one half, evaluate Eq. 14 on the other, swap.
+
+    `fit(phi, y, cluster, mask) -> coeffs (C, K)` is any fitter (e.g. `fit_ls` or `sgd_fit` with
+    its options bound). alpha="optimal" estimates α on the fitting half too, so each half's residual
+    mean is independent of its CV. The two estimates are averaged weighted by their sample counts,
+    which keeps the result unbiased given the counts (0 for an empty cluster).
+    """
+    if isinstance(alpha, str) and alpha != "optimal":
+        raise ValueError(f"crossfit_estimate: alpha must be a number, an array or 'optimal', got {alpha!r}")
+    C = num_clusters
+    halves = crossfit_masks(cluster, C, y.shape[0], mask)
+    cl = jnp.zeros(y.shape, jnp.int32) if cluster is None else cluster
+    total, weights = 0.0, []
+    for fit_half, eval_half in (halves, halves[::-1]):
+        coeffs = fit(phi, y, cl, fit_half)
+        a = optimal_alpha(coeffs, phi, y, cl, fit_half) if isinstance(alpha, str) else alpha
+        n_eval = jax.ops.segment_sum(eval_half.astype(coeffs.dtype), jnp.where(eval_half, cl, 0),
+                                     num_segments=C)
+        total = total + n_eval * cv_estimate(coeffs, basis, phi, y, a, cl, eval_half)
+        weights.append(n_eval)
+    return _safe_div(total, weights[0] + weights[1])
