@@ -339,3 +339,23 @@ def test_import_does_not_load_embreex():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+@requires_embree
+def test_known_scene_skips_the_vertex_copy(monkeypatch):
+    """A registered scene takes the fast path (rays only); a released one is rebuilt from its vertices."""
+    rng = np.random.default_rng(8)
+    V = random_soup(rng, 40)
+    O, D = random_rays(rng, 500)
+    scene = make_scene(V)
+    calls = []
+    slow = _embree._closest_host
+    monkeypatch.setattr(_embree, "_closest_host", lambda *a: calls.append(1) or slow(*a))
+    f = jax.jit(_embree.closest)
+    want = np.asarray(f(scene, O, D)[1])
+    assert calls == []
+    _embree.release(scene.info.handle)
+    np.testing.assert_array_equal(np.asarray(f(scene, O, D)[1]), want)
+    assert calls == [1]  # re-registered lazily from the vertices, under the same digest
+    np.testing.assert_array_equal(np.asarray(f(scene, O, D)[1]), want)
+    assert calls == [1]

@@ -14,10 +14,13 @@ for autodiff (their operands pass through `lax.stop_gradient`).
 Host side. `register(vertices)` builds an Embree scene in robust mode (`RTC_SCENE_FLAG_ROBUST`;
 Embree's triangle test is watertight) and returns its *handle*: a 63-bit digest of the vertex
 array, so equal triangles get equal handles in every process. The scene builder stores it in the
-static `SceneInfo.handle`. The callback receives ``scene.vertices`` as an operand, so a scene that
-was never registered in this process (unpickled, built elsewhere, vmapped over a batch of scenes)
-is registered on first use from those vertices; a cheap sampled fingerprint guards a handle against
-vertices edited behind its back (a batch of scenes is always digested in full).
+static `SceneInfo.handle`. Each query first sends 4096 sampled vertex coordinates and the handle
+to the host (`_known`): when this process holds that scene and the sample matches, the rays alone
+go to Embree. Otherwise (a scene never registered in this process: unpickled, built elsewhere,
+released, vertices edited behind its handle, or a vmapped batch of scenes) a `lax.cond` takes the
+path that passes ``scene.vertices`` as a callback operand and registers them on first use (a batch
+of scenes is digested element by element). Copying 1M triangles to the host costs ~30 ms a call,
+which the first path avoids.
 
 Numerics. Embree's ray interval is [tnear=0, tfar] (embreex fixes tnear = 0), so:
 - closest: a hit at exactly t = 0 (an origin lying exactly on a triangle's plane, common on
@@ -390,6 +393,62 @@ def _operands(scene, origins, directions):
     return verts, o, d, batch
 
 
+def _known(handle: int, verts):
+    """Traced bool: this process holds ``handle``'s Embree scene and ``verts`` match its fingerprint.
+
+    Only the sampled coordinates cross to the host, so while it holds (the usual case) the queries
+    skip copying the whole vertex array to the host (~30 ms per call for 1M triangles). Unbatched
+    scenes give an unbatched flag even under vmap, hence a real `lax.cond` below.
+    """
+    if handle < 0:
+        return jnp.zeros((), bool)
+    sample = verts.reshape(-1)[_sample_index(verts.size)]
+    return jax.pure_callback(partial(_known_host, handle, tuple(verts.shape)),
+                             jax.ShapeDtypeStruct((), jnp.bool_), sample, vmap_method="expand_dims")
+
+
+def _known_host(handle, shape, sample):
+    sample = np.asarray(sample)
+    with _cache_lock:
+        entry = _registered.get(handle) or _lazy.get(handle)
+    if entry is None or entry.shape != tuple(shape[-3:]):
+        return np.zeros(sample.shape[:-1], bool)
+    return np.all(sample.view(np.uint32) == entry.sample, axis=-1)
+
+
+def _entry_of(handle):
+    with _cache_lock:
+        return _registered.get(handle) or _lazy.get(handle)
+
+
+def _closest_fast_host(handle, origins, directions):
+    o, d = np.asarray(origins), np.asarray(directions)
+    shape = np.broadcast_shapes(o.shape[:-1], d.shape[:-1])
+    O = np.ascontiguousarray(np.broadcast_to(o, shape + (3,)).reshape(-1, 3), np.float32)
+    D = np.ascontiguousarray(np.broadcast_to(d, shape + (3,)).reshape(-1, 3), np.float32)
+    entry = _entry_of(handle)
+    if entry is None:  # released between the check and this call: report misses, never garbage
+        entry = _EMPTY
+    return tuple(r.reshape(shape) for r in _closest_np(entry, O, D))
+
+
+def _any_hit_fast_host(handle, origins, directions, tmax):
+    o, d, tm = np.asarray(origins), np.asarray(directions), np.asarray(tmax)
+    shape = np.broadcast_shapes(o.shape[:-1], d.shape[:-1], tm.shape)
+    O = np.ascontiguousarray(np.broadcast_to(o, shape + (3,)).reshape(-1, 3), np.float32)
+    D = np.ascontiguousarray(np.broadcast_to(d, shape + (3,)).reshape(-1, 3), np.float32)
+    T = np.ascontiguousarray(np.broadcast_to(tm, shape).reshape(-1), np.float32)
+    return _any_hit_np(_entry_of(handle) or _EMPTY, O, D, T).reshape(shape)
+
+
+class _Empty:
+    scene = None
+    extent = 1.0
+
+
+_EMPTY = _Empty()
+
+
 def closest(scene, origins, directions):
     """Closest triangle hit of each ray (see the module docstring).
 
@@ -401,10 +460,20 @@ def closest(scene, origins, directions):
         return (jnp.full(batch, jnp.inf, jnp.float32), jnp.full(batch, -1, jnp.int32),
                 jnp.zeros(batch, jnp.float32), jnp.zeros(batch, jnp.float32))
     _modules()
+    handle = _handle(scene)
     shapes = (jax.ShapeDtypeStruct((n,), jnp.float32), jax.ShapeDtypeStruct((n,), jnp.int32),
               jax.ShapeDtypeStruct((n,), jnp.float32), jax.ShapeDtypeStruct((n,), jnp.float32))
-    t, prim, b1, b2 = jax.pure_callback(partial(_closest_host, _handle(scene)), shapes, verts, o, d,
-                                        vmap_method="expand_dims")
+
+    def fast(verts, o, d):
+        return jax.pure_callback(partial(_closest_fast_host, handle), shapes, o, d, vmap_method="expand_dims")
+
+    def slow(verts, o, d):
+        return jax.pure_callback(partial(_closest_host, handle), shapes, verts, o, d, vmap_method="expand_dims")
+
+    if handle < 0:
+        t, prim, b1, b2 = slow(verts, o, d)
+    else:
+        t, prim, b1, b2 = jax.lax.cond(_known(handle, verts), fast, slow, verts, o, d)
     return t.reshape(batch), prim.reshape(batch), b1.reshape(batch), b2.reshape(batch)
 
 
@@ -417,6 +486,17 @@ def any_hit(scene, origins, directions, tmax):
     if verts.shape[0] == 0 or n == 0:
         return jnp.zeros(batch, bool)
     _modules()
-    occ = jax.pure_callback(partial(_any_hit_host, _handle(scene)), jax.ShapeDtypeStruct((n,), jnp.bool_),
-                            verts, o, d, tm, vmap_method="expand_dims")
+    handle = _handle(scene)
+    shape = jax.ShapeDtypeStruct((n,), jnp.bool_)
+
+    def fast(verts, o, d, tm):
+        return jax.pure_callback(partial(_any_hit_fast_host, handle), shape, o, d, tm, vmap_method="expand_dims")
+
+    def slow(verts, o, d, tm):
+        return jax.pure_callback(partial(_any_hit_host, handle), shape, verts, o, d, tm, vmap_method="expand_dims")
+
+    if handle < 0:
+        occ = slow(verts, o, d, tm)
+    else:
+        occ = jax.lax.cond(_known(handle, verts), fast, slow, verts, o, d, tm)
     return occ.reshape(batch)
