@@ -301,14 +301,14 @@ PLY_V = [(0, 0, 0, 0, 0, 1, 0, 0), (1, 0, 0, 0, 0, 1, 1, 0), (1, 1, 0, 0, 0, 1, 
 PLY_F = [(0, 1, 2, 3), (1, 4, 2)]
 
 
-def ply_binary(path, endian="<", uv=("u", "v"), truncate=0):
+def ply_binary(path, endian="<", uv=("u", "v"), truncate=0, faces=PLY_F):
     fmt = {"<": "binary_little_endian", ">": "binary_big_endian"}[endian]
     head = (f"ply\nformat {fmt} 1.0\ncomment test\nelement vertex {len(PLY_V)}\n"
             + "".join(f"property float {n}\n" for n in ("x", "y", "z", "nx", "ny", "nz") + uv)
-            + f"element face {len(PLY_F)}\nproperty list uchar int vertex_indices\n"
+            + f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
             "end_header\n").encode()
     body = b"".join(struct.pack(endian + "8f", *v) for v in PLY_V)
-    body += b"".join(struct.pack(endian + "B" + "i" * len(f), len(f), *f) for f in PLY_F)
+    body += b"".join(struct.pack(endian + "B" + "i" * len(f), len(f), *f) for f in faces)
     path.write_bytes(head + (body[:-truncate] if truncate else body))
 
 
@@ -336,6 +336,22 @@ def test_plymesh_triangulates_quads(tmp_path, kind):
     np.testing.assert_allclose(m.normals, [[0, 0, 1]] * 5)
     assert sorted(map(sorted, m.indices.tolist())) == [[0, 1, 2], [0, 2, 3], [1, 2, 4]]
     assert all(tri_normal(m, i)[2] > 0 for i in range(3))
+
+
+def test_plymesh_uniform_quads_gzip_and_other_polygons(tmp_path):
+    import gzip
+    ply_binary(tmp_path / "q.ply", faces=[(0, 1, 2, 3), (1, 4, 2, 3)])
+    (tmp_path / "q.ply.gz").write_bytes(gzip.compress((tmp_path / "q.ply").read_bytes()))
+    ply_binary(tmp_path / "p.ply", faces=[(0, 1, 2, 3, 4), (0, 1, 2)])
+    s = load(tmp_path, world('Shape "plymesh" "string filename" "q.ply"\n'
+                             'Shape "plymesh" "string filename" "q.ply.gz"\n'
+                             'Shape "plymesh" "string filename" "p.ply"'))
+    a, b, c = s.meshes
+    assert a.indices.shape == (4, 3) and np.array_equal(a.indices, b.indices)
+    assert c.indices.shape == (1, 3)
+    assert any("scene.pbrt:5:" in w and "neither triangles nor quads" in w for w in s.warnings)
+    ply_binary(tmp_path / "r.ply", faces=[(0, 1, 7)])
+    fails(tmp_path, world('Shape "plymesh" "string filename" "r.ply"'), 3, "refers to vertex 7")
 
 
 def test_plymesh_errors(tmp_path):
@@ -448,6 +464,17 @@ def test_imagemap_falls_back_to_jpg(tmp_path):
                for w in s.warnings)
 
 
+def test_textured_mesh_without_uvs_gets_pbrts_default_uvs(tmp_path):
+    png(tmp_path / "a.png", [[[10, 20, 30]]])
+    s = load(tmp_path, world(f'Texture "a" "spectrum" "imagemap" "string filename" "a.png"\n'
+                             f'Material "diffuse" "texture reflectance" "a"\n{QUAD}'))
+    m = s.meshes[0]
+    assert m.positions.shape == (6, 3) and m.indices.shape == (2, 3)
+    np.testing.assert_allclose(m.positions, [[0, 0, 0], [1, 0, 0], [1, 1, 0],
+                                             [0, 0, 0], [1, 1, 0], [0, 1, 0]])
+    np.testing.assert_allclose(m.uvs, [[0, 0], [1, 0], [1, 1]] * 2)
+
+
 def test_texture_errors_and_constant_textures(tmp_path):
     fails(tmp_path, world('Texture "w" "spectrum" "imagemap"\n "string filename" "none.tga"'), 4,
           "none.tga not found")
@@ -458,8 +485,13 @@ def test_texture_errors_and_constant_textures(tmp_path):
                              'Material "conductor" "texture roughness" "r"'))
     assert s.materials[0].alpha == pytest.approx((0.3, 0.3))
     png(tmp_path / "a.png", [[[1, 2, 3]]])
+    s = load(tmp_path, world('Texture "r" "float" "imagemap" "string filename" "a.png"'))
+    assert not s.textures  # float image textures are never loaded: nothing could use them
     fails(tmp_path, world('Texture "r" "float" "imagemap" "string filename" "a.png"\n'
                           'Material "conductor" "texture roughness" "r"'), 4, "textured")
+    fails(tmp_path, world('Texture "r" "float" "constant" "float value" 0.09\n'
+                          'Material "diffuse" "texture reflectance" "r"'), 4,
+          "expected a spectrum texture")
     fails(tmp_path, world('Texture "a" "spectrum" "imagemap" "string filename" "a.png"\n'
                           'Material "diffuse" "texture reflectance" "a"\nShape "sphere"'), 5,
           "triangle meshes only")
@@ -492,6 +524,29 @@ AttributeEnd'''))
     assert bb.emission == pytest.approx((1, 1, 1), abs=0.06)  # ~ the sRGB (D65) white
 
 
+def luminance(rgb):
+    return float(np.dot([0.2126, 0.7152, 0.0722], rgb))
+
+
+def test_spectral_emission_is_normalised_to_luminance_like_pbrt(tmp_path):
+    s = load(tmp_path, world(f'''AttributeBegin
+  AreaLightSource "diffuse" "spectrum L" [300 5 800 5] "float scale" 3
+  {TRI}
+AttributeEnd
+AttributeBegin
+  AreaLightSource "diffuse" "blackbody L" [2700]
+  {TRI}
+AttributeEnd
+AttributeBegin
+  AreaLightSource "diffuse" "spectrum L" "stdillum-D65"
+  {TRI}
+AttributeEnd'''))
+    flat, warm, d65 = (m.emission for m in s.meshes)
+    assert luminance(flat) == pytest.approx(3.0, rel=0.02)  # the 5 cancels, as in pbrt-v4
+    assert luminance(warm) == pytest.approx(1.0, rel=0.02) and warm[0] > warm[1] > warm[2]
+    assert d65 == (1, 1, 1)
+
+
 def test_area_light_errors(tmp_path):
     fails(tmp_path, world('AreaLightSource "spot"'), 3, 'AreaLightSource "spot" is not supported')
     fails(tmp_path, world('AreaLightSource "diffuse" "rgb L" [1 -1 1]'), 3, "non-negative")
@@ -521,6 +576,19 @@ LightSource "distant"
     assert len(s.meshes) == 1
 
 
+def test_misc_directives_and_errors(tmp_path):
+    s = load(tmp_path, world(f'ActiveTransform EndTime\nTranslate 5 0 0\nActiveTransform All\n'
+                             f'TransformTimes 0 1\n{TRI}\nWorldEnd'))
+    np.testing.assert_allclose(s.meshes[0].positions[1], [1, 0, 0])
+    assert any("scene.pbrt:3:" in w and "motion blur" in w for w in s.warnings)
+    fails(tmp_path, world('Option 3'), 3, "Option expects")
+    fails(tmp_path, world('Scale 0 0 0\n' + TRI), 4, "singular")
+    fails(tmp_path, world('Scale 0 0 0\nShape "disk"'), 4, "singular")
+    fails(tmp_path, world('NamedMaterial'), 3, "NamedMaterial expects a quoted")
+    with pytest.raises(SceneError, match="scene file not found"):
+        load_pbrt(tmp_path / "nothing.pbrt")
+
+
 # --------------------------------------------------------------------------------------------
 # Include, Import, instancing, Attribute
 # --------------------------------------------------------------------------------------------
@@ -534,6 +602,12 @@ def test_include_and_import(tmp_path):
     np.testing.assert_allclose(s.meshes[0].positions[0], [5, 0, 1])
     np.testing.assert_allclose(s.meshes[1].positions[0], [0, 0, 1])  # Import's CTM does not leak
     assert s.meshes[1].material == 1  # nor its NamedMaterial: the default material follows
+
+
+def test_gzipped_include(tmp_path):
+    import gzip
+    (tmp_path / "geo.pbrt.gz").write_bytes(gzip.compress(TRI.encode()))
+    assert len(load(tmp_path, world('Include "geo.pbrt.gz"')).meshes) == 1
 
 
 def test_include_errors_name_the_included_file(tmp_path):

@@ -15,12 +15,12 @@ holds, and how each part maps to the raw scene:
   "interface" surfaces are invisible, so their shapes are dropped); image and constant textures.
 - AreaLightSource "diffuse": emission ``L * scale`` on the shapes that follow in the block.
 
-Orientation (what `RawMesh` calls the emitting side, ``cross(p1 - p0, p2 - p0)``) follows pbrt-v4:
-a triangle without per-vertex normals faces its world-space winding, reversed when
-ReverseOrientation is set or the CTM swaps handedness; a triangle with normals ``N`` faces the side of
-its normals, and then ReverseOrientation has no effect (pbrt-v4 ignores it there too). The loader
-re-winds triangles so that their winding says it. Spheres flip (emit inwards) and disks flip their
-normal (the object-space +z through the inverse transpose) under ReverseOrientation.
+Orientation follows pbrt-v4, and the loader re-winds triangles so that ``cross(p1 - p0, p2 - p0)``
+(`RawMesh`'s emitting side) says it: a triangle without normals faces its world-space winding,
+reversed when ReverseOrientation is set or the CTM swaps handedness (not both); a triangle with
+normals ``N`` faces the side of its normals, and ReverseOrientation has no effect on it (as in
+pbrt-v4). A sphere under ReverseOrientation emits inwards (`RawSphere.flip_normal`); a disk's
+normal is its object-space +z through the inverse transpose, flipped by ReverseOrientation.
 
 Rendering settings (Integrator, Sampler, PixelFilter, Accelerator, media, ColorSpace, Option) and
 non-area lights are parsed and dropped with a warning in `RawScene.warnings`. Anything the loader
@@ -31,6 +31,7 @@ and must lie inside it.
 
 from __future__ import annotations
 
+import gzip
 import math
 import re
 from pathlib import Path
@@ -243,6 +244,11 @@ class _Params:
     def has(self, name) -> bool:
         return name in self.own or name in self.defaults
 
+    def at(self, name) -> str | None:
+        """file:line of parameter ``name`` (given on the directive or by an Attribute)."""
+        p = self.own.get(name) or self.defaults.get(name)
+        return p.where if p is not None else None
+
     def one(self, name, type_, default):
         p = self.find(name, (type_,))
         if p is None:
@@ -318,6 +324,12 @@ def _blackbody_rgb(T):
 # PLY
 # ============================================================================================
 
+def _read_bytes(path: Path) -> bytes:
+    """A file's bytes, gunzipped when it ends in .gz (pbrt-v4 reads .pbrt.gz and .ply.gz)."""
+    data = path.read_bytes()
+    return gzip.decompress(data) if path.suffix == ".gz" else data
+
+
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
               "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
               "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
@@ -329,7 +341,10 @@ def _read_ply(path: Path, where: str, warn):
     def bad(msg):
         return SceneError(where, f"malformed PLY file {path}: {msg}")
 
-    data = path.read_bytes()
+    try:
+        data = _read_bytes(path)
+    except (OSError, EOFError) as e:
+        raise bad(str(e)) from None
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise bad('expected a "ply" header ending in "end_header"')
@@ -439,7 +454,8 @@ def _ply_binary_element(data, off, count, props, endian):
     out = {name: (counts, gather(item_at, idt))}
     for i, ((n, _, _), d) in enumerate(zip(props, dts)):
         if i != k:
-            at = starts + (sum(sizes[:i]) if i < k else pre + cs + counts * isz + sum(sizes[k + 1:i]))
+            rel = sum(sizes[:i]) if i < k else pre + cs + counts * isz + sum(sizes[k + 1:i])
+            at = starts + rel
             out[n] = gather(at, d)
     return out, pos
 
@@ -611,7 +627,6 @@ class _Loader:
         self.default_material = None
         self.objects, self.object_def = {}, None  # ObjectBegin name -> shapes in world space
         self.include_stack = []
-        self.moving_warned = False
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -640,12 +655,10 @@ class _Loader:
             raise SceneError(where, f"{display} includes itself (directly or through other "
                                     "files)")
         try:
-            text = full.read_text(encoding="utf-8", errors="replace")
-        except OSError as e:
+            text = _read_bytes(full).decode("utf-8", errors="replace")
+        except (OSError, EOFError) as e:
             raise SceneError(where or display, f"cannot read scene file {display}: "
-                                               f"{e.strerror or e}") from None
-        if full.suffix == ".gz":
-            raise SceneError(where or display, "gzip-compressed scene files are not supported")
+                                               f"{getattr(e, 'strerror', None) or e}") from None
         self.include_stack.append(full)
         lex = _Lexer(text, display)
         while (tok := lex.next()) is not None:
@@ -694,13 +707,8 @@ class _Loader:
             raise SceneError(where, f"{name} is only allowed before WorldBegin")
 
     def apply(self, m):
-        if self.state.moving:
-            if not self.moving_warned:
-                self.warnings.append("ActiveTransform EndTime: motion blur is not supported; the "
-                                     "start-time transforms are used")
-                self.moving_warned = True
-            return
-        self.state.ctm = self.state.ctm @ m
+        if not self.state.moving:
+            self.state.ctm = self.state.ctm @ m
 
     def directive(self, lex: _Lexer, tok: _Tok):
         where = lex.where(tok.line)
@@ -766,6 +774,9 @@ class _Loader:
         if t is None or t.value not in ("StartTime", "EndTime", "All"):
             raise SceneError(where, "ActiveTransform expects StartTime, EndTime or All")
         self.state.moving = t.value == "EndTime"
+        if self.state.moving:
+            self.warn(where, "ActiveTransform EndTime: motion blur is not supported; transforms "
+                             "for the end time are ignored")
 
     def d_TransformTimes(self, lex, tok, where):
         self.numbers(lex, tok, 2)
@@ -822,8 +833,7 @@ class _Loader:
         self.ignored(lex, tok, where, "jaxmcv chooses its own samples", world=False)
 
     def d_PixelFilter(self, lex, tok, where):
-        self.ignored(lex, tok, where, "jaxmcv box-filters each pixel",
-                     world=False)
+        self.ignored(lex, tok, where, "jaxmcv box-filters each pixel", world=False)
 
     def d_Accelerator(self, lex, tok, where):
         self.ignored(lex, tok, where, "jaxmcv builds its own BVH", world=False)
@@ -857,15 +867,15 @@ class _Loader:
             raise SceneError(where, f'Camera "{kind}" is not supported; expected "perspective"')
         fov = ps.one("fov", "float", 90.0)
         if not 0.0 < fov < 180.0:
-            raise SceneError(ps.own["fov"].where, f"Camera: fov {fov} is out of range; expected "
-                                                  "degrees in (0, 180)")
+            raise SceneError(ps.at("fov"), f"Camera: fov {fov} is out of range; expected "
+                                           "degrees in (0, 180)")
         if ps.one("lensradius", "float", 0.0) > 0:
-            raise SceneError(ps.own["lensradius"].where, "Camera: lensradius > 0 (depth of "
-                                                         "field) is not supported; expected 0")
+            raise SceneError(ps.at("lensradius"), "Camera: lensradius > 0 (depth of "
+                                                  "field) is not supported; expected 0")
         for n in ("frameaspectratio", "screenwindow"):
             if ps.has(n):
-                raise SceneError(ps.own[n].where, f'Camera: "{n}" is not supported; the image '
-                                                  "frame follows the Film resolution")
+                raise SceneError(ps.at(n), f'Camera: "{n}" is not supported; the image '
+                                           "frame follows the Film resolution")
         ps.ignore("focaldistance", "shutteropen", "shutterclose")
         self.unused(ps)
         ctm = self.state.ctm.copy()
@@ -888,13 +898,13 @@ class _Loader:
             raise SceneError(where, f"Film: resolution {res[0]}x{res[1]}; expected positive sizes")
         for n in ("cropwindow", "pixelbounds"):
             if ps.has(n):
-                raise SceneError(ps.own[n].where, f'Film: "{n}" is not supported; jaxmcv renders '
-                                                  "the whole image")
+                raise SceneError(ps.at(n), f'Film: "{n}" is not supported; jaxmcv renders '
+                                           "the whole image")
         for n in ("iso", "whitebalance", "sensor", "exposuretime"):
             if ps.has(n):
                 ps.ignore(n)
-                self.warn(ps.own[n].where, f'Film: "{n}" is ignored; the image may be scaled or '
-                                           "white-balanced differently from pbrt's")
+                self.warn(ps.at(n), f'Film: "{n}" is ignored; the image may be scaled or '
+                                    "white-balanced differently from pbrt's")
         ps.ignore("filename", "savefp16", "diagonal", "maxcomponentvalue", "writefp16",
                   "coordinatesystem")
         self.unused(ps)
@@ -912,13 +922,15 @@ class _Loader:
     # -- files -----------------------------------------------------------------------------
 
     def d_Include(self, lex, tok, where):
-        full, shown = self.resolve(self.string_arg(lex, tok, "a quoted file name"), where, "Include")
+        name = self.string_arg(lex, tok, "a quoted file name")
+        full, shown = self.resolve(name, where, "Include")
         if not full.is_file():
             raise SceneError(where, f"Include: file {shown} not found")
         self.parse_file(full, shown, where)
 
     def d_Import(self, lex, tok, where):
-        full, shown = self.resolve(self.string_arg(lex, tok, "a quoted file name"), where, "Import")
+        name = self.string_arg(lex, tok, "a quoted file name")
+        full, shown = self.resolve(name, where, "Import")
         self.need_world("Import", where)
         if not full.is_file():
             raise SceneError(where, f"Import: file {shown} not found")
@@ -950,12 +962,12 @@ class _Loader:
         two_sided = bool(ps.one("twosided", "bool", False))
         for n in ("filename", "power", "alpha"):
             if ps.has(n) and not (n == "alpha" and ps.one("alpha", "float", 1.0) == 1.0):
-                raise SceneError(ps.own[n].where, f'AreaLightSource: "{n}" is not supported; '
-                                                  'expected "L" and "scale"')
+                raise SceneError(ps.at(n), f'AreaLightSource: "{n}" is not supported; '
+                                           'expected "L" and "scale"')
         self.unused(ps)
         if not (math.isfinite(scale) and scale >= 0):
-            raise SceneError(ps.own["scale"].where, f"AreaLightSource: scale {scale}; expected a "
-                                                    "non-negative number")
+            raise SceneError(ps.at("scale"), f"AreaLightSource: scale {scale}; expected a "
+                                             "non-negative number")
         self.state.area_light = (tuple(float(c) * scale for c in L), two_sided, where)
 
     def spectrum(self, ps: _Params, name, default, kind):
@@ -985,13 +997,13 @@ class _Loader:
             if v.size < 4 or v.size % 2 or np.any(np.diff(v[0::2]) <= 0):
                 raise SceneError(p.where, f"{owner}: expected (wavelength nm, value) pairs with "
                                           "increasing wavelengths")
-            if np.all(v[1::2] == v[1]):
-                rgb = (float(v[1]),) * 3
-            elif kind == "illuminant":
+            if kind == "illuminant":  # pbrt-v4 normalises spectral emission to luminance 1
                 lam = np.linspace(360.0, 830.0, 471)
                 rgb = _emission_rgb(lam, np.interp(lam, v[0::2], v[1::2], left=0, right=0))
                 if rgb is None:
                     raise SceneError(p.where, f"{owner}: the spectrum has no visible energy")
+            elif np.all(v[1::2] == v[1]):
+                rgb = (float(v[1]),) * 3
             else:
                 raise SceneError(p.where, f"{owner}: spectral curves are supported for emission "
                                           "only; expected rgb values")
@@ -1055,43 +1067,42 @@ class _Loader:
             raise SceneError(where, f'{owner}: needs "string filename"')
         mapping = ps.one("mapping", "string", "uv")
         if mapping != "uv":
-            raise SceneError(ps.own["mapping"].where, f'{owner}: mapping "{mapping}" is not '
-                                                      'supported; expected "uv"')
+            raise SceneError(ps.at("mapping"), f'{owner}: mapping "{mapping}" is not '
+                                               'supported; expected "uv"')
         uvmap = tuple(ps.one(n, "float", d) for n, d in
                       (("uscale", 1.0), ("vscale", 1.0), ("udelta", 0.0), ("vdelta", 0.0)))
         wrap = ps.one("wrap", "string", "repeat")
         if wrap != "repeat":
-            self.warn(ps.own["wrap"].where, f'{owner}: wrap "{wrap}" is ignored (textures repeat)')
+            self.warn(ps.at("wrap"), f'{owner}: wrap "{wrap}" is ignored (textures repeat)')
         scale, invert = ps.one("scale", "float", 1.0), bool(ps.one("invert", "bool", False))
-        full, shown = self.resolve(fname, ps.own["filename"].where, "texture file")
+        full, shown = self.resolve(fname, ps.at("filename"), "texture file")
         if not full.is_file():
             for ext in (".jpg", ".png", ".jpeg"):
                 alt = full.with_suffix(ext)
                 if alt != full and alt.is_file():
-                    self.warn(ps.own["filename"].where, f"{owner}: {shown} not found; using "
-                                                        f"{Path(shown).with_suffix(ext)} instead")
+                    self.warn(ps.at("filename"), f"{owner}: {shown} not found; using "
+                                                 f"{Path(shown).with_suffix(ext)} instead")
                     full, shown = alt, str(Path(shown).with_suffix(ext))
                     break
             else:
-                raise SceneError(ps.own["filename"].where, f"{owner}: image file {shown} not "
-                                                           "found")
+                raise SceneError(ps.at("filename"), f"{owner}: image file {shown} not "
+                                                    "found")
         # pbrt-v4 decodes 8-bit files as sRGB; "encoding" applies to PNG files only.
-        default_enc = "sRGB" if full.suffix.lower() == ".png" else "linear"
-        encoding = ps.one("encoding", "string", default_enc)
-        if full.suffix.lower() not in (".png", ".exr", ".pfm"):
-            encoding = "sRGB"
-        ps.ignore("filter", "maxanisotropy")
+        png = full.suffix.lower() == ".png"
+        encoding = ps.one("encoding", "string", "sRGB") if png else "sRGB"
+        ps.ignore("filter", "maxanisotropy", "encoding")
         self.unused(ps)
+        if not spectral:  # float image textures (roughness maps, ...) cannot be used: no pixels
+            self.named_textures[name] = ("image", False, None, where)
+            return
         key = (full, encoding, scale, invert)
         if key not in self.image_cache:
-            img = _read_image(full, encoding, ps.own["filename"].where) * np.float32(scale)
+            img = _read_image(full, encoding, ps.at("filename")) * np.float32(scale)
             if invert:
                 img = np.maximum(1.0 - img, 0.0).astype(np.float32)
-            if not spectral:
-                img = np.repeat(img.mean(axis=2, keepdims=True), 3, axis=2)
             self.textures.append(RawTexture(image=img, source=str(full)))
             self.image_cache[key] = len(self.textures) - 1
-        self.named_textures[name] = ("image", spectral, (self.image_cache[key], uvmap), where)
+        self.named_textures[name] = ("image", True, (self.image_cache[key], uvmap), where)
 
     def texture_ref(self, ref, spectral):
         _, tname, where = ref
@@ -1122,7 +1133,7 @@ class _Loader:
         r = self.float_param(ps, "roughness", 0.0)
         u, v = self.float_param(ps, "uroughness", r), self.float_param(ps, "vroughness", r)
         if not (u >= 0 and v >= 0):
-            raise SceneError(ps.own.get("uroughness", ps.own.get("roughness")).where,
+            raise SceneError(ps.at("uroughness") or ps.at("roughness"),
                              f"{ps.owner}: roughness ({u}, {v}); expected non-negative values")
         if ps.one("remaproughness", "bool", True):  # TrowbridgeReitz RoughnessToAlpha: sqrt
             u, v = math.sqrt(u), math.sqrt(v)
@@ -1146,7 +1157,7 @@ class _Loader:
         """A material directive → (index into materials or _INTERFACE, uv mapping or None)."""
         for n in ("displacement", "normalmap"):
             if ps.has(n):
-                raise SceneError(ps.own[n].where, f'{ps.owner}: "{n}" is not supported')
+                raise SceneError(ps.at(n), f'{ps.owner}: "{n}" is not supported')
         uvmap, mat = None, None
         if mtype == "interface":
             self.unused(ps)
@@ -1179,8 +1190,8 @@ class _Loader:
             for n in ("thickness", "albedo", "g", "maxdepth", "nsamples"):
                 if ps.has(n):
                     ps.ignore(n)
-                    self.warn(ps.own[n].where, f'{ps.owner}: "{n}" is ignored; jaxmcv\'s coated '
-                                               "diffuse model has a thin, clear coat")
+                    self.warn(ps.at(n), f'{ps.owner}: "{n}" is ignored; jaxmcv\'s coated '
+                                        "diffuse model has a thin, clear coat")
             mat = RawMaterial("coateddiffuse", name, reflectance=rgb, reflectance_texture=tex,
                               alpha=alpha, eta=(eta,) * 3)
         elif mtype in ("dielectric", "thindielectric"):
@@ -1256,8 +1267,8 @@ class _Loader:
         material, uvmap = st.material
         alpha = self.float_param(ps, "alpha", 1.0)
         if alpha != 1.0:
-            raise SceneError(ps.own["alpha"].where, f'Shape "{kind}": alpha cut-outs are not '
-                                                    "supported; expected alpha 1")
+            raise SceneError(ps.at("alpha"), f'Shape "{kind}": alpha cut-outs are not '
+                                             "supported; expected alpha 1")
         emission, two_sided = None, False
         if st.area_light is not None:
             emission, two_sided, _ = st.area_light
@@ -1295,7 +1306,7 @@ class _Loader:
         N, uv = ps.array("N", "normal", 3), ps.array("uv", "point2", 2)
         if ps.has("S"):
             ps.ignore("S")
-            self.warn(ps.own["S"].where, 'Shape "trianglemesh": tangents "S" are ignored')
+            self.warn(ps.at("S"), 'Shape "trianglemesh": tangents "S" are ignored')
         ps.ignore("faceIndices")
         return self.mesh(P, idx, N, uv, where, f'Shape "trianglemesh"', *rest)
 
@@ -1304,10 +1315,10 @@ class _Loader:
         if not fname:
             raise SceneError(where, 'Shape "plymesh": needs "string filename"')
         if ps.has("displacement"):
-            raise SceneError(ps.own["displacement"].where, 'Shape "plymesh": "displacement" is '
-                                                           "not supported")
+            raise SceneError(ps.at("displacement"), 'Shape "plymesh": "displacement" is '
+                                                    "not supported")
         ps.ignore("edgelength")
-        fwhere = ps.own["filename"].where
+        fwhere = ps.at("filename")
         full, shown = self.resolve(fname, fwhere, "PLY file")
         if not full.is_file():
             raise SceneError(fwhere, f'Shape "plymesh": file {shown} not found')
@@ -1322,16 +1333,16 @@ class _Loader:
         if idx.size == 0:
             raise SceneError(where, f"{owner}: has no triangles")
         if idx.min() < 0 or idx.max() >= nv:
-            raise SceneError(where, f"{owner}: index {int(idx.max() if idx.max() >= nv else idx.min())}"
-                                    f" is out of range; P has {nv} vertices")
+            bad = int(idx.max() if idx.max() >= nv else idx.min())
+            raise SceneError(where, f"{owner}: index {bad} is out of range; P has {nv} vertices")
         for arr, what in ((N, '"normal N"'), (uv, '"point2 uv"')):
             if arr is not None and len(arr) != nv:
                 raise SceneError(where, f"{owner}: {what} has {len(arr)} entries; expected one "
                                         f"per vertex ({nv})")
         idx = idx.copy()
         if textured and uv is None:  # pbrt's default triangle uvs (0,0), (1,0), (1,1)
-            P, idx = P[idx].reshape(-1, 3), np.arange(idx.size).reshape(-1, 3)
-            N = None if N is None else N[idx.reshape(-1)]
+            P, N = P[idx.reshape(-1)], None if N is None else N[idx.reshape(-1)]
+            idx = np.arange(idx.size).reshape(-1, 3)
             uv = np.tile([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]], (len(idx), 1))
         if uv is not None and uvmap is not None and uvmap != (1.0, 1.0, 0.0, 0.0):
             uv = uv * np.array(uvmap[:2]) + np.array(uvmap[2:])
@@ -1346,9 +1357,9 @@ class _Loader:
         for n, d in (("zmin", -r), ("zmax", r), ("phimax", 360.0)):
             v = ps.one(n, "float", d)
             if (n == "zmin" and v > -r) or (n == "zmax" and v < r) or (n == "phimax" and v < 360):
-                raise SceneError(ps.own[n].where, f'Shape "sphere": "{n}" {v} is not supported; '
-                                                  "only full spheres are (leave zmin, zmax and "
-                                                  "phimax out)")
+                raise SceneError(ps.at(n), f'Shape "sphere": "{n}" {v} is not supported; '
+                                           "only full spheres are (leave zmin, zmax and "
+                                           "phimax out)")
         if not r > 0:
             raise SceneError(where, f'Shape "sphere": radius {r}; expected a positive radius')
         self.no_texture(textured, "sphere", where)
@@ -1358,11 +1369,11 @@ class _Loader:
     def shape_disk(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured):
         r, h = ps.one("radius", "float", 1.0), ps.one("height", "float", 0.0)
         if ps.one("innerradius", "float", 0.0) != 0:
-            raise SceneError(ps.own["innerradius"].where, 'Shape "disk": "innerradius" must be 0 '
-                                                          "(annuli are not supported)")
+            raise SceneError(ps.at("innerradius"), 'Shape "disk": "innerradius" must be 0 '
+                                                   "(annuli are not supported)")
         if ps.one("phimax", "float", 360.0) < 360:
-            raise SceneError(ps.own["phimax"].where, 'Shape "disk": "phimax" < 360 is not '
-                                                     "supported; only full disks are")
+            raise SceneError(ps.at("phimax"), 'Shape "disk": "phimax" < 360 is not '
+                                              "supported; only full disks are")
         if not r > 0:
             raise SceneError(where, f'Shape "disk": radius {r}; expected a positive radius')
         self.no_texture(textured, "disk", where)
@@ -1417,7 +1428,7 @@ class _Loader:
                                                  "closed with ObjectEnd")
         for opener, _, where in self.stack:
             self.warn(where, f"{opener} is never closed")
-        res, fwhere = self.film
+        res = self.film[0]
         if self.resolution_override is not None:
             r = self.resolution_override
             ok = (isinstance(r, (tuple, list)) and len(r) == 2
@@ -1448,7 +1459,7 @@ class _Loader:
 
 def _transform_mesh(m: RawMesh, ctm, reverse, where=None) -> RawMesh:
     """Object → world. Re-winds triangles so that cross(p1 - p0, p2 - p0) is pbrt's normal."""
-    L = ctm[:3, :3]
+    L = _invertible(ctm, where or m.source, "a triangle mesh")
     P = m.positions @ L.T + ctm[:3, 3]
     N = None
     if m.normals is not None:
@@ -1462,7 +1473,8 @@ def _transform_mesh(m: RawMesh, ctm, reverse, where=None) -> RawMesh:
     else:
         flip = np.full(len(idx), bool(reverse) != bool(np.linalg.det(L) < 0))
     idx[flip] = idx[flip][:, [0, 2, 1]]
-    return RawMesh(P, idx, m.material, N, m.uvs, m.emission, m.two_sided, m.source)
+    uv = None if m.uvs is None else np.array(m.uvs, dtype=np.float64)
+    return RawMesh(P, idx, m.material, N, uv, m.emission, m.two_sided, m.source)
 
 
 def _transform_sphere(s: RawSphere, ctm, where) -> RawSphere:
@@ -1472,8 +1484,16 @@ def _transform_sphere(s: RawSphere, ctm, where) -> RawSphere:
                      s.two_sided, s.flip_normal, s.source)
 
 
-def _transform_disk(d: RawDisk, ctm, where) -> RawDisk:
+def _invertible(ctm, where, what):
     L = ctm[:3, :3]
+    if not (np.all(np.isfinite(ctm)) and abs(np.linalg.det(L)) > 1e-300):
+        raise SceneError(where, f"{what} under a singular transform (e.g. Scale 0); expected an "
+                                "invertible CTM")
+    return L
+
+
+def _transform_disk(d: RawDisk, ctm, where) -> RawDisk:
+    L = _invertible(ctm, where, 'Shape "disk"')
     n0 = np.asarray(d.normal)
     # in-plane axes of the disk: any two orthonormal vectors perpendicular to its normal
     a = np.cross(n0, [1.0, 0.0, 0.0] if abs(n0[0]) < 0.9 else [0.0, 1.0, 0.0])
