@@ -15,7 +15,7 @@ from jaxmcv.scene._raw import look_at
 
 SCENES = Path(__file__).resolve().parents[1].parent / "shared" / "scenes"
 
-QUAD = '''Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 1 1 0 0 1 0] "integer indices" [0 1 2 0 2 3]'''
+QUAD = 'Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 1 1 0 0 1 0] "integer indices" [0 1 2 0 2 3]'
 TRI = '''Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 0 1 0]'''
 
 
@@ -121,13 +121,14 @@ def test_defaults_film_camera_material(tmp_path):
 
 
 def test_film_camera_and_resolution_option(tmp_path):
-    head = 'Film "rgb" "integer xresolution" [ 64 ] "integer yresolution" 32 "string filename" "x.exr"\n' \
+    head = 'Film "rgb" "integer xresolution" [ 64 ] "integer yresolution" 32\n' \
+           '  "string filename" "x.exr"\n' \
            'LookAt 1 2 3  1 2 4  0 1 0\nCamera "perspective" "float fov" 30'
     s = load(tmp_path, world(TRI, head))
     assert s.camera.resolution == (64, 32) and s.camera.fov == 30.0
     np.testing.assert_allclose(s.camera.camera_to_world, look_at((1, 2, 3), (1, 2, 4), (0, 1, 0)),
                                atol=1e-12)
-    assert s.camera.source.endswith("scene.pbrt:3")
+    assert s.camera.source.endswith("scene.pbrt:4")
     s2 = load(tmp_path, world(TRI, head), resolution=(100, 50), fov=10)
     assert s2.camera.resolution == (100, 50) and s2.camera.fov == 30.0
     with pytest.raises(SceneError, match="resolution"):
@@ -144,7 +145,8 @@ def test_transform_is_column_major_world_to_camera(tmp_path):
 
 
 def test_camera_errors(tmp_path):
-    fails(tmp_path, world(TRI, 'Camera "orthographic"'), 1, 'Camera "orthographic" is not supported')
+    fails(tmp_path, world(TRI, 'Camera "orthographic"'), 1,
+          'Camera "orthographic" is not supported')
     fails(tmp_path, world(TRI, 'Camera "perspective"\n "float lensradius" 0.1'), 2, "lensradius")
     fails(tmp_path, world(TRI, 'Camera "perspective" "float fov" 180'), 1, "fov 180")
     fails(tmp_path, world('Camera "perspective"'), 3, "only allowed before WorldBegin")
@@ -371,7 +373,8 @@ def test_plymesh_errors(tmp_path):
 
 
 def test_named_and_anonymous_materials(tmp_path):
-    s = load(tmp_path, world(f'''MakeNamedMaterial "red" "string type" "diffuse" "rgb reflectance" [0.8 0.1 0.1]
+    s = load(tmp_path, world(f'''
+MakeNamedMaterial "red" "string type" "diffuse" "rgb reflectance" [0.8 0.1 0.1]
 MakeNamedMaterial "metal" "string type" "conductor" "rgb eta" [0.2 0.9 1.1] "rgb k" [3.9 2.4 2.1]
    "float roughness" 0.04
 MakeNamedMaterial "aniso" "string type" "conductor" "float uroughness" 0.01 "float vroughness" 0.2
@@ -390,17 +393,19 @@ AttributeEnd
     assert (red.kind, red.name, red.reflectance) == ("diffuse", "red", (0.8, 0.1, 0.1))
     assert metal.kind == "conductor" and metal.alpha == pytest.approx((0.2, 0.2))  # sqrt(0.04)
     assert metal.eta == (0.2, 0.9, 1.1) and metal.k == (3.9, 2.4, 2.1)
-    assert aniso.alpha == pytest.approx((0.01, 0.2)) and aniso.eta[0] == pytest.approx(0.143, abs=1e-3)
+    assert aniso.alpha == pytest.approx((0.01, 0.2))
+    assert aniso.eta[0] == pytest.approx(0.143, abs=1e-3)
     assert coat.kind == "coateddiffuse" and coat.alpha == pytest.approx((0.5, 0.5))
     assert coat.eta == (1.5, 1.5, 1.5) and coat.reflectance == (0.2, 0.3, 0.4)
     assert glass.kind == "dielectric" and glass.eta == (1.33, 1.33, 1.33)
     assert anon.alpha == pytest.approx((0.3, 0.3)) and anon.eta[0] == 1.7
     assert [m.material for m in s.meshes] == [1, 5, 1]
-    assert red.source.endswith("scene.pbrt:3")
+    assert red.source.endswith("scene.pbrt:4")
 
 
 def test_conductor_defaults_and_reflectance_mode(tmp_path):
-    s = load(tmp_path, world('Material "conductor"\nMaterial "conductor" "rgb reflectance" [.5 .5 .5]'))
+    s = load(tmp_path, world('Material "conductor"\n'
+                             'Material "conductor" "rgb reflectance" [.5 .5 .5]'))
     cu, refl = s.materials
     assert cu.eta == pytest.approx((0.200438, 0.924033, 1.102212)) and cu.alpha == (0, 0)
     assert any("copper" in w for w in s.warnings)
@@ -445,7 +450,8 @@ Material "coateddiffuse" "texture reflectance" "b"
 Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 0 1 0] "point2 uv" [0 0 1 0 0 1]'''))
     a, b = s.textures
     assert a.image.shape == (1, 2, 3) and a.image.dtype == np.float32
-    np.testing.assert_allclose(a.image[0, 0], [0, ((128 / 255 + 0.055) / 1.055) ** 2.4, 1], rtol=1e-6)
+    srgb_128 = ((128 / 255 + 0.055) / 1.055) ** 2.4
+    np.testing.assert_allclose(a.image[0, 0], [0, srgb_128, 1], rtol=1e-6)
     np.testing.assert_allclose(b.image[0, 0], [0, 128 / 255, 1], rtol=1e-6)
     assert [m.reflectance_texture for m in s.materials] == [0, 1]
     m0, m1 = s.meshes
@@ -458,7 +464,8 @@ def test_imagemap_falls_back_to_jpg(tmp_path):
     from PIL import Image
     (tmp_path / "textures").mkdir()
     Image.new("RGB", (4, 2), (255, 0, 0)).save(tmp_path / "textures" / "wood.jpg")
-    s = load(tmp_path, world('Texture "w" "spectrum" "imagemap" "string filename" "textures/wood.tga"'))
+    s = load(tmp_path, world('Texture "w" "spectrum" "imagemap"\n'
+                             '  "string filename" "textures/wood.tga"'))
     assert s.textures[0].image.shape == (2, 4, 3) and s.textures[0].source.endswith("wood.jpg")
     assert any("scene.pbrt:3:" in w and "wood.tga not found" in w and "wood.jpg" in w
                for w in s.warnings)
@@ -478,7 +485,8 @@ def test_textured_mesh_without_uvs_gets_pbrts_default_uvs(tmp_path):
 def test_texture_errors_and_constant_textures(tmp_path):
     fails(tmp_path, world('Texture "w" "spectrum" "imagemap"\n "string filename" "none.tga"'), 4,
           "none.tga not found")
-    fails(tmp_path, world('Texture "w" "spectrum" "checkerboard"'), 3, '"checkerboard" is not supported')
+    fails(tmp_path, world('Texture "w" "spectrum" "checkerboard"'), 3,
+          '"checkerboard" is not supported')
     fails(tmp_path, world('Texture "w" "spectrum" "imagemap" "string filename" "/etc/hostname"'), 3,
           "outside the scene")
     s = load(tmp_path, world('Texture "r" "float" "constant" "float value" 0.09\n'
@@ -567,7 +575,8 @@ LightSource "infinite" "rgb L" [1 1 1]
 LightSource "distant"
 ''' + TRI)
     text = "\n".join(s.warnings)
-    assert "scene.pbrt:1: Integrator \"path\" is ignored (jaxmcv renders direct illumination only)" in text
+    assert ('scene.pbrt:1: Integrator "path" is ignored (jaxmcv renders direct illumination only)'
+            in text)
     for line, word in [(2, "Sampler"), (3, "PixelFilter"), (4, "Accelerator"), (5, "ColorSpace"),
                        (6, "Option"), (8, "MakeNamedMedium"), (9, "MediumInterface")]:
         assert f"scene.pbrt:{line}: {word}" in text
