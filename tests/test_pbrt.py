@@ -467,7 +467,7 @@ def test_imagemap_falls_back_to_jpg(tmp_path):
     s = load(tmp_path, world('Texture "w" "spectrum" "imagemap"\n'
                              '  "string filename" "textures/wood.tga"'))
     assert s.textures[0].image.shape == (2, 4, 3) and s.textures[0].source.endswith("wood.jpg")
-    assert any("scene.pbrt:3:" in w and "wood.tga not found" in w and "wood.jpg" in w
+    assert any("scene.pbrt:4:" in w and "wood.tga not found" in w and "wood.jpg" in w
                for w in s.warnings)
 
 
