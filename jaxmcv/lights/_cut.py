@@ -1,0 +1,122 @@
+"""Light cuts at one shading point (paper §5.3.1 "light cut construction"; Walter et al. 2005 in
+spirit, with Conty Estevez & Kulla 2018's importance, paper Eq. 24).
+
+Start from the root and repeatedly split the cut node with the largest **error bound**
+
+    e(C) = I(C) · (1 − ρ(C)),   ρ(C) = (d₋ / d₊)² · (c_e₋ / c_e₊) · (c_i₋ / c_i₊),
+
+where I(C) is the node's importance and ρ ∈ [0, 1] is the ratio of a lower to an upper bound of
+its geometric factor over the node's bounds, seen from x: distances d∓ = max(d ∓ r, 0) (d to the
+box centre, r the bounding-sphere radius), the emitter cosine c_e∓ = cos(θ_w ± (θ_o + θ_b)) (upper:
+clamped at angle 0, lower: at 0 cosine) and the receiver cosine c_i∓ = cos(θ_i ± θ_b) likewise (1
+without a normal). So e(C) is the width of the interval the cluster's unoccluded contribution can
+lie in, relative to its importance: 0 for a distant, compact, parallel cluster, I(C) for one that
+holds x or whose normal cone reaches past 90° (e.g. sphere emitters, θ_o = π). Lightcuts splits on
+the analogous upper-bound error.
+
+The cut stops when max e(C) ≤ threshold · Σ_cut I(C) (threshold > 0), or when it has ``max_cut``
+nodes, or when only leaves remain (a leaf is never split). threshold = 0 means "split as long as
+something can be split". ``max_cut`` (shape) and ``threshold`` are static configuration knobs.
+Every cut is a partition of all lights (nodes are only ever replaced by their two children).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._importance import node_geometry, node_importance
+from ._tree_build import LightTree
+
+
+class Cut(eqx.Module):
+    """A light cut: ``nodes`` (max_cut,) node ids padded with -1, ``size`` (), and each node's
+    ``importance`` and ``error`` (see module doc) at the shading point (0 in the padding)."""
+
+    nodes: Int[Array, " C"]
+    size: Int[Array, ""]
+    importance: Float[Array, " C"]
+    error: Float[Array, " C"]
+
+
+def node_error(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"], n: Float[Array, "3"],
+               imp: Float[Array, ""]) -> Float[Array, ""]:
+    """Error bound e = I · (1 − ρ) of ``node`` at p, n given its importance ``imp`` (module doc)."""
+    g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
+    d, r = jnp.sqrt(g.d2_true), jnp.sqrt(g.r2)
+    rho_d = jnp.where(d + r > 0, (jnp.maximum(d - r, 0.0) / jnp.where(d + r > 0, d + r, 1.0)) ** 2, 0.0)
+    t_w = jnp.arctan2(g.sin_w, g.cos_w)
+    t_b = jnp.arctan2(g.sin_b, g.cos_b)
+    t_i = jnp.arctan2(g.sin_i, g.cos_i)
+    spread = tree.theta_o[node] + t_b
+    ce_hi = jnp.cos(jnp.maximum(t_w - spread, 0.0))
+    ce_lo = jnp.maximum(jnp.cos(jnp.minimum(t_w + spread, jnp.pi)), 0.0)
+    ci_hi = jnp.cos(jnp.maximum(t_i - t_b, 0.0))
+    ci_lo = jnp.maximum(jnp.cos(jnp.minimum(t_i + t_b, jnp.pi)), 0.0)
+    rho_e = jnp.where(ce_hi > 0, ce_lo / jnp.where(ce_hi > 0, ce_hi, 1.0), 1.0)
+    rho_i = jnp.where(g.has_n, jnp.where(ci_hi > 0, ci_lo / jnp.where(ci_hi > 0, ci_hi, 1.0), 1.0), 1.0)
+    rho = jnp.clip(rho_d * rho_e * rho_i, 0.0, 1.0)
+    return imp * (1.0 - rho)
+
+
+def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_cut: int,
+              threshold: float) -> Cut:
+    """The light cut at point p with normal n (0: none); see the module docstring.
+
+    max_cut (≥ 1) and threshold (≥ 0, relative to the cut's total importance) are static: under
+    ``jax.jit`` pass them through ``static_argnames`` or a closure.
+    """
+    max_cut, threshold = int(max_cut), float(threshold)
+    if max_cut < 1:
+        raise ValueError(f"light_cut: max_cut must be >= 1, got {max_cut}")
+    if not threshold >= 0:
+        raise ValueError(f"light_cut: threshold must be >= 0, got {threshold}")
+    dt = tree.phi.dtype
+
+    def stats(node):
+        imp = node_importance(tree, node, p, n)
+        err = node_error(tree, node, p, n, imp)
+        return imp, err, jnp.where(tree.end[node] - tree.begin[node] > 1, err, -1.0)  # key: -1 = leaf
+
+    imp0, err0, key0 = stats(jnp.int32(0))
+    nodes = jnp.full((max_cut,), -1, jnp.int32).at[0].set(0)
+    imps = jnp.zeros((max_cut,), dt).at[0].set(imp0)
+    errs = jnp.zeros((max_cut,), dt).at[0].set(err0)
+    keys = jnp.full((max_cut,), -1.0, dt).at[0].set(key0)
+
+    def go_on(state):
+        _, _, _, _, size, done = state
+        return (~done) & (size < max_cut)
+
+    def split(state):
+        nodes, imps, errs, keys, size, _ = state
+        k = jnp.argmax(keys)
+        best = keys[k]
+        total = jnp.sum(imps)
+        stop = best < 0
+        if threshold > 0:
+            stop = stop | (best <= threshold * total)
+        node = jnp.where(stop, 0, nodes[k])
+        a, b = node + 1, tree.second_or_light[node]
+        ia, ea, ka = stats(a)
+        ib, eb, kb = stats(b)
+
+        def put(arr, va, vb):
+            return jnp.where(stop, arr, arr.at[k].set(va).at[size].set(vb))
+
+        return (put(nodes, a, b), put(imps, ia, ib), put(errs, ea, eb), put(keys, ka, kb),
+                jnp.where(stop, size, size + 1), stop)
+
+    state = (nodes, imps, errs, keys, jnp.int32(1), jnp.asarray(False))
+    nodes, imps, errs, _, size, _ = jax.lax.while_loop(go_on, split, state)
+    return Cut(nodes=nodes, size=size, importance=imps, error=errs)
+
+
+def cut_slot(tree: LightTree, cut: Cut, light: Int[Array, ""]) -> Int[Array, ""]:
+    """Index into ``cut.nodes`` of the cut node that holds ORIGINAL light ``light``."""
+    pos = tree.inv_perm[light]
+    node = jnp.maximum(cut.nodes, 0)
+    hit = (cut.nodes >= 0) & (tree.begin[node] <= pos) & (pos < tree.end[node])
+    return jnp.argmax(hit).astype(jnp.int32)

@@ -1,0 +1,319 @@
+"""Light tree: host build invariants, importance numerics, sample/pmf agreement, chi-square.
+
+Oracles: exhaustive sums of the pmf over every light, the tree's own invariants (ranges, bounds,
+cones, power), and chi-square tests of the sampled histograms (fixed keys, p > 1e-3).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.scipy.special import gammaincc
+
+from jaxmcv.lights import build_light_tree, importance, node_importance, pmf, sample
+from jaxmcv.scene._model import DISK, SPHERE, TRIANGLE, Lights
+
+
+# ---------------------------------------------------------------- helpers (also used by test_light_select)
+
+def make_lights(tri, L=1.0, two_sided=False, spheres=()) -> Lights:
+    """A light table with the conventions of scene._build: triangles (N, 3, 3), then spheres (c, r)."""
+    tri = np.asarray(tri, np.float64).reshape(-1, 3, 3)
+    T, S = len(tri), len(spheres)
+    N = T + S
+    L = np.broadcast_to(np.asarray(L, np.float64), (N, 3)) if np.ndim(L) else np.full((N, 3), float(L))
+    two = np.broadcast_to(np.asarray(two_sided, bool), (N,)).copy()
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nn = np.linalg.norm(cr, axis=1)
+    p = np.zeros((N, 3, 3))
+    p[:T] = tri
+    axis = np.tile([0.0, 0.0, 1.0], (N, 1))
+    axis[:T] = cr / np.where(nn > 0, nn, 1.0)[:, None]
+    area = np.zeros(N)
+    area[:T] = 0.5 * nn
+    lo, hi, radius = np.zeros((N, 3)), np.zeros((N, 3)), np.zeros(N)
+    lo[:T], hi[:T] = tri.min(axis=1), tri.max(axis=1)
+    for j, (c, r) in enumerate(spheres):
+        p[T + j, 0], radius[T + j], area[T + j] = c, r, 4 * np.pi * r * r
+        lo[T + j], hi[T + j] = np.asarray(c) - r, np.asarray(c) + r
+    kind = np.r_[np.full(T, TRIANGLE), np.full(S, SPHERE)]
+    theta_o = np.where(two | (kind == SPHERE), np.pi, 0.0)
+    power = np.pi * L.mean(axis=1) * area * np.where(two, 2.0, 1.0)
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return Lights(kind=jnp.asarray(kind, jnp.int32), p=f(p), radius=f(radius), area=f(area), L=f(L),
+                  power=f(power), axis=f(axis), theta_o=f(theta_o), theta_e=f(np.full(N, np.pi / 2)),
+                  two_sided=jnp.asarray(two), lo=f(lo), hi=f(hi), primitive=jnp.arange(N, dtype=jnp.int32))
+
+
+def random_triangles(n, seed=0, size=0.1, spread=1.0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-spread, spread, (n, 1, 3)) + size * rng.normal(size=(n, 3, 3))
+
+
+def chi2_pvalue(observed, expected, min_expected=5.0):
+    """Pearson chi-square p-value; bins with expected < min_expected are pooled."""
+    observed, expected = np.asarray(observed, np.float64), np.asarray(expected, np.float64)
+    small = expected < min_expected
+    o = np.r_[observed[~small], observed[small].sum()] if small.any() else observed
+    e = np.r_[expected[~small], expected[small].sum()] if small.any() else expected
+    if small.any() and e[-1] == 0:
+        o, e = o[:-1], e[:-1]
+    stat = np.sum((o - e) ** 2 / np.where(e > 0, e, 1.0))
+    dof = max(len(e) - 1, 1)
+    return float(gammaincc(dof / 2.0, stat / 2.0))
+
+
+def random_points(key, m, lo=-1.5, hi=1.5, frac_no_normal=0.25):
+    kp, kn, km = jax.random.split(key, 3)
+    p = jax.random.uniform(kp, (m, 3), minval=lo, maxval=hi)
+    n = jax.random.normal(kn, (m, 3))
+    n = n / jnp.linalg.norm(n, axis=1, keepdims=True)
+    return p, jnp.where(jax.random.uniform(km, (m, 1)) < frac_no_normal, 0.0, n)
+
+
+def all_pmfs(tree, P, Nn, from_node=0):
+    """(m, N) pmf of every light at every point."""
+    lights = jnp.arange(tree.num_lights)
+    f = jax.vmap(lambda p, n: jax.vmap(lambda l: pmf(tree, p, n, l, from_node))(lights))
+    return jax.jit(f)(P, Nn)
+
+
+def sampled(tree, P, Nn, U, from_node=0):
+    f = jax.vmap(lambda p, n, u: jax.vmap(lambda ui: sample(tree, p, n, ui, from_node))(u))
+    return jax.jit(f)(P, Nn, U)
+
+
+def check_tree(tree, lights):
+    """Structural invariants of a built tree (DESIGN §3 layout)."""
+    t = {k: np.asarray(getattr(tree, k)) for k in ("lo", "hi", "w", "theta_o", "phi", "begin", "end",
+                                                  "second_or_light", "parent", "depth", "perm", "inv_perm",
+                                                  "leaf_of")}
+    N, K = len(t["perm"]), len(t["phi"])
+    assert K == 2 * N - 1
+    assert (t["begin"][0], t["end"][0], t["parent"][0], t["depth"][0]) == (0, N, -1, 0)
+    assert (np.sort(t["perm"]) == np.arange(N)).all() and (t["inv_perm"][t["perm"]] == np.arange(N)).all()
+    power = np.asarray(lights.power, np.float64)
+    leaf = t["end"] - t["begin"] == 1
+    assert leaf.sum() == N
+    assert (t["second_or_light"][leaf] == t["perm"][t["begin"][leaf]]).all()
+    assert (t["leaf_of"][t["second_or_light"][leaf]] == np.flatnonzero(leaf)).all()
+    for i in np.flatnonzero(~leaf):
+        b, e, a, s = t["begin"][i], t["end"][i], i + 1, t["second_or_light"][i]
+        assert t["begin"][a] == b and t["end"][s] == e and t["end"][a] == t["begin"][s] and b < t["begin"][s] < e
+        assert t["parent"][a] == t["parent"][s] == i and t["depth"][a] == t["depth"][s] == t["depth"][i] + 1
+        members = t["leaf_of"][t["perm"][b:e]]
+        assert (t["lo"][members] >= t["lo"][i]).all() and (t["hi"][members] <= t["hi"][i]).all()
+        ang = np.arccos(np.clip(t["w"][members] @ t["w"][i], -1, 1))
+        assert t["theta_o"][i] >= np.pi - 1e-5 or (ang + t["theta_o"][members] <= t["theta_o"][i] + 1e-4).all()
+        np.testing.assert_allclose(t["phi"][i], power[t["perm"][b:e]].sum(), rtol=1e-4)
+
+
+# ---------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def mixed():
+    """48 one-sided + 8 two-sided triangles, 4 spheres, one zero-power triangle."""
+    tri = random_triangles(57, seed=3, size=0.15)
+    L = np.ones((61, 3))
+    L[5] = 0.0  # zero power
+    L[:20] *= np.random.default_rng(1).uniform(0.1, 10.0, (20, 1))
+    two = np.r_[np.zeros(48, bool), np.ones(9, bool), np.zeros(4, bool)]
+    sph = [((0.5, 0.5, 0.5), 0.1), ((-0.5, 0.2, 0.1), 0.05), ((0.0, -0.7, 0.3), 0.2), ((0.9, 0.9, -0.9), 0.02)]
+    lights = make_lights(tri, L, two, spheres=sph)
+    return lights, build_light_tree(lights)
+
+
+@pytest.fixture(scope="module")
+def points():
+    return random_points(jax.random.PRNGKey(7), 48)
+
+
+# ---------------------------------------------------------------- build
+
+def test_tree_invariants(mixed):
+    lights, tree = mixed
+    check_tree(tree, lights)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 13, 200])
+def test_tree_invariants_sizes(n):
+    lights = make_lights(random_triangles(n, seed=n))
+    check_tree(build_light_tree(lights), lights)
+
+
+def test_coincident_lights_build_median():
+    tri = np.repeat(random_triangles(1, seed=2), 40, axis=0)  # 40 copies of one triangle
+    lights = make_lights(tri)
+    tree = build_light_tree(lights)
+    check_tree(tree, lights)
+    assert int(tree.depth.max()) <= 7  # median split keeps it balanced (ceil(log2 40) = 6)
+
+
+def test_single_light():
+    lights = make_lights(random_triangles(1))
+    tree = build_light_tree(lights)
+    assert tree.num_nodes == 1 and int(tree.second_or_light[0]) == 0
+    l, pr = sample(tree, jnp.array([0.0, 0.0, 3.0]), jnp.array([0.0, 0.0, -1.0]), 0.7)
+    assert int(l) == 0 and float(pr) == 1.0
+    assert float(pmf(tree, jnp.array([0.0, 0.0, 3.0]), jnp.zeros(3), 0)) == 1.0
+
+
+def test_empty_table_raises():
+    with pytest.raises(ValueError, match="no lights"):
+        build_light_tree(make_lights(np.zeros((0, 3, 3))))
+
+
+# ---------------------------------------------------------------- importance
+
+def test_importance_d2_clamp_is_squared():
+    # A box of half-diagonal r; at its centre d² is clamped to r² (not to r), and x is inside the
+    # bounds, so every cosine factor is 1: I = φ / r².
+    lo, hi = jnp.array([-1.0, -1.0, -1.0]), jnp.array([1.0, 1.0, 1.0])
+    r2 = 3.0
+    I = importance(lo, hi, jnp.array([0.0, 0.0, 1.0]), jnp.float32(0.0), jnp.float32(np.pi / 2),
+                   jnp.float32(5.0), jnp.asarray(False), jnp.zeros(3), jnp.array([1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(float(I), 5.0 / r2, rtol=1e-6)
+    # Far away it is the plain inverse square law (cosines 1 on the axis).
+    far = importance(lo * 1e-3, hi * 1e-3, jnp.array([0.0, 0.0, 1.0]), jnp.float32(0.0), jnp.float32(np.pi / 2),
+                     jnp.float32(5.0), jnp.asarray(False), jnp.array([0.0, 0.0, 10.0]), jnp.zeros(3))
+    np.testing.assert_allclose(float(far), 5.0 / 100.0, rtol=1e-3)
+
+
+def test_importance_cone():
+    lo, hi = jnp.array([-0.1, -0.1, 0.0]), jnp.array([0.1, 0.1, 0.0])
+    args = (jnp.array([0.0, 0.0, 1.0]), jnp.float32(0.0), jnp.float32(np.pi / 2), jnp.float32(1.0))
+    front = importance(lo, hi, *args, jnp.asarray(False), jnp.array([0.0, 0.0, 1.0]), jnp.zeros(3))
+    back = importance(lo, hi, *args, jnp.asarray(False), jnp.array([0.0, 0.0, -1.0]), jnp.zeros(3))
+    back2 = importance(lo, hi, *args, jnp.asarray(True), jnp.array([0.0, 0.0, -1.0]), jnp.zeros(3))
+    assert float(front) > 0 and float(back) == 0.0 and float(back2) == pytest.approx(float(front))
+    # Receiver facing away along the tangent plane: cos(θ_i − θ_b) > 0 only through θ_b.
+    side = importance(lo, hi, *args, jnp.asarray(False), jnp.array([0.0, 0.0, 1.0]), jnp.array([1.0, 0.0, 0.0]))
+    assert 0 < float(side) < float(front)
+
+
+@pytest.mark.parametrize("radiance", [1e-8, 1.0, 1e8])
+def test_extremes_finite_and_normalised(radiance):
+    rng = np.random.default_rng(0)
+    tri = np.concatenate([
+        random_triangles(20, seed=1, size=0.05),
+        np.repeat(random_triangles(1, seed=9, size=0.05), 10, axis=0),  # 10 coincident lights
+        # Edge-on: flat lights in the plane z = 0.3, seen from points in that plane.
+        np.array([[[x, 0.0, 0.3], [x + 0.1, 0.0, 0.3], [x, 0.1, 0.3]] for x in np.linspace(-1, 1, 10)]),
+        1e-4 * rng.normal(size=(4, 3, 3)),  # tiny lights around the origin
+    ])
+    lights = make_lights(tri, L=radiance)
+    tree = build_light_tree(lights)
+    P, Nn = random_points(jax.random.PRNGKey(1), 24)
+    special = jnp.array([[0.0, 0.0, 0.0], [0.5, 0.05, 0.3], [-2.0, 0.0, 0.3], [3.0, 0.0, 0.3],
+                         np.asarray(tri[0, 0]), np.asarray(tri[0].mean(0)), np.asarray(tri[25].mean(0)),
+                         [1e-5, 0.0, 0.0]], jnp.float32)
+    P = jnp.concatenate([P, special])
+    Nn = jnp.concatenate([Nn, jnp.tile(jnp.array([0.0, 0.0, 1.0]), (len(special), 1))])
+    pm = all_pmfs(tree, P, Nn)
+    assert np.isfinite(np.asarray(pm)).all()
+    np.testing.assert_allclose(np.asarray(pm.sum(1)), 1.0, atol=2e-5)
+    imps = jax.jit(jax.vmap(lambda p, n: jax.vmap(lambda k: node_importance(tree, k, p, n))(
+        jnp.arange(tree.num_nodes))))(P, Nn)
+    assert np.isfinite(np.asarray(imps)).all() and (np.asarray(imps) >= 0).all()
+    U = jax.random.uniform(jax.random.PRNGKey(2), (len(P), 16))
+    ls, ps = sampled(tree, P, Nn, U)
+    assert np.isfinite(np.asarray(ps)).all() and (np.asarray(ps) > 0).all()
+    np.testing.assert_allclose(np.asarray(ps), np.asarray(jnp.take_along_axis(pm, ls, 1)), rtol=1e-5)
+
+
+def test_all_zero_importance_falls_back_to_power():
+    # One-sided lights in z = 0 facing +z; x below them, outside every emission cone.
+    tri = random_triangles(30, seed=4, size=0.1) * [1, 1, 0]
+    tri = np.where((np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2] < 0)[:, None, None],
+                   tri[:, [0, 2, 1]], tri)
+    lights = make_lights(tri, L=np.random.default_rng(0).uniform(0.5, 2.0, (30, 3)))
+    tree = build_light_tree(lights)
+    p, n = jnp.array([[0.1, 0.2, -10.0]]), jnp.array([[0.0, 0.0, 1.0]])
+    assert float(node_importance(tree, 0, p[0], n[0])) == 0.0
+    pm = np.asarray(all_pmfs(tree, p, n))[0]
+    power = np.asarray(lights.power, np.float64)
+    np.testing.assert_allclose(pm, power / power.sum(), rtol=1e-4)
+    dark = make_lights(tri, L=0.0)  # no power either: uniform over the lights
+    np.testing.assert_allclose(np.asarray(all_pmfs(build_light_tree(dark), p, n))[0], 1 / 30, rtol=1e-5)
+
+
+# ---------------------------------------------------------------- sample / pmf
+
+def test_pmf_sums_to_one_and_matches_sample(mixed, points):
+    _, tree = mixed
+    P, Nn = points
+    pm = all_pmfs(tree, P, Nn)
+    np.testing.assert_allclose(np.asarray(pm.sum(1)), 1.0, atol=1e-5)
+    assert float(pm[:, 5].max()) == 0.0  # the zero-power light is never chosen
+    U = jax.random.uniform(jax.random.PRNGKey(3), (P.shape[0], 64))
+    ls, ps = sampled(tree, P, Nn, U)
+    np.testing.assert_allclose(np.asarray(ps), np.asarray(jnp.take_along_axis(pm, ls, 1)), rtol=1e-5)
+    # u at the ends of [0, 1) stays valid.
+    ends = jnp.tile(jnp.array([0.0, 1.0 - 2**-24, 1.0, 0.5]), (P.shape[0], 1))
+    le, pe = sampled(tree, P, Nn, ends)
+    assert (np.asarray(pe) > 0).all() and ((np.asarray(le) >= 0) & (np.asarray(le) < tree.num_lights)).all()
+
+
+def test_chi_square(mixed, points):
+    _, tree = mixed
+    P, Nn = points
+    n_samples = 100_000
+    for j in (0, 1, 2):  # three shading points (one without a normal in this key's draw is fine)
+        p, n = P[j], Nn[j]
+        U = jax.random.uniform(jax.random.fold_in(jax.random.PRNGKey(11), j), (1, n_samples))
+        ls, _ = sampled(tree, p[None], n[None], U)
+        counts = np.bincount(np.asarray(ls[0]), minlength=tree.num_lights)
+        expected = np.asarray(all_pmfs(tree, p[None], n[None])[0], np.float64) * n_samples
+        assert counts[expected == 0].sum() == 0
+        assert chi2_pvalue(counts, expected) > 1e-3
+
+
+def test_sample_from_subtree(mixed, points):
+    _, tree = mixed
+    P, Nn = points
+    P, Nn = P[:16], Nn[:16]
+    begin, end = np.asarray(tree.begin), np.asarray(tree.end)
+    inner = np.flatnonzero(end - begin > 1)
+    for node in (int(inner[1]), int(np.asarray(tree.second_or_light)[0]), int(inner[-1])):
+        pm = np.asarray(all_pmfs(tree, P, Nn, from_node=node))
+        inside = np.zeros(tree.num_lights, bool)
+        inside[np.asarray(tree.perm)[begin[node]:end[node]]] = True
+        np.testing.assert_allclose(pm[:, inside].sum(1), 1.0, atol=1e-5)
+        assert pm[:, ~inside].max() == 0.0
+        U = jax.random.uniform(jax.random.PRNGKey(node), (16, 32))
+        ls, ps = sampled(tree, P, Nn, U, from_node=node)
+        assert inside[np.asarray(ls)].all()
+        np.testing.assert_allclose(np.asarray(ps), np.take_along_axis(pm, np.asarray(ls), 1), rtol=1e-5)
+
+
+def test_float64_matches_float32(mixed, points):
+    lights, tree = mixed
+    P, Nn = points
+    pm32 = np.asarray(all_pmfs(tree, P[:8], Nn[:8]))
+    with jax.enable_x64(True):
+        l64 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating)
+                                     else x, lights)
+        tree64 = build_light_tree(l64)
+        assert tree64.phi.dtype == jnp.float64
+        pm64 = np.asarray(all_pmfs(tree64, P[:8].astype(jnp.float64), Nn[:8].astype(jnp.float64)))
+    np.testing.assert_allclose(pm64, pm32, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(pm64.sum(1), 1.0, atol=1e-12)
+
+
+def test_hundred_thousand_lights():
+    lights = make_lights(random_triangles(100_000, seed=5, size=0.003))
+    t0 = time.perf_counter()
+    tree = build_light_tree(lights)
+    build_s = time.perf_counter() - t0
+    assert build_s < 60, build_s  # typically 2-4 s on 2 shared cores
+    assert int(tree.depth.max()) < 64
+    P, Nn = random_points(jax.random.PRNGKey(4), 4)
+    U = jax.random.uniform(jax.random.PRNGKey(5), (4, 8))
+    ls, ps = sampled(tree, P, Nn, U)
+    f = jax.jit(jax.vmap(lambda p, n, l: jax.vmap(lambda li: pmf(tree, p, n, li))(l)))
+    np.testing.assert_allclose(np.asarray(ps), np.asarray(f(P, Nn, ls)), rtol=1e-5)
+    assert np.isfinite(np.asarray(ps)).all() and (np.asarray(ps) > 0).all()
