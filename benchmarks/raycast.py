@@ -284,14 +284,19 @@ def _timed(f, args):
 
 
 def agreement(query, a, b):
-    """(fraction of rays that agree, worst relative t difference among them)."""
+    """(fraction of rays that agree, fraction with the same primitive or occlusion answer).
+
+    Closest: rays agree when they pick the same primitive, both miss, or hit at t within 1e-4
+    relative (a tie between coplanar or edge-sharing triangles, which either answer resolves).
+    """
     if query == "closest":
         (ta, pa), (tb, pb) = [tuple(np.asarray(x) for x in r) for r in (a, b)]
         same = pa == pb
-        both = same & (pa >= 0)
-        rel = float(np.max(np.abs(ta[both] - tb[both]) / np.maximum(np.abs(tb[both]), 1e-30))) if both.any() else 0.0
-        return float(same.mean()), rel
-    return float((np.asarray(a) == np.asarray(b)).mean()), 0.0
+        with np.errstate(invalid="ignore"):
+            tie = (pa >= 0) & (pb >= 0) & (np.abs(ta - tb) <= 1e-4 * np.maximum(np.abs(tb), 1e-30))
+        return float((same | tie).mean()), float(same.mean())
+    same = float((np.asarray(a) == np.asarray(b)).mean())
+    return same, same
 
 
 def measure(b: Bench, sets, runs: int, min_agree: float):
@@ -311,9 +316,9 @@ def measure(b: Bench, sets, runs: int, min_agree: float):
             frac_occ = float(np.asarray(r_em).mean())
         else:
             frac_occ = float((np.asarray(r_em[1]) >= 0).mean())
-        agree = rel_t = None
+        agree = same_prim = None
         if f_jx is not None:
-            agree, rel_t = agreement(query, jax.block_until_ready(f_jx(*args)), r_em)
+            agree, same_prim = agreement(query, jax.block_until_ready(f_jx(*args)), r_em)
             if agree < min_agree:
                 raise SystemExit(f"{b.name} / {set_name}: the tracers agree on only {agree:.4%} of the rays "
                                  f"(needed {min_agree:.2%}); not timing")
@@ -329,13 +334,13 @@ def measure(b: Bench, sets, runs: int, min_agree: float):
         _embree.set_num_threads(None)
         med = {k: statistics.median(v) for k, v in times.items() if v}
         rows.append(dict(scene=b.name, T=int(b.tris.shape[0]), rays=set_name, query=query, n=n,
-                         hit=frac_occ, compile_jax=c_jx, compile_embree=c_em, agree=agree, rel_t=rel_t,
+                         hit=frac_occ, compile_jax=c_jx, compile_embree=c_em, agree=agree, same=same_prim,
                          **{f"rps_{k}": n / v for k, v in med.items()}, spread={k: (min(v), max(v)) for k, v in
                                                                                  times.items() if v}))
         rj = rows[-1].get("rps_jax")
         print(f"  {set_name:20s} {query:8s} hit {frac_occ:5.1%}  JAX {_m(rj):>9s}  Embree 1T "
               f"{_m(rows[-1]['rps_embree1']):>9s}  {_embree.num_threads()}T {_m(rows[-1]['rps_embreeN']):>9s}"
-              + (f"  agree {agree:.4%}" if agree is not None else ""), flush=True)
+              + (f"  agree {agree:.4%} (same primitive {same_prim:.4%})" if agree is not None else ""), flush=True)
     return rows
 
 
@@ -395,6 +400,8 @@ def table(rows) -> list[str]:
         ration = f"{rj / r['rps_embreeN']:.2g}" if rj else "—"
         comp = f"{r['compile_jax']:.2f}" if r["compile_jax"] is not None else "—"
         agree = f"{r['agree']:.3%}" if r["agree"] is not None else "—"
+        if r["agree"] is not None and r["query"] == "closest":
+            agree += f" ({r['same']:.3%})"
         out.append(f"| {r['scene']} | {r['T']:,} | {r['rays']} | {r['query']} | {r['hit']:.1%} | {comp} | {_m(rj)} "
                    f"| {_m(r['rps_embree1'])} | {_m(r['rps_embreeN'])} | {ratio1} | {ration} | {agree} |")
     return out
@@ -463,7 +470,8 @@ def main(argv=None):
         "rays/s = N / median wall time of one jitted call (block_until_ready), host→device copies excluded. "
         "Embree nT splits the batch over the backend's host threads (embreex casts one ray at a time and "
         "releases the GIL around each Embree call). hit/occl. = fraction of rays that hit (closest) or are "
-        "occluded. agree = fraction of rays with the same primitive (closest) or the same answer (occlusion).",
+        "occluded. agree = fraction of rays with the same answer: for closest, the same primitive or a hit at "
+        "the same t within 1e-4 relative (in brackets: the same primitive).",
     ]
     print()
     print("\n".join(lines))
