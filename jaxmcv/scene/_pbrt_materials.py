@@ -1,0 +1,379 @@
+"""What surfaces look like in a pbrt-v4 scene (for `_pbrt`): spectra, textures, materials, lights.
+
+`MaterialDirectives` holds the directives Texture, Material, MakeNamedMaterial, NamedMaterial,
+AreaLightSource and LightSource, and the parameter readers behind them: RGB from "rgb",
+"blackbody" and "spectrum" values (spectral emission normalised to luminance 1 as pbrt-v4 does;
+pbrt's named metal spectra by their RGB fits), float and spectrum textures, roughness and eta.
+It is a mixin of the loader in `_pbrt`, whose state and helpers (``state``, ``materials``,
+``textures``, ``named_textures``, ``named_materials``, ``image_cache``; ``string_arg``, ``params``,
+``need_world``, ``resolve``, ``warn``, ``unused``, ``warn_ignored``) it uses.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+
+from jaxmcv.errors import SceneError
+from jaxmcv.scene._pbrt_files import read_image, substitute_image
+from jaxmcv.scene._pbrt_lexer import Params
+from jaxmcv.scene._raw import RawMaterial, RawTexture
+
+MATERIALS = ("diffuse", "conductor", "coateddiffuse", "dielectric", "thindielectric", "interface")
+INTERFACE = -2  # material index of pbrt's invisible "interface" material
+
+# RGB fits of pbrt-v4's named metal spectra (sRGB primaries), the values Tungsten/Mitsuba use.
+_METALS = {
+    "Cu": ((0.200438, 0.924033, 1.102212), (3.912949, 2.452848, 2.142188)),
+    "Au": ((0.143119, 0.374957, 1.442479), (3.983160, 2.385721, 1.603215)),
+    "Ag": ((0.155265, 0.116723, 0.138342), (4.828350, 3.122250, 2.146960)),
+    "Al": ((1.657460, 0.880369, 0.521229), (9.223869, 6.269523, 4.837001)),
+}
+
+# ============================================================================================
+# Colour: spectra the subset can turn into RGB
+# ============================================================================================
+
+
+def _cmf(lam):
+    """CIE 1931 colour matching functions, the multi-lobe Gaussian fit of Wyman et al. (2013)."""
+    def g(mu, s1, s2):
+        s = np.where(lam < mu, s1, s2)
+        return np.exp(-0.5 * ((lam - mu) / s) ** 2)
+    x = 1.056 * g(599.8, 37.9, 31.0) + 0.362 * g(442.0, 16.0, 26.7) - 0.065 * g(501.1, 20.4, 26.2)
+    y = 0.821 * g(568.8, 46.9, 40.5) + 0.286 * g(530.9, 16.3, 31.1)
+    z = 1.217 * g(437.0, 11.8, 36.0) + 0.681 * g(459.0, 26.0, 13.8)
+    return x, y, z
+
+
+_LAMBDA = np.linspace(360.0, 830.0, 471)  # nm, the grid spectra are integrated on
+_XYZ_TO_SRGB = np.array([[3.2404542, -1.5371385, -0.4985314],
+                         [-0.9692660, 1.8760108, 0.0415560],
+                         [0.0556434, -0.2040259, 1.0572252]])
+
+
+def _emission_rgb(lam, s):
+    """Linear sRGB of an emission spectrum normalised to luminance 1, as pbrt-v4 scales area
+    lights (``scale /= SpectrumToPhotometric(L)``), so that ``scale`` sets the luminance."""
+    xyz = np.array([np.trapezoid(c * s, lam) for c in _cmf(lam)])
+    if not xyz[1] > 0:
+        return None
+    return tuple(float(v) for v in np.maximum(_XYZ_TO_SRGB @ (xyz / xyz[1]), 0.0))
+
+
+def _blackbody_rgb(T):
+    lam = _LAMBDA
+    return _emission_rgb(lam, 1.0 / (lam ** 5 * np.expm1(1.4387769e7 / (lam * T))))
+
+
+# ============================================================================================
+# The directives
+# ============================================================================================
+
+
+class MaterialDirectives:
+    """The loader's appearance directives (a mixin of `_pbrt._Loader`)."""
+
+    # -- lights ----------------------------------------------------------------------------
+
+    def d_LightSource(self, lex, tok, where):
+        kind = self.string_arg(lex, tok, "a quoted light type")
+        self.params(lex, f'LightSource "{kind}"', "light")
+        self.need_world("LightSource", where)
+        self.warn(where, f'LightSource "{kind}" is not supported and is dropped (jaxmcv renders '
+                         "area lights only)")
+
+    def d_AreaLightSource(self, lex, tok, where):
+        kind = self.string_arg(lex, tok, "a quoted area light type")
+        ps = self.params(lex, f'AreaLightSource "{kind}"', "light")
+        self.need_world("AreaLightSource", where)
+        if kind != "diffuse":
+            raise SceneError(where, f'AreaLightSource "{kind}" is not supported; expected '
+                                    '"diffuse"')
+        L = self.spectrum(ps, "L", (1.0, 1.0, 1.0), "illuminant")
+        scale = ps.one("scale", "float", 1.0)
+        two_sided = bool(ps.one("twosided", "bool", False))
+        for n in ("filename", "power", "alpha"):
+            if ps.has(n) and not (n == "alpha" and ps.one("alpha", "float", 1.0) == 1.0):
+                raise SceneError(ps.at(n), f'AreaLightSource: "{n}" is not supported; '
+                                           'expected "L" and "scale"')
+        self.unused(ps)
+        if not (math.isfinite(scale) and scale >= 0):
+            raise SceneError(ps.at("scale"), f"AreaLightSource: scale {scale}; expected a "
+                                             "non-negative number")
+        self.state.area_light = (tuple(float(c) * scale for c in L), two_sided, where)
+
+    def spectrum(self, ps: Params, name, default, kind):
+        """An RGB from an "rgb", "blackbody" or "spectrum" parameter; "texture" gives its name."""
+        types = ("rgb", "spectrum", "blackbody") + (("texture",) if kind == "albedo" else ())
+        p = ps.find(name, types)
+        if p is None:
+            return default
+        owner = f"{ps.owner}: parameter {p.decl}"
+        if p.type == "texture":
+            if len(p.values) != 1:
+                raise SceneError(p.where, f"{owner} takes 1 texture name")
+            return ("texture", p.values[0], p.where)
+        if p.type == "rgb":
+            if len(p.values) != 3:
+                raise SceneError(p.where, f"{owner} takes 3 values; got {len(p.values)}")
+            rgb = tuple(float(v) for v in p.values)
+        elif p.type == "blackbody":
+            if kind != "illuminant" or len(p.values) != 1 or not p.values[0] > 0:
+                raise SceneError(p.where, f"{owner}: expected one temperature in kelvin, for an "
+                                          "emission")
+            rgb = _blackbody_rgb(float(p.values[0]))
+        elif isinstance(p.values, list):  # a named spectrum (or a file)
+            rgb = self.named_spectrum(p, owner, kind)
+        else:
+            v = np.asarray(p.values)
+            if v.size < 4 or v.size % 2 or np.any(np.diff(v[0::2]) <= 0):
+                raise SceneError(p.where, f"{owner}: expected (wavelength nm, value) pairs with "
+                                          "increasing wavelengths")
+            if kind == "illuminant":  # pbrt-v4 normalises spectral emission to luminance 1
+                lam = _LAMBDA
+                rgb = _emission_rgb(lam, np.interp(lam, v[0::2], v[1::2], left=0, right=0))
+                if rgb is None:
+                    raise SceneError(p.where, f"{owner}: the spectrum has no visible energy")
+            elif np.all(v[1::2] == v[1]):
+                rgb = (float(v[1]),) * 3
+            else:
+                raise SceneError(p.where, f"{owner}: spectral curves are supported for emission "
+                                          "only; expected rgb values")
+        lo = 1e-12 if kind in ("ior", "glass") else 0.0
+        if not all(math.isfinite(c) and c >= lo for c in rgb) or (
+                kind == "albedo" and max(rgb) > 1):
+            want = "in [0, 1]" if kind == "albedo" else "positive" if lo > 0 else \
+                "non-negative"
+            raise SceneError(p.where, f"{owner} = {tuple(round(c, 6) for c in rgb)}; expected "
+                                      f"values {want}")
+        return rgb
+
+    def named_spectrum(self, p, owner, kind):
+        if len(p.values) != 1:
+            raise SceneError(p.where, f"{owner} takes 1 name")
+        n = p.values[0]
+        m = re.fullmatch(r"metal-(\w+)-(eta|k)", n)
+        if m and m.group(1) in _METALS and kind == "ior":
+            self.warn(p.where, f'{owner} "{n}" is approximated by its RGB fit')
+            return _METALS[m.group(1)][0 if m.group(2) == "eta" else 1]
+        if n == "stdillum-D65" and kind == "illuminant":
+            return (1.0, 1.0, 1.0)
+        if n == "stdillum-A" and kind == "illuminant":
+            return _blackbody_rgb(2856.0)
+        if n.startswith("glass-") and kind == "glass":
+            self.warn(p.where, f'{owner} "{n}" is read as eta 1.5 (dielectrics add no direct '
+                               "light)")
+            return (1.5, 1.5, 1.5)
+        known = ", ".join(f"metal-{k}-eta/k" for k in _METALS) if kind == "ior" else \
+            "stdillum-D65, stdillum-A" if kind == "illuminant" else "none"
+        raise SceneError(p.where, f'{owner}: named spectrum or spectrum file "{n}" is not '
+                                  f"supported; expected rgb values (named spectra known here: "
+                                  f"{known})")
+
+    # -- textures and materials ------------------------------------------------------------
+
+    def d_Texture(self, lex, tok, where):
+        name = self.string_arg(lex, tok, "a quoted texture name")
+        ttype = self.string_arg(lex, tok, 'a quoted texture type ("spectrum" or "float")')
+        tclass = self.string_arg(lex, tok, 'a quoted texture class ("imagemap", "constant")')
+        owner = f'Texture "{name}" "{ttype}" "{tclass}"'
+        ps = self.params(lex, owner, "texture")
+        self.need_world("Texture", where)
+        if ttype not in ("spectrum", "float", "color"):
+            raise SceneError(where, f'{owner}: type "{ttype}" is unknown; expected "spectrum" or '
+                                    '"float"')
+        spectral = ttype != "float"
+        if name in self.named_textures:
+            self.warn(where, f'{owner} redefines texture "{name}"')
+        if tclass == "constant":
+            value = self.spectrum(ps, "value", (1.0,) * 3, "texture") if spectral else \
+                ps.one("value", "float", 1.0)
+            self.unused(ps)
+            self.named_textures[name] = ("constant", spectral, value, where)
+            return
+        if tclass != "imagemap":
+            raise SceneError(where, f'{owner}: class "{tclass}" is not supported; expected '
+                                    "imagemap or constant")
+        fname = ps.one("filename", "string", None)
+        if not fname:
+            raise SceneError(where, f'{owner}: needs "string filename"')
+        mapping = ps.one("mapping", "string", "uv")
+        if mapping != "uv":
+            raise SceneError(ps.at("mapping"), f'{owner}: mapping "{mapping}" is not '
+                                               'supported; expected "uv"')
+        uvmap = tuple(ps.one(n, "float", d) for n, d in
+                      (("uscale", 1.0), ("vscale", 1.0), ("udelta", 0.0), ("vdelta", 0.0)))
+        wrap = ps.one("wrap", "string", "repeat")
+        if wrap != "repeat":
+            self.warn(ps.at("wrap"), f'{owner}: wrap "{wrap}" is ignored (textures repeat)')
+        scale, invert = ps.one("scale", "float", 1.0), bool(ps.one("invert", "bool", False))
+        full, shown = self.resolve(fname, ps.at("filename"), "texture file")
+        if not full.is_file():
+            alt = substitute_image(full, shown)
+            if alt is None:
+                raise SceneError(ps.at("filename"), f"{owner}: image file {shown} not "
+                                                    "found")
+            self.warn(ps.at("filename"), f"{owner}: {shown} not found; using {alt[1]} instead")
+            full, shown = alt
+        # pbrt-v4 decodes 8-bit files as sRGB; "encoding" applies to PNG files only.
+        png = full.suffix.lower() == ".png"
+        encoding = ps.one("encoding", "string", "sRGB") if png else "sRGB"
+        ps.ignore("filter", "maxanisotropy", "encoding")
+        self.unused(ps)
+        if not spectral:  # float image textures (roughness maps, ...) cannot be used: no pixels
+            self.named_textures[name] = ("image", False, None, where)
+            return
+        key = (full, encoding, scale, invert)
+        if key not in self.image_cache:
+            img = read_image(full, encoding, ps.at("filename")) * np.float32(scale)
+            if invert:
+                img = np.maximum(1.0 - img, 0.0).astype(np.float32)
+            self.textures.append(RawTexture(image=img, source=str(full)))
+            self.image_cache[key] = len(self.textures) - 1
+        self.named_textures[name] = ("image", True, (self.image_cache[key], uvmap), where)
+
+    def texture_ref(self, ref, spectral):
+        _, tname, where = ref
+        t = self.named_textures.get(tname)
+        if t is None:
+            raise SceneError(where, f'texture "{tname}" is not defined; define it with Texture '
+                                    "before use")
+        if t[1] != spectral:
+            raise SceneError(where, f'texture "{tname}" is a {"spectrum" if t[1] else "float"} '
+                                    f'texture; expected a {"spectrum" if spectral else "float"} '
+                                    "texture")
+        return t
+
+    def float_param(self, ps: Params, name, default):
+        """A float parameter that may also name a constant float texture."""
+        p = ps.find(name, ("float", "texture"))
+        if p is None:
+            return default
+        if p.type == "float":
+            return ps.one(name, "float", default)
+        kind, _, value, _ = self.texture_ref(("texture", p.values[0], p.where), spectral=False)
+        if kind != "constant":
+            raise SceneError(p.where, f'{ps.owner}: a textured "{name}" is not supported; '
+                                      "expected a float or a constant texture")
+        return value
+
+    def roughness(self, ps: Params):
+        r = self.float_param(ps, "roughness", 0.0)
+        u, v = self.float_param(ps, "uroughness", r), self.float_param(ps, "vroughness", r)
+        if not (u >= 0 and v >= 0):
+            raise SceneError(ps.at("uroughness") or ps.at("roughness"),
+                             f"{ps.owner}: roughness ({u}, {v}); expected non-negative values")
+        if ps.one("remaproughness", "bool", True):  # TrowbridgeReitz RoughnessToAlpha: sqrt
+            u, v = math.sqrt(u), math.sqrt(v)
+        return (float(u), float(v))
+
+    def reflectance(self, ps: Params):
+        """(rgb, texture index, uv mapping) of a material's "reflectance"."""
+        r = self.spectrum(ps, "reflectance", (0.5, 0.5, 0.5), "albedo")
+        if r[0] != "texture":
+            return r, -1, None
+        kind, _, value, _ = self.texture_ref(r, spectral=True)
+        if kind == "constant":
+            if not all(0 <= c <= 1 for c in value):
+                raise SceneError(r[2], f"{ps.owner}: reflectance texture value {value}; "
+                                       "expected values in [0, 1]")
+            return tuple(value), -1, None
+        index, uvmap = value
+        return (0.5, 0.5, 0.5), index, uvmap
+
+    def make_material(self, mtype, ps: Params, where, name=""):
+        """A material directive → (index into materials or INTERFACE, uv mapping or None)."""
+        for n in ("displacement", "normalmap"):
+            if ps.has(n):
+                raise SceneError(ps.at(n), f'{ps.owner}: "{n}" is not supported')
+        uvmap, mat = None, None
+        if mtype == "interface":
+            self.unused(ps)
+            return INTERFACE, None
+        if mtype == "diffuse":
+            rgb, tex, uvmap = self.reflectance(ps)
+            mat = RawMaterial("diffuse", name, reflectance=rgb, reflectance_texture=tex)
+        elif mtype == "conductor":
+            alpha = self.roughness(ps)
+            if ps.has("reflectance"):  # pbrt-v4's artist mode: eta = 1, k from the reflectance
+                r = self.spectrum(ps, "reflectance", None, "albedo")
+                if r[0] == "texture":
+                    raise SceneError(r[2], f"{ps.owner}: a textured reflectance is not supported "
+                                           "on conductors")
+                r = np.minimum(np.asarray(r), 0.9999)
+                eta, k = (1.0, 1.0, 1.0), tuple(float(c) for c in 2 * np.sqrt(r) / np.sqrt(1 - r))
+                ps.ignore("eta", "k")
+            else:
+                eta = self.spectrum(ps, "eta", None, "ior")
+                k = self.spectrum(ps, "k", None, "ior")
+                if eta is None or k is None:
+                    self.warn(where, f"{ps.owner}: eta/k default to pbrt's copper (metal-Cu), "
+                                     "approximated by its RGB fit")
+                eta, k = eta or _METALS["Cu"][0], k or _METALS["Cu"][1]
+            mat = RawMaterial("conductor", name, alpha=alpha, eta=eta, k=k)
+        elif mtype == "coateddiffuse":
+            rgb, tex, uvmap = self.reflectance(ps)
+            alpha = self.roughness(ps)
+            eta = self.eta(ps, "coateddiffuse")
+            self.warn_ignored(ps, ("thickness", "albedo", "g", "maxdepth", "nsamples"), ps.owner,
+                              "jaxmcv's coated diffuse model has a thin, clear coat")
+            mat = RawMaterial("coateddiffuse", name, reflectance=rgb, reflectance_texture=tex,
+                              alpha=alpha, eta=(eta,) * 3)
+        elif mtype in ("dielectric", "thindielectric"):
+            eta = self.eta(ps, "glass")
+            ps.ignore("roughness", "uroughness", "vroughness", "remaproughness")
+            if mtype == "thindielectric":
+                self.warn(where, f"{ps.owner}: read as a dielectric (it adds no direct light "
+                                 "either way)")
+            mat = RawMaterial("dielectric", name, eta=(eta,) * 3)
+        else:
+            raise SceneError(where, f'material type "{mtype}" is not supported; expected one of '
+                                    f"{', '.join(MATERIALS)}")
+        self.unused(ps)
+        mat.source = where
+        self.materials.append(mat)
+        return len(self.materials) - 1, uvmap
+
+    def eta(self, ps: Params, kind):
+        p = ps.find("eta", ("float", "spectrum"))
+        if p is None:
+            return 1.5
+        if p.type == "float":
+            e = ps.one("eta", "float", 1.5)
+        else:
+            e = self.spectrum(ps, "eta", (1.5,) * 3, "glass" if kind == "glass" else "ior")[0]
+        if not e > 0:
+            raise SceneError(p.where, f"{ps.owner}: eta {e}; expected a positive number")
+        return float(e)
+
+    def d_Material(self, lex, tok, where):
+        mtype = self.string_arg(lex, tok, "a quoted material type")
+        ps = self.params(lex, f'Material "{mtype}"', "material")
+        self.need_world("Material", where)
+        self.state.material = self.make_material(mtype, ps, where) if mtype else (INTERFACE, None)
+
+    def d_MakeNamedMaterial(self, lex, tok, where):
+        name = self.string_arg(lex, tok, "a quoted material name")
+        ps = self.params(lex, f'MakeNamedMaterial "{name}"', "material")
+        self.need_world("MakeNamedMaterial", where)
+        if name in self.named_materials:
+            raise SceneError(where, f'MakeNamedMaterial: "{name}" is already defined at '
+                                    f"{self.named_materials[name][2]}")
+        mtype = ps.one("type", "string", None)
+        if mtype is None:
+            raise SceneError(where, f'MakeNamedMaterial "{name}": needs "string type" (one of '
+                                    f"{', '.join(MATERIALS)})")
+        index, uvmap = self.make_material(mtype, ps, where, name)
+        self.named_materials[name] = (index, uvmap, where)
+
+    def d_NamedMaterial(self, lex, tok, where):
+        name = self.string_arg(lex, tok, "a quoted material name")
+        self.need_world("NamedMaterial", where)
+        if name not in self.named_materials:
+            raise SceneError(where, f'NamedMaterial: "{name}" is not defined; expected one of '
+                                    f"{', '.join(sorted(self.named_materials)) or 'none'}")
+        self.state.material = self.named_materials[name][:2]
+
