@@ -1,0 +1,117 @@
+"""One BSDF per shading point: its parameters, and f / pdf / sample dispatched on the material kind.
+
+Kernels are for ONE shading point; vmap them. Directions are in the local shading frame (z = the
+shading normal; see `frame`, `to_local`), unit length, pointing away from the surface. The BSDF is
+reflection only (direct illumination) and two-sided: when wo is below the surface (wo_z < 0) both
+directions are mirrored through the tangent plane first, so the result depends only on whether wo
+and wi are on the same side; different sides give f = 0, pdf = 0. DIELECTRIC (and any unknown kind)
+is f = 0, pdf = 0, and `sample` returns pdf 0: pbrt's direct-lighting integrator gets no direct light
+through a delta BSDF.
+
+`sample(params, wo, u)` returns wi together with `pdf(params, wo, wi)` and `f(params, wo, wi)` at
+that wi (evaluated, not tracked through the sampler, so the three always agree); a failed sample
+(wi on or below the horizon, a delta lobe) has pdf 0 and f 0, never NaN.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ..scene._model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, Materials
+from ._coated import coated_f, coated_pdf, coated_sample
+from ._conductor import conductor_f, conductor_pdf, conductor_sample
+from ._diffuse import diffuse_f, diffuse_pdf, diffuse_sample
+
+
+class BSDFParams(eqx.Module):
+    """The BSDF at one shading point (texture lookups already done by the caller).
+
+    kind: DIFFUSE, CONDUCTOR, COATED_DIFFUSE or DIELECTRIC (int32 scalar). reflectance (3,): the
+    diffuse / base albedo in [0, 1]. alpha (2,): GGX (α_u, α_v) along the frame's (s, t).
+    eta (3,), k (3,): the conductor's complex IOR η + iκ per RGB channel; the coat's IOR is eta[0].
+    """
+
+    kind: Int[Array, ""]
+    reflectance: Float[Array, "3"]
+    alpha: Float[Array, "2"]
+    eta: Float[Array, "3"]
+    k: Float[Array, "3"]
+
+
+def params_from_table(materials: Materials, material_id: Int[Array, ""],
+                      reflectance_override: Float[Array, "3"] | None = None) -> BSDFParams:
+    """Row ``material_id`` of the material table. ``reflectance_override`` (e.g. a texture lookup)
+    replaces the table's reflectance. An id of −1 (a miss) reads the last row: mask the result."""
+    i = material_id
+    R = materials.reflectance[i] if reflectance_override is None else jnp.asarray(reflectance_override)
+    return BSDFParams(kind=jnp.asarray(materials.kind[i], jnp.int32), reflectance=R,
+                      alpha=materials.alpha[i], eta=materials.eta[i], k=materials.k[i])
+
+
+def _branch(kind: Int[Array, ""]) -> Int[Array, ""]:
+    known = (kind >= DIFFUSE) & (kind <= DIELECTRIC)
+    return jnp.where(known, kind, DIELECTRIC).astype(jnp.int32)
+
+
+def _upper(wo: Float[Array, "3"]):
+    """The two-sided mirror: multiply z by sign = −1 when wo_z < 0, else +1."""
+    sign = jnp.where(wo[2] < 0, -1.0, 1.0).astype(wo.dtype)
+    return jnp.stack([jnp.ones_like(sign), jnp.ones_like(sign), sign])
+
+
+def f(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, "3"]:
+    """BSDF value f(wo, wi), sr⁻¹, RGB, without the cosine."""
+    m = _upper(wo)
+    wo, wi = wo * m, wi * m
+    p = params
+    zero = jnp.zeros_like(p.reflectance)
+    branches = [
+        lambda: diffuse_f(p.reflectance, wo, wi),                                  # DIFFUSE
+        lambda: conductor_f(p.alpha, p.eta, p.k, wo, wi),                          # CONDUCTOR
+        lambda: coated_f(p.reflectance, p.alpha, p.eta[0], wo, wi),                # COATED_DIFFUSE
+        lambda: zero,                                                              # DIELECTRIC
+    ]
+    return jax.lax.switch(_branch(p.kind), branches)
+
+
+def pdf(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, ""]:
+    """Solid-angle density of `sample` at wi, sr⁻¹."""
+    m = _upper(wo)
+    wo, wi = wo * m, wi * m
+    p = params
+    zero = jnp.zeros_like(wo[2])
+    branches = [
+        lambda: diffuse_pdf(wo, wi),
+        lambda: conductor_pdf(p.alpha, wo, wi),
+        lambda: coated_pdf(p.reflectance, p.alpha, p.eta[0], wo, wi),
+        lambda: zero,
+    ]
+    return jax.lax.switch(_branch(p.kind), branches)
+
+
+def sample(params: BSDFParams, wo: Float[Array, "3"], u: Float[Array, "3"]):
+    """Draw wi for wo from u ∈ [0, 1)³ → (wi (3,), pdf (), f (3,)).
+
+    u₀ chooses the lobe (coated diffuse only), u₁, u₂ the direction. Diffuse: cosine-weighted;
+    conductor: GGX visible normals; coated: the p_spec mixture of the two; dielectric: pdf 0.
+    """
+    m = _upper(wo)
+    wo = wo * m
+    p = params
+    zero3 = jnp.zeros_like(p.reflectance)
+
+    def dielectric():
+        return wo * jnp.array([-1.0, -1.0, 1.0], wo.dtype), jnp.zeros_like(wo[2]), zero3
+
+    branches = [
+        lambda: diffuse_sample(p.reflectance, wo, u[1:]),
+        lambda: conductor_sample(p.alpha, p.eta, p.k, wo, u[1:]),
+        lambda: coated_sample(p.reflectance, p.alpha, p.eta[0], wo, u),
+        dielectric,
+    ]
+    wi, pdf_, f_ = jax.lax.switch(_branch(p.kind), branches)
+    ok = pdf_ > 0
+    return wi * m, jnp.where(ok, pdf_, 0.0), jnp.where(ok, f_, 0.0)
