@@ -67,24 +67,51 @@ def chi2_pvalue(observed, expected, min_expected=5.0):
     return float(gammaincc(dof / 2.0, stat / 2.0))
 
 
-def random_points(key, m, lo=-1.5, hi=1.5, frac_no_normal=0.25):
-    kp, kn, km = jax.random.split(key, 3)
-    p = jax.random.uniform(kp, (m, 3), minval=lo, maxval=hi)
-    n = jax.random.normal(kn, (m, 3))
-    n = n / jnp.linalg.norm(n, axis=1, keepdims=True)
-    return p, jnp.where(jax.random.uniform(km, (m, 1)) < frac_no_normal, 0.0, n)
+def uniforms(seed, shape):
+    """Fixed-seed float32 uniforms in [0, 1) (NumPy: no per-shape compilation)."""
+    return jnp.asarray(np.random.default_rng(seed).random(shape, dtype=np.float32))
+
+
+def random_points(seed, m, lo=-1.5, hi=1.5, frac_no_normal=0.25):
+    """m shading points in [lo, hi]³ with unit normals, a share of them without a normal (n = 0)."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(lo, hi, (m, 3))
+    n = rng.normal(size=(m, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(rng.random((m, 1)) < frac_no_normal, 0.0, n)
+    return jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32)
+
+
+@jax.jit
+def _all_pmfs(tree, P, Nn, from_node):
+    lights = jnp.arange(tree.num_lights)
+    return jax.vmap(lambda p, n: jax.vmap(lambda l: pmf(tree, p, n, l, from_node))(lights))(P, Nn)
+
+
+@jax.jit
+def _sampled(tree, P, Nn, U, from_node):
+    return jax.vmap(lambda p, n, u: jax.vmap(lambda ui: sample(tree, p, n, ui, from_node))(u))(P, Nn, U)
+
+
+@jax.jit
+def _pmf_of(tree, P, Nn, L):
+    return jax.vmap(lambda p, n, l: jax.vmap(lambda li: pmf(tree, p, n, li))(l))(P, Nn, L)
+
+
+@jax.jit
+def _node_importances(tree, P, Nn):
+    nodes = jnp.arange(tree.num_nodes)
+    return jax.vmap(lambda p, n: jax.vmap(lambda k: node_importance(tree, k, p, n))(nodes))(P, Nn)
 
 
 def all_pmfs(tree, P, Nn, from_node=0):
-    """(m, N) pmf of every light at every point."""
-    lights = jnp.arange(tree.num_lights)
-    f = jax.vmap(lambda p, n: jax.vmap(lambda l: pmf(tree, p, n, l, from_node))(lights))
-    return jax.jit(f)(P, Nn)
+    """(m, N) pmf of every light at every point (trees are arguments, so compilations are shared)."""
+    return _all_pmfs(tree, P, Nn, jnp.int32(from_node))
 
 
 def sampled(tree, P, Nn, U, from_node=0):
-    f = jax.vmap(lambda p, n, u: jax.vmap(lambda ui: sample(tree, p, n, ui, from_node))(u))
-    return jax.jit(f)(P, Nn, U)
+    """(light, pmf), each (m, k), for k uniforms per point."""
+    return _sampled(tree, P, Nn, U, jnp.int32(from_node))
 
 
 def check_tree(tree, lights):
@@ -129,7 +156,7 @@ def mixed():
 
 @pytest.fixture(scope="module")
 def points():
-    return random_points(jax.random.PRNGKey(7), 48)
+    return random_points(7, 48)
 
 
 # ---------------------------------------------------------------- build
@@ -199,7 +226,7 @@ def test_importance_cone():
 def test_extremes_finite_and_normalised(radiance):
     rng = np.random.default_rng(0)
     tri = np.concatenate([
-        random_triangles(20, seed=1, size=0.05),
+        random_triangles(37, seed=1, size=0.05),
         np.repeat(random_triangles(1, seed=9, size=0.05), 10, axis=0),  # 10 coincident lights
         # Edge-on: flat lights in the plane z = 0.3, seen from points in that plane.
         np.array([[[x, 0.0, 0.3], [x + 0.1, 0.0, 0.3], [x, 0.1, 0.3]] for x in np.linspace(-1, 1, 10)]),
@@ -207,7 +234,7 @@ def test_extremes_finite_and_normalised(radiance):
     ])
     lights = make_lights(tri, L=radiance)
     tree = build_light_tree(lights)
-    P, Nn = random_points(jax.random.PRNGKey(1), 24)
+    P, Nn = random_points(1, 40)
     special = jnp.array([[0.0, 0.0, 0.0], [0.5, 0.05, 0.3], [-2.0, 0.0, 0.3], [3.0, 0.0, 0.3],
                          np.asarray(tri[0, 0]), np.asarray(tri[0].mean(0)), np.asarray(tri[25].mean(0)),
                          [1e-5, 0.0, 0.0]], jnp.float32)
@@ -216,10 +243,9 @@ def test_extremes_finite_and_normalised(radiance):
     pm = all_pmfs(tree, P, Nn)
     assert np.isfinite(np.asarray(pm)).all()
     np.testing.assert_allclose(np.asarray(pm.sum(1)), 1.0, atol=2e-5)
-    imps = jax.jit(jax.vmap(lambda p, n: jax.vmap(lambda k: node_importance(tree, k, p, n))(
-        jnp.arange(tree.num_nodes))))(P, Nn)
+    imps = _node_importances(tree, P, Nn)
     assert np.isfinite(np.asarray(imps)).all() and (np.asarray(imps) >= 0).all()
-    U = jax.random.uniform(jax.random.PRNGKey(2), (len(P), 16))
+    U = uniforms(2, (len(P), 64))
     ls, ps = sampled(tree, P, Nn, U)
     assert np.isfinite(np.asarray(ps)).all() and (np.asarray(ps) > 0).all()
     np.testing.assert_allclose(np.asarray(ps), np.asarray(jnp.take_along_axis(pm, ls, 1)), rtol=1e-5)
@@ -227,18 +253,18 @@ def test_extremes_finite_and_normalised(radiance):
 
 def test_all_zero_importance_falls_back_to_power():
     # One-sided lights in z = 0 facing +z; x below them, outside every emission cone.
-    tri = random_triangles(30, seed=4, size=0.1) * [1, 1, 0]
+    tri = random_triangles(61, seed=4, size=0.1) * [1, 1, 0]
     tri = np.where((np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2] < 0)[:, None, None],
                    tri[:, [0, 2, 1]], tri)
-    lights = make_lights(tri, L=np.random.default_rng(0).uniform(0.5, 2.0, (30, 3)))
+    lights = make_lights(tri, L=np.random.default_rng(0).uniform(0.5, 2.0, (61, 3)))
     tree = build_light_tree(lights)
-    p, n = jnp.array([[0.1, 0.2, -10.0]]), jnp.array([[0.0, 0.0, 1.0]])
+    p, n = jnp.tile(jnp.array([0.1, 0.2, -10.0]), (48, 1)), jnp.tile(jnp.array([0.0, 0.0, 1.0]), (48, 1))
     assert float(node_importance(tree, 0, p[0], n[0])) == 0.0
     pm = np.asarray(all_pmfs(tree, p, n))[0]
     power = np.asarray(lights.power, np.float64)
     np.testing.assert_allclose(pm, power / power.sum(), rtol=1e-4)
     dark = make_lights(tri, L=0.0)  # no power either: uniform over the lights
-    np.testing.assert_allclose(np.asarray(all_pmfs(build_light_tree(dark), p, n))[0], 1 / 30, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(all_pmfs(build_light_tree(dark), p, n))[0], 1 / 61, rtol=1e-5)
 
 
 # ---------------------------------------------------------------- sample / pmf
@@ -249,7 +275,7 @@ def test_pmf_sums_to_one_and_matches_sample(mixed, points):
     pm = all_pmfs(tree, P, Nn)
     np.testing.assert_allclose(np.asarray(pm.sum(1)), 1.0, atol=1e-5)
     assert float(pm[:, 5].max()) == 0.0  # the zero-power light is never chosen
-    U = jax.random.uniform(jax.random.PRNGKey(3), (P.shape[0], 64))
+    U = uniforms(3, (P.shape[0], 64))
     ls, ps = sampled(tree, P, Nn, U)
     np.testing.assert_allclose(np.asarray(ps), np.asarray(jnp.take_along_axis(pm, ls, 1)), rtol=1e-5)
     # u at the ends of [0, 1) stays valid.
@@ -262,12 +288,11 @@ def test_chi_square(mixed, points):
     _, tree = mixed
     P, Nn = points
     n_samples = 100_000
-    for j in (0, 1, 2):  # three shading points (one without a normal in this key's draw is fine)
-        p, n = P[j], Nn[j]
-        U = jax.random.uniform(jax.random.fold_in(jax.random.PRNGKey(11), j), (1, n_samples))
-        ls, _ = sampled(tree, p[None], n[None], U)
-        counts = np.bincount(np.asarray(ls[0]), minlength=tree.num_lights)
-        expected = np.asarray(all_pmfs(tree, p[None], n[None])[0], np.float64) * n_samples
+    ls, _ = sampled(tree, P[:3], Nn[:3], uniforms(100, (3, n_samples)))  # three shading points
+    pm = np.asarray(all_pmfs(tree, P, Nn), np.float64)
+    for j in range(3):
+        counts = np.bincount(np.asarray(ls[j]), minlength=tree.num_lights)
+        expected = pm[j] * n_samples
         assert counts[expected == 0].sum() == 0
         assert chi2_pvalue(counts, expected) > 1e-3
 
@@ -275,7 +300,6 @@ def test_chi_square(mixed, points):
 def test_sample_from_subtree(mixed, points):
     _, tree = mixed
     P, Nn = points
-    P, Nn = P[:16], Nn[:16]
     begin, end = np.asarray(tree.begin), np.asarray(tree.end)
     inner = np.flatnonzero(end - begin > 1)
     for node in (int(inner[1]), int(np.asarray(tree.second_or_light)[0]), int(inner[-1])):
@@ -284,7 +308,7 @@ def test_sample_from_subtree(mixed, points):
         inside[np.asarray(tree.perm)[begin[node]:end[node]]] = True
         np.testing.assert_allclose(pm[:, inside].sum(1), 1.0, atol=1e-5)
         assert pm[:, ~inside].max() == 0.0
-        U = jax.random.uniform(jax.random.PRNGKey(node), (16, 32))
+        U = uniforms(node, (48, 64))
         ls, ps = sampled(tree, P, Nn, U, from_node=node)
         assert inside[np.asarray(ls)].all()
         np.testing.assert_allclose(np.asarray(ps), np.take_along_axis(pm, np.asarray(ls), 1), rtol=1e-5)
@@ -311,9 +335,8 @@ def test_hundred_thousand_lights():
     build_s = time.perf_counter() - t0
     assert build_s < 60, build_s  # typically 2-4 s on 2 shared cores
     assert int(tree.depth.max()) < 64
-    P, Nn = random_points(jax.random.PRNGKey(4), 4)
-    U = jax.random.uniform(jax.random.PRNGKey(5), (4, 8))
+    P, Nn = random_points(4, 4)
+    U = uniforms(5, (4, 8))
     ls, ps = sampled(tree, P, Nn, U)
-    f = jax.jit(jax.vmap(lambda p, n, l: jax.vmap(lambda li: pmf(tree, p, n, li))(l)))
-    np.testing.assert_allclose(np.asarray(ps), np.asarray(f(P, Nn, ls)), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(ps), np.asarray(_pmf_of(tree, P, Nn, ls)), rtol=1e-5)
     assert np.isfinite(np.asarray(ps)).all() and (np.asarray(ps) > 0).all()

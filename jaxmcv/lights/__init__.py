@@ -6,12 +6,12 @@ outside): `uniform_sample`/`uniform_pmf`, `power_sample`/`power_pmf`, `sample`/`
 Light indices are always in the original order of `scene.lights`.
 """
 
-from ._cut import Cut, cut_slot, light_cut, node_error
+from ._cut import Cut, cut_slot, light_cut, node_error, node_stats
 from ._importance import importance, node_importance
 from ._simple import PowerTable, power_pmf, power_sample, power_table, uniform_pmf, uniform_sample
 from ._tree import first_child_prob, pmf, sample
 from ._tree_build import LightTree, build_light_tree
 
 __all__ = ["Cut", "LightTree", "PowerTable", "build_light_tree", "cut_slot", "first_child_prob", "importance",
-           "light_cut", "node_error", "node_importance", "pmf", "power_pmf", "power_sample", "power_table",
-           "sample", "uniform_pmf", "uniform_sample"]
+           "light_cut", "node_error", "node_importance", "node_stats", "pmf", "power_pmf", "power_sample",
+           "power_table", "sample", "uniform_pmf", "uniform_sample"]

@@ -25,9 +25,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._importance import node_geometry, node_importance
+from ._importance import NodeGeometry, importance_from_geometry, node_geometry
 from ._tree_build import LightTree
 
 
@@ -41,16 +42,14 @@ class Cut(eqx.Module):
     error: Float[Array, " C"]
 
 
-def node_error(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"], n: Float[Array, "3"],
-               imp: Float[Array, ""]) -> Float[Array, ""]:
-    """Error bound e = I · (1 − ρ) of ``node`` at p, n given its importance ``imp`` (module doc)."""
-    g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
+def error_from_geometry(g: NodeGeometry, theta_o: Float[Array, ""], imp: Float[Array, ""]) -> Float[Array, ""]:
+    """Error bound e = I · (1 − ρ) (module doc) from a node's `node_geometry` and importance."""
     d, r = jnp.sqrt(g.d2_true), jnp.sqrt(g.r2)
     rho_d = jnp.where(d + r > 0, (jnp.maximum(d - r, 0.0) / jnp.where(d + r > 0, d + r, 1.0)) ** 2, 0.0)
     t_w = jnp.arctan2(g.sin_w, g.cos_w)
     t_b = jnp.arctan2(g.sin_b, g.cos_b)
     t_i = jnp.arctan2(g.sin_i, g.cos_i)
-    spread = tree.theta_o[node] + t_b
+    spread = theta_o + t_b
     ce_hi = jnp.cos(jnp.maximum(t_w - spread, 0.0))
     ce_lo = jnp.maximum(jnp.cos(jnp.minimum(t_w + spread, jnp.pi)), 0.0)
     ci_hi = jnp.cos(jnp.maximum(t_i - t_b, 0.0))
@@ -61,23 +60,38 @@ def node_error(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"], n: F
     return imp * (1.0 - rho)
 
 
+def node_stats(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"],
+               n: Float[Array, "3"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """(importance, error bound) of ``node`` at p, n, sharing one `node_geometry`."""
+    g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
+    imp = importance_from_geometry(g, tree.theta_o[node], tree.theta_e[node], tree.phi[node])
+    return imp, error_from_geometry(g, tree.theta_o[node], imp)
+
+
+def node_error(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"], n: Float[Array, "3"]) -> Float[Array, ""]:
+    """Error bound of ``node`` at p, n (module doc)."""
+    return node_stats(tree, node, p, n)[1]
+
+
 def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_cut: int,
-              threshold: float) -> Cut:
+              threshold: float | Float[Array, ""]) -> Cut:
     """The light cut at point p with normal n (0: none); see the module docstring.
 
-    max_cut (≥ 1) and threshold (≥ 0, relative to the cut's total importance) are static: under
-    ``jax.jit`` pass them through ``static_argnames`` or a closure.
+    max_cut (≥ 1; fixes the shapes) and threshold (≥ 0, relative to the cut's total importance) are
+    static knobs: under ``jax.jit`` pass them through ``static_argnames`` or a closure. threshold
+    may also be a traced scalar, so that sweeping it does not recompile.
     """
-    max_cut, threshold = int(max_cut), float(threshold)
+    max_cut = int(max_cut)
     if max_cut < 1:
         raise ValueError(f"light_cut: max_cut must be >= 1, got {max_cut}")
-    if not threshold >= 0:
-        raise ValueError(f"light_cut: threshold must be >= 0, got {threshold}")
+    if isinstance(threshold, (int, float, np.number)):
+        threshold = float(threshold)
+        if not threshold >= 0:
+            raise ValueError(f"light_cut: threshold must be >= 0, got {threshold}")
     dt = tree.phi.dtype
 
     def stats(node):
-        imp = node_importance(tree, node, p, n)
-        err = node_error(tree, node, p, n, imp)
+        imp, err = node_stats(tree, node, p, n)
         return imp, err, jnp.where(tree.end[node] - tree.begin[node] > 1, err, -1.0)  # key: -1 = leaf
 
     imp0, err0, key0 = stats(jnp.int32(0))
@@ -95,13 +109,10 @@ def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_c
         k = jnp.argmax(keys)
         best = keys[k]
         total = jnp.sum(imps)
-        stop = best < 0
-        if threshold > 0:
-            stop = stop | (best <= threshold * total)
+        stop = (best < 0) | ((threshold > 0) & (best <= threshold * total))
         node = jnp.where(stop, 0, nodes[k])
         a, b = node + 1, tree.second_or_light[node]
-        ia, ea, ka = stats(a)
-        ib, eb, kb = stats(b)
+        (ia, ib), (ea, eb), (ka, kb) = jax.vmap(stats)(jnp.stack([a, b]))
 
         def put(arr, va, vb):
             return jnp.where(stop, arr, arr.at[k].set(va).at[size].set(vb))

@@ -81,14 +81,9 @@ def node_geometry(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, 
     return NodeGeometry(d2, cos_w, sin_w, cos_b, sin_b, cos_i, sin_i, has_n, r2, d2_true)
 
 
-def importance(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"], theta_o: Float[Array, ""],
-               theta_e: Float[Array, ""], phi: Float[Array, ""], two_sided: Bool[Array, ""],
-               p: Float[Array, "3"], n: Float[Array, "3"]) -> Float[Array, ""]:
-    """Importance (paper Eq. 24 with f_x = 1) of a node with the given bounds, cone and power at p, n.
-
-    Returns a finite value ≥ 0; 0 for zero-power nodes and for points outside the emission cone.
-    """
-    g = node_geometry(lo, hi, w, two_sided, p, n)
+def importance_from_geometry(g: NodeGeometry, theta_o: Float[Array, ""], theta_e: Float[Array, ""],
+                             phi: Float[Array, ""]) -> Float[Array, ""]:
+    """`importance` from a precomputed `node_geometry`."""
     cos_o, sin_o = jnp.cos(theta_o), jnp.sin(theta_o)
     # θ_x = max(0, θ_w − θ_o), then θ′ = max(0, θ_x − θ_b).
     cos_x = cos_sub_clamped(g.sin_w, g.cos_w, sin_o, cos_o)
@@ -96,9 +91,19 @@ def importance(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"
     cos_p = cos_sub_clamped(sin_x, cos_x, g.sin_b, g.cos_b)
     emit = jnp.where(cos_p > jnp.cos(theta_e), cos_p, 0.0)
     recv = jnp.where(g.has_n, cos_sub_clamped(g.sin_i, g.cos_i, g.sin_b, g.cos_b), 1.0)
-    big = jnp.finfo(p.dtype).max
+    big = jnp.finfo(g.d2.dtype).max
     imp = jnp.minimum(jnp.maximum(phi, 0.0) * emit * jnp.maximum(recv, 0.0) / g.d2, big)
     return jnp.where(phi > 0, imp, 0.0)
+
+
+def importance(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"], theta_o: Float[Array, ""],
+               theta_e: Float[Array, ""], phi: Float[Array, ""], two_sided: Bool[Array, ""],
+               p: Float[Array, "3"], n: Float[Array, "3"]) -> Float[Array, ""]:
+    """Importance (paper Eq. 24 with f_x = 1) of a node with the given bounds, cone and power at p, n.
+
+    Returns a finite value ≥ 0; 0 for zero-power nodes and for points outside the emission cone.
+    """
+    return importance_from_geometry(node_geometry(lo, hi, w, two_sided, p, n), theta_o, theta_e, phi)
 
 
 def node_importance(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"],

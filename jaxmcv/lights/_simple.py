@@ -18,7 +18,9 @@ from ._tree import one_minus_eps
 
 
 def uniform_sample(num_lights: int, u: Float[Array, ""]) -> tuple[Int[Array, ""], Float[Array, ""]]:
-    """Uniform light choice: (floor(u · N) clamped to N − 1, 1 / N). num_lights is static."""
+    """Uniform light choice: (floor(u · N) clamped to N − 1, 1 / N). num_lights (≥ 1) is static."""
+    if num_lights < 1:
+        raise ValueError(f"uniform_sample: num_lights must be >= 1, got {num_lights}")
     light = jnp.minimum(jnp.floor(u * num_lights).astype(jnp.int32), num_lights - 1)
     light = jnp.maximum(light, 0)
     return light, jnp.asarray(1.0 / num_lights, jnp.asarray(u).dtype)

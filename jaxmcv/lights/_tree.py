@@ -14,6 +14,11 @@ Child choice (`first_child_prob`), in order of precedence:
 A light whose path has a zero-probability step has pmf 0 and is never sampled (consistent).
 
 The returned light index is in the ORIGINAL light order (index ``scene.lights`` with it).
+
+Resolution: the rescaled uniform loses no accuracy beyond float rounding (each level's error maps
+back to ~ε · P(node) in the original u), but one float32 uniform from `jax.random.uniform` holds 23
+bits, so a light of pmf q owns only about q · 2²³ of its values (≈ 84 at q = 1e-5): the realised
+frequencies match the pmf to ~1/(q · 2²³) relative, as for any single-uniform inverse CDF.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ def first_child_prob(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"]
                      n: Float[Array, "3"]) -> Float[Array, ""]:
     """Probability of descending from interior ``node`` into its first child (module docstring)."""
     a, b = node + 1, tree.second_or_light[node]
-    Ia, Ib = node_importance(tree, a, p, n), node_importance(tree, b, p, n)
+    Ia, Ib = jax.vmap(lambda k: node_importance(tree, k, p, n))(jnp.stack([a, b]))  # one copy of the code
     pa, pb = tree.phi[a], tree.phi[b]
     ca = (tree.end[a] - tree.begin[a]).astype(Ia.dtype)
     cb = (tree.end[b] - tree.begin[b]).astype(Ia.dtype)

@@ -11,9 +11,11 @@ over 12 buckets of the centroids along each axis; a node whose centroids coincid
 cost is not positive (zero power, zero-area bounds), is split at the median (by count) instead.
 Every leaf holds exactly one light; a tree of N lights has 2N − 1 nodes.
 
-Orientation cones are "mean-axis" cones: the axis is the normalised sum of the members' axes and
-θ_o the largest (angle to that axis + member θ_o), clamped at π; θ_e is the members' largest. This
-always bounds every member's cone (triangle inequality), without an order-dependent union.
+Orientation cones of nodes (and of buckets) are "mean-axis" cones: the axis is the normalised sum
+of the members' axes and θ_o the largest (angle to that axis + member θ_o), clamped at π; θ_e is
+the members' largest. This bounds every member's cone (triangle inequality) without an
+order-dependent union. The two sides of a candidate split take the running union of their
+buckets' cones (the smallest cone holding two cones, Conty Estevez & Kulla 2018 §4.1).
 Two-sided flat emitters (triangles, disks), which the light table gives θ_o = π, are bounded by
 θ_o = 0 with the two-sided flag (|cos θ_w| in the importance), as pbrt-v4 does; their axes are
 first flipped into one common hemisphere so that mirrored normals merge into a tight cone.
@@ -148,7 +150,8 @@ W = slice(7, 10)
 def _node_bounds(B, E, X):
     """Bounds, mean-axis cone, power and flags of the segments [B, E) of the tree-ordered matrix X."""
     cnt = E - B
-    mn, sm, mx = _reduce(np.minimum, X[:, MIN], B, E), _reduce(np.add, X[:, SUM], B, E), _reduce(np.maximum, X[:, MAX], B, E)
+    mn, sm = _reduce(np.minimum, X[:, MIN], B, E), _reduce(np.add, X[:, SUM], B, E)
+    mx = _reduce(np.maximum, X[:, MAX], B, E)
     axis, ok = _cone_axis(sm[:, 1:], cnt)
     idx = _ranges(B, E)
     spread = _angle(np.repeat(axis, cnt, axis=0), X[idx, W]) + X[idx, TO]
