@@ -2,8 +2,8 @@
 
 A sample is (φ_i, y_i, cluster_i): the basis features of its primary sample u_i (see `_basis`), the
 integrand value f̂(u_i) and the stratum / light cluster it was drawn in. Every function here is a
-kernel for ONE pixel, pure and jittable (C, K, passes, batch sizes and `refine` are static); callers
-vmap it over pixels. Nothing NaNs on degenerate input.
+kernel for ONE pixel, pure and jitted (C, passes, batch sizes and `refine` are static arguments;
+K and n come from the shapes); callers vmap them over pixels. Nothing NaNs on degenerate input.
 
 - Fit (Eqs. 6–8): minimise the sample residual ⟨R⟩(c) = 1/n Σ (y_i − c·φ_i)² per cluster, either by
   the normal equations from streamed sufficient statistics (`Stats`, `solve_ls`) or by SGD (`sgd_fit`).
@@ -13,20 +13,25 @@ vmap it over pixels. Nothing NaNs on degenerate input.
 - Bias: fitting and evaluating on the same samples is slightly biased (paper §7); `crossfit_estimate`
   fits on one half of each cluster's samples and evaluates on the other, then swaps.
 
-Ridge rule (`solve_ls`): with A = XᵀX/W and b = Xᵀy/W (W = Σ weights) we solve
-(A + λ s I) c = b, s = tr(A)/K, by Cholesky, then `refine` steps of c ← c + (A + λsI)⁻¹(b − A c)
-(iterated Tikhonov). Scaling by s makes λ relative to the data, so it does not depend on the units
-of the features or weights. It is needed because A is singular whenever a cluster has fewer distinct
-samples than coefficients (n < K, or identical / collinear samples), where a plain Cholesky returns
-NaN. λ = 1e-4 keeps the factorisation safely positive definite in float32 (λ/K ≫ ε) for K up to
-a few hundred; the refinement steps remove the ridge bias in every well-determined direction
-(factor (λ/(σ+λ))^(refine+1) for an eigenvalue σ of A), so exact polynomial data is fitted to float
-precision, while directions with σ ≲ λ stay damped. y needs no internal rescaling: the system is
-linear in y and A, s, λ do not depend on y, so scaling y scales c; float32 holds y² for |y| ≤ 1e19.
+Ridge rule (`solve_ls`). The fit has an unpenalised intercept (φ_0 = 1 in `Basis`): with the
+centred moments A = Cov(φ'), b = Cov(φ', y) of the non-constant features φ' (weighted, from `Stats`)
+we solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky, then `refine` steps of
+c' ← c' + (A + λsI)⁻¹(b − A c') (iterated Tikhonov), and set c_0 = ȳ − c'·φ̄'. The ridge is needed
+because A is singular whenever a cluster has fewer distinct samples than coefficients (n < K,
+identical or collinear samples), where a plain Cholesky returns NaN. The scale s makes λ relative
+to the data (independent of the units of φ and of the weights). An undetermined fit shrinks towards
+the constant c = (ȳ, 0, …, 0), whose CV estimate is the plain mean (identical samples give exactly
+the mean, not an arbitrary minimum-norm intercept). λ = 1e-4 keeps the float32 factorisation safely
+positive definite (λ/K ≫ ε); the refinement steps remove the ridge bias in every well-determined
+direction (a factor (λ/(σ+λ))^(refine+1) for an eigenvalue σ of A), so exact polynomial data is
+fitted to float precision, while directions with σ ≲ λ stay damped. y needs no internal rescaling:
+the system is linear in y and A, s, λ do not depend on y, so scaling y scales c; the moments are
+centred, and float32 holds (y − ȳ)² up to |y| ~ 1e19.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import equinox as eqx
@@ -46,34 +51,53 @@ DEFAULT_RIDGE = 1e-4
 
 
 class Stats(eqx.Module):
-    """Per-cluster sufficient statistics of a weighted sample stream (all sums over valid samples).
+    """Per-cluster sufficient statistics of a weighted sample stream, in centred form.
 
-    n (C,): sample count; sum_w (C,): Σw; sum_phi (C,K): Σwφ; sum_y (C,): Σwy; sum_y2 (C,): Σwy²;
-    XtX (C,K,K): Σwφφᵀ; Xty (C,K): Σwφy. Merging two streams adds them (`stats_merge`).
+    n (C,): valid sample count; W (C,): Σw; mean_phi (C,K), mean_y (C,): weighted means;
+    M_phiphi (C,K,K) = Σw(φ−φ̄)(φ−φ̄)ᵀ, M_phiy (C,K) = Σw(φ−φ̄)(y−ȳ), M_yy (C,) = Σw(y−ȳ)².
+    Centred sums are merged with Chan et al.'s pairwise update, so identical samples give exactly
+    zero (co)variance instead of the rounding noise of Σφφᵀ − nφ̄φ̄ᵀ. XtX, Xty, sum_y, sum_y2 are
+    available as derived properties.
     """
 
     n: Float[Array, " C"]
-    sum_w: Float[Array, " C"]
-    sum_phi: Float[Array, "C K"]
-    sum_y: Float[Array, " C"]
-    sum_y2: Float[Array, " C"]
-    XtX: Float[Array, "C K K"]
-    Xty: Float[Array, "C K"]
+    W: Float[Array, " C"]
+    mean_phi: Float[Array, "C K"]
+    mean_y: Float[Array, " C"]
+    M_phiphi: Float[Array, "C K K"]
+    M_phiy: Float[Array, "C K"]
+    M_yy: Float[Array, " C"]
 
     @property
     def num_clusters(self) -> int:
-        return self.Xty.shape[0]
+        return self.mean_phi.shape[0]
 
     @property
     def num_coeffs(self) -> int:
-        return self.Xty.shape[1]
+        return self.mean_phi.shape[1]
+
+    @property
+    def XtX(self) -> Float[Array, "C K K"]:
+        return self.M_phiphi + self.W[:, None, None] * self.mean_phi[:, :, None] * self.mean_phi[:, None, :]
+
+    @property
+    def Xty(self) -> Float[Array, "C K"]:
+        return self.M_phiy + (self.W * self.mean_y)[:, None] * self.mean_phi
+
+    @property
+    def sum_y(self) -> Float[Array, " C"]:
+        return self.W * self.mean_y
+
+    @property
+    def sum_y2(self) -> Float[Array, " C"]:
+        return self.M_yy + self.W * self.mean_y ** 2
 
 
 def stats_init(num_clusters: int, num_coeffs: int, dtype=None) -> Stats:
     """Empty statistics for C clusters and K coefficients (default float dtype unless given)."""
     C, K = num_clusters, num_coeffs
     z = lambda *shape: jnp.zeros(shape, dtype or jnp.result_type(float))
-    return Stats(z(C), z(C), z(C, K), z(C), z(C), z(C, K, K), z(C, K))
+    return Stats(z(C), z(C), z(C, K), z(C), z(C, K, K), z(C, K), z(C))
 
 
 def _valid(n: int, C: int, cluster, mask):
@@ -85,60 +109,81 @@ def _valid(n: int, C: int, cluster, mask):
     return valid, jnp.where(valid, cl, 0)
 
 
-def stats_update(stats: Stats, phi: Float[Array, "B K"], y: Float[Array, " B"],
-                 cluster: Int[Array, " B"] | None = None, weight: Float[Array, " B"] | None = None,
-                 mask: Bool[Array, " B"] | None = None) -> Stats:
-    """Add a batch of samples (segment sums by cluster). Masked / padded entries may hold garbage."""
-    C = stats.num_clusters
-    valid, cl = _valid(y.shape[0], C, cluster, mask)
-    phi = jnp.where(valid[:, None], phi, 0).astype(stats.Xty.dtype)
-    y = jnp.where(valid, y, 0).astype(stats.Xty.dtype)
-    w = valid.astype(y.dtype) if weight is None else jnp.where(valid, weight, 0).astype(y.dtype)
-    seg = lambda x: jax.ops.segment_sum(x, cl, num_segments=C)
-    wphi = w[:, None] * phi
-    return Stats(
-        n=stats.n + seg(valid.astype(y.dtype)),
-        sum_w=stats.sum_w + seg(w),
-        sum_phi=stats.sum_phi + seg(wphi),
-        sum_y=stats.sum_y + seg(w * y),
-        sum_y2=stats.sum_y2 + seg(w * y * y),
-        XtX=stats.XtX + seg(wphi[:, :, None] * phi[:, None, :]),
-        Xty=stats.Xty + seg(wphi * y[:, None]),
-    )
-
-
-def stats_merge(a: Stats, b: Stats) -> Stats:
-    """Statistics of the union of two sample streams."""
-    return jax.tree.map(jnp.add, a, b)
-
-
 def _safe_div(x, d):
     """x / d where d > 0, else 0 (with a gradient-safe denominator)."""
     ok = d > 0
     return jnp.where(ok, x / jnp.where(ok, d, 1), 0)
 
 
-def _solve_one(XtX, Xty, W, ridge, refine):
-    K = Xty.shape[-1]
-    A, b = _safe_div(XtX, W), _safe_div(Xty, W)
-    s = jnp.trace(A) / K
+@jax.jit
+def stats_merge(a: Stats, b: Stats) -> Stats:
+    """Statistics of the union of two sample streams (Chan et al.'s pairwise centred update)."""
+    W = a.W + b.W
+    f = _safe_div(b.W, W)                                   # share of b
+    d_phi, d_y = b.mean_phi - a.mean_phi, b.mean_y - a.mean_y
+    h = a.W * f                                             # W_a W_b / W
+    return Stats(
+        n=a.n + b.n, W=W,
+        mean_phi=a.mean_phi + f[:, None] * d_phi,
+        mean_y=a.mean_y + f * d_y,
+        M_phiphi=a.M_phiphi + b.M_phiphi + h[:, None, None] * d_phi[:, :, None] * d_phi[:, None, :],
+        M_phiy=a.M_phiy + b.M_phiy + (h * d_y)[:, None] * d_phi,
+        M_yy=a.M_yy + b.M_yy + h * d_y ** 2,
+    )
+
+
+@jax.jit
+def stats_update(stats: Stats, phi: Float[Array, "B K"], y: Float[Array, " B"],
+                 cluster: Int[Array, " B"] | None = None, weight: Float[Array, " B"] | None = None,
+                 mask: Bool[Array, " B"] | None = None) -> Stats:
+    """Add a batch of samples: two-pass centred segment sums by cluster, then `stats_merge`.
+
+    weight defaults to 1; masked / padded entries and clusters outside [0, C) are ignored and may
+    hold garbage (NaN, inf).
+    """
+    C, dtype = stats.num_clusters, stats.mean_phi.dtype
+    valid, cl = _valid(y.shape[0], C, cluster, mask)
+    phi = jnp.where(valid[:, None], phi, 0).astype(dtype)
+    y = jnp.where(valid, y, 0).astype(dtype)
+    w = valid.astype(dtype) if weight is None else jnp.where(valid, weight, 0).astype(dtype)
+    seg = lambda x: jax.ops.segment_sum(x, cl, num_segments=C)
+    W = seg(w)
+    mean_phi, mean_y = _safe_div(seg(w[:, None] * phi), W[:, None]), _safe_div(seg(w * y), W)
+    d_phi = jnp.where(valid[:, None], phi - mean_phi[cl], 0)
+    d_y = jnp.where(valid, y - mean_y[cl], 0)
+    wd_phi = w[:, None] * d_phi
+    batch = Stats(n=seg(valid.astype(dtype)), W=W, mean_phi=mean_phi, mean_y=mean_y,
+                  M_phiphi=seg(wd_phi[:, :, None] * d_phi[:, None, :]), M_phiy=seg(wd_phi * d_y[:, None]),
+                  M_yy=seg(w * d_y * d_y))
+    return stats_merge(stats, batch)
+
+
+def _solve_one(mean_phi, mean_y, M_phiphi, M_phiy, W, ridge, refine):
+    """Ridge LS with an unpenalised intercept: c' from the centred system, c0 = ȳ − c'·φ̄'."""
+    K = mean_phi.shape[-1]
+    if K == 1:
+        return mean_y[None]
+    A, b = _safe_div(M_phiphi[1:, 1:], W), _safe_div(M_phiy[1:], W)       # Cov(φ'), Cov(φ', y)
+    s = (jnp.trace(A) + jnp.sum(mean_phi ** 2)) / K                         # tr(XᵀX / W) / K
     s = jnp.where((s > 0) & jnp.isfinite(s), s, 1)
-    L = jnp.linalg.cholesky(A + ridge * s * jnp.eye(K, dtype=A.dtype))
+    L = jnp.linalg.cholesky(A + ridge * s * jnp.eye(K - 1, dtype=A.dtype))
     c = cho_solve((L, True), b)
     for _ in range(refine):                      # iterated Tikhonov: removes the ridge bias
         c = c + cho_solve((L, True), b - A @ c)
+    c = jnp.concatenate([(mean_y - c @ mean_phi[1:])[None], c])
     ok = (W > 0) & jnp.all(jnp.isfinite(c))
     return jnp.where(ok, c, 0)
 
 
+@functools.partial(jax.jit, static_argnames=("refine",))
 def solve_ls(stats: Stats, ridge: float = DEFAULT_RIDGE, refine: int = 2) -> Float[Array, "C K"]:
-    """Least-squares coefficients per cluster (Eqs. 7–8) from the normal equations (ridge: module doc).
+    """Least-squares coefficients per cluster (Eqs. 7–8), ridge rule in the module doc.
 
-    A cluster without samples (or with a non-finite solve) gets coefficients 0, i.e. g = 0 and the
-    CV estimate falls back to the plain mean.
+    Needs φ_0 ≡ 1 (as `Basis` has). A cluster without samples (or with a non-finite solve) gets
+    coefficients 0, i.e. g = 0 and the CV estimate falls back to the plain mean (0).
     """
-    return jax.vmap(_solve_one, in_axes=(0, 0, 0, None, None))(stats.XtX, stats.Xty, stats.sum_w,
-                                                                 ridge, refine)
+    return jax.vmap(_solve_one, in_axes=(0, 0, 0, 0, 0, None, None))(
+        stats.mean_phi, stats.mean_y, stats.M_phiphi, stats.M_phiy, stats.W, ridge, refine)
 
 
 def fit_mask(stats: Stats, min_samples: float) -> Bool[Array, " C"]:
@@ -146,6 +191,7 @@ def fit_mask(stats: Stats, min_samples: float) -> Bool[Array, " C"]:
     return stats.n >= min_samples
 
 
+@functools.partial(jax.jit, static_argnames=("num_clusters", "refine"))
 def fit_ls(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array, " n"] | None,
            num_clusters: int, mask: Bool[Array, " n"] | None = None,
            weight: Float[Array, " n"] | None = None, *, ridge: float = DEFAULT_RIDGE, refine: int = 2,
@@ -156,6 +202,7 @@ def fit_ls(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array, 
     return jnp.where(fit_mask(stats, min_samples)[:, None], solve_ls(stats, ridge, refine), 0)
 
 
+@functools.partial(jax.jit, static_argnames=("num_clusters", "passes", "batch_size"))
 def sgd_fit(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array, " n"] | None,
             num_clusters: int, lr: float | Float[ArrayLike, ""] = 0.01, passes: int = 1,
             batch_size: int = 1, mask: Bool[Array, " n"] | None = None,
@@ -208,6 +255,7 @@ def _per_cluster(C, cl, valid, *values):
     return n, [_safe_div(s, n) for s in sums]
 
 
+@jax.jit
 def cv_estimate(coeffs: Float[Array, "C K"], basis: Basis, phi: Float[Array, "n K"],
                 y: Float[Array, " n"], alpha: Float[ArrayLike, "*C"] = 1.0,
                 cluster: Int[Array, " n"] | None = None,
@@ -232,6 +280,7 @@ def _alpha(cov, var, scale2):
     return jnp.where(ok, cov / jnp.where(ok, var, 1), 1)
 
 
+@jax.jit
 def optimal_alpha(coeffs: Float[Array, "C K"], phi: Float[Array, "n K"], y: Float[Array, " n"],
                   cluster: Int[Array, " n"] | None = None,
                   mask: Bool[Array, " n"] | None = None) -> Float[Array, " C"]:
@@ -249,30 +298,32 @@ def optimal_alpha(coeffs: Float[Array, "C K"], phi: Float[Array, "n K"], y: Floa
     return _alpha(cov, var, mean_g ** 2)
 
 
+@jax.jit
 def stats_mean(stats: Stats) -> Float[Array, " C"]:
     """Plain (weighted) mean of y per cluster, Eq. 9; 0 for a cluster without samples."""
-    return _safe_div(stats.sum_y, stats.sum_w)
+    return jnp.where(stats.W > 0, stats.mean_y, 0)
 
 
+@jax.jit
 def stats_cv_estimate(stats: Stats, coeffs: Float[Array, "C K"],
                       alpha: Float[ArrayLike, "*C"] = 1.0) -> Float[Array, " C"]:
-    """`cv_estimate` from streamed statistics: α c[0] + (Σwy − α c·Σwφ)/Σw (needs φ_0 = 1)."""
+    """`cv_estimate` from streamed statistics: α c[0] + ȳ − α c·φ̄ (α G for an empty cluster)."""
     alpha = jnp.broadcast_to(jnp.asarray(alpha, coeffs.dtype), coeffs.shape[:1])
-    mean_g = _safe_div(jnp.sum(coeffs * stats.sum_phi, axis=-1), stats.sum_w)
+    mean_g = jnp.where(stats.W > 0, jnp.sum(coeffs * stats.mean_phi, axis=-1), 0)
     return alpha * coeffs[:, 0] + stats_mean(stats) - alpha * mean_g
 
 
+@jax.jit
 def stats_optimal_alpha(stats: Stats, coeffs: Float[Array, "C K"]) -> Float[Array, " C"]:
-    """`optimal_alpha` from streamed (weighted) statistics, one-pass moments of g − c[0]."""
-    W = stats.sum_w[:, None]
-    mean_phi = _safe_div(stats.sum_phi[:, 1:], W)                     # (C, K-1)
-    cov_phi = _safe_div(stats.XtX[:, 1:, 1:], W[:, :, None]) - mean_phi[:, :, None] * mean_phi[:, None, :]
+    """`optimal_alpha` from streamed (weighted, centred) statistics: c'ᵀCov(φ', y) / c'ᵀCov(φ')c'."""
+    W = stats.W
     c = coeffs[:, 1:]
-    var = jnp.einsum("ck,ckl,cl->c", c, cov_phi, c)
-    cov = jnp.sum(c * (_safe_div(stats.Xty[:, 1:], W) - stats_mean(stats)[:, None] * mean_phi), -1)
-    return _alpha(cov, var, jnp.sum(c * mean_phi, -1) ** 2)
+    var = _safe_div(jnp.einsum("ck,ckl,cl->c", c, stats.M_phiphi[:, 1:, 1:], c), W)
+    cov = _safe_div(jnp.sum(c * stats.M_phiy[:, 1:], -1), W)
+    return _alpha(cov, var, jnp.sum(c * stats.mean_phi[:, 1:], -1) ** 2)
 
 
+@functools.partial(jax.jit, static_argnames=("num_clusters", "n"))
 def crossfit_masks(cluster: Int[Array, " n"] | None, num_clusters: int, n: int,
                    mask: Bool[Array, " n"] | None = None) -> tuple[Bool[Array, " n"], Bool[Array, " n"]]:
     """Split each cluster's valid samples by the parity of their rank within the cluster.
