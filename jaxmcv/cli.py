@@ -1,4 +1,4 @@
-"""The `jaxmcv` command line: `jaxmcv info SCENE [--json]`."""
+"""The `jaxmcv` command line: info, render, reference."""
 
 from __future__ import annotations
 
@@ -70,10 +70,7 @@ def _print_summary(s: dict) -> None:
 
 
 def _cmd_info(args) -> int:
-    from .scene import load_scene
-
-    options = {"resolution": args.resolution} if args.resolution else {}
-    scene = load_scene(args.scene, tracer=args.tracer, **options)
+    scene = _load(args)
     summary = scene_summary(scene)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -82,16 +79,166 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def parse_look_at(text: str):
+    """'ex,ey,ez,tx,ty,tz,ux,uy,uz' -> dict(eye=, target=, up=)."""
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 9:
+        raise argparse.ArgumentTypeError(f"expected 9 comma-separated numbers ex,ey,ez,tx,ty,tz,ux,uy,uz, got {text!r}")
+    return dict(eye=v[0:3], target=v[3:6], up=v[6:9])
+
+
+def _positive(kind):
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
+        return value
+
+    return parse
+
+
+def make_estimator(args):
+    """The estimator named on the command line, with its options."""
+    from .estimators._mc import MC
+
+    if args.estimator == "mc":
+        return MC(light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
+    raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc")
+
+
+def _load(args):
+    from .scene import load_scene
+
+    options = {"resolution": args.resolution} if args.resolution else {}
+    camera = None
+    if getattr(args, "look_at", None):
+        camera = dict(args.look_at, **({"fov": args.fov} if args.fov else {}))
+    elif getattr(args, "fov", None):
+        raise SceneError("--fov", "--fov needs --look-at (it sets the camera of OBJ, PLY and glTF scenes)")
+    return load_scene(args.scene, camera=camera, tracer=args.tracer, **options)
+
+
+def _outputs(out: str):
+    from pathlib import Path
+
+    path = Path(out)
+    if path.suffix.lower() != ".exr":
+        raise SceneError("--out", f"expected a path ending in .exr, got {out!r}")
+    return path, path.with_suffix(".png"), path.with_suffix(".json")
+
+
+def _sidecar(args, scene, estimator, report) -> dict:
+    import dataclasses
+
+    import jax
+
+    import equinox as eqx
+
+    config = {f.name: getattr(estimator, f.name) for f in dataclasses.fields(estimator)}
+    return {
+        "scene": args.scene, "resolution": list(scene.resolution), "estimator": type(estimator).__name__,
+        "estimator_config": config, "spp": report.spp, "passes": report.passes, "seed": args.seed,
+        "render_seconds": report.seconds, "compile_seconds": report.compile_seconds,
+        "jax_version": jax.__version__, "device": str(jax.devices()[0]), "tracer": scene.tracer,
+        "samples_per_second": report.spp * scene.resolution[0] * scene.resolution[1] / max(report.seconds, 1e-9),
+        "mean_rgb": [float(x) for x in report.rgb.reshape(-1, 3).mean(0)],
+        "equinox_version": eqx.__version__,
+    }
+
+
+def _write_outputs(args, scene, estimator, report):
+    from . import io
+
+    exr, png, sidecar = _outputs(args.out)
+    io.write_exr(exr, report.rgb, channels={"variance": report.variance.mean(axis=-1)})
+    io.write_png(png, report.rgb)
+    io.write_json(sidecar, _sidecar(args, scene, estimator, report))
+    print(f"wrote {exr}, {png}, {sidecar}: {report.spp} spp in {report.seconds:.2f} s "
+          f"(+ {report.compile_seconds:.1f} s compile)")
+
+
+def _cmd_render(args) -> int:
+    import jax
+
+    from .progressive import render_passes
+
+    _outputs(args.out)  # fail before rendering, not after
+    scene = _load(args)
+    estimator = make_estimator(args)
+    report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, seconds=args.time,
+                           progress=not args.quiet)
+    _write_outputs(args, scene, estimator, report)
+    return 0
+
+
+def _cmd_reference(args) -> int:
+    import jax
+
+    from .progressive import render_reference
+
+    exr, _, _ = _outputs(args.out)
+    scene = _load(args)
+    estimator = make_estimator(args)
+    config = {"scene": args.scene, "resolution": scene.resolution, "estimator": repr(estimator),
+              "seed": args.seed, "spp": args.spp}
+    report = render_reference(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, out=exr,
+                              config=config, progress=not args.quiet)
+    _write_outputs(args, scene, estimator, report)
+    import os
+
+    os.unlink(str(exr) + ".partial.npz")
+    return 0
+
+
+def _add_scene_args(p, look_at: bool = True):
+    p.add_argument("scene", help="a .pbrt/.obj/.ply/.gltf/.glb path, or a built-in such as "
+                                 "cornell-box, cornell-box:lights=1494, veach-mis, lit-plane:lights=1000")
+    p.add_argument("--resolution", type=parse_resolution, help="override the resolution, WxH")
+    p.add_argument("--tracer", choices=("jax", "embree"), default="jax")
+    if look_at:
+        p.add_argument("--look-at", type=parse_look_at, metavar="ex,ey,ez,tx,ty,tz,ux,uy,uz",
+                       help="camera for OBJ, PLY and glTF scenes (right-handed look-at)")
+        p.add_argument("--fov", type=_positive(float), help="field of view in degrees (shorter axis), with --look-at")
+
+
+def _add_estimator_args(p):
+    p.add_argument("--estimator", default="mc", help="mc (default)")
+    p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")
+    p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
+    p.add_argument("--mis", choices=("none", "balance", "power"), default="none",
+                   help="combine light sampling with BSDF sampling")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output PATH.exr; PATH.png and PATH.json are written beside it")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxmcv", description="Many-light direct illumination in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="print a scene's counts, bounds, camera and loader warnings")
-    info.add_argument("scene", help="a .pbrt/.obj/.ply/.gltf/.glb path, or a built-in such as "
-                                    "cornell-box, cornell-box:lights=1494, veach-mis, lit-plane:lights=1000")
+    _add_scene_args(info, look_at=False)
     info.add_argument("--json", action="store_true", help="print JSON instead of text")
-    info.add_argument("--resolution", type=parse_resolution, help="override the resolution, WxH")
-    info.add_argument("--tracer", choices=("jax", "embree"), default="jax")
     info.set_defaults(run=_cmd_info)
+
+    rend = sub.add_parser("render", help="render an image: EXR, PNG preview and JSON sidecar")
+    _add_scene_args(rend)
+    _add_estimator_args(rend)
+    budget = rend.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--spp", type=_positive(int), help="samples per pixel")
+    budget.add_argument("--time", type=_positive(float), metavar="SECONDS", help="render for this long (equal time)")
+    rend.set_defaults(run=_cmd_render)
+
+    ref = sub.add_parser("reference", help="a high-spp reference in chunks, resumable after an interruption")
+    _add_scene_args(ref)
+    _add_estimator_args(ref)
+    ref.add_argument("--spp", type=_positive(int), required=True)
+    ref.set_defaults(run=_cmd_reference)
     return parser
 
 
@@ -99,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (SceneError, RenderError) as e:
+    except (SceneError, RenderError, ValueError) as e:
         print(f"jaxmcv: error: {e}", file=sys.stderr)
         return 2
 

@@ -87,3 +87,19 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
     return _render(scene, estimator, key, spp, min(tile, W * H))
+
+
+def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None):
+    """Ahead-of-time compile a render: returns (fn(key) -> Estimate, compile seconds).
+
+    The returned function runs the compiled executable only, so timing it measures rendering alone.
+    """
+    import time
+
+    check_render_args(scene, spp, tile)
+    W, H = scene.resolution
+    tile = min(tile or default_tile(W * H, spp), W * H)
+    t0 = time.perf_counter()
+    compiled = _render.lower(scene, estimator, jax.random.key(0), spp, tile).compile()
+    seconds = time.perf_counter() - t0
+    return (lambda key: compiled(scene, estimator, key)), seconds

@@ -272,7 +272,9 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
                          left_handed=str(raw.source).lower().endswith(".pbrt"))
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
 
-    from ..geometry import build_bvh  # local import: geometry depends on scene's model only
+    from ..geometry import build_bvh  # local imports: geometry and lights depend on the model only
+    from ..lights._simple import power_table
+    from ..lights._tree_build import build_light_tree
 
     tri32 = tri.astype(np.float32)
     handle = -1
@@ -289,4 +291,6 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
         camera=m.Camera(camera_to_world=jnp.asarray(M, jnp.float32),
                         tan_half_fov=jnp.asarray(math.tan(math.radians(cam.fov) / 2), jnp.float32),
                         resolution=tuple(cam.resolution)),
-        bvh=build_bvh(tri32), tracer=tracer, info=info)
+        bvh=build_bvh(tri32), tracer=tracer, info=info,
+        power_table=power_table(lights.power) if lights.area.shape[0] else None,
+        light_tree=build_light_tree(lights) if lights.area.shape[0] else None)

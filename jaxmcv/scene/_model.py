@@ -117,7 +117,8 @@ class Scene(eqx.Module):
 
     Triangles: vertices (T, 3, 3); shading normals (T, 3, 3) (the geometric normal repeated where
     the file gave none); uvs (T, 3, 2); material (T,). ``light_of`` (T + A,) maps a primitive to its
-    light index, -1 for none. ``bvh`` is the flattened BVH over the triangles (jaxmcv.geometry).
+    light index, -1 for none. ``bvh`` is the flattened BVH over the triangles (jaxmcv.geometry);
+    ``power_table`` and ``light_tree`` drive power and light-tree selection (jaxmcv.lights).
     ``tracer`` ("jax" or "embree") and ``info`` (name, warnings, bounds) are static.
     """
 
@@ -132,6 +133,8 @@ class Scene(eqx.Module):
     light_of: Int[Array, " P"]
     camera: Camera
     bvh: eqx.Module
+    power_table: eqx.Module | None = None  # jaxmcv.lights.PowerTable; None without lights
+    light_tree: eqx.Module | None = None  # jaxmcv.lights.LightTree; None without lights
     tracer: str = eqx.field(static=True, default="jax")
     info: "SceneInfo" = eqx.field(static=True, default=None)
 

@@ -1,0 +1,185 @@
+"""Plain MC rendering against oracles: Lambert's polygon formula and an exhaustive sum over lights.
+
+Statistical assertions use fixed keys. A pixel's estimate is a mean of spp i.i.d. samples, so by
+the CLT (spp >= 256 here) (estimate − truth) / standard error is close to N(0, 1); the aggregate
+over all pixels must lie within 3 standard errors, and no single pixel beyond 5 (with 64–256
+pixels a Gaussian exceeds 5σ somewhere with probability < 1e-4).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmcv
+from jaxmcv.errors import RenderError
+from jaxmcv.estimators._mc import MC, mis_weight
+from jaxmcv.integrand import light_contribution, primary, raster_positions
+from jaxmcv.render import render
+from jaxmcv.sampling import pixel_samples
+from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
+
+RHO = 0.8
+L_EMIT = (5.0, 3.0, 1.0)
+
+
+def lit_plane_scene(half_size: float, height: float = 1.0, res=(8, 8)):
+    """A diffuse plane y = 0 (reflectance RHO) under one square emitter facing down."""
+    plane = RawMesh(np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 4], [-4, 0, 4]], float),
+                    np.array([[0, 2, 1], [0, 3, 2]]), 0, source="plane")
+    s = half_size
+    quad = RawMesh(np.array([[-s, height, -s], [s, height, -s], [s, height, s], [-s, height, s]], float) + [0.3, 0, 0.1],
+                   np.array([[0, 1, 2], [0, 2, 3]]), 1, emission=L_EMIT, source="emitter")
+    cam = RawCamera(look_at((0, 0.5, 0), (0, 0, 0), (0, 0, 1)), 60.0, res)
+    mats = [RawMaterial("diffuse", name="plane", reflectance=(RHO,) * 3), RawMaterial("diffuse", name="black", reflectance=(0, 0, 0))]
+    return build_scene(RawScene([plane, quad], mats, cam, source="lit-plane-test"))
+
+
+def polygon_irradiance(x: np.ndarray, n: np.ndarray, verts: np.ndarray) -> float:
+    """Lambert's formula: irradiance at x (normal n) from a unit-radiance polygon (any winding)."""
+    R = verts - x
+    R /= np.linalg.norm(R, axis=1, keepdims=True)
+    total = 0.0
+    for i in range(len(R)):
+        a, b = R[i], R[(i + 1) % len(R)]
+        c = np.cross(a, b)
+        total += math.acos(np.clip(a @ b, -1, 1)) * (c @ n) / np.linalg.norm(c)
+    return abs(total) / 2.0
+
+
+def oracle_image(scene, verts, sub=8):
+    """Pixel values: mean over a sub x sub grid of footprint points of ρ/π · L · E(x)."""
+    W, H = scene.resolution
+    from jaxmcv.scene._camera import generate_ray
+
+    img = np.zeros((H, W, 3))
+    for j in range(H):
+        for i in range(W):
+            acc = 0.0
+            for a in range(sub):
+                for b in range(sub):
+                    o, d = generate_ray(scene.camera, jnp.array([i + (a + 0.5) / sub, j + (b + 0.5) / sub]))
+                    o, d = np.asarray(o, float), np.asarray(d, float)
+                    x = o + (-o[1] / d[1]) * d
+                    acc += polygon_irradiance(x, np.array([0.0, 1.0, 0.0]), verts)
+            img[j, i] = RHO / math.pi * np.asarray(L_EMIT) * acc / sub**2
+    return img
+
+
+def assert_matches(est, truth, what):
+    rgb, var = np.asarray(est.rgb, float), np.asarray(est.variance, float)
+    se = np.sqrt(np.maximum(var, 1e-30))
+    z = (rgb - truth) / se
+    agg = (rgb - truth).sum() / math.sqrt(var.sum())
+    assert abs(agg) < 3, f"{what}: aggregate error {agg:.2f} standard errors"
+    assert np.abs(z).max() < 5, f"{what}: worst pixel {np.abs(z).max():.2f} standard errors"
+
+
+@pytest.mark.parametrize("half_size", [0.5, 0.05, 0.005])
+def test_lambert_polygon_oracle(half_size):
+    scene = lit_plane_scene(half_size)
+    s = half_size
+    verts = np.array([[-s, 1, -s], [s, 1, -s], [s, 1, s], [-s, 1, s]], float) + [0.3, 0, 0.1]
+    truth = oracle_image(scene, verts)
+    for sampler in ("uniform", "power"):
+        est = render(scene, MC(light_sampler=sampler), spp=256, key=jax.random.key(1))
+        assert_matches(est, truth, f"{sampler}, half size {half_size}")
+
+
+def exhaustive_reference(scene, spp, key):
+    """Unbiased reference by summing F̂(x, l, y) over every light at every primary sample."""
+    W, H = scene.resolution
+    pix = jnp.arange(W * H)
+    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), spp))(pix).reshape(-1, 8)
+    surf = primary(scene, raster_positions(jnp.repeat(pix, spp), u, W))
+    N = scene.num_lights
+
+    def per_light(acc, l):
+        ls = light_contribution(scene, surf, jnp.full(u.shape[0], l), u)
+        return acc + ls.F, None
+
+    total, _ = jax.lax.scan(per_light, jnp.zeros((u.shape[0], 3)), jnp.arange(N))
+    v = (surf.Le + total).reshape(W * H, spp, 3)
+    mean = v.mean(1)
+    var = v.var(1, ddof=1) / spp
+    return mean.reshape(H, W, 3), var.reshape(H, W, 3)
+
+
+@pytest.fixture(scope="module")
+def many_light_scene():
+    return jaxmcv.load_scene("cornell-box:lights=40,seed=5", resolution=(8, 8))
+
+
+@pytest.mark.slow
+def test_unbiased_against_exhaustive_sum(many_light_scene):
+    scene = many_light_scene
+    ref, ref_var = exhaustive_reference(scene, 256, jax.random.key(7))
+    for sampler in ("uniform", "power"):
+        est = render(scene, MC(light_sampler=sampler), spp=512, key=jax.random.key(3))
+        diff = np.asarray(est.rgb) - np.asarray(ref)
+        var = np.asarray(est.variance) + np.asarray(ref_var)
+        agg = diff.sum() / math.sqrt(var.sum())
+        assert abs(agg) < 3, f"{sampler}: aggregate {agg:.2f} SE"
+        z = diff / np.sqrt(np.maximum(var, 1e-30))
+        assert np.abs(z).max() < 5, f"{sampler}: worst pixel {np.abs(z).max():.2f} SE"
+
+
+def test_determinism_and_tile_independence(many_light_scene):
+    scene = many_light_scene
+    a = render(scene, MC(), spp=4, key=jax.random.key(0))
+    b = render(scene, MC(), spp=4, key=jax.random.key(0))
+    c = render(scene, MC(), spp=4, key=jax.random.key(0), tile=5)
+    d = render(scene, MC(), spp=4, key=jax.random.key(1))
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_allclose(a.rgb, c.rgb, rtol=1e-6, atol=1e-7)
+    assert not np.array_equal(a.rgb, d.rgb)
+
+
+def test_mis_weights_sum_to_one():
+    p = jnp.array([0.0, 0.3, 1.0, 5.0, 1e-8])
+    q = jnp.array([2.0, 0.3, 0.0, 1e3, 1e8])
+    for mode in ("balance", "power"):
+        w = mis_weight(p, q, mode) + mis_weight(q, p, mode)
+        np.testing.assert_allclose(w, 1.0, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_mis_changes_variance_not_mean():
+    scene = jaxmcv.load_scene("veach-mis", resolution=(12, 8))
+    key = jax.random.key(11)
+    plain = render(scene, MC(light_sampler="power"), spp=512, key=key)
+    for mode in ("balance", "power"):
+        mis = render(scene, MC(light_sampler="power", mis=mode), spp=512, key=jax.random.key(12))
+        diff = np.asarray(mis.rgb) - np.asarray(plain.rgb)
+        var = np.asarray(mis.variance) + np.asarray(plain.variance)
+        agg = diff.sum() / math.sqrt(var.sum())
+        assert abs(agg) < 3, f"{mode}: means differ by {agg:.2f} SE"
+        assert not np.allclose(mis.variance, plain.variance)
+
+
+def test_bad_render_arguments(many_light_scene):
+    scene = many_light_scene
+    for spp in (0, -1, 1.5, True):
+        with pytest.raises(RenderError, match="spp"):
+            render(scene, MC(), spp=spp, key=jax.random.key(0))
+    with pytest.raises(RenderError, match="tile"):
+        render(scene, MC(), spp=1, key=jax.random.key(0), tile=0)
+    with pytest.raises(ValueError, match="light_sampler"):
+        MC(light_sampler="magic")
+    with pytest.raises(ValueError, match="sampler"):
+        MC(sampler="sobol-ish")
+    with pytest.raises(ValueError, match="mis"):
+        MC(mis="maybe")
+    with pytest.raises(RenderError, match="jaxmcv.Scene"):
+        render("cornell-box", MC(), spp=1, key=jax.random.key(0))
+
+
+def test_scene_without_lights_cannot_be_rendered():
+    plane = RawMesh(np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1]], float), np.array([[0, 2, 1]]), 0)
+    scene = build_scene(RawScene([plane], [RawMaterial("diffuse")], None, source="dark.obj"))
+    with pytest.raises(RenderError, match="dark.obj: the scene has no lights"):
+        render(scene, MC(), spp=1, key=jax.random.key(0))
