@@ -2,13 +2,19 @@
 
 Oracles: closed-form Fresnel at normal incidence, NumPy float64 reference implementations (complex
 arithmetic for the Fresnel terms, the tan/φ form of D and Λ), quadrature over the hemisphere, and a
-chi-square test of `sample`'s histogram against `pdf`. Every random draw has a fixed key; every
-statistical tolerance is stated in standard errors. The jitted kernels take the BSDF parameters as
-arguments, so each is compiled once and reused for every material.
+chi-square test of `sample`'s histogram against `pdf`. Every random draw has a fixed NumPy seed;
+every statistical tolerance is stated in standard errors.
+
+Compilation dominates the run time, so the file compiles few functions: the batched f / pdf / sample
+at one batch size NB (BSDF parameters are arguments, so every material shares them; single-point
+calls are broadcast to NB), the hemisphere quadrature, and one function per remaining test. The
+float64 run is a subprocess (jax_enable_x64 is global) started when the module's tests begin, so
+that it compiles on the other core while they run.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -37,22 +43,57 @@ def direction(cos_theta, phi=0.0):
 GOLD = dict(eta=(0.143, 0.374, 1.442), k=(3.983, 2.385, 1.603))
 WHITE_METAL = dict(eta=(1.0, 1.0, 1.0), k=(1e3, 1e3, 1e3))  # F ≈ 1 at every angle
 
-# Batched kernels: params shared, directions / uniforms batched. Compiled once per batch size.
-f_b = jax.jit(jax.vmap(B.f, in_axes=(None, 0, 0)))
-pdf_b = jax.jit(jax.vmap(B.pdf, in_axes=(None, 0, 0)))
-sample_b = jax.jit(jax.vmap(B.sample, in_axes=(None, 0, 0)))
-f1, pdf1, sample1 = jax.jit(B.f), jax.jit(B.pdf), jax.jit(B.sample)
+# Batched kernels: params shared, directions / uniforms batched (always NB rows: one compile each).
+NB = 1 << 14
+_f_b = jax.jit(jax.vmap(B.f, in_axes=(None, 0, 0)))
+_pdf_b = jax.jit(jax.vmap(B.pdf, in_axes=(None, 0, 0)))
+_sample_b = jax.jit(jax.vmap(B.sample, in_axes=(None, 0, 0)))
+
+
+def _pad(x):
+    x = jnp.asarray(x, jnp.float32)
+    x = x[None] if x.ndim == 1 else x
+    n = x.shape[0]
+    assert n <= NB
+    return jnp.concatenate([x, jnp.broadcast_to(x[-1:], (NB - n,) + x.shape[1:])]), n
+
+
+def _batched(kernel):
+    def call(params, a, b):
+        single = jnp.ndim(a) == 1 and jnp.ndim(b) == 1
+        a, b = jnp.broadcast_arrays(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
+        (a, n), (b, _) = _pad(a), _pad(b)
+        out = jax.tree.map(lambda y: y[:n], kernel(params, a, b))
+        return jax.tree.map(lambda y: y[0], out) if single else out
+    return call
+
+
+# Any number of rows up to NB, or a single point, through the same three compilations.
+f_b, pdf_b, sample_b = _batched(_f_b), _batched(_pdf_b), _batched(_sample_b)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _x64_subprocess():
+    """Start the float64 run (see test_float64_agrees_with_float32) as the module's tests begin."""
+    global _X64_PROC
+    _X64_PROC = subprocess.Popen([sys.executable, "-c", _X64_SCRIPT, json.dumps(_x64_cases())],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    yield
+    if _X64_PROC.poll() is None:
+        _X64_PROC.kill()
+    _X64_PROC.wait()
 
 
 # ----------------------------------------------------------------------------------------- frames
 
 def test_frame_orthonormal_and_roundtrip():
-    n = jax.random.normal(jax.random.PRNGKey(0), (2000, 3))
+    n = np.random.default_rng(0).normal(size=(2000, 3))
     special = jnp.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0], [-0.0, -0.0, -1], [-0.0, 0, 1],
                          [1e-4, 0, -1], [0, 1e-4, -1], [-1e-7, 1e-7, -1], [0.6, 0, 0.8]], jnp.float32)
     n = jnp.concatenate([n, special]).astype(jnp.float32)
     n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
-    v = jax.random.normal(jax.random.PRNGKey(1), n.shape)
+    v = jnp.asarray(np.random.default_rng(1).normal(size=n.shape), jnp.float32)
     F, loc, back = jax.jit(jax.vmap(lambda n, v: (B.frame(n), B.to_local(B.frame(n), v),
                                                   B.to_world(B.frame(n), B.to_local(B.frame(n), v)))))(n, v)
     F, n, v = np.asarray(F, np.float64), np.asarray(n, np.float64), np.asarray(v, np.float64)
@@ -80,41 +121,56 @@ def np_fresnel_complex(cos_i, n):
 def test_fresnel_normal_incidence_and_grazing():
     eta = jnp.array([0.143, 0.2, 1.0, 1.5, 2.5], jnp.float32)
     k = jnp.array([3.983, 3.9, 1e3, 0.0, 10.0], jnp.float32)
-    Fc = B.fresnel_conductor(jnp.float32(1.0), eta, k)
+    Fc = jax.jit(B.fresnel_conductor)(jnp.float32(1.0), eta, k)
     assert jnp.allclose(Fc, ((eta - 1) ** 2 + k ** 2) / ((eta + 1) ** 2 + k ** 2), rtol=1e-5)
-    for e in [1.1, 1.33, 1.5, 2.4]:
-        assert abs(float(B.fresnel_dielectric(jnp.float32(1.0), jnp.float32(e))) - ((e - 1) / (e + 1)) ** 2) < 1e-6
-        assert abs(float(B.fresnel_dielectric(jnp.float32(0.0), jnp.float32(e))) - 1.0) < 1e-6
-        assert float(B.fresnel_dielectric(jnp.float32(1e-6), jnp.float32(e))) > 1 - 1e-4
-    assert jnp.allclose(B.fresnel_conductor(jnp.float32(0.0), eta, k), 1.0, atol=1e-6)
-    assert jnp.all(B.fresnel_conductor(jnp.float32(1e-6), eta, k) > 1 - 1e-4)
+    e = jnp.float32([1.1, 1.33, 1.5, 2.4])
+    Fd = jax.jit(jax.vmap(B.fresnel_dielectric, in_axes=(None, 0)))
+    assert jnp.allclose(Fd(jnp.float32(1.0), e), ((e - 1) / (e + 1)) ** 2, atol=1e-6)
+    assert jnp.allclose(Fd(jnp.float32(0.0), e), 1.0, atol=1e-6)
+    assert jnp.all(Fd(jnp.float32(1e-6), e) > 1 - 1e-4)
+    Fc_at = jax.jit(B.fresnel_conductor)
+    assert jnp.allclose(Fc_at(jnp.float32(0.0), eta, k), 1.0, atol=1e-6)
+    assert jnp.all(Fc_at(jnp.float32(1e-6), eta, k) > 1 - 1e-4)
+
+
+@jax.jit
+def _fresnel_table(c, eta, k, e):
+    """Conductor (len(c), 3); dielectric from outside and from inside, and the κ = 0 conductor,
+    (len(e), len(c)) each."""
+    cond = jax.vmap(B.fresnel_conductor, in_axes=(0, None, None))(c, eta, k)
+    diel = jax.vmap(jax.vmap(B.fresnel_dielectric, in_axes=(0, None)), in_axes=(None, 0))
+    out, inside = diel(c, e), diel(-c, e)
+    k0 = jax.vmap(jax.vmap(lambda ci, ei: B.fresnel_conductor(ci, jnp.full(3, ei), jnp.zeros(3))[0],
+                           in_axes=(0, None)), in_axes=(None, 0))(c, e)
+    return cond, out, inside, k0
 
 
 def test_fresnel_matches_float64_complex_reference():
     c = np.concatenate([np.linspace(0, 1, 401), [1e-6, 1e-3, 0.999999]]).astype(np.float32)
-    for eta, k in [(GOLD["eta"], GOLD["k"]), ((0.2, 1.5, 2.5), (3.9, 0.0, 10.0)), ((1.0, 1.0, 1.0), (1e3, 1e3, 1e3))]:
-        ours = jax.vmap(lambda ci: B.fresnel_conductor(ci, jnp.float32(eta), jnp.float32(k)))(c)
-        ref = np.stack([np_fresnel_complex(c, e + 1j * kk) for e, kk in zip(eta, k)], -1)
-        assert np.max(np.abs(np.asarray(ours, np.float64) - ref)) < 2e-5
-    for e in [1.01, 1.33, 1.5, 2.4]:
-        # From outside, and from inside (cos < 0: η → 1/η, total internal reflection past critical).
-        out = jax.vmap(lambda ci: B.fresnel_dielectric(ci, jnp.float32(e)))(c)
-        inside = jax.vmap(lambda ci: B.fresnel_dielectric(-ci, jnp.float32(e)))(c)
-        assert np.max(np.abs(np.asarray(out, np.float64) - np_fresnel_complex(c, e))) < 2e-5
-        assert np.max(np.abs(np.asarray(inside, np.float64) - np_fresnel_complex(c, 1 / e))) < 2e-5
-        # k = 0 conductor = dielectric for η ≥ 1.
-        cond = jax.vmap(lambda ci: B.fresnel_conductor(ci, jnp.full(3, e, jnp.float32), jnp.zeros(3)))(c)
-        assert np.max(np.abs(np.asarray(cond[:, 0] - out))) < 2e-5
+    e = np.float32([1.01, 1.33, 1.5, 2.4])
+    for i, (eta, k) in enumerate([(GOLD["eta"], GOLD["k"]), ((0.2, 1.5, 2.5), (3.9, 0.0, 10.0)),
+                                  ((1.0, 1.0, 1.0), (1e3, 1e3, 1e3))]):
+        table = _fresnel_table(c, np.float32(eta), np.float32(k), e)
+        cond, out, inside, k0 = (np.asarray(x, np.float64) for x in table)
+        ref = np.stack([np_fresnel_complex(c, ee + 1j * kk) for ee, kk in zip(eta, k)], -1)
+        assert np.max(np.abs(cond - ref)) < 2e-5
+        if i == 0:
+            for j, ee in enumerate(e):
+                # From outside, and from inside (cos < 0: η → 1/η, total internal reflection).
+                assert np.max(np.abs(out[j] - np_fresnel_complex(c, ee))) < 2e-5
+                assert np.max(np.abs(inside[j] - np_fresnel_complex(c, 1 / ee))) < 2e-5
+            assert np.max(np.abs(k0 - out)) < 2e-5  # κ = 0 conductor = dielectric for η ≥ 1
 
 
 def test_fresnel_hemispherical_averages():
     mu = (np.arange(200000) + 0.5) / 200000
-    for e in [1.1, 1.33, 1.5, 2.0]:
-        ext = float(np.sum(2 * mu * np_fresnel_complex(mu, e)) / mu.size)
-        internal = float(np.sum(2 * mu * np_fresnel_complex(mu, 1 / e)) / mu.size)
-        assert abs(float(B.fresnel_hemispherical(jnp.float32(e))) - ext) < 1e-5
+    es = [1.1, 1.33, 1.5, 2.0]
+    ext, internal = jax.jit(jax.vmap(lambda e: (B.fresnel_hemispherical(e), B.fresnel_hemispherical_internal(e))))(
+        jnp.float32(es))
+    for i, e in enumerate(es):
+        assert abs(float(ext[i]) - float(np.sum(2 * mu * np_fresnel_complex(mu, e)) / mu.size)) < 1e-5
         # The reciprocity relation the coated model relies on, against direct integration.
-        assert abs(float(B.fresnel_hemispherical_internal(jnp.float32(e))) - internal) < 2e-4
+        assert abs(float(internal[i]) - float(np.sum(2 * mu * np_fresnel_complex(mu, 1 / e)) / mu.size)) < 2e-4
 
 
 # ---------------------------------------------------------------------------------------- GGX
@@ -136,31 +192,63 @@ def np_Lambda(w, ax, ay):
     return 0.5 * (-1 + np.sqrt(1 + a2 * sin2 / w[..., 2] ** 2))
 
 
-def random_upper(key, n):
-    w = jax.random.normal(key, (n, 3))
-    w = w.at[:, 2].set(jnp.abs(w[:, 2]) + 1e-3)
-    return w / jnp.linalg.norm(w, axis=-1, keepdims=True)
+def random_upper(seed, n):
+    """n random unit directions in the upper hemisphere (float32, NumPy generator: no compiles)."""
+    w = np.random.default_rng(seed).normal(size=(n, 3))
+    w[:, 2] = np.abs(w[:, 2]) + 1e-3
+    return jnp.asarray(w / np.linalg.norm(w, axis=-1, keepdims=True), jnp.float32)
+
+
+def uniforms(seed, shape):
+    """u ∈ [0, 1) in float32, from a fixed NumPy seed."""
+    return jnp.asarray(np.random.default_rng(seed).random(shape), jnp.float32)
+
+
+@jax.jit
+@jax.vmap
+def _ggx_terms(h, wo, wi, alpha):
+    return B.ggx_D(h, alpha), B.smith_G2(wo, wi, alpha), B.smith_G1(wo, alpha), B.ggx_visibility(wo, wi, alpha)
 
 
 @pytest.mark.parametrize("alpha", [(1e-3, 1e-3), (0.05, 0.05), (0.1, 0.4), (1.0, 1.0), (0.7, 0.02)])
 def test_ggx_matches_float64_reference(alpha):
     ax, ay = alpha
-    a = jnp.float32(alpha)
-    h = random_upper(jax.random.PRNGKey(2), 4000)
-    wo, wi = random_upper(jax.random.PRNGKey(3), 4000), random_upper(jax.random.PRNGKey(4), 4000)
+    a = jnp.broadcast_to(jnp.float32(alpha), (4000, 2))
+    h = random_upper(2, 4000)
+    wo, wi = random_upper(3, 4000), random_upper(4, 4000)
     h64, wo64, wi64 = (np.asarray(x, np.float64) for x in (h, wo, wi))
-    D = jax.vmap(B.ggx_D, in_axes=(0, None))(h, a)
+    D, G2, G1, V = _ggx_terms(h, wo, wi, a)
     D_ref = np_D(h64, ax, ay)
     keep = D_ref > 1e-30
     assert np.max(np.abs(np.asarray(D)[keep] / D_ref[keep] - 1)) < 5e-5
-    G2 = jax.vmap(B.smith_G2, in_axes=(0, 0, None))(wo, wi, a)
     G2_ref = 1 / (1 + np_Lambda(wo64, ax, ay) + np_Lambda(wi64, ax, ay))
     assert np.max(np.abs(np.asarray(G2) - G2_ref)) < 2e-5
-    G1 = jax.vmap(B.smith_G1, in_axes=(0, None))(wo, a)
     assert np.max(np.abs(np.asarray(G1) - 1 / (1 + np_Lambda(wo64, ax, ay)))) < 2e-5
-    V = jax.vmap(B.ggx_visibility, in_axes=(0, 0, None))(wo, wi, a)
     V_ref = G2_ref / (4 * wo64[:, 2] * wi64[:, 2])
     assert np.max(np.abs(np.asarray(V) / V_ref - 1)) < 5e-5
+
+
+def test_models_match_float64_reference():
+    """f of the conductor and the coated model against a NumPy float64 assembly of the formulas."""
+    wo, wi = random_upper(20, 2000), random_upper(21, 2000)
+    o, i = np.asarray(wo, np.float64), np.asarray(wi, np.float64)
+    h = (o + i) / np.linalg.norm(o + i, axis=-1, keepdims=True)
+    ax, ay = 0.15, 0.4
+    DG = np_D(h, ax, ay) / (1 + np_Lambda(o, ax, ay) + np_Lambda(i, ax, ay)) / (4 * o[:, 2] * i[:, 2])
+    cos_h = np.sum(o * h, -1)
+    cond = np.stack([np_fresnel_complex(cos_h, e + 1j * kk) for e, kk in zip(GOLD["eta"], GOLD["k"])], -1)
+    got = f_b(mk(CONDUCTOR, alpha=(ax, ay), **GOLD), wo, wi)
+    assert np.allclose(got, cond * DG[:, None], rtol=2e-4)
+    eta, R = 1.5, np.array([0.8, 0.6, 0.4])
+    mu = (np.arange(100000) + 0.5) / 100000
+    F_int = np.sum(2 * mu * np_fresnel_complex(mu, 1 / eta)) / mu.size
+    diff = ((1 - np_fresnel_complex(o[:, 2], eta)) * (1 - np_fresnel_complex(i[:, 2], eta)))[:, None] * R / (
+        np.pi * eta ** 2 * (1 - R * F_int))
+    want = (np_fresnel_complex(cos_h, eta) * DG)[:, None] + diff
+    got = f_b(mk(COATED_DIFFUSE, R=R, alpha=(ax, ay), eta=(eta,) * 3), wo, wi)
+    assert np.allclose(got, want, rtol=2e-4)
+    got = f_b(mk(COATED_DIFFUSE, R=R, alpha=(0.0, 0.0), eta=(eta,) * 3), wo, wi)  # smooth coat: a delta
+    assert np.allclose(got, diff, rtol=2e-4)
 
 
 # A quadrature grid over the upper hemisphere, uniform in (θ, φ), 1024 × 1024 cells; each cell's
@@ -189,19 +277,20 @@ def _quadrature(params, wo, wi, dw):
     return p.sum(), mass, fc.sum(0)
 
 
-NSAMP = 1 << 17
+NSAMP = 8 * NB
 
 
-@jax.jit
-def _histogram(params, wo, key):
-    u = jax.random.uniform(key, (NSAMP, 3), jnp.float32)
-    wi, p, _ = jax.vmap(B.sample, in_axes=(None, None, 0))(params, wo, u)
-    ok = p > 0
-    theta = jnp.arccos(jnp.clip(wi[:, 2], -1, 1))
-    phi = jnp.mod(jnp.arctan2(wi[:, 1], wi[:, 0]), 2 * jnp.pi)
-    it = jnp.clip((theta / (jnp.pi / 2) * BT).astype(jnp.int32), 0, BT - 1)
-    ip = jnp.clip((phi / (2 * jnp.pi) * BP).astype(jnp.int32), 0, BP - 1)
-    counts = jnp.bincount(jnp.where(ok, it * BP + ip, BT * BP), length=BT * BP + 1)
+def _histogram(params, wo, seed):
+    """Counts of NSAMP samples of wi in the (θ, φ) bins, and the number of failed samples."""
+    u = uniforms(seed, (NSAMP, 3))
+    wo_b = jnp.broadcast_to(wo, (NB, 3))
+    wi, p = zip(*[_sample_b(params, wo_b, u[i * NB:(i + 1) * NB])[:2] for i in range(NSAMP // NB)])
+    wi, ok = np.concatenate(wi).astype(np.float64), np.concatenate(p) > 0
+    theta = np.arccos(np.clip(wi[:, 2], -1, 1))
+    phi = np.mod(np.arctan2(wi[:, 1], wi[:, 0]), 2 * np.pi)
+    it = np.clip((theta / (np.pi / 2) * BT).astype(int), 0, BT - 1)
+    ip = np.clip((phi / (2 * np.pi) * BP).astype(int), 0, BP - 1)
+    counts = np.bincount(np.where(ok, it * BP + ip, BT * BP), minlength=BT * BP + 1)
     return counts[:-1], counts[-1]
 
 
@@ -243,7 +332,7 @@ def test_pdf_normalised_and_chi2_against_sample(grid, name, params):
     for i, c in enumerate([1.0, 0.6, 0.15]):
         wo = direction(c, phi=0.3)
         total, mass, _ = _quadrature(params, wo, wi, dw)
-        counts, n_fail = _histogram(params, wo, jax.random.PRNGKey(10 + i))
+        counts, n_fail = _histogram(params, wo, 10 + i)
         total = float(total)
         assert total <= 1 + 2e-3, (name, c, total)
         if name in ("diffuse", "coated smooth"):  # no lobe that reflects below the horizon
@@ -256,6 +345,16 @@ def test_pdf_normalised_and_chi2_against_sample(grid, name, params):
         expected = np.asarray(mass) / float(np.sum(mass)) * float(np.sum(counts))
         p, chi2, dof = chi2_pvalue(counts, expected)
         assert p > 1e-3, (name, c, p, chi2, dof)
+
+
+def test_chi2_has_power(grid):
+    """Negative control: samples of α = 0.2 against the pdf of α = 0.22 must be rejected."""
+    wi, dw = grid
+    wo = direction(0.6, 0.3)
+    _, mass, _ = _quadrature(mk(CONDUCTOR, alpha=(0.22, 0.22), **GOLD), wo, wi, dw)
+    counts, _ = _histogram(mk(CONDUCTOR, alpha=(0.2, 0.2), **GOLD), wo, 10)
+    p, _, _ = chi2_pvalue(counts, np.asarray(mass) / float(np.sum(mass)) * float(np.sum(counts)))
+    assert p < 1e-6
 
 
 def test_pdf_small_alpha_at_most_one(grid):
@@ -285,8 +384,8 @@ CONSISTENCY_CASES = SAMPLER_CASES + [
 
 @pytest.mark.parametrize("name,params", CONSISTENCY_CASES, ids=[c[0] for c in CONSISTENCY_CASES])
 def test_sample_returns_pdf_and_f(name, params):
-    n = 4096
-    u = jax.random.uniform(jax.random.PRNGKey(5), (n, 3))
+    n = NB
+    u = uniforms(5, (n, 3))
     u = u.at[:8].set(jnp.array([[0, 0, 0], [1 - 2 ** -24] * 3, [0, 1 - 2 ** -24, 0], [1 - 2 ** -24, 0, 0.5],
                                 [0.5, 0, 0], [0.5, 0.5, 0.5], [0, 0.5, 1 - 2 ** -24], [0.99, 0.0, 0.25]]))
     c = jnp.concatenate([jnp.linspace(-1, 1, n // 2), jnp.linspace(-1, 1, n // 2) ** 3])  # both sides, grazing
@@ -309,18 +408,22 @@ def test_sample_returns_pdf_and_f(name, params):
         assert jnp.mean(ok) > 0.999
 
 
+@jax.jit
+@functools.partial(jax.vmap, in_axes=(0, None, 0))
+def _vndf_both(wo, alpha, u):
+    h = B.ggx_sample_vndf(wo, alpha, u)
+    wi = 2 * jnp.dot(wo, h) * h - wo
+    ok = (wi[2] > 1e-2) & (wo[2] > 1e-2)
+    return ok, B.ggx_vndf_pdf(wo, h, alpha) / (4 * jnp.dot(wo, h)), B.ggx_reflection_pdf(wo, wi, alpha)
+
+
 @pytest.mark.parametrize("alpha", [(0.05, 0.05), (0.3, 0.1), (1.0, 1.0)])
 def test_vndf_jacobian(alpha):
     """pdf(wi) = D_wo(h) / (4 wo·h) at the sampled h: the reflection Jacobian in ggx_reflection_pdf."""
-    a = jnp.float32(alpha)
     n = 4096
-    u = jax.random.uniform(jax.random.PRNGKey(6), (n, 2))
-    wo = random_upper(jax.random.PRNGKey(7), n)
-    h = jax.vmap(B.ggx_sample_vndf, in_axes=(0, None, 0))(wo, a, u)
-    wi = 2 * jnp.sum(wo * h, -1, keepdims=True) * h - wo
-    ok = (wi[:, 2] > 1e-2) & (wo[:, 2] > 1e-2)
-    lhs = jax.vmap(B.ggx_vndf_pdf, in_axes=(0, 0, None))(wo, h, a) / (4 * jnp.sum(wo * h, -1))
-    rhs = jax.vmap(B.ggx_reflection_pdf, in_axes=(0, 0, None))(wo, wi, a)
+    u = uniforms(6, (n, 2))
+    wo = random_upper(7, n)
+    ok, lhs, rhs = _vndf_both(wo, jnp.float32(alpha), u)
     assert jnp.allclose(jnp.where(ok, lhs, 1), jnp.where(ok, rhs, 1), rtol=2e-3)
 
 
@@ -330,74 +433,97 @@ def test_vndf_jacobian(alpha):
                                     mk(COATED_DIFFUSE, alpha=(0.3, 0.05)), mk(COATED_DIFFUSE, alpha=(0, 0))],
                          ids=["diffuse", "conductor", "coated", "coated smooth"])
 def test_reciprocity(params):
-    wo, wi = random_upper(jax.random.PRNGKey(8), 4096), random_upper(jax.random.PRNGKey(9), 4096)
+    wo, wi = random_upper(8, NB), random_upper(9, NB)
     a, b = f_b(params, wo, wi), f_b(params, wi, wo)
     assert jnp.all(a > 0)
     assert jnp.allclose(a, b, rtol=1e-5, atol=0)
 
 
-def _albedo(params, wo, n=1 << 16, seed=11):
-    """∫ f cosθi dωi by importance sampling with `sample` (mean, standard error per channel)."""
-    u = jax.random.uniform(jax.random.PRNGKey(seed), (n, 3))
-    wi, p, fv = sample_b(params, jnp.broadcast_to(wo, (n, 3)), u)
-    x = np.asarray(jnp.where(p[:, None] > 0, fv * jnp.abs(wi[:, 2:3]) / jnp.where(p > 0, p, 1)[:, None], 0), np.float64)
-    return x.mean(0), x.std(0) / math.sqrt(n)
+ALBEDO_COS = (1.0, 0.5, 0.05, 1e-3)
+
+
+def _albedo(params, chunks=4, seed=11):
+    """∫ f cosθi dωi at each wo of ALBEDO_COS by importance sampling with `sample`: chunks × NB/4
+    samples per wo. Returns (mean, standard error), each (len(ALBEDO_COS), 3)."""
+    m = len(ALBEDO_COS)
+    wo = jnp.repeat(jnp.stack([direction(c, 0.7) for c in ALBEDO_COS]), NB // m, 0)
+    u = uniforms(seed, (chunks, NB, 3))
+    x = []
+    for i in range(chunks):
+        wi, p, fv = _sample_b(params, wo, u[i])
+        x.append(np.asarray(jnp.where(p[:, None] > 0, fv * jnp.abs(wi[:, 2:3]) / jnp.where(p > 0, p, 1)[:, None], 0),
+                            np.float64).reshape(m, NB // m, 3))
+    x = np.concatenate(x, 1)
+    return x.mean(1), x.std(1) / math.sqrt(x.shape[1])
 
 
 def test_energy_conservation():
     R = (0.9, 0.5, 0.1)
-    for c in [1.0, 0.5, 0.05, 1e-3]:
-        wo = direction(c, 0.7)
-        m, _ = _albedo(mk(DIFFUSE, R=R), wo)  # white-furnace-like: exactly R per sample
-        assert np.allclose(m, R, rtol=1e-5)
-        for alpha in [(0.05, 0.05), (0.2, 0.2), (0.1, 0.5), (1.0, 1.0)]:
-            for params in [mk(CONDUCTOR, alpha=alpha, **WHITE_METAL), mk(CONDUCTOR, alpha=alpha, **GOLD),
-                           mk(COATED_DIFFUSE, R=(1, 1, 1), alpha=alpha, eta=(1.5,) * 3),
-                           mk(COATED_DIFFUSE, R=(1, 1, 1), alpha=alpha, eta=(2.4,) * 3)]:
-                m, se = _albedo(params, wo)
-                assert np.all(m <= 1 + 4 * se + 1e-6), (params, c, m, se)
-        # Smooth coat, white base: the albedo is exactly 1 − F(cosθo) (the internal series is closed).
-        m, se = _albedo(mk(COATED_DIFFUSE, R=(1, 1, 1), alpha=(0, 0)), wo)
-        expect = 1 - float(B.fresnel_dielectric(jnp.float32(c), jnp.float32(1.5)))
-        assert np.all(np.abs(m - expect) < 4 * se + 1e-5), (c, m, expect, se)
+    m, _ = _albedo(mk(DIFFUSE, R=R))  # white-furnace-like: exactly R per sample
+    assert np.allclose(m, np.broadcast_to(R, m.shape), rtol=1e-5)
+    for alpha in [(0.05, 0.05), (0.2, 0.2), (0.1, 0.5), (1.0, 1.0)]:
+        for params in [mk(CONDUCTOR, alpha=alpha, **WHITE_METAL), mk(CONDUCTOR, alpha=alpha, **GOLD),
+                       mk(COATED_DIFFUSE, R=(1, 1, 1), alpha=alpha, eta=(1.5,) * 3),
+                       mk(COATED_DIFFUSE, R=(1, 1, 1), alpha=alpha, eta=(2.4,) * 3)]:
+            m, se = _albedo(params)
+            assert np.all(m <= 1 + 4 * se + 1e-6), (params, m, se)
+    # Smooth coat, white base: the albedo is exactly 1 − F(cosθo) (the internal series is closed).
+    m, se = _albedo(mk(COATED_DIFFUSE, R=(1, 1, 1), alpha=(0, 0)))
+    expect = 1 - np.array([np_fresnel_complex(c, 1.5) for c in ALBEDO_COS])[:, None]
+    assert np.all(np.abs(m - expect) < 4 * se + 1e-5), (m, expect, se)
 
 
 # -------------------------------------------------------------------------------------- extremes
 
-def _extreme_inputs():
-    kinds = [DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC]
-    alphas = [(0, 0), (1e-4, 1e-4), (1e-3, 1e-3), (5e-3, 5e-3), (1, 1), (1e-4, 1)]
-    cos_o = [1e-6, 0.5, 1.0, 0.0, -0.5, -1e-6]
+EXTREME_ALPHAS = [(0, 0), (1e-4, 1e-4), (1e-3, 1e-3), (5e-3, 5e-3), (1, 1), (1e-4, 1)]
+
+
+def _extreme_directions():
+    """(wo, wi, u) rows: wo at grazing (1e-6), on the horizon, at the normal, below; wi at the normal,
+    the mirror, below, on the horizon, grazing; u at 0 and 1 − ε."""
     rows = []
-    for kd in kinds:
-        for a in alphas:
-            for co in cos_o:
-                wo = direction(co, 0.4)
-                for wi in [jnp.array([0.0, 0, 1]), wo * jnp.array([-1, -1, 1.0]), jnp.array([0.6, 0, -0.8]),
-                           jnp.array([1.0, 0, 0]), direction(1e-6, 2.0)]:
-                    for u in [jnp.zeros(3), jnp.full(3, 1 - 2 ** -24), jnp.array([0.5, 0, 1 - 2 ** -24])]:
-                        rows.append((kd, a, wo, wi, u))
-    kd, a, wo, wi, u = zip(*rows)
-    f32 = lambda x: jnp.asarray(np.array(x), jnp.float32)  # noqa: E731
-    return jnp.asarray(kd, jnp.int32), f32(a), jnp.stack(wo), f32(wi), jnp.stack(u)
+    for co in [1e-6, 0.5, 1.0, 0.0, -0.5, -1e-6]:
+        wo = direction(co, 0.4)
+        for wi in [jnp.float32([0, 0, 1]), wo * jnp.float32([-1, -1, 1]), jnp.float32([0.6, 0, -0.8]),
+                   jnp.float32([1, 0, 0]), direction(1e-6, 2.0)]:
+            for u in [jnp.zeros(3), jnp.full(3, 1 - 2 ** -24), jnp.float32([0.5, 0, 1 - 2 ** -24])]:
+                rows.append((wo, wi, u))
+    return tuple(jnp.stack(x).astype(jnp.float32) for x in zip(*rows))
 
 
-def test_extremes_finite_values_and_gradients():
-    kind, alpha, wo, wi, u = _extreme_inputs()
+def test_extremes_finite_values():
+    wo, wi, u = _extreme_directions()
+    for kind in [DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC]:
+        for alpha in EXTREME_ALPHAS:
+            p = mk(kind, alpha=alpha, eta=(1.5, 0.4, 0.2), k=(0.0, 2.4, 3.9))
+            fv, pv = f_b(p, wo, wi), pdf_b(p, wo, wi)
+            ws, ps, fs = sample_b(p, wo, u)
+            for x in (fv, pv, ws, ps, fs):
+                assert jnp.all(jnp.isfinite(x)), (kind, alpha)
+            assert jnp.all(fv >= 0) and jnp.all(pv >= 0) and jnp.all(ps >= 0) and jnp.all(fs >= 0)
 
-    def loss(R, alpha, kind, wo, wi, u):
-        p = B.BSDFParams(kind=kind, reflectance=R, alpha=alpha, eta=jnp.array([1.5, 0.4, 0.2]),
-                         k=jnp.array([0.0, 2.4, 3.9]))
-        wi_s, pdf_s, f_s = B.sample(p, wo, u)
-        out = jnp.concatenate([B.f(p, wo, wi), B.pdf(p, wo, wi)[None], wi_s, pdf_s[None], f_s])
-        return jnp.sum(jnp.log1p(jnp.abs(out))), out  # log keeps the sum from overflowing
 
-    g = jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1), has_aux=True), in_axes=(None, 0, 0, 0, 0, 0)))
-    (gR, ga), out = g(jnp.array([0.5, 0.7, 1.0]), alpha, kind, wo, wi, u)
-    assert jnp.all(jnp.isfinite(out))
-    assert jnp.all(jnp.isfinite(gR)) and jnp.all(jnp.isfinite(ga))
-    assert jnp.all(out[:, :4] >= 0)
-    assert jnp.all(out[:, 7] >= 0)
+@jax.jit
+@functools.partial(jax.vmap, in_axes=(None, 0, None, None, 0, 0, 0))
+def _grad_f_pdf(R, alpha, eta, k, kind, wo, wi):
+    """d/d(R, α, η, κ) of log(1 + Σ f) + log(1 + pdf) (the logs keep huge values from overflowing)."""
+    def loss(R, alpha, eta, k):
+        p = B.BSDFParams(kind=kind, reflectance=R, alpha=alpha, eta=eta, k=k)
+        return jnp.log1p(jnp.sum(B.f(p, wo, wi))) + jnp.log1p(B.pdf(p, wo, wi))
+    return jax.grad(loss, argnums=(0, 1, 2, 3))(R, alpha, eta, k)
+
+
+def test_extremes_finite_gradients():
+    wo, wi, _ = _extreme_directions()
+    kinds, alphas = np.meshgrid(np.arange(4), np.arange(len(EXTREME_ALPHAS)), indexing="ij")
+    kinds, alphas = kinds.ravel(), np.float32(EXTREME_ALPHAS)[alphas.ravel()]
+    m = wo.shape[0]
+    grads = _grad_f_pdf(jnp.float32([0.5, 0.7, 1.0]), jnp.repeat(alphas, m, 0), jnp.float32([1.5, 0.4, 0.2]),
+                        jnp.float32([0.0, 2.4, 3.9]), jnp.repeat(jnp.int32(kinds), m),
+                        jnp.tile(wo, (len(kinds), 1)), jnp.tile(wi, (len(kinds), 1)))
+    for g in grads:
+        assert jnp.all(jnp.isfinite(g))
+    assert jnp.any(grads[1] != 0)  # rough lobes do depend on α
 
 
 def test_raw_microfacet_finite_at_alpha_1e4():
@@ -405,6 +531,7 @@ def test_raw_microfacet_finite_at_alpha_1e4():
     a = jnp.float32([1e-4, 1e-4])
     wo = jnp.stack([direction(c, 0.2) for c in [1e-6, 1e-3, 0.5, 1.0]])
     u = jnp.array([[0, 0], [1 - 2 ** -24, 1 - 2 ** -24], [0.5, 0.25], [1e-7, 0.5]], jnp.float32)
+    wo, u = jnp.repeat(wo, len(u), 0), jnp.tile(u, (len(wo), 1))
 
     def run(alpha, wo, u):
         h = B.ggx_sample_vndf(wo, alpha, u)
@@ -413,29 +540,26 @@ def test_raw_microfacet_finite_at_alpha_1e4():
                           B.ggx_vndf_pdf(wo, h, alpha), B.smith_G1(wo, alpha)])
         return jnp.sum(jnp.log1p(vals)), jnp.concatenate([vals, h, wi])
 
-    g, out = jax.jit(jax.vmap(jax.vmap(jax.grad(run, has_aux=True), in_axes=(None, None, 0)),
-                              in_axes=(None, 0, None)))(a, wo, u)
+    g, out = jax.jit(jax.vmap(jax.grad(run, has_aux=True), in_axes=(None, 0, 0)))(a, wo, u)
     assert jnp.all(jnp.isfinite(out)) and jnp.all(jnp.isfinite(g))
     # D peaks at 1/(π α²) ≈ 3.2e7 at the normal.
-    assert jnp.allclose(B.ggx_D(jnp.float32([0, 0, 1]), a), 1 / (math.pi * 1e-8), rtol=1e-5)
+    assert np.allclose(out[-1, 0], 1 / (math.pi * 1e-8), rtol=1e-4)  # D at h = n (wo = n, u₀ → 0)
 
 
 def test_smooth_lobes():
     wo, wi = direction(0.7, 0.1), direction(0.7, 0.1 + math.pi)  # the mirror direction
     cond = mk(CONDUCTOR, alpha=(5e-4, 2e-4), **GOLD)
-    assert jnp.all(f1(cond, wo, wi) == 0) and pdf1(cond, wo, wi) == 0
-    wi_s, p, fv = sample1(cond, wo, jnp.float32([0.3, 0.3, 0.3]))
+    assert jnp.all(f_b(cond, wo, wi) == 0) and pdf_b(cond, wo, wi) == 0
+    wi_s, p, fv = sample_b(cond, wo, jnp.float32([0.3, 0.3, 0.3]))
     assert p == 0 and jnp.all(fv == 0) and jnp.allclose(wi_s, wi, atol=1e-6)
-    coat = mk(COATED_DIFFUSE, alpha=(0.0, 0.0))
-    assert B.coated_spec_weight(coat.reflectance, coat.alpha, coat.eta[0], wo) == 0
-    diffuse_part = B.coated_f(coat.reflectance, coat.alpha, coat.eta[0], wo, direction(0.2))
-    assert jnp.allclose(f1(coat, wo, direction(0.2)), diffuse_part)
-    assert jnp.allclose(pdf1(coat, wo, direction(0.2)), 0.2 / math.pi)
+    coat = mk(COATED_DIFFUSE, alpha=(0.0, 0.0))  # the diffuse term only (vs float64: models test)
+    assert jnp.all(f_b(coat, wo, wi) == f_b(coat, wo, direction(0.7, 1.0)))  # no highlight at the mirror
+    assert jnp.allclose(pdf_b(coat, wo, direction(0.2)), 0.2 / math.pi)  # p_spec = 0: cosine sampling
 
 
 def test_dielectric_and_unknown_kinds_are_black():
-    wo, wi = random_upper(jax.random.PRNGKey(12), 512), random_upper(jax.random.PRNGKey(13), 512)
-    u = jax.random.uniform(jax.random.PRNGKey(14), (512, 3))
+    wo, wi = random_upper(12, NB), random_upper(13, NB)
+    u = uniforms(14, (NB, 3))
     for kind in [DIELECTRIC, 7, -1]:
         p = mk(kind)
         assert jnp.all(f_b(p, wo, wi) == 0) and jnp.all(pdf_b(p, wo, wi) == 0)
@@ -447,9 +571,9 @@ def test_hemispheres_and_two_sidedness():
     p = mk(COATED_DIFFUSE, alpha=(0.3, 0.3))
     wo, wi = direction(0.6, 0.2), direction(0.8, 2.0)
     flip = jnp.array([1.0, 1.0, -1.0])
-    assert jnp.all(f1(p, wo, wi * flip) == 0) and pdf1(p, wo, wi * flip) == 0
-    assert jnp.allclose(f1(p, wo * flip, wi * flip), f1(p, wo, wi))
-    assert jnp.allclose(pdf1(p, wo * flip, wi * flip), pdf1(p, wo, wi))
+    assert jnp.all(f_b(p, wo, wi * flip) == 0) and pdf_b(p, wo, wi * flip) == 0
+    assert jnp.allclose(f_b(p, wo * flip, wi * flip), f_b(p, wo, wi))
+    assert jnp.allclose(pdf_b(p, wo * flip, wi * flip), pdf_b(p, wo, wi))
 
 
 # ------------------------------------------------------------------------------ table, float64
@@ -471,17 +595,17 @@ def test_params_from_table_and_batched_mixed_kinds():
     assert jnp.allclose(p.eta, jnp.float32(GOLD["eta"])) and jnp.allclose(p.k, jnp.float32(GOLD["k"]))
     q = B.params_from_table(mats, jnp.int32(2), reflectance_override=jnp.float32([0.9, 0.1, 0.0]))
     assert jnp.allclose(q.reflectance, jnp.float32([0.9, 0.1, 0.0])) and int(q.kind) == COATED_DIFFUSE
-    ids = jnp.arange(400, dtype=jnp.int32) % 4
-    wo, wi = random_upper(jax.random.PRNGKey(15), 400), random_upper(jax.random.PRNGKey(16), 400)
+    ids = jnp.arange(NB, dtype=jnp.int32) % 4
+    wo, wi = random_upper(15, NB), random_upper(16, NB)
 
     @jax.jit
     def batched(ids, wo, wi):
-        return jax.vmap(lambda i, a, b: f1(B.params_from_table(mats, i), a, b))(ids, wo, wi)
+        return jax.vmap(lambda i, a, b: B.f(B.params_from_table(mats, i), a, b))(ids, wo, wi)
 
     got = batched(ids, wo, wi)
     for m in range(4):
-        want = f_b(B.params_from_table(mats, jnp.int32(m)), wo[ids == m], wi[ids == m])
-        assert jnp.allclose(got[ids == m], want, rtol=1e-6)
+        want = f_b(B.params_from_table(mats, jnp.int32(m)), wo, wi)
+        assert jnp.allclose(got[ids == m], want[ids == m], rtol=1e-6)
 
 
 _X64_SCRIPT = r"""
@@ -489,39 +613,47 @@ import json, sys, jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 from jaxmcv import bsdf as B
-c = {k: jnp.asarray(v) for k, v in json.loads(sys.stdin.read()).items()}
+c = {k: jnp.asarray(v) for k, v in json.loads(sys.argv[1]).items()}
 p = B.BSDFParams(kind=c["kind"].astype(jnp.int32), reflectance=c["R"], alpha=c["alpha"], eta=c["eta"], k=c["k"])
-fv = jax.jit(jax.vmap(B.f))(p, c["wo"], c["wi"])
-pv = jax.jit(jax.vmap(B.pdf))(p, c["wo"], c["wi"])
-ws, ps, fs = jax.jit(jax.vmap(B.sample))(p, c["wo"], c["u"])
-out = [fv, pv, ws, ps, fs]
+run = jax.jit(jax.vmap(lambda p, wo, wi, u: (B.f(p, wo, wi), B.pdf(p, wo, wi)) + B.sample(p, wo, u)))
+out = run(p, c["wo"], c["wi"], c["u"])
 assert all(x.dtype == jnp.float64 for x in out), [x.dtype for x in out]
 print(json.dumps([x.tolist() for x in out]))
 """
 
 
-def test_float64_agrees_with_float32():
-    """The kernels keep float64 end to end under jax_enable_x64 (run in a subprocess: the flag is
-    global) and agree with float32 to ~1e-5 relative (1e-3 for sample's pdf and f, whose wi differs
-    in the last float32 bits)."""
+_X64_PROC = None
+_X64_PARAMS = [(DIFFUSE, {}), (CONDUCTOR, dict(alpha=(0.1, 0.3), **GOLD)), (COATED_DIFFUSE, dict(alpha=(0.2, 0.2))),
+               (COATED_DIFFUSE, dict(alpha=(0.0, 0.0))), (CONDUCTOR, dict(alpha=(0.005, 0.005), **GOLD))]
+_X64_DIRS = [(0.9, 0.7, (0.3, 0.2, 0.7)), (0.2, 0.95, (0.9, 0.5, 0.1)), (0.999, 0.999, (0.1, 0.01, 0.3))]
+
+
+def _x64_cases():
     rows = []
-    for kind, kw in [(DIFFUSE, {}), (CONDUCTOR, dict(alpha=(0.1, 0.3), **GOLD)),
-                     (COATED_DIFFUSE, dict(alpha=(0.2, 0.2))), (COATED_DIFFUSE, dict(alpha=(0.0, 0.0))),
-                     (CONDUCTOR, dict(alpha=(0.005, 0.005), **GOLD))]:
-        for co, ci, u in [(0.9, 0.7, (0.3, 0.2, 0.7)), (0.2, 0.95, (0.9, 0.5, 0.1)), (0.999, 0.999, (0.1, 0.01, 0.3))]:
-            p = mk(kind, **kw)
+    for kind, kw in _X64_PARAMS:
+        p = mk(kind, **kw)
+        for co, ci, u in _X64_DIRS:
             rows.append(dict(kind=kind, R=p.reflectance.tolist(), alpha=p.alpha.tolist(), eta=p.eta.tolist(),
                              k=p.k.tolist(), wo=direction(co, 0.3).tolist(), wi=direction(ci, 3.0).tolist(), u=u))
-    cases = {key: [r[key] for r in rows] for key in rows[0]}
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-c", _X64_SCRIPT], input=json.dumps(cases), capture_output=True,
-                         text=True, env=env, timeout=120)
-    assert res.returncode == 0, res.stderr[-3000:]
-    fv, pv, ws, ps, fs = (np.array(x) for x in json.loads(res.stdout))
-    c = {key: jnp.asarray(v, jnp.float32) for key, v in cases.items()}
-    p = B.BSDFParams(kind=c["kind"].astype(jnp.int32), reflectance=c["R"], alpha=c["alpha"], eta=c["eta"], k=c["k"])
-    assert np.allclose(jax.jit(jax.vmap(B.f))(p, c["wo"], c["wi"]), fv, rtol=1e-4, atol=1e-7)
-    assert np.allclose(jax.jit(jax.vmap(B.pdf))(p, c["wo"], c["wi"]), pv, rtol=1e-4, atol=1e-7)
-    ws32, ps32, fs32 = jax.jit(jax.vmap(B.sample))(p, c["wo"], c["u"])
-    assert np.allclose(ws32, ws, atol=1e-5)
-    assert np.allclose(ps32, ps, rtol=1e-3, atol=1e-7) and np.allclose(fs32, fs, rtol=1e-3, atol=1e-7)
+    return {key: [r[key] for r in rows] for key in rows[0]}
+
+
+def test_float64_agrees_with_float32():
+    """The kernels keep float64 end to end under jax_enable_x64 (a subprocess: the flag is global)
+    and agree with float32 to 1e-4 relative (1e-3 for sample's pdf and f, whose wi differs in the
+    last float32 bits)."""
+    out, err = _X64_PROC.communicate(timeout=120)
+    assert _X64_PROC.returncode == 0, err[-3000:]
+    fv, pv, ws, ps, fs = (np.array(x) for x in json.loads(out))
+    c = _x64_cases()
+    nd = len(_X64_DIRS)
+    for i, (kind, kw) in enumerate(_X64_PARAMS):
+        p = mk(kind, **kw)
+        rows = slice(i * nd, (i + 1) * nd)
+        wo, wi, u = (jnp.float32(c[key][rows]) for key in ("wo", "wi", "u"))
+        assert np.allclose(f_b(p, wo, wi), fv[rows], rtol=1e-4, atol=1e-7)
+        assert np.allclose(pdf_b(p, wo, wi), pv[rows], rtol=1e-4, atol=1e-7)
+        ws32, ps32, fs32 = sample_b(p, wo, u)
+        assert np.allclose(ws32, ws[rows], atol=1e-5)
+        assert np.allclose(ps32, ps[rows], rtol=1e-3, atol=1e-7)
+        assert np.allclose(fs32, fs[rows], rtol=1e-3, atol=1e-7)

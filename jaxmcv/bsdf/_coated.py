@@ -38,7 +38,8 @@ from jaxtyping import Array, Float
 from ._diffuse import cosine_hemisphere
 from ._frame import guard
 from ._fresnel import ETA_MIN, fresnel_dielectric, fresnel_hemispherical, fresnel_hemispherical_internal
-from ._microfacet import ggx_D, ggx_reflection_pdf, ggx_reflection_sample, ggx_visibility, half_cos, half_vector, is_smooth
+from ._microfacet import (ggx_D, ggx_reflection_pdf, ggx_reflection_sample, ggx_visibility, half_cos,
+                          half_vector, is_smooth)
 
 
 def _diffuse_norm(R: Float[Array, "3"], eta: Float[Array, ""]) -> Float[Array, "3"]:

@@ -20,7 +20,8 @@ from jaxtyping import Array, Float
 
 from ._frame import guard
 from ._fresnel import fresnel_conductor
-from ._microfacet import ggx_D, ggx_reflection_pdf, ggx_reflection_sample, ggx_visibility, half_cos, half_vector, is_smooth
+from ._microfacet import (ggx_D, ggx_reflection_pdf, ggx_reflection_sample, ggx_visibility, half_cos,
+                          half_vector, is_smooth)
 
 
 def conductor_f(alpha: Float[Array, "2"], eta: Float[Array, "3"], k: Float[Array, "3"],

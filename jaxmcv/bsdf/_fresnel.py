@@ -61,7 +61,8 @@ def fresnel_conductor(cos_i: Float[Array, ""], eta: Float[Array, "3"], k: Float[
     t0 = eta2 - k2 - s2
     a2b2 = safe_sqrt(t0 * t0 + 4.0 * eta2 * k2)
     # a² = (a²+b² + t0)/2, written as 2η²κ² / (a²+b² − t0) when t0 < 0 to avoid cancellation (κ ≫ η).
-    a = safe_sqrt(jnp.where(t0 >= 0, 0.5 * (a2b2 + t0), 2.0 * eta2 * k2 / jnp.maximum(a2b2 - t0, 1e-12)))
+    a = safe_sqrt(jnp.where(t0 >= 0, 0.5 * (a2b2 + t0),
+                            2.0 * eta2 * k2 / jnp.maximum(a2b2 - t0, 1e-12)))
     t1 = a2b2 + c2
     t2 = 2.0 * a * c
     R_s = (t1 - t2) / (t1 + t2 + 1e-30)
