@@ -172,12 +172,18 @@ def test_tree_invariants_sizes(n):
     check_tree(build_light_tree(lights), lights)
 
 
-def test_coincident_lights_build_median():
-    tri = np.repeat(random_triangles(1, seed=2), 40, axis=0)  # 40 copies of one triangle
+def test_coincident_lights(points):
+    tri = np.repeat(random_triangles(1, seed=2), 61, axis=0)  # 61 copies of one triangle
     lights = make_lights(tri)
     tree = build_light_tree(lights)
     check_tree(tree, lights)
-    assert int(tree.depth.max()) <= 7  # median split keeps it balanced (ceil(log2 40) = 6)
+    assert int(tree.depth.max()) <= 7  # the median split keeps it balanced (ceil(log2 61) = 6)
+    P, Nn = points
+    P = P.at[:3].set(jnp.asarray([tri[0, 0], tri[0].mean(0), tri[0, 1] + [0, 0, 1e-6]], jnp.float32))
+    pm = np.asarray(all_pmfs(tree, P, Nn))
+    assert np.isfinite(pm).all()
+    np.testing.assert_allclose(pm.sum(1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(pm, 1 / 61, rtol=1e-5)  # identical lights: identical chances
 
 
 def test_single_light():

@@ -23,8 +23,8 @@ first flipped into one common hemisphere so that mirrored normals merge into a t
 Layout (DESIGN §3): nodes in depth-first order, first child at index + 1; ``second_or_light``
 holds the second child's index (interior) or the light's original index (leaf).
 
-Measured (this repo, 2-core CPU, NumPy 2.4): 10^5 random triangles build in about 2 s; see
-benchmarks/light_tree.py.
+Measured (2-core shared CPU, NumPy 2.4): 10^5 lights (lit-plane or random triangles) build in
+about 3 s of CPU time (4–6 s wall under load), 10^4 in about 0.3 s; see benchmarks/light_tree.py.
 """
 
 from __future__ import annotations
@@ -226,24 +226,30 @@ def _saoh_split(B, E, node_lo, node_hi, X, nb=NUM_BUCKETS, by_rank=False):
     # One key space for (axis, node, bucket): groups g = axis * k + node.
     key = ((np.arange(3)[:, None] * k + owner[None]) * nb + buckets).ravel()
     srt = np.argsort(key, kind="stable")
-    ks = key[srt]
     rows = X[srt % len(X), :TO + 1]
-    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
-    ends = np.concatenate([starts[1:], [len(ks)]])
-    keys = ks[starts]
-    G = 3 * k * nb
-    bmin = np.full((G, 6), np.inf)
-    bmin[keys] = np.minimum.reduceat(rows[:, MIN], starts, axis=0)
-    bsum = np.zeros((G, 4))
-    bsum[keys] = np.add.reduceat(rows[:, SUM], starts, axis=0)
-    bmax = np.zeros((G, 2))
-    bmax[keys] = np.maximum.reduceat(rows[:, MAX], starts, axis=0)
-    bcnt = np.zeros(G, np.int64)
-    bcnt[keys] = ends - starts
-    baxis, bok = _cone_axis(bsum[:, 1:], bcnt)
-    bto = np.full(G, -1.0)  # -1: empty bucket
-    bto[keys] = np.maximum.reduceat(_angle(baxis[ks], rows[:, W]) + rows[:, TO], starts)
-    bto = np.where(bcnt > 0, np.where(bok, np.minimum(bto, np.pi), np.pi), -1.0)
+    if by_rank:
+        # One light per bucket: the bucket aggregates are the (sorted) light rows themselves.
+        bmin, bsum, bmax = rows[:, MIN], rows[:, SUM], rows[:, MAX]
+        bcnt = np.ones(len(rows), np.int64)
+        baxis, bto = rows[:, W], rows[:, TO]
+    else:
+        ks = key[srt]
+        starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+        ends = np.concatenate([starts[1:], [len(ks)]])
+        keys = ks[starts]
+        G = 3 * k * nb
+        bmin = np.full((G, 6), np.inf)
+        bmin[keys] = np.minimum.reduceat(rows[:, MIN], starts, axis=0)
+        bsum = np.zeros((G, 4))
+        bsum[keys] = np.add.reduceat(rows[:, SUM], starts, axis=0)
+        bmax = np.zeros((G, 2))
+        bmax[keys] = np.maximum.reduceat(rows[:, MAX], starts, axis=0)
+        bcnt = np.zeros(G, np.int64)
+        bcnt[keys] = ends - starts
+        baxis, bok = _cone_axis(bsum[:, 1:], bcnt)
+        bto = np.full(G, -1.0)  # -1: empty bucket
+        bto[keys] = np.maximum.reduceat(_angle(baxis[ks], rows[:, W]) + rows[:, TO], starts)
+        bto = np.where(bcnt > 0, np.where(bok, np.minimum(bto, np.pi), np.pi), -1.0)
     # Sides, stacked as (side, axis * k + node, bucket): left = buckets 0..s, right = s+1..nb-1.
     shp = (3 * k, nb)
 
