@@ -29,9 +29,10 @@ def _samples(basis, n, seed, C=1):
     return jnp.asarray(u), _phi(basis, jnp.asarray(u)), jnp.asarray(rng.integers(0, C, n), jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("C", "basis", "sgd"))
-def _pipeline(X, y, cl, mask, min_samples, *, C, basis, sgd):
-    """Everything a caller does with one pixel's samples, in one compilation."""
+@functools.partial(jax.jit, static_argnames=("C", "basis", "full", "cross"))
+def _pipeline(X, y, cl, mask, min_samples, *, C, basis, full, cross=True):
+    """Everything a caller does with one pixel's samples, in one compilation (cross: + a cross-fit;
+    full: + SGD and a cross-fit with optimal α)."""
     coeffs = fit_ls(X, y, cl, C, mask, min_samples=min_samples)
     stats = stats_update(stats_init(C, basis.num_coeffs, X.dtype), X, y, cl, None, mask)
     alpha = optimal_alpha(coeffs, X, y, cl, mask)
@@ -40,10 +41,11 @@ def _pipeline(X, y, cl, mask, min_samples, *, C, basis, sgd):
                est_opt=cv_estimate(coeffs, basis, X, y, alpha, cl, mask),
                stats_est=stats_cv_estimate(stats, coeffs), stats_alpha=stats_optimal_alpha(stats, coeffs),
                mean=stats_mean(stats), n=stats.n, fitted=fit_mask(stats, min_samples),
-               g=jnp.sum(coeffs[jnp.clip(cl, 0, C - 1)] * X, -1),
-               cross=crossfit_estimate(fit, basis, X, y, cl, C, mask),
-               cross_opt=crossfit_estimate(fit, basis, X, y, cl, C, mask, "optimal"))
-    if sgd:
+               g=jnp.sum(coeffs[jnp.clip(cl, 0, C - 1)] * X, -1))
+    if cross or full:
+        out["cross"] = crossfit_estimate(fit, basis, X, y, cl, C, mask)
+    if full:
+        out["cross_opt"] = crossfit_estimate(fit, basis, X, y, cl, C, mask, "optimal")
         out["sgd"] = sgd_fit(X, y, cl, C, 0.01, mask=mask)
     return out
 
@@ -51,7 +53,7 @@ def _pipeline(X, y, cl, mask, min_samples, *, C, basis, sgd):
 def _std(X, y, cl, mask=None, min_samples=0.0):
     """The standard shapes (N × 10, C = 3), always with a mask: one compilation for all tests."""
     mask = jnp.ones(y.shape, bool) if mask is None else mask
-    return _pipeline(X, y, cl, mask, min_samples, C=C3, basis=B23, sgd=True)
+    return _pipeline(X, y, cl, mask, min_samples, C=C3, basis=B23, full=True)
 
 
 def _finite(out):
@@ -73,13 +75,15 @@ def test_stats_streaming_merge_and_masks():
     for got, ref in zip(jax.tree.leaves(merged), jax.tree.leaves(full)):
         np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
     Xn, yn, wn, cn = (np.asarray(v, np.float64) for v in (X, y, w, cl))
+    derived = jax.jit(lambda st: (st.n, st.W, st.XtX, st.Xty, st.sum_y, st.sum_y2))(full)
+    n, W, XtX, Xty, sum_y, sum_y2 = (np.asarray(v, np.float64) for v in derived)
     for c in range(C3):
         s = cn == c
-        assert full.n[c] == s.sum() and np.isclose(full.W[c], wn[s].sum(), rtol=1e-5)
-        np.testing.assert_allclose(full.XtX[c], (wn[s, None] * Xn[s]).T @ Xn[s], rtol=1e-4, atol=1e-3)
-        np.testing.assert_allclose(full.Xty[c], (wn[s] * yn[s]) @ Xn[s], rtol=1e-4, atol=1e-3)
-        np.testing.assert_allclose(full.sum_y[c], wn[s] @ yn[s], rtol=1e-5)
-        np.testing.assert_allclose(full.sum_y2[c], wn[s] @ yn[s] ** 2, rtol=1e-5)
+        assert n[c] == s.sum() and np.isclose(W[c], wn[s].sum(), rtol=1e-5)
+        np.testing.assert_allclose(XtX[c], (wn[s, None] * Xn[s]).T @ Xn[s], rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(Xty[c], (wn[s] * yn[s]) @ Xn[s], rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(sum_y[c], wn[s] @ yn[s], rtol=1e-5)
+        np.testing.assert_allclose(sum_y2[c], wn[s] @ yn[s] ** 2, rtol=1e-5)
     # Padding: masked entries are ignored even when they hold NaN / inf; so are out-of-range clusters.
     keep = idx < 48
     masked = update(jnp.where(keep[:, None], X, jnp.nan), jnp.where(keep, y, jnp.inf), cl, keep)
@@ -109,13 +113,15 @@ def test_polynomial_exactness(dim, order):
     X = _phi(basis, jnp.asarray(rng.random((sum(counts), dim)), jnp.float32))
     c_true = jnp.asarray(rng.normal(size=(C3, K)), jnp.float32)
     y = jnp.sum(c_true[cl] * X, axis=-1)
-    out = _pipeline(X, y, cl, jnp.ones(cl.shape, bool), 0.0, C=C3, basis=basis, sgd=False)
+    out = _pipeline(X, y, cl, jnp.ones(cl.shape, bool), 0.0, C=C3, basis=basis, full=False,
+                    cross=order == 3)
     np.testing.assert_allclose(out["coeffs"], c_true, atol=2e-4)
     for key in ("est", "est_opt", "stats_est"):
         np.testing.assert_allclose(out[key], c_true[:, 0], atol=2e-5, err_msg=key)
     if order > 0:                                 # in-sample LS with an intercept: Cov(y, g) = Var(g)
         np.testing.assert_allclose(out["alpha"], 1.0, atol=1e-3)
         np.testing.assert_allclose(out["stats_alpha"], 1.0, atol=1e-3)
+    if order == 3:                                # (compiled at order 3 only, to keep the file fast)
         # Cross-fitting on halves of 1.5K and 2K samples (halves of ≈ K are ill-conditioned). At
         # 1.5K, A's smallest eigenvalue can be ≈ 3λ: the refined ridge keeps (1/4)³ of its bias
         # there (observed 2e-3 for D = 2, order 3; float64 gives the same, so it is not rounding).
@@ -314,13 +320,17 @@ def test_sgd_converges_to_direct_solution():
     _, X, cl = _samples(basis, N, 11)
     y = jnp.exp(X[:, 1] / np.sqrt(3) + X[:, 2] / np.sqrt(3) + 1)
     direct = fit_ls(X, y, cl, 1)
+    zero = jnp.zeros((1, 3))
     for batch, lr, final in [(N, 0.5, 1e-5), (1, 1e-3, 5e-3)]:
-        one = functools.partial(sgd_fit, X, y, cl, 1, lr, batch_size=batch)
-        c1, c10 = one(passes=1), one(passes=10)
-        np.testing.assert_allclose(one(passes=1, coeffs0=one(passes=9)), c10, rtol=1e-6, atol=1e-6)
+        one = lambda passes, c0: sgd_fit(X, y, cl, 1, lr, passes, batch, coeffs0=c0)
+        c1, c10 = one(1, zero), one(10, zero)
+        c = c1
+        for _ in range(9):
+            c = one(1, c)
+        np.testing.assert_allclose(c, c10, rtol=1e-6, atol=1e-6)
         c, errs = c10, [float(jnp.abs(c1 - direct).max()), float(jnp.abs(c10 - direct).max())]
         for chunk in range(1, 100):
-            c = one(passes=10, coeffs0=c)
+            c = one(10, c)
             if chunk in (9, 99):
                 errs.append(float(jnp.abs(c - direct).max()))
         assert all(b <= a * 1.001 for a, b in zip(errs, errs[1:])), errs

@@ -139,7 +139,7 @@ def stats_update(stats: Stats, phi: Float[Array, "B K"], y: Float[Array, " B"],
     """Add a batch of samples: two-pass centred segment sums by cluster, then `stats_merge`.
 
     weight defaults to 1; masked / padded entries and clusters outside [0, C) are ignored and may
-    hold garbage (NaN, inf).
+    hold garbage (NaN, inf). Memory is O(B·K²) per call: stream long sample sets in batches.
     """
     C, dtype = stats.num_clusters, stats.mean_phi.dtype
     valid, cl = _valid(y.shape[0], C, cluster, mask)
@@ -288,6 +288,9 @@ def optimal_alpha(coeffs: Float[Array, "C K"], phi: Float[Array, "n K"], y: Floa
 
     Two-pass (centred) moments of g − c[0] (the constant does not change either moment and would
     only cost precision). Var(g) counts as zero below (64ε)² times the squared mean of g − c[0].
+    Note: for a least-squares fit (with its intercept) on these same samples the residual is
+    orthogonal to g, so this returns 1 up to the ridge; it matters for SGD fits and for a g fitted
+    on other samples.
     """
     C = coeffs.shape[0]
     valid, cl = _valid(y.shape[0], C, cluster, mask)
@@ -328,7 +331,8 @@ def crossfit_masks(cluster: Int[Array, " n"] | None, num_clusters: int, n: int,
                    mask: Bool[Array, " n"] | None = None) -> tuple[Bool[Array, " n"], Bool[Array, " n"]]:
     """Split each cluster's valid samples by the parity of their rank within the cluster.
 
-    Returns (even, odd) masks: the halves differ by at most one sample in every cluster.
+    Returns (even, odd) masks: the halves differ by at most one sample in every cluster. Uses an
+    (n, C) running count, so memory is O(n·C).
     """
     valid, cl = _valid(n, num_clusters, cluster, mask)
     onehot = (cl[:, None] == jnp.arange(num_clusters)) & valid[:, None]
@@ -345,7 +349,7 @@ def crossfit_estimate(fit: Callable, basis: Basis, phi: Float[Array, "n K"], y: 
 
     `fit(phi, y, cluster, mask) -> coeffs (C, K)` is any fitter (e.g. `fit_ls` or `sgd_fit` with
     its options bound). alpha="optimal" estimates α on the fitting half too, so each half's residual
-    mean is independent of its CV. The two estimates are averaged weighted by their sample counts,
+    mean is independent of its CV (for an LS fit that α is 1, see `optimal_alpha`). The two estimates are averaged weighted by their sample counts,
     which keeps the result unbiased given the counts (0 for an empty cluster).
     """
     if isinstance(alpha, str) and alpha != "optimal":
