@@ -105,10 +105,10 @@ def _monomials(table: np.ndarray, u: np.ndarray) -> np.ndarray:
 def test_conditioning_legendre_vs_monomials():
     """cond(XᵀX) at order 3, uniform samples, 100 draws each (float64 condition numbers).
 
-    Observed for Legendre, D = 2 (K = 10): n = 16 median ≈ 1e2 (max ≈ 1e4, n is barely above K);
-    n = 32 median ≈ 15; n = 64 median ≈ 6, max ≈ 25. D = 3 (K = 20), n = 64: median ≈ 25, max ≈ 160.
-    Monomials on the same samples: median ≈ 1e5–1e6 (D = 2) and ≈ 1e6–1e7 (D = 3), i.e. 4–5 orders
-    of magnitude worse, which float32 normal equations (ε ≈ 1e-7) cannot afford.
+    Observed for Legendre, D = 2 (K = 10): n = 16 median ≈ 160, max ≈ 3e4 (n is barely above K);
+    n = 32 median ≈ 14, max ≈ 80; n = 64 median ≈ 6, max ≈ 25. D = 3 (K = 20), n = 64: median ≈ 23,
+    max ≈ 300. Monomials on the same samples: median ≈ 4e4–3e5 (D = 2) and ≈ 1e5 (D = 3), i.e. 3–4
+    orders of magnitude worse, which float32 normal equations (ε ≈ 1e-7) cannot afford.
     """
     rng = np.random.default_rng(0)
     for dim, n, median_bound, max_bound in [(2, 16, 1e3, 1e6), (2, 32, 60, 1e4), (2, 64, 12, 60),
@@ -127,8 +127,8 @@ def test_conditioning_legendre_vs_monomials():
 def test_float32_integral_error_legendre_vs_monomials():
     """DESIGN §4 in miniature: float32 normal equations at order 3, D = 3, 256 samples.
 
-    The integrand is a random cubic, so the exact fit has the exact integral. The Legendre fit's
-    integral is off by ~1e-6; the monomial fit's (same float32 Cholesky) by 1e-2 or more.
+    The integrand is a random cubic, so the exact fit has the exact integral. Observed: the Legendre
+    fit's integral is off by 6e-8, the monomial fit's (same float32 Cholesky) by 2e-4, 3000× more.
     """
     basis = Basis(3, 3)
     rng = np.random.default_rng(3)
