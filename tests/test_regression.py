@@ -264,7 +264,7 @@ def test_step_integrand_no_worse_than_mc():
 
 def test_integrand_orthogonal_to_basis_costs_little():
     """Adversarial: a 4×4 checkerboard is (nearly) orthogonal to low-order polynomials, so the CV
-    only adds fitting noise. Observed MSE ratio to MC: order 1 ≈ 1.04, order 3 ≈ 1.33 (K = 10 of 64
+    only adds fitting noise. Observed MSE ratio to MC: order 1 ≈ 1.04, order 3 ≈ 1.3 (K = 10 of 64
     samples); bounds 1.15 and 1.6. This is why clusters below ≈ 3K samples are not fitted."""
     assert _study(1, False)["checker"]["ratio"] < 1.15
     assert _study(3, False)["checker"]["ratio"] < 1.6
