@@ -1,0 +1,106 @@
+"""The command line: info, render, reference, and its errors (exit code 2 and one clear line)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import shared_scene
+from jaxmcv import io
+from jaxmcv.cli import main
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_info_builtin_text_and_json(capsys):
+    code, out, _ = run(capsys, "info", "cornell-box:lights=1494", "--resolution", "32x24")
+    assert code == 0 and "lights     1494" in out and "32x24" in out
+    code, out, _ = run(capsys, "info", "veach-mis", "--json")
+    s = json.loads(out)
+    assert s["lights"] == 5 and s["lights_by_kind"]["sphere"] == 5 and s["analytic_shapes"] == 5
+
+
+@pytest.mark.scenes
+def test_info_pbrt_prints_ignored_directive_warnings(capsys):
+    path = shared_scene("veach-mis", "pbrt-v4", "scene-v4.pbrt")
+    code, out, _ = run(capsys, "info", str(path))
+    assert code == 0 and "lights     3" in out
+    assert "Integrator" in out and "warning" in out
+
+
+def test_info_scene_without_lights_says_so(capsys, tmp_path):
+    obj = tmp_path / "dark.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    code, out, _ = run(capsys, "info", str(obj))
+    assert code == 0 and "no lights" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["info", "no-such-scene"], "no-such-scene"),
+    (["info", "/nonexistent/scene.pbrt"], "no such file"),
+    (["info", "cornell-box:lights=0"], "lights"),
+    (["render", "cornell-box", "--spp", "1", "--out", "x.png"], "expected a path ending in .exr"),
+    (["render", "cornell-box", "--spp", "1", "--out", "/nonexistent/dir/x.exr"], "does not exist"),
+])
+def test_errors_are_one_clear_line(capsys, argv, message):
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv", [
+    ["render", "cornell-box", "--spp", "0", "--out", "a.exr"],
+    ["render", "cornell-box", "--spp", "4", "--time", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--resolution", "0x4", "--spp", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--light-sampler", "magic", "--spp", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--look-at", "1,2,3", "--spp", "1", "--out", "a.exr"],
+])
+def test_bad_arguments_are_usage_errors(capsys, argv):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_render_writes_exr_png_json(capsys, tmp_path):
+    out = tmp_path / "cb.exr"
+    code, stdout, err = run(capsys, "render", "cornell-box", "--resolution", "8x8", "--spp", "4",
+                            "--out", str(out), "--quiet")
+    assert code == 0, err
+    img = io.read_exr(out)
+    assert img.shape == (8, 8, 3) and np.isfinite(img).all() and img.mean() > 0
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["spp"] == 4 and meta["seed"] == 0 and meta["estimator"] == "MC"
+    assert {"render_seconds", "compile_seconds", "jax_version", "device"} <= set(meta)
+    assert out.with_suffix(".png").exists()
+
+
+def test_reference_resumes_from_its_checkpoint(capsys, tmp_path, monkeypatch):
+    out = tmp_path / "ref.exr"
+    argv = ["reference", "cornell-box", "--resolution", "6x6", "--spp", "256", "--out", str(out), "--quiet"]
+    import jaxmcv.progressive as prog
+
+    calls = {"n": 0}
+    original = prog.Accumulator.add
+
+    def interrupt_in_third(self, est):
+        original(self, est)
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third pass is lost: its checkpoint was never written
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(prog.Accumulator, "add", interrupt_in_third)
+    with pytest.raises(KeyboardInterrupt):
+        main(argv)
+    assert not out.exists() and (tmp_path / "ref.exr.partial.npz").exists()
+    monkeypatch.setattr(prog.Accumulator, "add", original)
+    resumed = []
+    monkeypatch.setattr(prog.Accumulator, "add", lambda self, est: (resumed.append(1), original(self, est)))
+    assert main(argv) == 0
+    assert len(resumed) == 2  # 256 spp in passes of 64: two were done before the interruption
+    assert out.exists() and not (tmp_path / "ref.exr.partial.npz").exists()
