@@ -257,12 +257,20 @@ def _lookup(handle: int, v: np.ndarray, trust_handle: bool) -> _Entry:
 # host-side queries on flat float32 arrays (n, 3)
 
 
-def _valid_rays(O: np.ndarray, D: np.ndarray) -> np.ndarray:
-    return np.isfinite(O).all(-1) & np.isfinite(D).all(-1) & (D != 0).any(-1)
+def _valid_rays(O: np.ndarray, D: np.ndarray) -> np.ndarray | None:
+    """Indices of the rays with a finite origin and a finite, non-zero direction; None for all."""
+    nonzero = (D[:, 0] != 0) | (D[:, 1] != 0) | (D[:, 2] != 0)  # columns: numpy's axis=-1 reductions are slow
+    if np.isfinite(O).all() and np.isfinite(D).all() and nonzero.all():
+        return None  # the usual case: no gather, no scatter
+    finite = np.isfinite(O[:, 0]) & np.isfinite(O[:, 1]) & np.isfinite(O[:, 2])
+    finite &= np.isfinite(D[:, 0]) & np.isfinite(D[:, 1]) & np.isfinite(D[:, 2])
+    return np.flatnonzero(finite & nonzero)
 
 
 def _nudge(entry: _Entry, D: np.ndarray) -> np.ndarray:
-    return (np.float32(_NUDGE * entry.extent) / np.abs(D).max(-1)).astype(np.float32)
+    with np.errstate(divide="ignore"):
+        m = np.maximum(np.maximum(np.abs(D[:, 0]), np.abs(D[:, 1])), np.abs(D[:, 2]))
+        return (np.float32(_NUDGE * entry.extent) / m).astype(np.float32)
 
 
 def _closest_np(entry: _Entry, O: np.ndarray, D: np.ndarray):
@@ -273,28 +281,29 @@ def _closest_np(entry: _Entry, O: np.ndarray, D: np.ndarray):
     b2 = np.zeros(n, np.float32)
     if entry.scene is None or n == 0:
         return t, prim, b1, b2
-    ok = np.flatnonzero(_valid_rays(O, D))
-    Ov, Dv = O[ok], D[ok]
+    ok = _valid_rays(O, D)
+    Ov, Dv = (O, D) if ok is None else (O[ok], D[ok])
+    tv, pv, b1v, b2v = (t, prim, b1, b2) if ok is None else (np.empty_like(x, shape=ok.size) for x in (t, prim, b1, b2))
 
     def cast(lo, hi):
-        r = entry.scene.run(Ov[lo:hi], Dv[lo:hi], dists=np.full(hi - lo, np.inf, np.float32), output=1)
-        idx = ok[lo:hi]
-        hit = r["primID"] >= 0
-        t[idx] = np.where(hit, r["tfar"], np.inf)
-        prim[idx] = np.where(hit, r["primID"], -1)
-        b1[idx] = np.where(hit, r["u"], 0)
-        b2[idx] = np.where(hit, r["v"], 0)
+        # a miss leaves tfar = inf, primID = -1 (RTC_INVALID_GEOMETRY_ID) and u = v = 0
+        r = entry.scene.run(Ov[lo:hi], Dv[lo:hi], dists=np.inf, output=1)
+        tv[lo:hi], pv[lo:hi], b1v[lo:hi], b2v[lo:hi] = r["tfar"], r["primID"], r["u"], r["v"]
 
-    _map_chunks(cast, ok.size)
+    _map_chunks(cast, Ov.shape[0])
+    if ok is not None:
+        t[ok], prim[ok], b1[ok], b2[ok] = tv, pv, b1v, b2v
+    miss = prim < 0
+    if miss.any():
+        t[miss], prim[miss], b1[miss], b2[miss] = np.inf, -1, 0, 0
     # Embree counts t = 0 (tnear = 0 is inclusive): re-cast those rays from a nudged origin.
-    zero = np.flatnonzero((prim >= 0) & (t <= 0))
+    zero = np.flatnonzero(~miss & (t <= 0))
     for attempt in range(4):
         if zero.size == 0:
             break
         Dz = D[zero]
         s = _nudge(entry, Dz) * np.float32(2.0**attempt)
-        r = entry.scene.run(O[zero] + s[:, None] * Dz, Dz, dists=np.full(zero.size, np.inf, np.float32),
-                            output=1)
+        r = entry.scene.run(O[zero] + s[:, None] * Dz, Dz, dists=np.inf, output=1)
         hit = r["primID"] >= 0
         done = ~hit | (r["tfar"] > 0)
         idx = zero[done]
@@ -311,19 +320,25 @@ def _any_hit_np(entry: _Entry, O: np.ndarray, D: np.ndarray, tmax: np.ndarray) -
     occ = np.zeros(n, bool)
     if entry.scene is None or n == 0:
         return occ
-    s = np.zeros(n, np.float32)
     ok = _valid_rays(O, D)
-    s[ok] = _nudge(entry, D[ok])
+    if ok is not None:
+        O, D, tmax = O[ok], D[ok], tmax[ok]
+    s = _nudge(entry, D)
     tf = np.nextafter(tmax.astype(np.float32), np.float32(-np.inf)) - s  # t' = t - s in (0, tmax - s)
-    ok = np.flatnonzero(ok & (tf > 0))  # NaN compares False; tf < 0 would read as occluded in embreex
-    Ov = O[ok] + s[ok, None] * D[ok]
-    Dv, tv = D[ok], tf[ok]
+    live = tf > 0  # NaN compares False; a tfar < 0 would read as occluded in embreex
+    if not live.all():
+        keep = np.flatnonzero(live)
+        ok = keep if ok is None else ok[keep]
+        O, D, s, tf = O[keep], D[keep], s[keep], tf[keep]
+    Os = O + s[:, None] * D
+    res = occ if ok is None else np.zeros(ok.size, bool)
 
     def cast(lo, hi):
-        r = entry.scene.run(Ov[lo:hi], Dv[lo:hi], dists=tv[lo:hi].copy(), query="OCCLUDED")
-        occ[ok[lo:hi]] = r >= 0
+        res[lo:hi] = entry.scene.run(Os[lo:hi], D[lo:hi], dists=tf[lo:hi], query="OCCLUDED") >= 0
 
-    _map_chunks(cast, ok.size)
+    _map_chunks(cast, Os.shape[0])
+    if ok is not None:
+        occ[ok] = res
     return occ
 
 
