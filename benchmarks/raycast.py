@@ -473,6 +473,9 @@ def main(argv=None):
         "occluded. agree = fraction of rays with the same answer: for closest, the same primitive or a hit at "
         "the same t within 1e-4 relative (in brackets: the same primitive).",
     ]
+    if not any(r.get("rps_jax") for r in rows):
+        lines += ["", "**The JAX tracer was not available in this checkout** (`jaxmcv.trace` / `build_bvh` not "
+                  "importable yet): only the Embree columns were measured."]
     print()
     print("\n".join(lines))
     if write:
