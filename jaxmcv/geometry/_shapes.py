@@ -1,0 +1,157 @@
+"""Ray–primitive tests for one ray: watertight triangles, spheres and disks.
+
+The triangle test is written once, against a ``load(row)`` accessor, so the BVH leaves, the
+brute-force oracle and the barycentric recomputation all run exactly the same arithmetic (the
+results agree bitwise, which the tests check).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Float, Int
+
+_EPS = 2.0 ** -24  # float32 unit roundoff
+GAMMA3 = 3 * _EPS / (1 - 3 * _EPS)
+# Conservative box tests. pbrt-v4 enlarges a slab's far distance by 1 + 2γ₃, which covers the
+# slab test's own rounding. The watertight triangle test rounds differently (it works in a
+# translated, sheared frame), so a hit it reports, and the t it reports, can differ from the exact
+# ones by a few more ulps. We therefore enlarge both the far distance and the culling distance
+# (the best hit so far, or tmax) by 1 + 2^-18 (~4e-6, ~64 ulps): a box then never loses a hit that
+# the brute-force oracle finds, ties included, at a negligible cost in culling.
+FAR_SCALE = 1.0 + 2.0 ** -18
+CULL_SCALE = 1.0 + 2.0 ** -18
+RAY_ROW = 19  # floats per prepared ray (see `prepare_ray`)
+
+
+class Ray(NamedTuple):
+    """Per-ray constants of the slab and watertight tests.
+
+    k: the permutation (kx, ky, kz) that puts the largest |d| component last; S: Woop's shear
+    (Sx, Sy, Sz); op: the origin permuted by k; neg: 1 where the direction is negative (the slab
+    test's near plane is then the box's hi side); tmax: end of the ray interval.
+    """
+
+    o: Float[Array, "3"]
+    inv: Float[Array, "3"]
+    k: Int[Array, "3"]
+    S: Float[Array, "3"]
+    op: Float[Array, "3"]
+    neg: Int[Array, "3"]
+    tmax: Float[Array, ""]
+
+
+def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf) -> Ray:
+    """Per-ray constants (pbrt-v4's watertight-test set-up); ``1/0 = inf`` is intended."""
+    ad = jnp.abs(d)
+    kz = jnp.where(ad[0] > ad[1], jnp.where(ad[0] > ad[2], 0, 2), jnp.where(ad[1] > ad[2], 1, 2))
+    kx = jnp.where(kz == 2, 0, kz + 1)
+    ky = jnp.where(kx == 2, 0, kx + 1)
+    k = jnp.stack([kx, ky, kz]).astype(jnp.int32)
+    dp = d[k]
+    inv = 1.0 / d
+    S = jnp.stack([-dp[0] / dp[2], -dp[1] / dp[2], 1.0 / dp[2]])
+    neg = jnp.signbit(inv).astype(jnp.int32)
+    return Ray(o, inv, k, S, o[k], neg, jnp.asarray(tmax, jnp.float32))
+
+
+def pack_ray(ray: Ray) -> Float[Array, "19"]:
+    """The Ray as one float32 row (ints bit-cast), for a traversal that reads rays from a table."""
+    bits = lambda x: lax.bitcast_convert_type(x, jnp.float32)  # noqa: E731
+    return jnp.concatenate([ray.o, ray.inv, bits(ray.k), ray.S, ray.op, bits(ray.neg), ray.tmax[None]])
+
+
+def unpack_ray(get) -> Ray:
+    """Ray from ``get(a, b)`` returning floats a..b of a packed row (only the fields used are read)."""
+    ints = lambda x: lax.bitcast_convert_type(x, jnp.int32)  # noqa: E731
+    return _LazyRay(get, ints)
+
+
+class _LazyRay:
+    def __init__(self, get, ints):
+        self._get, self._ints = get, ints
+
+    o = property(lambda s: s._get(0, 3))
+    inv = property(lambda s: s._get(3, 6))
+    k = property(lambda s: s._ints(s._get(6, 9)))
+    S = property(lambda s: s._get(9, 12))
+    op = property(lambda s: s._get(12, 15))
+    neg = property(lambda s: s._ints(s._get(15, 18)))
+    tmax = property(lambda s: s._get(18, 19)[0])
+
+
+def _edge(ax, ay, bx, by):
+    """Edge function ax·by − ay·bx, evaluated on a canonical vertex order.
+
+    XLA contracts a·b − c·d into an FMA, which breaks the exact antisymmetry e(a,b) = −e(b,a) that
+    makes the test watertight (measured: 25% of random products differ from the unfused value).
+    Evaluating every edge from its lexicographically smaller endpoint and negating restores it
+    bitwise, whatever the contraction.
+    """
+    swap = (ax > bx) | ((ax == bx) & (ay > by))
+    ux, uy = jnp.where(swap, bx, ax), jnp.where(swap, by, ay)
+    vx, vy = jnp.where(swap, ax, bx), jnp.where(swap, ay, by)
+    e = ux * vy - uy * vx
+    return jnp.where(swap, -e, e)
+
+
+def triangles(ray: Ray, load, valid=None, *, barycentrics: bool = False):
+    """Watertight ray–triangle test (Woop, Benthin & Wald 2013, as in pbrt-v4) for L triangles.
+
+    ``load(r)`` returns row r (0..8, a traced index) of the triangles' coordinate-major vertex
+    rows (x0, y0, z0, x1, ..., z2), each of shape (L,); the permutation k is applied by loading
+    rows 3i + k. Returns t (L,): the hit distance in (0, inf), +inf for a miss (NaN vertices and
+    lanes where ``valid`` is False never hit); with ``barycentrics`` also (b1, b2) of
+    p = b0 p0 + b1 p1 + b2 p2. The caller compares t with tmax.
+    """
+    k, S, op = ray.k, ray.S, ray.op
+    pts = []
+    for i in range(3):
+        X = load(3 * i + k[0]) - op[0]
+        Y = load(3 * i + k[1]) - op[1]
+        Z = load(3 * i + k[2]) - op[2]
+        pts.append((X + S[0] * Z, Y + S[1] * Z, Z))
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = pts
+    e0 = _edge(x1, y1, x2, y2)
+    e1 = _edge(x2, y2, x0, y0)
+    e2 = _edge(x0, y0, x1, y1)
+    inside = ~(((e0 < 0) | (e1 < 0) | (e2 < 0)) & ((e0 > 0) | (e1 > 0) | (e2 > 0)))
+    det = e0 + e1 + e2
+    t_scaled = (e0 * (S[2] * z0) + e1 * (S[2] * z1)) + e2 * (S[2] * z2)
+    ok = inside & (det != 0)
+    if valid is not None:
+        ok = ok & valid
+    # Divide last, on the selected values: XLA then keeps the test in one fused loop instead of
+    # recomputing the edge functions in a second one (fewer bytes, see _traverse.py).
+    t = jnp.where(ok, t_scaled, jnp.inf) / jnp.where(ok, det, 1.0)
+    t = jnp.where(t > 0, t, jnp.inf)
+    if barycentrics:
+        return t, e1 / det, e2 / det
+    return t
+
+
+def spheres(o, d, center: Float[Array, "A 3"], radius: Float[Array, " A"]):
+    """Nearest t in (0, inf) of each sphere (+inf for none); pbrt-v4's accurate discriminant."""
+    oc = o - center
+    a = jnp.sum(d * d)
+    b_half = oc @ d
+    c = jnp.sum(oc * oc, -1) - radius * radius
+    v = oc - (b_half / a)[:, None] * d
+    disc = a * (radius * radius - jnp.sum(v * v, -1))
+    root = jnp.sqrt(jnp.maximum(disc, 0.0))
+    q = -(b_half + jnp.where(b_half < 0, -root, root))
+    t0, t1 = q / a, c / q
+    t0, t1 = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+    t = jnp.where(t0 > 0, t0, jnp.where(t1 > 0, t1, jnp.inf))
+    return jnp.where((disc >= 0) & (q != 0), t, jnp.inf)
+
+
+def disks(o, d, center: Float[Array, "A 3"], normal: Float[Array, "A 3"], radius: Float[Array, " A"]):
+    """t in (0, inf) of each (two-sided) disk, +inf for a miss."""
+    denom = normal @ d
+    t = jnp.sum(normal * (center - o), -1) / denom
+    p = o + t[:, None] * d
+    inside = jnp.sum((p - center) ** 2, -1) <= radius * radius
+    return jnp.where((denom != 0) & (t > 0) & inside, t, jnp.inf)

@@ -1,0 +1,192 @@
+"""JAX traversal of the 4-wide BVH: closest hit and any hit, jittable, for one flat batch of rays.
+
+One node visit (`_visit`) is shared by two drivers with identical results:
+
+- ``"loop"`` (the CPU default): ONE ``lax.while_loop`` over all rays of the batch. Each iteration
+  pops one stack entry of the current ray (inner node: slab-test its 4 children and push the hit
+  ones far-to-near; leaf: watertight-test its <= 4 triangles; culled entry: skip) and, when the
+  ray's stack is empty, moves on to the next ray. XLA:CPU compiles a while loop into one native
+  function only if one iteration touches < 1 KiB ("small while loop" hoisting, threshold 1024 bytes
+  of HloCostAnalysis bytes-accessed); otherwise every HLO op becomes a separately dispatched thunk,
+  ~50-100 ns each, and the traversal runs 3-8x slower. The layout (W = L = 4), the packed stack,
+  the divide-last triangle test, the (t, id) pair reduction, reading the ray's constants inside
+  the branches and keeping the stack out of `lax.switch` (which would copy it every iteration)
+  are what keep the body under that limit; tests/test_trace.py checks that it still is. One loop
+  for all rays (rather than ``lax.map`` of a per-ray loop) also removes the per-ray thunk overhead
+  of an outer loop, which is not small.
+- ``"vmap"`` (the GPU default): a per-ray while loop, vmapped; lanes step together.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Float, Int
+
+from ._bvh import BVH, NO_PRIM, W
+from ._shapes import CULL_SCALE, FAR_SCALE, RAY_ROW, pack_ray, prepare_ray, triangles, unpack_ray
+
+_L = 4
+
+
+def _ds(x, start, size):
+    return lax.dynamic_slice(x, start, size, allow_negative_indices=False)
+
+
+def _dus(x, update, start):
+    return lax.dynamic_update_slice(x, update, start, allow_negative_indices=False)
+
+
+def _sort_desc(key, payload):
+    """Sort 4 (key, payload) pairs by decreasing key: a 5-exchange network, all in registers."""
+    ks = [key[i] for i in range(W)]
+    ps = [payload[i] for i in range(W)]
+    for a, b in ((0, 1), (2, 3), (0, 2), (1, 3), (1, 2)):
+        sw = ks[a] < ks[b]
+        ks[a], ks[b] = jnp.where(sw, ks[b], ks[a]), jnp.where(sw, ks[a], ks[b])
+        ps[a], ps[b] = jnp.where(sw, ps[b], ps[a]), jnp.where(sw, ps[a], ps[b])
+    return jnp.stack(ks), jnp.stack(ps)
+
+
+def _pair_min(a, b):
+    (ta, pa), (tb, pb) = a, b
+    take = (tb < ta) | ((tb == ta) & (pb < pa))
+    return jnp.where(take, tb, ta), jnp.where(take, pb, pa)
+
+
+def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos):
+    """Process one popped node: returns (push (W, 2) int32, count, tb, pb).
+
+    ``push`` rows are (child code, bitcast entry distance), sorted far to near; the first
+    ``count`` are pushed at the popped slot. For any-hit, a hit leaf returns count = -pos, which
+    empties the stack (the ray is done) and sets pb to the triangle hit.
+    """
+
+    def inner(tb, pb):
+        o, inv, neg = ray.o, ray.inv, ray.neg
+        tn = jnp.zeros(W, jnp.float32)
+        tf = jnp.full(W, jnp.inf, jnp.float32)
+        for a in range(3):  # slab test; near plane chosen by the ray's direction sign
+            near = _ds(bvh.boxes, (code, a + 3 * neg[a], 0), (1, 1, W))[0, 0]
+            far = _ds(bvh.boxes, (code, a + 3 - 3 * neg[a], 0), (1, 1, W))[0, 0]
+            t0 = (near - o[a]) * inv[a]
+            t1 = (far - o[a]) * inv[a]
+            tn = jnp.where(t0 > tn, t0, tn)  # a NaN (0 * inf, ray in the slab's plane) is ignored
+            tf = jnp.where(t1 < tf, t1, tf)
+        hit = (tn <= tf * FAR_SCALE) & (tn <= tb * CULL_SCALE)
+        key, kids = _sort_desc(jnp.where(hit, tn, -jnp.inf), _ds(bvh.child, (code, 0), (1, W))[0])
+        push = jnp.stack([kids, lax.bitcast_convert_type(key, jnp.int32)], 1)
+        return push, jnp.sum((key > -jnp.inf).astype(jnp.int32)), tb, pb
+
+    def leaf(tb, pb):
+        c = -(code + 1)
+        start, count = c >> 4, c & 15
+        t = triangles(ray, lambda r: _ds(bvh.tri, (r, start), (1, _L))[0],
+                      valid=jnp.arange(_L) < count)
+        prim = _ds(bvh.prim, (start,), (_L,))
+        empty = jnp.zeros((W, 2), jnp.int32)
+        if any_hit:
+            t = jnp.where(t < tb, t, jnp.inf)
+            found = jnp.min(t) < jnp.inf
+            return empty, jnp.where(found, -pos, 0), tb, jnp.where(found, 0, pb)
+        tmin, pmin = lax.reduce((t, prim), (jnp.float32(jnp.inf), jnp.int32(NO_PRIM)), _pair_min, (0,))
+        better = (tmin < tb) | ((tmin == tb) & (pmin < pb) & (tmin < jnp.inf))
+        return empty, jnp.int32(0), jnp.where(better, tmin, tb), jnp.where(better, pmin, pb)
+
+    def skip(tb, pb):
+        return jnp.zeros((W, 2), jnp.int32), jnp.int32(0), tb, pb
+
+    return inner, leaf, skip
+
+
+def _branch(code, tn, tb):
+    return jnp.where(tn <= tb * CULL_SCALE, jnp.where(code >= 0, 0, 1), 2)
+
+
+def _loop(bvh: BVH, rows: Float[Array, "N 19"], any_hit: bool):
+    """The flat CPU driver: one while loop over all N rays (see the module docstring)."""
+    N = rows.shape[0]
+    ray_of = lambda rr: unpack_ray(lambda a, b: _ds(rows, (rr, a), (1, b - a))[0])  # noqa: E731
+    tb0 = lambda rr: _ds(rows, (rr, RAY_ROW - 1), (1, 1))[0, 0]  # noqa: E731
+
+    def body(s):
+        r, sp, stack, tb, pb, out_t, out_p = s
+        new = sp == 0  # the current ray is done: start the next one at its root
+        r = r + new.astype(jnp.int32)
+        rr = jnp.minimum(r, N - 1)
+        tb = jnp.where(new, jnp.inf if not any_hit else tb0(rr), tb)
+        pb = jnp.where(new, NO_PRIM, pb)
+        pos = jnp.maximum(sp - 1, 0)
+        top = _ds(stack, (pos, 0), (1, 2))[0]
+        code = jnp.where(new, bvh.root, top[0])
+        tn = jnp.where(new, 0.0, lax.bitcast_convert_type(top[1], jnp.float32))
+        branches = _visit(bvh, ray_of(rr), code, tb, pb, any_hit, pos)
+        push, cnt, tb, pb = lax.switch(_branch(code, tn, tb), branches, tb, pb)
+        stack = _dus(stack, push, (pos, 0))
+        out_t = _dus(out_t, tb[None], (r,))
+        out_p = _dus(out_p, pb[None], (r,))
+        return r, pos + cnt, stack, tb, pb, out_t, out_p
+
+    s0 = (jnp.int32(-1), jnp.int32(0), jnp.zeros((bvh.stack, 2), jnp.int32), jnp.float32(jnp.inf),
+          jnp.int32(NO_PRIM), jnp.full(N + 1, jnp.inf, jnp.float32), jnp.full(N + 1, NO_PRIM, jnp.int32))
+    s = lax.while_loop(lambda s: s[0] < N, body, s0)
+    return s[5][:N], s[6][:N]
+
+
+def _one(bvh: BVH, row: Float[Array, "19"], any_hit: bool):
+    """The vmap driver's per-ray loop (same node visits as `_loop`)."""
+    ray = unpack_ray(lambda a, b: row[a:b])
+    tb0 = row[RAY_ROW - 1] if any_hit else jnp.float32(jnp.inf)
+
+    def body(s):
+        sp, stack, tb, pb = s
+        pos = sp - 1
+        top = _ds(stack, (pos, 0), (1, 2))[0]
+        code, tn = top[0], lax.bitcast_convert_type(top[1], jnp.float32)
+        branches = _visit(bvh, ray, code, tb, pb, any_hit, pos)
+        push, cnt, tb, pb = lax.switch(_branch(code, tn, tb), branches, tb, pb)
+        return pos + cnt, _dus(stack, push, (pos, 0)), tb, pb
+
+    stack = jnp.zeros((bvh.stack, 2), jnp.int32).at[0, 0].set(bvh.root)
+    s = lax.while_loop(lambda s: s[0] > 0, body, (jnp.int32(1), stack, tb0, jnp.int32(NO_PRIM)))
+    return s[2], s[3]
+
+
+def default_batching() -> str:
+    return "loop" if jax.default_backend() == "cpu" else "vmap"
+
+
+def traverse(bvh: BVH, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmax=None, *,
+             any_hit: bool = False, batching: str | None = None):
+    """Triangles only. Closest hit: (t (N,), prim (N,)) with prim = NO_PRIM and t = inf on a miss
+    (ties in t go to the lowest triangle id). Any hit: occluded (N,) bool, hits with t in (0, tmax).
+    """
+    N = o.shape[0]
+    tm = jnp.full((N,), jnp.inf, jnp.float32) if tmax is None else jnp.broadcast_to(tmax, (N,))
+    rows = jax.vmap(lambda o, d, t: pack_ray(prepare_ray(o, d, t)))(o, d, tm.astype(jnp.float32))
+    batching = batching or default_batching()
+    if N == 0:
+        t, p = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
+    elif batching == "loop":
+        t, p = _loop(bvh, rows, any_hit)
+    elif batching == "vmap":
+        t, p = jax.vmap(lambda r: _one(bvh, r, any_hit))(rows)
+    else:
+        raise ValueError(f"batching must be 'loop' or 'vmap', got {batching!r}")
+    return (p != NO_PRIM) if any_hit else (t, p)
+
+
+def hit_barycentrics(vertices: Float[Array, "T 3 3"], o, d, prim: Int[Array, " N"]):
+    """(b1, b2) of each ray's hit triangle ``prim`` (NO_PRIM: zeros), by the same watertight test."""
+    T = vertices.shape[0]
+
+    def one(o, d, p):
+        v = vertices[jnp.clip(p, 0, T - 1)].reshape(9, 1)
+        _, b1, b2 = triangles(prepare_ray(o, d), lambda r: _ds(v, (r, 0), (1, 1))[0], barycentrics=True)
+        ok = p != NO_PRIM
+        return jnp.where(ok, b1[0], 0.0), jnp.where(ok, b2[0], 0.0)
+
+    return jax.vmap(one)(o, d, prim)
+
+
