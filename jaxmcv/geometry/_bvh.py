@@ -41,7 +41,7 @@ class BVH(eqx.Module):
     child: Int[Array, "Nw 4"]
     tri: Float[Array, "9 S"]
     prim: Int[Array, " S"]
-    root: int = eqx.field(static=True)
+    root: Int[Array, ""]
     stack: int = eqx.field(static=True)
     num_triangles: int = eqx.field(static=True)
 
@@ -65,14 +65,14 @@ def build_bvh(vertices) -> BVH:
         boxes = np.zeros((1, 6, W), np.float32)
         boxes[:, :3], boxes[:, 3:] = np.inf, -np.inf
         return BVH(jnp.asarray(boxes), jnp.full((1, W), EMPTY, jnp.int32), jnp.asarray(tri),
-                   jnp.asarray(prim), root=EMPTY, stack=W + 1, num_triangles=0)
+                   jnp.asarray(prim), root=jnp.int32(EMPTY), stack=W + 1, num_triangles=0)
     v64 = v.astype(np.float64)
     nlo, nhi, left, right, start, count, perm = _binary_sah(v64.min(1), v64.max(1), L, NBINS)
     tri[:, :T] = v[perm].reshape(T, 9).T
     prim[:T] = perm
     boxes, child, root, depth = _collapse(nlo, nhi, left, right, start, count)
     return BVH(jnp.asarray(boxes), jnp.asarray(child), jnp.asarray(tri), jnp.asarray(prim),
-               root=int(root), stack=(W - 1) * depth + W + 1, num_triangles=T)
+               root=jnp.int32(root), stack=(W - 1) * depth + W + 1, num_triangles=T)
 
 
 def _collapse(nlo, nhi, left, right, start, count):

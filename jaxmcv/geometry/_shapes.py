@@ -23,7 +23,7 @@ GAMMA3 = 3 * _EPS / (1 - 3 * _EPS)
 # the brute-force oracle finds, ties included, at a negligible cost in culling.
 FAR_SCALE = 1.0 + 2.0 ** -18
 CULL_SCALE = 1.0 + 2.0 ** -18
-RAY_ROW = 19  # floats per prepared ray (see `prepare_ray`)
+RAY_ROW = 20  # floats per prepared ray (see `prepare_ray`)
 
 
 class Ray(NamedTuple):
@@ -31,7 +31,8 @@ class Ray(NamedTuple):
 
     k: the permutation (kx, ky, kz) that puts the largest |d| component last; S: Woop's shear
     (Sx, Sy, Sz); op: the origin permuted by k; neg: 1 where the direction is negative (the slab
-    test's near plane is then the box's hi side); tmax: end of the ray interval.
+    test's near plane is then the box's hi side); tmax: end of the ray interval; one: 1.0, computed
+    from the ray so that the compiler cannot see it (see `triangles`).
     """
 
     o: Float[Array, "3"]
@@ -41,6 +42,7 @@ class Ray(NamedTuple):
     op: Float[Array, "3"]
     neg: Int[Array, "3"]
     tmax: Float[Array, ""]
+    one: Float[Array, ""]
 
 
 def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf) -> Ray:
@@ -54,13 +56,15 @@ def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf) -> Ray
     inv = 1.0 / d
     S = jnp.stack([-dp[0] / dp[2], -dp[1] / dp[2], 1.0 / dp[2]])
     neg = jnp.signbit(inv).astype(jnp.int32)
-    return Ray(o, inv, k, S, o[k], neg, jnp.asarray(tmax, jnp.float32))
+    one = 1.0 + 0.0 * jnp.abs(dp[2])  # 0·x is not folded for floats (x may be inf/NaN)
+    return Ray(o, inv, k, S, o[k], neg, jnp.asarray(tmax, jnp.float32), one)
 
 
-def pack_ray(ray: Ray) -> Float[Array, "19"]:
+def pack_ray(ray: Ray) -> Float[Array, "20"]:
     """The Ray as one float32 row (ints bit-cast), for a traversal that reads rays from a table."""
     bits = lambda x: lax.bitcast_convert_type(x, jnp.float32)  # noqa: E731
-    return jnp.concatenate([ray.o, ray.inv, bits(ray.k), ray.S, ray.op, bits(ray.neg), ray.tmax[None]])
+    return jnp.concatenate([ray.o, ray.inv, bits(ray.k), ray.S, ray.op, bits(ray.neg), ray.tmax[None],
+                            ray.one[None]])
 
 
 def unpack_ray(get) -> Ray:
@@ -80,21 +84,7 @@ class _LazyRay:
     op = property(lambda s: s._get(12, 15))
     neg = property(lambda s: s._ints(s._get(15, 18)))
     tmax = property(lambda s: s._get(18, 19)[0])
-
-
-def _edge(ax, ay, bx, by):
-    """Edge function ax·by − ay·bx, evaluated on a canonical vertex order.
-
-    XLA contracts a·b − c·d into an FMA, which breaks the exact antisymmetry e(a,b) = −e(b,a) that
-    makes the test watertight (measured: 25% of random products differ from the unfused value).
-    Evaluating every edge from its lexicographically smaller endpoint and negating restores it
-    bitwise, whatever the contraction.
-    """
-    swap = (ax > bx) | ((ax == bx) & (ay > by))
-    ux, uy = jnp.where(swap, bx, ax), jnp.where(swap, by, ay)
-    vx, vy = jnp.where(swap, ax, bx), jnp.where(swap, ay, by)
-    e = ux * vy - uy * vx
-    return jnp.where(swap, -e, e)
+    one = property(lambda s: s._get(19, 20)[0])
 
 
 def triangles(ray: Ray, load, valid=None, *, barycentrics: bool = False):
@@ -105,21 +95,30 @@ def triangles(ray: Ray, load, valid=None, *, barycentrics: bool = False):
     rows 3i + k. Returns t (L,): the hit distance in (0, inf), +inf for a miss (NaN vertices and
     lanes where ``valid`` is False never hit); with ``barycentrics`` also (b1, b2) of
     p = b0 p0 + b1 p1 + b2 p2. The caller compares t with tmax.
+
+    Exactness under FMA contraction. XLA (CPU and GPU) always lets LLVM fuse a multiply into the
+    add that consumes it, and whether it does depends on the surrounding code: measured, the same
+    expression gave different bits in the brute-force and the BVH programs (and a·b − a·b ≠ 0,
+    which turns point triangles into hits). Every product that feeds an addition is therefore
+    multiplied by ``ray.one`` (1.0, opaque to the compiler): a fused (x·y)·1 + z rounds exactly like
+    the unfused form, so the result no longer depends on contraction. This also makes the edge
+    functions exactly antisymmetric, e(a,b) = −e(b,a), which is what makes the test watertight.
     """
-    k, S, op = ray.k, ray.S, ray.op
+    k, S, op, one = ray.k, ray.S, ray.op, ray.one
+    m = lambda a, b: (a * b) * one  # noqa: E731
     pts = []
     for i in range(3):
         X = load(3 * i + k[0]) - op[0]
         Y = load(3 * i + k[1]) - op[1]
         Z = load(3 * i + k[2]) - op[2]
-        pts.append((X + S[0] * Z, Y + S[1] * Z, Z))
+        pts.append((X + m(S[0], Z), Y + m(S[1], Z), Z))
     (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = pts
-    e0 = _edge(x1, y1, x2, y2)
-    e1 = _edge(x2, y2, x0, y0)
-    e2 = _edge(x0, y0, x1, y1)
+    e0 = m(x1, y2) - m(y1, x2)
+    e1 = m(x2, y0) - m(y2, x0)
+    e2 = m(x0, y1) - m(y0, x1)
     inside = ~(((e0 < 0) | (e1 < 0) | (e2 < 0)) & ((e0 > 0) | (e1 > 0) | (e2 > 0)))
     det = e0 + e1 + e2
-    t_scaled = (e0 * (S[2] * z0) + e1 * (S[2] * z1)) + e2 * (S[2] * z2)
+    t_scaled = (m(e0, S[2] * z0) + m(e1, S[2] * z1)) + m(e2, S[2] * z2)
     ok = inside & (det != 0)
     if valid is not None:
         ok = ok & valid

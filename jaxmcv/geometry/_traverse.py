@@ -25,7 +25,7 @@ from jax import lax
 from jaxtyping import Array, Float, Int
 
 from ._bvh import BVH, NO_PRIM, W
-from ._shapes import CULL_SCALE, FAR_SCALE, RAY_ROW, pack_ray, prepare_ray, triangles, unpack_ray
+from ._shapes import CULL_SCALE, FAR_SCALE, pack_ray, prepare_ray, triangles, unpack_ray
 
 _L = 4
 
@@ -104,18 +104,17 @@ def _branch(code, tn, tb):
     return jnp.where(tn <= tb * CULL_SCALE, jnp.where(code >= 0, 0, 1), 2)
 
 
-def _loop(bvh: BVH, rows: Float[Array, "N 19"], any_hit: bool):
+def _loop(bvh: BVH, rows: Float[Array, "N 20"], any_hit: bool):
     """The flat CPU driver: one while loop over all N rays (see the module docstring)."""
     N = rows.shape[0]
     ray_of = lambda rr: unpack_ray(lambda a, b: _ds(rows, (rr, a), (1, b - a))[0])  # noqa: E731
-    tb0 = lambda rr: _ds(rows, (rr, RAY_ROW - 1), (1, 1))[0, 0]  # noqa: E731
 
     def body(s):
         r, sp, stack, tb, pb, out_t, out_p = s
         new = sp == 0  # the current ray is done: start the next one at its root
         r = r + new.astype(jnp.int32)
         rr = jnp.minimum(r, N - 1)
-        tb = jnp.where(new, jnp.inf if not any_hit else tb0(rr), tb)
+        tb = jnp.where(new, ray_of(rr).tmax if any_hit else jnp.inf, tb)
         pb = jnp.where(new, NO_PRIM, pb)
         pos = jnp.maximum(sp - 1, 0)
         top = _ds(stack, (pos, 0), (1, 2))[0]
@@ -134,10 +133,10 @@ def _loop(bvh: BVH, rows: Float[Array, "N 19"], any_hit: bool):
     return s[5][:N], s[6][:N]
 
 
-def _one(bvh: BVH, row: Float[Array, "19"], any_hit: bool):
+def _one(bvh: BVH, row: Float[Array, "20"], any_hit: bool):
     """The vmap driver's per-ray loop (same node visits as `_loop`)."""
     ray = unpack_ray(lambda a, b: row[a:b])
-    tb0 = row[RAY_ROW - 1] if any_hit else jnp.float32(jnp.inf)
+    tb0 = ray.tmax if any_hit else jnp.float32(jnp.inf)
 
     def body(s):
         sp, stack, tb, pb = s
