@@ -359,3 +359,33 @@ def test_known_scene_skips_the_vertex_copy(monkeypatch):
     assert calls == [1]  # re-registered lazily from the vertices, under the same digest
     np.testing.assert_array_equal(np.asarray(f(scene, O, D)[1]), want)
     assert calls == [1]
+
+
+@requires_embree
+def test_public_trace_with_embree_matches_brute_trace():
+    """Through a real Scene (build_scene(tracer="embree")) and `jaxmcv.trace`/`occluded`."""
+    from jaxmcv.geometry import brute_occluded, brute_trace, occluded, trace
+    from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
+
+    rng = np.random.default_rng(9)
+    V = random_soup(rng, 150)
+    raw = RawScene(meshes=[RawMesh(V.reshape(-1, 3).astype(np.float64), np.arange(3 * len(V)).reshape(-1, 3), 0)],
+                   materials=[RawMaterial("diffuse")],
+                   camera=RawCamera(look_at((0, 0, -4), (0, 0, 0), (0, 1, 0)), 40.0, (8, 8)), source="soup")
+    scene = build_scene(raw, tracer="embree")
+    assert scene.tracer == "embree" and scene.info.handle == _embree.register(np.asarray(scene.vertices))
+    O, D = random_rays(rng, 4000)
+    tmax = rng.uniform(0, 2, 4000).astype(np.float32)
+    hit = jax.jit(trace)(scene, O, D)
+    t_ref, p_ref, _, _ = map(np.asarray, brute_trace(scene.vertices, jnp.asarray(O), jnp.asarray(D)))
+    p_ref = np.where(np.isfinite(t_ref), p_ref, -1)
+    ref = oracle_closest(np.asarray(scene.vertices), O, D)
+    keep = ~ref["ambiguous"]
+    np.testing.assert_array_equal(np.asarray(hit.primitive)[keep], p_ref[keep])
+    both = keep & (p_ref >= 0)
+    np.testing.assert_allclose(np.asarray(hit.t)[both], t_ref[both], rtol=1e-5, atol=1e-6)  # both float32
+    occ = np.asarray(jax.jit(occluded)(scene, O, D, tmax))
+    occ_ref = np.asarray(brute_occluded(scene.vertices, jnp.asarray(O), jnp.asarray(D), jnp.asarray(tmax)))
+    with np.errstate(invalid="ignore"):
+        near = (np.abs(ref["t_all"] - tmax[:, None]) <= T_REL * tmax[:, None]).any(1)
+    np.testing.assert_array_equal(occ[keep & ~near], occ_ref[keep & ~near])
