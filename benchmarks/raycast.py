@@ -265,6 +265,13 @@ def tracer_fns(query: str):
     return jx, embree, public
 
 
+def backend_fn(query: str):
+    """The Embree backend alone (no analytic shapes, no Hit assembly): `_embree.closest` / `any_hit`."""
+    if query == "closest":
+        return lambda scene, o, d: _embree.closest(scene, o, d)[:2]
+    return _embree.any_hit
+
+
 def _compile(fn, scene, args):
     if isinstance(scene, _SoupScene):  # not a pytree: close over it
         f = jax.jit(lambda *a: fn(scene, *a))
@@ -306,6 +313,7 @@ def measure(b: Bench, sets, runs: int, min_agree: float):
         n = o.shape[0]
         jx, em, public = tracer_fns(query)
         f_em, c_em = _compile(em, b.embree_scene, args)
+        f_raw, _ = _compile(backend_fn(query), b.embree_scene, args)
         f_jx = c_jx = None
         if b.jax_scene is not None and public:
             f_jx, c_jx = _compile(jx, b.jax_scene, args)
@@ -322,8 +330,9 @@ def measure(b: Bench, sets, runs: int, min_agree: float):
             if agree < min_agree:
                 raise SystemExit(f"{b.name} / {set_name}: the tracers agree on only {agree:.4%} of the rays "
                                  f"(needed {min_agree:.2%}); not timing")
-        times = {"jax": [], "embree1": [], "embreeN": []}
-        tracers = [("embree1", f_em, 1), ("embreeN", f_em, None)]
+        jax.block_until_ready(f_raw(*args))
+        times = {"jax": [], "embree1": [], "embreeN": [], "raw": []}
+        tracers = [("embree1", f_em, 1), ("embreeN", f_em, None), ("raw", f_raw, None)]
         if f_jx is not None:
             tracers.insert(0, ("jax", f_jx, None))
         for r in range(runs):
@@ -339,7 +348,7 @@ def measure(b: Bench, sets, runs: int, min_agree: float):
                                                                                  times.items() if v}))
         rj = rows[-1].get("rps_jax")
         print(f"  {set_name:20s} {query:8s} hit {frac_occ:5.1%}  JAX {_m(rj):>9s}  Embree 1T "
-              f"{_m(rows[-1]['rps_embree1']):>9s}  {_embree.num_threads()}T {_m(rows[-1]['rps_embreeN']):>9s}"
+              f"{_m(rows[-1]['rps_embree1']):>9s}  {_embree.num_threads()}T {_m(rows[-1]['rps_embreeN']):>9s}  backend {_m(rows[-1]['rps_raw']):>9s}"
               + (f"  agree {agree:.4%} (same primitive {same_prim:.4%})" if agree is not None else ""), flush=True)
     return rows
 
@@ -386,14 +395,15 @@ def header(args) -> list[str]:
         f"- CPU: {cpu_model()} · {cores} usable cores (os.cpu_count() = {os.cpu_count()}) · Python {platform.python_version()}",
         f"- Embree: embreex {ev}, robust scene; Embree nT = {_embree.num_threads()} host threads (the backend's default)",
         f"- {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} · N = {args.n} rays per measurement, median of {args.runs} interleaved rounds",
-        f"- XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
+        f"- XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r} · load average at start (1/5/15 min): "
+        + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (a shared machine: other jobs run beside this one)",
     ]
 
 
 def table(rows) -> list[str]:
     out = ["| scene | triangles | rays | query | hit/occl. | JAX compile s | JAX rays/s | Embree 1T rays/s "
-           "| Embree nT rays/s | JAX/Embree 1T | JAX/Embree nT | agree |",
-           "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "| Embree nT rays/s | JAX/Embree 1T | JAX/Embree nT | Embree backend nT rays/s | agree |",
+           "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         rj = r.get("rps_jax")
         ratio1 = f"{rj / r['rps_embree1']:.2g}" if rj else "—"
@@ -403,7 +413,7 @@ def table(rows) -> list[str]:
         if r["agree"] is not None and r["query"] == "closest":
             agree += f" ({r['same']:.3%})"
         out.append(f"| {r['scene']} | {r['T']:,} | {r['rays']} | {r['query']} | {r['hit']:.1%} | {comp} | {_m(rj)} "
-                   f"| {_m(r['rps_embree1'])} | {_m(r['rps_embreeN'])} | {ratio1} | {ration} | {agree} |")
+                   f"| {_m(r['rps_embree1'])} | {_m(r['rps_embreeN'])} | {ratio1} | {ration} | {_m(r['rps_raw'])} | {agree} |")
     return out
 
 
@@ -464,10 +474,14 @@ def main(argv=None):
               flush=True)
         rows += measure(b, ray_sets(b, args.n), args.runs, args.min_agree)
 
+    head.append("- load average at end: " + " / ".join(f"{x:.2f}" for x in os.getloadavg()))
     cmd = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/raycast.py"] + (argv or sys.argv[1:]))
     lines = [f"Command: `{cmd}`", ""] + head + [""] + table(rows) + [
         "",
         "rays/s = N / median wall time of one jitted call (block_until_ready), host→device copies excluded. "
+        "JAX and Embree columns go through the public `jaxmcv.trace` / `jaxmcv.occluded` (scene.tracer = "
+        "\"jax\" / \"embree\"): both include the analytic shapes (staircase2's 5 disks) and the Hit assembly "
+        "(normal, material). \"Embree backend\" is `_embree.closest` / `any_hit` alone, default threads. "
         "Embree nT splits the batch over the backend's host threads (embreex casts one ray at a time and "
         "releases the GIL around each Embree call). hit/occl. = fraction of rays that hit (closest) or are "
         "occluded. agree = fraction of rays with the same answer: for closest, the same primitive or a hit at "
