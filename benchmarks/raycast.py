@@ -347,8 +347,10 @@ def measure(b: Bench, sets, runs: int, min_agree: float):
                          **{f"rps_{k}": n / v for k, v in med.items()}, spread={k: (min(v), max(v)) for k, v in
                                                                                  times.items() if v}))
         rj = rows[-1].get("rps_jax")
+        r = rows[-1]
         print(f"  {set_name:20s} {query:8s} hit {frac_occ:5.1%}  JAX {_m(rj):>9s}  Embree 1T "
-              f"{_m(rows[-1]['rps_embree1']):>9s}  {_embree.num_threads()}T {_m(rows[-1]['rps_embreeN']):>9s}  backend {_m(rows[-1]['rps_raw']):>9s}"
+              f"{_m(r['rps_embree1']):>9s}  {_embree.num_threads()}T {_m(r['rps_embreeN']):>9s}  "
+              f"backend {_m(r['rps_raw']):>9s}"
               + (f"  agree {agree:.4%} (same primitive {same_prim:.4%})" if agree is not None else ""), flush=True)
     return rows
 
@@ -392,9 +394,12 @@ def header(args) -> list[str]:
         cores = os.cpu_count()
     return [
         f"- device: {jax.devices()} · JAX {jax.__version__} (jaxlib {_jaxlib_version()})",
-        f"- CPU: {cpu_model()} · {cores} usable cores (os.cpu_count() = {os.cpu_count()}) · Python {platform.python_version()}",
-        f"- Embree: embreex {ev}, robust scene; Embree nT = {_embree.num_threads()} host threads (the backend's default)",
-        f"- {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} · N = {args.n} rays per measurement, median of {args.runs} interleaved rounds",
+        f"- CPU: {cpu_model()} · {cores} usable cores (os.cpu_count() = {os.cpu_count()}) · "
+        f"Python {platform.python_version()}",
+        f"- Embree: embreex {ev}, robust scene; Embree nT = {_embree.num_threads()} host threads "
+        "(the backend's default)",
+        f"- {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} · N = {args.n} rays per measurement, "
+        f"median of {args.runs} interleaved rounds",
         f"- XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r} · load average at start (1/5/15 min): "
         + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (a shared machine: other jobs run beside this one)",
     ]
@@ -412,8 +417,9 @@ def table(rows) -> list[str]:
         agree = f"{r['agree']:.3%}" if r["agree"] is not None else "—"
         if r["agree"] is not None and r["query"] == "closest":
             agree += f" ({r['same']:.3%})"
-        out.append(f"| {r['scene']} | {r['T']:,} | {r['rays']} | {r['query']} | {r['hit']:.1%} | {comp} | {_m(rj)} "
-                   f"| {_m(r['rps_embree1'])} | {_m(r['rps_embreeN'])} | {ratio1} | {ration} | {_m(r['rps_raw'])} | {agree} |")
+        out.append(f"| {r['scene']} | {r['T']:,} | {r['rays']} | {r['query']} | {r['hit']:.1%} | {comp} "
+                   f"| {_m(rj)} | {_m(r['rps_embree1'])} | {_m(r['rps_embreeN'])} | {ratio1} | {ration} "
+                   f"| {_m(r['rps_raw'])} | {agree} |")
     return out
 
 
