@@ -28,22 +28,22 @@ def _leaves(bvh):
 def _check(bvh, V):
     T = V.shape[0]
     leaves, _ = _leaves(bvh)
-    cols = np.concatenate([np.arange(s, s + n) for s, n in leaves]) if leaves else np.zeros(0, int)
-    assert sorted(cols.tolist()) == list(range(T)), "every triangle in exactly one leaf"
+    tri, prim = np.asarray(bvh.tri), np.asarray(bvh.prim)  # (NL, 9, 4), (NL, 4)
+    assert sorted(j for j, _ in leaves) == list(range(tri.shape[0])), "one tile per leaf"
     assert all(1 <= n <= L for _, n in leaves)
-    prim = np.asarray(bvh.prim)
-    assert sorted(prim[:T].tolist()) == list(range(T)) and np.all(prim[T:] == NO_PRIM)
-    tri = np.asarray(bvh.tri)
-    np.testing.assert_array_equal(tri[:, :T].T.reshape(T, 3, 3), V[prim[:T]])
-    assert np.all(np.isnan(tri[:, T:]))
+    ids = np.concatenate([prim[j, :n] for j, n in leaves]) if leaves else np.zeros(0, int)
+    assert sorted(ids.tolist()) == list(range(T)), "every triangle in exactly one leaf"
+    for j, n in leaves:
+        np.testing.assert_array_equal(tri[j, :, :n].T.reshape(n, 3, 3), V[prim[j, :n]])
+        assert np.all(np.isnan(tri[j, :, n:])) and np.all(prim[j, n:] == NO_PRIM)
     # every child box contains its subtree's triangles (boxes are padded outwards)
     boxes, child = np.asarray(bvh.boxes), np.asarray(bvh.child)
 
-    def span(c):
+    def span(c):  # vertex columns (tile, lane) of a subtree, as (k, 9) rows
         if c >= 0:
             return np.concatenate([span(int(k)) for k in child[c] if k != EMPTY])
-        s, n = (-(c + 1)) >> 4, (-(c + 1)) & 15
-        return np.arange(s, s + n)
+        j, n = (-(c + 1)) >> 4, (-(c + 1)) & 15
+        return tri[j, :, :n].T
 
     for i in range(boxes.shape[0]):
         for j in range(W):
@@ -51,7 +51,7 @@ def _check(bvh, V):
             if c == EMPTY:
                 assert np.all(boxes[i, :3, j] == np.inf) and np.all(boxes[i, 3:, j] == -np.inf)
                 continue
-            pts = tri[:, span(c)].T.reshape(-1, 3)
+            pts = span(c).reshape(-1, 3)
             assert np.all(boxes[i, :3, j] <= pts.min(0)) and np.all(boxes[i, 3:, j] >= pts.max(0))
 
 

@@ -33,10 +33,10 @@ def padded(V: np.ndarray):
     boxes[:n] = b.boxes
     child = np.full((NODES, 4), EMPTY, np.int32)
     child[:n] = b.child
-    tri = np.full((9, T_MAX + 4), np.nan, np.float32)
-    tri[:, :T + 4] = b.tri
-    prim = np.full(T_MAX + 4, NO_PRIM, np.int32)
-    prim[:T + 4] = b.prim
+    tri = np.full((T_MAX, 9, 4), np.nan, np.float32)  # at most one tile per triangle
+    tri[:b.tri.shape[0]] = b.tri
+    prim = np.full((T_MAX, 4), NO_PRIM, np.int32)
+    prim[:b.prim.shape[0]] = b.prim
     Vp = np.full((T_MAX, 3, 3), np.nan, np.float32)
     Vp[:T] = V
     bvh = BVH(jnp.asarray(boxes), jnp.asarray(child), jnp.asarray(tri), jnp.asarray(prim), b.root,

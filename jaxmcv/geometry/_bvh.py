@@ -1,9 +1,10 @@
 """Host BVH build (NumPy): binned SAH, collapsed to a 4-wide BVH, flattened for the JAX traversal.
 
 Layout (chosen for XLA:CPU, see ``_traverse.py``): ``W = 4`` children per node stored as
-structure-of-arrays boxes, leaves of at most ``L = 4`` triangles referenced from their parent's
-child slot, and the triangles reordered so that every leaf is a contiguous run of columns of a
-coordinate-major (9, T) array. Four and four keep the per-iteration memory traffic of the
+structure-of-arrays boxes (one 96-byte tile per node), leaves of at most ``L = 4`` triangles
+referenced from their parent's child slot, each leaf one 144-byte tile of coordinate-major
+vertex rows (the 4 lanes of the vectorised leaf test). Four and four keep the per-iteration
+memory traffic of the
 traversal loop under XLA's 1 KiB "small while loop" limit, which is what lets XLA compile the
 whole traversal into one native loop (3-8x faster than the thunk-per-op runtime).
 """
@@ -29,18 +30,18 @@ class BVH(eqx.Module):
     """Flat 4-wide BVH over T triangles (``build_bvh``); every array is a leaf, sizes are static.
 
     boxes (Nw, 6, 4): per node, rows lo_x, lo_y, lo_z, hi_x, hi_y, hi_z of its 4 child boxes.
-    child (Nw, 4): child code: >= 0 an inner node index; < 0 a leaf ``-(start * 16 + count) - 1``
-        covering columns ``start .. start+count`` of ``tri``; an unused slot has an inverted box.
-    tri (9, T + 4): the triangles in leaf order, rows (x0, y0, z0, x1, y1, z1, x2, y2, z2),
-        padded with NaN (a NaN triangle never hits). prim (T + 4,): original triangle id per column.
+    child (Nw, 4): child code: >= 0 an inner node index; < 0 a leaf ``-(tile * 16 + count) - 1``
+        whose triangles are lanes ``0 .. count`` of ``tri[tile]``; an unused slot has an inverted box.
+    tri (NL, 9, 4): one tile per leaf, rows (x0, y0, z0, x1, y1, z1, x2, y2, z2), unused lanes NaN
+        (a NaN triangle never hits). prim (NL, 4): original triangle id per lane.
     root: child code of the root (a leaf when T <= 4). stack: traversal stack size, an upper bound
     on the entries a ray can have pending ((W - 1) per level + W).
     """
 
     boxes: Float[Array, "Nw 6 4"]
     child: Int[Array, "Nw 4"]
-    tri: Float[Array, "9 S"]
-    prim: Int[Array, " S"]
+    tri: Float[Array, "NL 9 4"]
+    prim: Int[Array, "NL 4"]
     root: Int[Array, ""]
     stack: int = eqx.field(static=True)
     num_triangles: int = eqx.field(static=True)
@@ -59,30 +60,38 @@ def build_bvh(vertices) -> BVH:
     if not np.all(np.isfinite(v)):
         raise ValueError("build_bvh: vertices must be finite")
     T = v.shape[0]
-    tri = np.full((9, T + L), np.nan, np.float32)
-    prim = np.full(T + L, NO_PRIM, np.int32)
     if T == 0:
+        tri = np.full((1, 9, L), np.nan, np.float32)
+        prim = np.full((1, L), NO_PRIM, np.int32)
         boxes = np.zeros((1, 6, W), np.float32)
         boxes[:, :3], boxes[:, 3:] = np.inf, -np.inf
         return BVH(jnp.asarray(boxes), jnp.full((1, W), EMPTY, jnp.int32), jnp.asarray(tri),
                    jnp.asarray(prim), root=jnp.int32(EMPTY), stack=W + 1, num_triangles=0)
-    v64 = v.astype(np.float64)
-    nlo, nhi, left, right, start, count, perm = _binary_sah(v64.min(1), v64.max(1), L, NBINS)
-    tri[:, :T] = v[perm].reshape(T, 9).T
-    prim[:T] = perm
-    boxes, child, root, depth = _collapse(nlo, nhi, left, right, start, count)
+    nlo, nhi, left, right, start, count, perm = _binary_sah(v.min(1), v.max(1), L, NBINS)
+    leaf = np.flatnonzero(left < 0)
+    leaf = leaf[np.argsort(start[leaf])]  # tiles in build order: spatially coherent
+    tile = np.full(left.size, -1)
+    tile[leaf] = np.arange(leaf.size)
+    lane = np.arange(T) - np.repeat(start[leaf], count[leaf])
+    tl = np.repeat(np.arange(leaf.size), count[leaf])
+    tri = np.full((leaf.size, L, 9), np.nan, np.float32)
+    prim = np.full((leaf.size, L), NO_PRIM, np.int32)
+    tri[tl, lane] = v[perm].reshape(T, 9)
+    prim[tl, lane] = perm
+    tri = np.ascontiguousarray(tri.transpose(0, 2, 1))
+    boxes, child, root, depth = _collapse(nlo, nhi, left, right, tile, count)
     return BVH(jnp.asarray(boxes), jnp.asarray(child), jnp.asarray(tri), jnp.asarray(prim),
                root=jnp.int32(root), stack=(W - 1) * depth + W + 1, num_triangles=T)
 
 
-def _collapse(nlo, nhi, left, right, start, count):
+def _collapse(nlo, nhi, left, right, tile, count):
     """4-wide nodes from the binary tree: each node absorbs its largest-area inner children.
 
     Returns ``(boxes (Nw,6,4) f32, child (Nw,4) i32, root code, depth in wide levels)``.
     """
     N = left.size
     inner = left >= 0
-    code = -(start * 16 + count) - 1  # leaf codes (valid where ~inner)
+    code = -(tile * 16 + count) - 1  # leaf codes (valid where ~inner)
     if not inner[0]:
         boxes = np.zeros((1, 6, W), np.float32)
         boxes[:, :3], boxes[:, 3:] = np.inf, -np.inf
@@ -127,6 +136,7 @@ def _pad_f32(lo: np.ndarray, hi: np.ndarray):
     few ulps outside the triangle's exact box; the padding (2^-20 ≈ 1e-6 relative, ~8 ulps) keeps
     such hits inside, so the BVH never culls a hit the brute-force oracle finds.
     """
+    lo, hi = lo.astype(np.float64), hi.astype(np.float64)
     pad = BOX_PAD * np.maximum(np.abs(lo), np.abs(hi)) + 1e-30
     lo32 = (lo - pad).astype(np.float32)
     hi32 = (hi + pad).astype(np.float32)
@@ -146,8 +156,8 @@ def _binary_sah(lo: np.ndarray, hi: np.ndarray, max_leaf: int = 4, nbins: int = 
     count (N,), perm (T,))``; ``left = right = -1`` marks a leaf holding ``perm[start:start+count]``.
     """
     T = lo.shape[0]
-    lo = np.asarray(lo, np.float64)
-    hi = np.asarray(hi, np.float64)
+    lo = np.asarray(lo, np.float32)  # exact: boxes of float32 triangles are float32
+    hi = np.asarray(hi, np.float32)
     cen = 0.5 * (lo + hi)
     perm = np.arange(T, dtype=np.int64)
     out = {k: [] for k in ("id", "lo", "hi", "left", "right", "start", "count")}
@@ -178,7 +188,16 @@ def _binary_sah(lo: np.ndarray, hi: np.ndarray, max_leaf: int = 4, nbins: int = 
         tri, seg, rank = tri[m], seg_s[seg[m]], rank[m]
         n, start = n[sp], fr_start[sp]
         offs = np.concatenate([[0], np.cumsum(n)[:-1]])
-        go_left = _split_sides(lo[tri], hi[tri], cen[tri], seg, offs, n, blo[sp], bhi[sp], nbins)
+        # bins: nbins for large segments, fewer for small ones (the (segment, bin) arrays would
+        # otherwise dominate the deep levels, where most segments hold a few triangles)
+        go_left = np.empty(seg.size, bool)
+        seg_bins = np.where(n > 64, nbins, np.where(n > 16, min(nbins, 8), min(nbins, 4)))
+        for nb in np.unique(seg_bins):
+            g = seg_bins == nb
+            gm = g[seg]
+            gn = n[g]
+            go_left[gm] = _split_sides(lo[tri[gm]], hi[tri[gm]], cen[tri[gm]], (np.cumsum(g) - 1)[seg[gm]],
+                                       np.concatenate([[0], np.cumsum(gn)[:-1]]), gn, int(nb))
         # stable in-place partition of every segment
         cl = np.cumsum(go_left) - go_left
         lrank = cl - cl[offs][seg]
@@ -192,7 +211,7 @@ def _binary_sah(lo: np.ndarray, hi: np.ndarray, max_leaf: int = 4, nbins: int = 
     return (*res, perm)
 
 
-def _split_sides(lo, hi, c, seg, offs, n, blo, bhi, nbins):
+def _split_sides(lo, hi, c, seg, offs, n, nbins):
     """Side (True: left) of every primitive under each segment's best binned-SAH split.
 
     Segments whose centroids all coincide (or whose bins all land on one side) split at the
@@ -202,8 +221,8 @@ def _split_sides(lo, hi, c, seg, offs, n, blo, bhi, nbins):
     cmin = np.minimum.reduceat(c, offs, axis=0)
     cmax = np.maximum.reduceat(c, offs, axis=0)
     ext = cmax - cmin
-    has_ext = ext > (np.abs(cmax).max(axis=1, keepdims=True) * 1e-12 + 1e-300)
-    scale = np.where(has_ext, nbins / np.where(has_ext, ext, 1.0), 0.0)
+    has_ext = ext > (np.abs(cmax).max(axis=1, keepdims=True) * 1e-6 + 1e-30)
+    scale = np.where(has_ext, nbins / np.where(has_ext, ext, 1), 0).astype(c.dtype)
     b = np.clip(((c - cmin[seg]) * scale[seg]).astype(np.int64), 0, nbins - 1)  # (M, 3)
     best = np.full(K, np.inf)
     best_axis = np.zeros(K, np.int64)
@@ -212,13 +231,13 @@ def _split_sides(lo, hi, c, seg, offs, n, blo, bhi, nbins):
     for a in range(3):
         key = seg * nbins + b[:, a]
         cnt = np.bincount(key, minlength=K * nbins).reshape(K, nbins)
-        bl = np.empty((K, nbins, 3))
-        bh = np.empty((K, nbins, 3))
+        bl = np.empty((K, nbins, 3), lo.dtype)
+        bh = np.empty((K, nbins, 3), lo.dtype)
         for j in range(3):
-            x = np.full(K * nbins, np.inf)
+            x = np.full(K * nbins, np.inf, lo.dtype)
             np.minimum.at(x, key, lo[:, j])
             bl[:, :, j] = x.reshape(K, nbins)
-            x = np.full(K * nbins, -np.inf)
+            x = np.full(K * nbins, -np.inf, lo.dtype)
             np.maximum.at(x, key, hi[:, j])
             bh[:, :, j] = x.reshape(K, nbins)
         al = _half_area(np.minimum.accumulate(bl, 1), np.maximum.accumulate(bh, 1))[:, :-1]

@@ -81,10 +81,10 @@ def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos):
 
     def leaf(tb, pb):
         c = -(code + 1)
-        start, count = c >> 4, c & 15
-        t = triangles(ray, lambda r: _ds(bvh.tri, (r, start), (1, _L))[0],
+        tile, count = c >> 4, c & 15
+        t = triangles(ray, lambda r: _ds(bvh.tri, (tile, r, 0), (1, 1, _L))[0, 0],
                       valid=jnp.arange(_L) < count)
-        prim = _ds(bvh.prim, (start,), (_L,))
+        prim = _ds(bvh.prim, (tile, 0), (1, _L))[0]
         empty = jnp.zeros((W, 2), jnp.int32)
         if any_hit:
             t = jnp.where(t < tb, t, jnp.inf)
