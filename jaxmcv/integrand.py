@@ -26,23 +26,19 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from . import bsdf as _bsdf
-from .geometry import occluded, offset_origin, trace
+from .geometry import occluded, offset_origin, spawn_ray_to, surface_point, trace
 from .lights._points import emitted, sample_point
 from .sampling import BSDF_DIR, BSDF_LOBE, JITTER, LIGHT_POS
 from .scene._camera import generate_ray
 from .scene._model import DIELECTRIC, Scene
 from .scene._texture import lookup
 
-# A shadow ray stops this fraction short of the light point, so the light's own surface does not
-# occlude it (the origin side is handled by offset_origin).
-SHADOW_EPSILON = 1e-4
-
-
 class Surface(eqx.Module):
     """Primary hits of a batch (N,): position, normals, outgoing direction, BSDF, direct emission."""
 
     valid: Bool[Array, " N"]
     p: Float[Array, "N 3"]
+    scale: Float[Array, " N"]  # magnitude the float error of p follows (jaxmcv.geometry.surface_point)
     ng: Float[Array, "N 3"]
     ns: Float[Array, "N 3"]
     wo: Float[Array, "N 3"]
@@ -51,7 +47,7 @@ class Surface(eqx.Module):
     primitive: Int[Array, " N"]
 
 
-def _shade_one(scene: Scene, o, d, t, prim, bary, ng, mat):
+def _shade_one(scene: Scene, d, prim, bary, ng, mat):
     """Shading data of one hit (vmapped)."""
     T = scene.num_triangles
     hit = prim >= 0
@@ -59,12 +55,10 @@ def _shade_one(scene: Scene, o, d, t, prim, bary, ng, mat):
     ti = jnp.clip(prim, 0, max(T - 1, 0))
     b = jnp.stack([1.0 - bary[0] - bary[1], bary[0], bary[1]])
     if T > 0:
-        p_tri = b @ scene.vertices[ti]
         ns_tri = b @ scene.normals[ti]
         uv = b @ scene.uvs[ti]
     else:
-        p_tri, ns_tri, uv = jnp.zeros(3), jnp.zeros(3), jnp.zeros(2)
-    p = jnp.where(is_tri, p_tri, o + jnp.where(hit, t, 0.0) * d)
+        ns_tri, uv = jnp.zeros(3), jnp.zeros(2)
     wo = -d
     light = scene.light_of[jnp.maximum(prim, 0)]
     Le = jnp.where(hit & (light >= 0), emitted(scene.lights, jnp.maximum(light, 0), ng, wo), 0.0) \
@@ -77,17 +71,19 @@ def _shade_one(scene: Scene, o, d, t, prim, bary, ng, mat):
     tex = scene.materials.texture[m]
     refl = jnp.where(tex >= 0, lookup(scene.textures, tex, uv), scene.materials.reflectance[m])
     params = _bsdf.params_from_table(scene.materials, m, refl)
-    return p, ng, ns, wo, params, Le
+    return ng, ns, wo, params, Le
 
 
 def primary(scene: Scene, raster: Float[Array, "N 2"]) -> Surface:
     """Stage 1 for a batch of raster positions (pixel + u[JITTER])."""
     o, d = jax.vmap(generate_ray, in_axes=(None, 0))(scene.camera, raster)
     hit = trace(scene, o, d)
-    p, ng, ns, wo, params, Le = jax.vmap(_shade_one, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))(
-        scene, o, d, hit.t, hit.primitive, hit.barycentrics, hit.normal, hit.material)
-    return Surface(valid=hit.primitive >= 0, p=p, ng=ng, ns=ns, wo=wo, params=params, Le=Le,
-                   primitive=hit.primitive)
+    p, scale = surface_point(scene, hit, o, d)
+    valid = hit.primitive >= 0
+    ng, ns, wo, params, Le = jax.vmap(_shade_one, in_axes=(None, 0, 0, 0, 0, 0))(
+        scene, d, hit.primitive, hit.barycentrics, hit.normal, hit.material)
+    return Surface(valid=valid, p=jnp.where(valid[:, None], p, 0.0), scale=scale, ng=ng, ns=ns, wo=wo,
+                   params=params, Le=Le, primitive=hit.primitive)
 
 
 def _bsdf_cos(params, ns, ng, wo, wi):
@@ -120,8 +116,9 @@ def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: 
     G = cos_y / jnp.maximum(dist2, 1e-30)
     F = fcos * Le * (G / pdf_A)[:, None]
     live = surf.valid & (dist2 > 0) & jnp.any(F > 0, axis=-1)
-    origin = jax.vmap(offset_origin)(surf.p, surf.ng, wi)
-    blocked = occluded(scene, origin, y - origin, jnp.full(dist.shape, 1.0 - SHADOW_EPSILON))
+    scale_y = jnp.max(jnp.abs(y), axis=-1) + scene.lights.radius[light]
+    origin, direction, tmax = spawn_ray_to(surf.p, surf.ng, y, ny, surf.scale, scale_y)
+    blocked = occluded(scene, origin, direction, tmax)
     F = jnp.where((live & ~blocked)[:, None], F, 0.0)
     pdf_w = pdf_A * dist2 / jnp.maximum(cos_y, 1e-30)
     return LightSample(F=F, pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi)
@@ -150,7 +147,7 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N 8"]) -> BS
     ub = jnp.concatenate([u[:, BSDF_LOBE:BSDF_LOBE + 1], u[:, BSDF_DIR]], axis=-1)
     wi, pdf = jax.vmap(sample_one)(surf.params, surf.ns, surf.ng, surf.wo, ub)
     fcos = jax.vmap(_bsdf_cos)(surf.params, surf.ns, surf.ng, surf.wo, wi)
-    origin = jax.vmap(offset_origin)(surf.p, surf.ng, wi)
+    origin = offset_origin(surf.p, surf.ng, wi, surf.scale)
     hit = trace(scene, origin, wi)
     light = jnp.where(hit.primitive >= 0, scene.light_of[jnp.maximum(hit.primitive, 0)], -1)
     lc = jnp.maximum(light, 0)

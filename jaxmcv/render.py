@@ -21,7 +21,7 @@ from jaxtyping import Array, Float, Key
 
 from .errors import RenderError
 from .sampling import pixel_samples
-from .scene._model import Scene
+from .scene._model import Scene, SceneInfo
 
 # Samples per tile when `tile` is not given: large enough to amortise dispatch, small enough that
 # every per-sample array of a tile stays in the tens of MB.
@@ -70,6 +70,18 @@ def _render(scene: Scene, estimator, key, spp: int, tile: int) -> Estimate:
     return Estimate(rgb=img(rgb), variance=img(var), stats={k: img(v) for k, v in stats.items()})
 
 
+def _for_jit(scene: Scene) -> Scene:
+    """The scene with its static metadata reduced to what tracing needs (the tracer handle), so
+    scenes of equal sizes share one compilation."""
+    import dataclasses
+
+    info = scene.info
+    if info is None or (not info.name and not info.source and not info.warnings):
+        return scene
+    return dataclasses.replace(scene, info=SceneInfo(name="", source="", warnings=(), bounds=((0.0,) * 3,) * 2,
+                                                     handle=info.handle))
+
+
 def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int | None = None) -> Estimate:
     """Render `scene` with `estimator` at `spp` samples per pixel.
 
@@ -86,7 +98,7 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     check_render_args(scene, spp, tile)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
-    return _render(scene, estimator, key, spp, min(tile, W * H))
+    return _render(_for_jit(scene), estimator, key, spp, min(tile, W * H))
 
 
 def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None):
@@ -100,6 +112,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     W, H = scene.resolution
     tile = min(tile or default_tile(W * H, spp), W * H)
     t0 = time.perf_counter()
+    scene = _for_jit(scene)
     compiled = _render.lower(scene, estimator, jax.random.key(0), spp, tile).compile()
     seconds = time.perf_counter() - t0
     return (lambda key: compiled(scene, estimator, key)), seconds

@@ -53,21 +53,16 @@ def polygon_irradiance(x: np.ndarray, n: np.ndarray, verts: np.ndarray) -> float
 
 def oracle_image(scene, verts, sub=8):
     """Pixel values: mean over a sub x sub grid of footprint points of ρ/π · L · E(x)."""
-    W, H = scene.resolution
     from jaxmcv.scene._camera import generate_ray
 
-    img = np.zeros((H, W, 3))
-    for j in range(H):
-        for i in range(W):
-            acc = 0.0
-            for a in range(sub):
-                for b in range(sub):
-                    o, d = generate_ray(scene.camera, jnp.array([i + (a + 0.5) / sub, j + (b + 0.5) / sub]))
-                    o, d = np.asarray(o, float), np.asarray(d, float)
-                    x = o + (-o[1] / d[1]) * d
-                    acc += polygon_irradiance(x, np.array([0.0, 1.0, 0.0]), verts)
-            img[j, i] = RHO / math.pi * np.asarray(L_EMIT) * acc / sub**2
-    return img
+    W, H = scene.resolution
+    g = (np.arange(sub) + 0.5) / sub
+    j, i, a, b = np.meshgrid(np.arange(H), np.arange(W), g, g, indexing="ij")
+    raster = np.stack([i + a, j + b], axis=-1).reshape(-1, 2)
+    o, d = (np.asarray(x, float) for x in jax.vmap(generate_ray, in_axes=(None, 0))(scene.camera, jnp.asarray(raster)))
+    x = o + (-o[:, 1:2] / d[:, 1:2]) * d
+    E = np.array([polygon_irradiance(p, np.array([0.0, 1.0, 0.0]), verts) for p in x]).reshape(H, W, sub * sub)
+    return RHO / math.pi * np.asarray(L_EMIT) * E.mean(axis=-1)[..., None]
 
 
 def assert_matches(est, truth, what):
@@ -147,18 +142,47 @@ def test_mis_weights_sum_to_one():
         np.testing.assert_allclose(w, 1.0, rtol=1e-6)
 
 
+def glossy_scene():
+    """A rough conductor floor and a diffuse wall under a sphere light and a triangle light.
+
+    The camera sees the floor's glossy highlight but no light directly. Roughness 0.1 keeps light
+    sampling's variance finite enough for a mean test; on Veach-MIS's
+    alpha-0.005 plates the light-sampled estimator is so heavy-tailed (single samples of 4e4 for a
+    pixel value of 0.16) that its sample variance is no basis for a test.
+    """
+    from jaxmcv.scene import RawSphere
+
+    floor = RawMesh(np.array([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3]], float), np.array([[0, 2, 1], [0, 3, 2]]), 0)
+    wall = RawMesh(np.array([[-3, 0, -2], [3, 0, -2], [3, 3, -2], [-3, 3, -2]], float), np.array([[0, 1, 2], [0, 2, 3]]), 1)
+    tri = RawMesh(np.array([[-1.5, 1.5, -1.0], [-0.5, 1.5, -1.0], [-1.0, 1.5, 0.0]], float), np.array([[0, 1, 2]]), 1,
+                  emission=(2.0, 3.0, 4.0))
+    mats = [RawMaterial("conductor", name="metal", alpha=(0.1, 0.1), eta=(0.2, 0.9, 1.1), k=(3.9, 2.4, 2.1)),
+            RawMaterial("diffuse", name="wall", reflectance=(0.6, 0.6, 0.6))]
+    cam = RawCamera(look_at((0, 0.8, 3), (0.3, 0, -0.3), (0, 1, 0)), 30.0, (12, 8))
+    return build_scene(RawScene([floor, wall, tri], mats, cam, spheres=[RawSphere((1.0, 1.2, -0.5), 0.2, 1, emission=(20.0, 20.0, 20.0))],
+                                source="glossy-test"))
+
+
 @pytest.mark.slow
 def test_mis_changes_variance_not_mean():
-    scene = jaxmcv.load_scene("veach-mis", resolution=(12, 8))
-    key = jax.random.key(11)
-    plain = render(scene, MC(light_sampler="power"), spp=512, key=key)
+    """Independent renders (different keys), so their variances add.
+
+    Not paired samples: with the same u, the per-sample difference is mostly ~0 with rare large
+    BSDF-hit terms, too skewed for a CLT at hundreds of samples (seen: a pixel at -11 "SE" whose
+    two estimators agree to 1e-4 relative at 10^6 samples).
+    """
+    scene = glossy_scene()
+    plain = render(scene, MC(), spp=1024, key=jax.random.key(11))
     for mode in ("balance", "power"):
-        mis = render(scene, MC(light_sampler="power", mis=mode), spp=512, key=jax.random.key(12))
-        diff = np.asarray(mis.rgb) - np.asarray(plain.rgb)
-        var = np.asarray(mis.variance) + np.asarray(plain.variance)
+        mis = render(scene, MC(mis=mode), spp=1024, key=jax.random.key(12))
+        diff = np.asarray(mis.rgb, float) - np.asarray(plain.rgb, float)
+        var = np.asarray(mis.variance, float) + np.asarray(plain.variance, float)
         agg = diff.sum() / math.sqrt(var.sum())
         assert abs(agg) < 3, f"{mode}: means differ by {agg:.2f} SE"
-        assert not np.allclose(mis.variance, plain.variance)
+        z = diff / np.sqrt(np.maximum(var, 1e-30))
+        assert np.abs(z).max() < 5, f"{mode}: worst pixel {np.abs(z).max():.2f} SE"
+        # On a glossy floor BSDF sampling must lower the total variance.
+        assert np.sum(mis.variance) < np.sum(plain.variance)
 
 
 def test_bad_render_arguments(many_light_scene):
