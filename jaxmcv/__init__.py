@@ -1,21 +1,18 @@
 """jaxmcv: Monte Carlo estimators for many-light direct illumination in JAX.
 
-Public names: load_scene, trace, occluded, Scene, Hit, SceneError, RenderError.
+Public names: load_scene, render, Estimate, trace, occluded, Hit, the estimators MC and RMC, the
+metrics module, and the errors SceneError and RenderError.
 """
 
+from . import metrics
 from .errors import RenderError, SceneError
+from .estimators._mc import MC
+from .estimators._rmc import RMC
+from .geometry import Hit, occluded, trace
+from .render import Estimate, render
 from .scene import Scene, load_scene
 
 __version__ = "0.1.0"
 
-
-def __getattr__(name):
-    # The tracer is imported on first use so that `import jaxmcv` stays light.
-    if name in ("trace", "occluded", "Hit"):
-        from . import geometry
-
-        return getattr(geometry, name)
-    raise AttributeError(f"module 'jaxmcv' has no attribute {name!r}")
-
-
-__all__ = ["Hit", "RenderError", "Scene", "SceneError", "load_scene", "occluded", "trace"]
+__all__ = ["MC", "RMC", "Estimate", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
+           "occluded", "render", "trace"]

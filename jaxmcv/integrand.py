@@ -103,7 +103,7 @@ class LightSample(eqx.Module):
     wi: Float[Array, "N 3"]
 
 
-def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N 8"]) -> LightSample:
+def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N DIM"]) -> LightSample:
     """F̂(x, l, y): one uniform-by-area point on light l and one shadow ray (see module docstring)."""
     y, ny, pdf_A = jax.vmap(sample_point, in_axes=(None, 0, 0))(scene.lights, light, u[:, LIGHT_POS])
     v = y - surf.p
@@ -135,7 +135,7 @@ class BSDFSample(eqx.Module):
     cos_y: Float[Array, " N"]
 
 
-def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N 8"]) -> BSDFSample:
+def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> BSDFSample:
     """Sample wi from the BSDF, cast one ray, and return the emission it reaches (MIS strategy 2)."""
 
     def sample_one(params, ns, ng, wo, ub):
@@ -160,7 +160,7 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N 8"]) -> BS
     return BSDFSample(F=F, pdf_bsdf=jnp.where(ok, pdf, 0.0), light=light, y=y, dist2=dist2, cos_y=cos_y)
 
 
-def raster_positions(pixels: Int[Array, " N"], u: Float[Array, "N 8"], width: int) -> Float[Array, "N 2"]:
+def raster_positions(pixels: Int[Array, " N"], u: Float[Array, "N DIM"], width: int) -> Float[Array, "N 2"]:
     """Continuous raster position of each sample: the pixel's corner plus u[JITTER]."""
     ij = jnp.stack([pixels % width, pixels // width], axis=-1).astype(u.dtype)
     return ij + u[:, JITTER]

@@ -8,6 +8,7 @@ dimensions of u, by name:
     u[LIGHT_POS]     (2)  the position on the chosen light (uniform by area)
     u[BSDF_LOBE]     (1)  the lobe of a BSDF sample (MIS only)
     u[BSDF_DIR]      (2)  the direction of a BSDF sample (MIS only)
+    u[CLUSTER]       (1)  the choice of a light cluster (MCV only; then LIGHT_CHOICE descends in it)
 
 Randomness is counter-based: a pixel's samples come from fold_in(key, pixel) only, so an image
 does not depend on the tile size, the batch size or the device count.
@@ -33,11 +34,12 @@ LIGHT_CHOICE = 2
 LIGHT_POS = slice(3, 5)
 BSDF_LOBE = 5
 BSDF_DIR = slice(6, 8)
-DIM = 8
+CLUSTER = 8
+DIM = 9
 
 SAMPLERS = ("independent", "stratified")
 _PAIRS = (JITTER, LIGHT_POS, BSDF_DIR)
-_SINGLES = (LIGHT_CHOICE, BSDF_LOBE)
+_SINGLES = (LIGHT_CHOICE, BSDF_LOBE, CLUSTER)
 
 
 def one_minus_epsilon(dtype=jnp.float32):
@@ -62,7 +64,7 @@ def _stratified_2d(key, n: int):
     return jnp.stack([_stratified_1d(k1, n), _stratified_1d(k3, n)], axis=-1)
 
 
-def pixel_samples(key: Key[Array, ""], n: int, sampler: str = "independent") -> Float[Array, "n 8"]:
+def pixel_samples(key: Key[Array, ""], n: int, sampler: str = "independent") -> Float[Array, "n 9"]:
     """The n primary samples of one pixel, shape (n, DIM), each in [0, 1)."""
     if sampler == "independent":
         u = jax.random.uniform(key, (n, DIM))
