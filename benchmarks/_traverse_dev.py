@@ -1,6 +1,7 @@
 """Dev timing of the JAX BVH traversal against Embree (embreex, one thread), side by side.
 
     python benchmarks/_traverse_dev.py [--sub 6 8] [--rays 50000] [--reps 5] [--batching loop vmap]
+                                       [--devices 2]
 
 Scenes: subdivided icospheres (sub 6: 82k triangles, sub 8: 1.3M). Rays: "out" start on a sphere
 of radius 3 and aim at a random point of the ball of radius 0.8 (all hit); "in" start in the ball
@@ -9,12 +10,20 @@ of radius 0.5 in uniform random directions (all hit). Any-hit uses the same rays
 half blocked). Rays/s are medians over --reps runs after a warm-up, by wall clock and by this
 process's CPU time (the dev machine is shared, CPU time is the steadier of the two); compile time
 is measured separately. Results are checked against Embree before timing (hit/miss agreement).
+``--devices N`` also times the traversal under `shard_map` over N XLA host devices (it sets
+``--xla_force_host_platform_device_count`` before JAX starts).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
+
+if "--devices" in sys.argv:
+    _n = sys.argv[sys.argv.index("--devices") + 1]
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_n}"
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +66,7 @@ def main():
     ap.add_argument("--rays", type=int, default=50000)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--batching", nargs="+", default=["loop"])
+    ap.add_argument("--devices", type=int, default=1)
     args = ap.parse_args()
     from jaxmcv.geometry._bvh import build_bvh
     from jaxmcv.geometry._traverse import traverse
@@ -102,6 +112,18 @@ def main():
                 print(f"  {kind:6s} jax {batching:4s}:        closest {n / cw:9.3g} / {n / cc_:9.3g}   "
                       f"any {n / aw_:9.3g} / {n / ac_:9.3g}   (compile {tcomp:.1f} s, "
                       f"agree with embree {agree:.4f} / {agree_a:.4f})")
+            if args.devices > 1:
+                from jax.sharding import Mesh, PartitionSpec as P
+
+                mesh = Mesh(np.array(jax.devices()[:args.devices]), ("x",))
+                sm = lambda f, k: jax.jit(jax.shard_map(f, mesh=mesh, in_specs=(P("x"),) * k + (P(),),  # noqa: E731
+                                                        out_specs=P("x")))
+                fc = sm(lambda o, d, b: traverse(b, o, d)[0], 2)
+                fa = sm(lambda o, d, t, b: traverse(b, o, d, t, any_hit=True), 3)
+                cw, _ = median_time(lambda: jax.block_until_ready(fc(jo, jd, bvh)), args.reps)
+                aw_, _ = median_time(lambda: jax.block_until_ready(fa(jo, jd, jt, bvh)), args.reps)
+                print(f"  {kind:6s} jax loop x{args.devices} devices: closest {n / cw:9.3g} (wall)"
+                      f"        any {n / aw_:9.3g} (wall)")
 
 
 if __name__ == "__main__":

@@ -327,3 +327,15 @@ def test_shadow_rays_reach_the_light():
     mid = np.asarray(p + 0.5 * (q - p))  # the segment's midpoint is at z = 1 (both ends offset)
     through = np.all(np.abs(mid[:, :2]) < 0.24, 1)
     assert occ[through].all() and through.any() and not occ[np.all(np.abs(mid[:, :2]) > 0.26, 1)].any()
+
+
+def test_inside_shard_map(shapes_scene):
+    """Works inside shard_map (the way to use several XLA host devices on CPU)."""
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    mesh = Mesh(np.array(jax.devices()[:1]), ("x",))
+    o = jnp.asarray(np.random.default_rng(7).uniform(-3, 3, (16, 3)) + [0, 0, 5], jnp.float32)
+    d = jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0]), o.shape)
+    f = jax.jit(jax.shard_map(lambda o, d: trace(shapes_scene, o, d).t, mesh=mesh,
+                              in_specs=(P("x"), P("x")), out_specs=P("x")))
+    np.testing.assert_array_equal(np.asarray(f(o, d)), np.asarray(jax.jit(trace)(shapes_scene, o, d).t))

@@ -55,12 +55,13 @@ def _pair_min(a, b):
     return jnp.where(take, tb, ta), jnp.where(take, pb, pa)
 
 
-def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos):
+def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos, zi):
     """Process one popped node: returns (push (W, 2) int32, count, tb, pb).
 
     ``push`` rows are (child code, bitcast entry distance), sorted far to near; the first
     ``count`` are pushed at the popped slot. For any-hit, a hit leaf returns count = -pos, which
-    empties the stack (the ray is done) and sets pb to the triangle hit.
+    empties the stack (the ray is done) and sets pb to the triangle hit. ``zi`` is an int32 zero
+    that depends on the rays (see `_zero`).
     """
 
     def inner(tb, pb):
@@ -85,19 +86,25 @@ def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos):
         t = triangles(ray, lambda r: _ds(bvh.tri, (tile, r, 0), (1, 1, _L))[0, 0],
                       valid=jnp.arange(_L) < count)
         prim = _ds(bvh.prim, (tile, 0), (1, _L))[0]
-        empty = jnp.zeros((W, 2), jnp.int32)
+        empty = jnp.zeros((W, 2), jnp.int32) + zi
         if any_hit:
             t = jnp.where(t < tb, t, jnp.inf)
             found = jnp.min(t) < jnp.inf
             return empty, jnp.where(found, -pos, 0), tb, jnp.where(found, 0, pb)
         tmin, pmin = lax.reduce((t, prim), (jnp.float32(jnp.inf), jnp.int32(NO_PRIM)), _pair_min, (0,))
         better = (tmin < tb) | ((tmin == tb) & (pmin < pb) & (tmin < jnp.inf))
-        return empty, jnp.int32(0), jnp.where(better, tmin, tb), jnp.where(better, pmin, pb)
+        return empty, zi, jnp.where(better, tmin, tb), jnp.where(better, pmin, pb)
 
     def skip(tb, pb):
-        return jnp.zeros((W, 2), jnp.int32), jnp.int32(0), tb, pb
+        return jnp.zeros((W, 2), jnp.int32) + zi, zi, tb, pb
 
     return inner, leaf, skip
+
+
+def _zero(x):
+    """An int32 0 computed from ``x``. XLA folds it away (x & 0), but to JAX it varies with x, so
+    constants built from it type-check against ray-dependent values inside `shard_map`."""
+    return lax.bitcast_convert_type(x.reshape(-1)[0], jnp.int32) & 0
 
 
 def _branch(code, tn, tb):
@@ -120,15 +127,17 @@ def _loop(bvh: BVH, rows: Float[Array, "N 20"], any_hit: bool):
         top = _ds(stack, (pos, 0), (1, 2))[0]
         code = jnp.where(new, bvh.root, top[0])
         tn = jnp.where(new, 0.0, lax.bitcast_convert_type(top[1], jnp.float32))
-        branches = _visit(bvh, ray_of(rr), code, tb, pb, any_hit, pos)
+        branches = _visit(bvh, ray_of(rr), code, tb, pb, any_hit, pos, zi)
         push, cnt, tb, pb = lax.switch(_branch(code, tn, tb), branches, tb, pb)
         stack = _dus(stack, push, (pos, 0))
         out_t = _dus(out_t, tb[None], (r,))
         out_p = _dus(out_p, pb[None], (r,))
         return r, pos + cnt, stack, tb, pb, out_t, out_p
 
-    s0 = (jnp.int32(-1), jnp.int32(0), jnp.zeros((bvh.stack, 2), jnp.int32), jnp.float32(jnp.inf),
-          jnp.int32(NO_PRIM), jnp.full(N + 1, jnp.inf, jnp.float32), jnp.full(N + 1, NO_PRIM, jnp.int32))
+    zi = _zero(rows)
+    zf = lax.bitcast_convert_type(zi, jnp.float32)
+    s0 = (zi - 1, zi, jnp.zeros((bvh.stack, 2), jnp.int32) + zi, zf + jnp.inf, zi + NO_PRIM,
+          jnp.full(N + 1, jnp.inf, jnp.float32) + zf, jnp.full(N + 1, NO_PRIM, jnp.int32) + zi)
     s = lax.while_loop(lambda s: s[0] < N, body, s0)
     return s[5][:N], s[6][:N]
 
@@ -136,19 +145,20 @@ def _loop(bvh: BVH, rows: Float[Array, "N 20"], any_hit: bool):
 def _one(bvh: BVH, row: Float[Array, "20"], any_hit: bool):
     """The vmap driver's per-ray loop (same node visits as `_loop`)."""
     ray = unpack_ray(lambda a, b: row[a:b])
-    tb0 = ray.tmax if any_hit else jnp.float32(jnp.inf)
+    zi = _zero(row)
+    tb0 = ray.tmax if any_hit else lax.bitcast_convert_type(zi, jnp.float32) + jnp.inf
 
     def body(s):
         sp, stack, tb, pb = s
         pos = sp - 1
         top = _ds(stack, (pos, 0), (1, 2))[0]
         code, tn = top[0], lax.bitcast_convert_type(top[1], jnp.float32)
-        branches = _visit(bvh, ray, code, tb, pb, any_hit, pos)
+        branches = _visit(bvh, ray, code, tb, pb, any_hit, pos, zi)
         push, cnt, tb, pb = lax.switch(_branch(code, tn, tb), branches, tb, pb)
         return pos + cnt, _dus(stack, push, (pos, 0)), tb, pb
 
-    stack = jnp.zeros((bvh.stack, 2), jnp.int32).at[0, 0].set(bvh.root)
-    s = lax.while_loop(lambda s: s[0] > 0, body, (jnp.int32(1), stack, tb0, jnp.int32(NO_PRIM)))
+    stack = (jnp.zeros((bvh.stack, 2), jnp.int32) + zi).at[0, 0].set(bvh.root)
+    s = lax.while_loop(lambda s: s[0] > 0, body, (zi + 1, stack, tb0, zi + NO_PRIM))
     return s[2], s[3]
 
 
@@ -162,7 +172,9 @@ def traverse(bvh: BVH, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmax=None
     (ties in t go to the lowest triangle id). Any hit: occluded (N,) bool, hits with t in (0, tmax).
     """
     N = o.shape[0]
+    bvh, o, d = lax.stop_gradient((bvh, o, d))  # hits are constants for autodiff
     tm = jnp.full((N,), jnp.inf, jnp.float32) if tmax is None else jnp.broadcast_to(tmax, (N,))
+    tm = lax.stop_gradient(tm)
     rows = jax.vmap(lambda o, d, t: pack_ray(prepare_ray(o, d, t)))(o, d, tm.astype(jnp.float32))
     batching = batching or default_batching()
     if N == 0:
