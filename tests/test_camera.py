@@ -1,0 +1,53 @@
+"""Camera conventions (pbrt-v4): chosen pixels of loaded scenes see the objects they should."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmcv
+from conftest import shared_scene
+from jaxmcv.scene._camera import generate_ray, screen_extent
+
+
+def material_seen(scene, raster):
+    o, d = jax.vmap(generate_ray, in_axes=(None, 0))(scene.camera, jnp.asarray(raster, jnp.float32))
+    hit = jaxmcv.trace(scene, o, d)
+    return [scene.materials.names[int(m)] if m >= 0 else None for m in np.asarray(hit.material)]
+
+
+@pytest.mark.scenes
+def test_pbrt_cornell_box_red_wall_left_green_right():
+    scene = jaxmcv.load_scene(shared_scene("cornell-box", "pbrt-v4", "scene-v4.pbrt"), resolution=(64, 64))
+    seen = material_seen(scene, [[2, 32], [62, 32], [32, 2], [32, 62], [32, 20]])
+    assert seen[:4] == ["LeftWall", "RightWall", "Ceiling", "Floor"]
+    assert seen[4] in ("BackWall", "TallBox")
+
+
+def test_builtin_cornell_box_matches_the_pbrt_layout():
+    scene = jaxmcv.load_scene("cornell-box", resolution=(64, 64))
+    names = material_seen(scene, [[2, 32], [62, 32], [32, 2], [32, 62]])
+    refl = {n: scene.materials.reflectance[i] for i, n in enumerate(scene.materials.names)}
+    left, right = (np.asarray(refl[n]) for n in names[:2])
+    assert left[0] > 3 * left[1] and right[1] > 2 * right[0]  # red on the left, green on the right
+
+
+@pytest.mark.scenes
+def test_pbrt_veach_mis_sees_plates_in_the_middle_and_the_floor_below():
+    scene = jaxmcv.load_scene(shared_scene("veach-mis", "pbrt-v4", "scene-v4.pbrt"), resolution=(128, 72))
+    seen = material_seen(scene, [[64, 36], [64, 70]])
+    assert seen[0] in ("Smooth", "Glossy", "Rough", "SuperRough")
+    assert seen[1] == "Diffuse"
+
+
+def test_fov_spans_the_shorter_axis():
+    assert screen_extent((200, 100)) == (2.0, 1.0)
+    assert screen_extent((100, 200)) == (1.0, 2.0)
+    scene = jaxmcv.load_scene("cornell-box", resolution=(40, 20))
+    # The ray through the top edge's midpoint makes fov/2 with the view axis.
+    o, d = generate_ray(scene.camera, jnp.array([20.0, 0.0]))
+    fwd = np.asarray(scene.camera.camera_to_world)[:3, 2]
+    half = np.degrees(np.arccos(np.dot(np.asarray(d), fwd / np.linalg.norm(fwd))))
+    np.testing.assert_allclose(2 * half, 2 * np.degrees(np.arctan(float(scene.camera.tan_half_fov))), rtol=1e-4)
