@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from .errors import RenderError, SceneError
 
@@ -125,8 +126,6 @@ def _load(args):
 
 
 def _outputs(out: str):
-    from pathlib import Path
-
     path = Path(out)
     if path.suffix.lower() != ".exr":
         raise SceneError("--out", f"expected a path ending in .exr, got {out!r}")
@@ -138,8 +137,6 @@ def _sidecar(args, scene, estimator, report) -> dict:
 
     import jax
 
-    import equinox as eqx
-
     config = {f.name: getattr(estimator, f.name) for f in dataclasses.fields(estimator)}
     return {
         "scene": args.scene, "resolution": list(scene.resolution), "estimator": type(estimator).__name__,
@@ -148,7 +145,6 @@ def _sidecar(args, scene, estimator, report) -> dict:
         "jax_version": jax.__version__, "device": str(jax.devices()[0]), "tracer": scene.tracer,
         "samples_per_second": report.spp * scene.resolution[0] * scene.resolution[1] / max(report.seconds, 1e-9),
         "mean_rgb": [float(x) for x in report.rgb.reshape(-1, 3).mean(0)],
-        "equinox_version": eqx.__version__,
     }
 
 
@@ -190,9 +186,7 @@ def _cmd_reference(args) -> int:
     report = render_reference(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, out=exr,
                               config=config, progress=not args.quiet)
     _write_outputs(args, scene, estimator, report)
-    import os
-
-    os.unlink(str(exr) + ".partial.npz")
+    Path(str(exr) + ".partial.npz").unlink()  # the reference is written: the checkpoint is done with
     return 0
 
 
