@@ -5,6 +5,8 @@ Every BVH is padded to one fixed size so that each jitted function compiles once
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,12 +46,15 @@ def padded(V: np.ndarray):
     return bvh, jnp.asarray(Vp)
 
 
-_closest = {m: jax.jit(lambda b, o, d, m=m: traverse(b, o, d, batching=m)) for m in ("loop", "vmap")}
-_any = {m: jax.jit(lambda b, o, d, t, m=m: traverse(b, o, d, t, any_hit=True, batching=m))
-        for m in ("loop", "vmap")}
+def _bvh_all(bvh, V, o, d, tmax, batching):
+    t, p = traverse(bvh, o, d, batching=batching)
+    b1, b2 = hit_barycentrics(V, o, d, p)
+    return t, p, b1, b2, traverse(bvh, o, d, tmax, any_hit=True, batching=batching)
+
+
+_bvh_fns = {m: jax.jit(lambda b, V, o, d, t, m=m: _bvh_all(b, V, o, d, t, m)) for m in ("loop", "vmap")}
 _brute = jax.jit(brute_trace)
 _brute_occ = jax.jit(brute_occluded)
-_bary = jax.jit(hit_barycentrics)
 
 
 def soup(kind: str, rng) -> np.ndarray:
@@ -101,19 +106,14 @@ def rays(V: np.ndarray, rng):
     return jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
-def check_exact(V, o, d, tmax):
+def check_exact(V, o, d, tmax, brute=None):
+    """Both traversal drivers == brute force, bitwise: t, primitive, barycentrics, occlusion."""
     bvh, Vp = padded(V)
-    bt, bp, b1, b2 = _brute(Vp, o, d)
+    expect = (*(brute or _brute(Vp, o, d)), _brute_occ(Vp, o, d, tmax))
     for m in ("loop", "vmap"):
-        t, p = _closest[m](bvh, o, d)
-        np.testing.assert_array_equal(np.asarray(p), np.asarray(bp), err_msg=m)
-        np.testing.assert_array_equal(np.asarray(t), np.asarray(bt), err_msg=m)
-        c1, c2 = _bary(Vp, o, d, p)
-        np.testing.assert_array_equal(np.asarray(c1), np.asarray(b1))
-        np.testing.assert_array_equal(np.asarray(c2), np.asarray(b2))
-        np.testing.assert_array_equal(np.asarray(_any[m](bvh, o, d, tmax)),
-                                      np.asarray(_brute_occ(Vp, o, d, tmax)), err_msg=m)
-    return bt, bp
+        for name, a, b in zip(("t", "prim", "b1", "b2", "occluded"), _bvh_fns[m](bvh, Vp, o, d, tmax), expect):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"{m}: {name}")
+    return expect[0], expect[1]
 
 
 @SETTINGS
@@ -123,14 +123,14 @@ def test_bvh_equals_brute_force(seed, kind):
     rng = np.random.default_rng(seed)
     V = soup(kind, rng)
     o, d = rays(V, rng)
-    bt, _ = _brute(padded(V)[1], o, d)[:2]
+    brute = _brute(padded(V)[1], o, d)
     # tmax: random, exactly at the closest hit (that hit must not count), and just past it
-    bt = np.asarray(bt)
+    bt = np.asarray(brute[0])
     choice = rng.integers(0, 3, N_RAYS)
     tmax = np.where(choice == 0, 3 * rng.random(N_RAYS), np.where(choice == 1, bt,
                     np.nextafter(bt, np.float32(np.inf))))
     tmax = np.where(np.isfinite(tmax), tmax, 2.0).astype(np.float32)
-    check_exact(V, o, d, jnp.asarray(tmax))
+    check_exact(V, o, d, jnp.asarray(tmax), brute)
 
 
 def _rotation(rng):
@@ -195,7 +195,8 @@ def test_cpu_loop_is_one_native_loop(any_hit):
     bvh, _ = padded(np.random.default_rng(0).random((20, 3, 3)).astype(np.float32))
     o = jnp.zeros((4, 3))
     args = (bvh, o, o, jnp.ones(4)) if any_hit else (bvh, o, o)
-    hlo = (_any if any_hit else _closest)["loop"].lower(*args).compile().as_text()
+    f = jax.jit(lambda b, o, d, t=None: traverse(b, o, d, t, any_hit=any_hit, batching="loop"))
+    hlo = f.lower(*args).compile().as_text()
     assert "xla_cpu_small_call" in hlo
 
 
@@ -206,7 +207,9 @@ def _scene(meshes, spheres=(), disks=(), tracer="jax"):
     raw = RawScene(meshes=list(meshes), materials=[RawMaterial(kind="diffuse"), RawMaterial(kind="diffuse")],
                    camera=RawCamera(look_at([0, 0, 10], [0, 0, 0], [0, 1, 0]), 40, (4, 4)),
                    spheres=list(spheres), disks=list(disks))
-    return build_scene(raw, tracer=tracer)
+    sc = build_scene(raw, tracer=tracer)
+    # the static info (name, bounds) would force a compilation per scene; the JAX tracer ignores it
+    return sc if tracer == "embree" else dataclasses.replace(sc, info=None)
 
 
 def _quad(z, s=1.0, flip=False, mat=0, c=(0.0, 0.0)):
@@ -215,70 +218,85 @@ def _quad(z, s=1.0, flip=False, mat=0, c=(0.0, 0.0)):
     return RawMesh(positions=P, indices=F[:, ::-1] if flip else F, material=mat)
 
 
+_trace, _occluded = jax.jit(trace), jax.jit(occluded)
+# probe rays (straight down, from z = 5 unless noted), then random ones; one (2, 3, 40) batch
+PROBES = np.array([[0, 0, 5.0], [2, 0, 5], [-2, 0, 5], [3, 3, 5], [3.5, 3.0, 5], [9, 9, 5], [0, 0, 2]])
+
+
+SHAPES_SCENE = dict(
+    meshes=[_quad(0.0, 4.0), _quad(1.0, 0.2, mat=1, c=(3.0, 3.0))],
+    spheres=[RawSphere((0, 0, 2), 0.5, 1), RawSphere((2, 0, 2), 0.5, 0, flip_normal=True)],
+    disks=[RawDisk((-2, 0, 1), (0, 0, 1), 0.5, 1), RawDisk((3, 3, 1), (0, 0, 1), 0.2, 0)])
+TMAX = jnp.asarray(np.random.default_rng(4).uniform(0, 8, (2, 3, 40)), jnp.float32)
+
+
 @pytest.fixture(scope="module")
-def shapes_scene():
-    return _scene([_quad(0.0, 4.0), _quad(1.0, 0.2, mat=1, c=(3.0, 3.0))],
-                  spheres=[RawSphere((0, 0, 2), 0.5, 1), RawSphere((2, 0, 2), 0.5, 0, flip_normal=True)],
-                  disks=[RawDisk((-2, 0, 1), (0, 0, 1), 0.5, 1), RawDisk((3, 3, 1), (0, 0, 1), 0.2, 0)])
+def shapes_case():
+    sc = _scene(**SHAPES_SCENE)
+    rng = np.random.default_rng(3)
+    o = rng.uniform(-4, 4, (240, 3)) + [0, 0, 4]
+    d = rng.standard_normal((240, 3))
+    o[:7], d[:7] = PROBES, [0, 0, -2.0]
+    o, d = jnp.asarray(o.reshape(2, 3, 40, 3), jnp.float32), jnp.asarray(d.reshape(2, 3, 40, 3), jnp.float32)
+    return sc, o, d, _trace(sc, o, d)
 
 
-def test_shapes_numbering_normals_materials(shapes_scene):
-    sc = shapes_scene
+def test_shapes_numbering_normals_materials(shapes_case):
+    sc, _, _, hit = shapes_case
     T = sc.num_triangles
-    o = jnp.array([[0, 0, 5.0], [2, 0, 5], [-2, 0, 5], [3, 3, 5], [3.5, 3.0, 5], [9, 9, 5], [0, 0, 2]])
-    d = jnp.broadcast_to(jnp.array([0, 0, -2.0]), o.shape)
-    h = jax.jit(trace)(sc, o, d)
-    np.testing.assert_allclose(np.asarray(h.t[:4]), [1.25, 1.25, 2.0, 2.0], rtol=1e-6)
-    prim, mat = np.asarray(h.primitive), np.asarray(h.material)
+    h = jax.tree.map(lambda x: np.asarray(x).reshape((240,) + x.shape[3:])[:7], hit)
+    np.testing.assert_allclose(h.t[:4], [1.25, 1.25, 2.0, 2.0], rtol=1e-6)
+    prim, mat, n = h.primitive, h.material, h.normal
     assert list(prim[:3]) == [T, T + 1, T + 2]
     assert prim[3] < T and mat[3] == 1  # the small quad ties with the disk at z = 1: triangle wins
     assert prim[4] < T and prim[5] == -1 and mat[5] == -1 and np.isinf(h.t[5])
     assert prim[6] == T and abs(float(h.t[6]) - 0.25) < 1e-6  # from the sphere's centre, outward
-    n = np.asarray(h.normal)
     np.testing.assert_allclose(n[0], [0, 0, 1], atol=1e-6)
     np.testing.assert_allclose(n[1], [0, 0, -1], atol=1e-6)  # flipped sphere: inward normal
     np.testing.assert_allclose(n[2], [0, 0, 1], atol=1e-6)
     np.testing.assert_allclose(n[6], [0, 0, -1], atol=1e-6)
+    np.testing.assert_array_equal(n[5], 0)
     assert list(mat[:3]) == [1, 0, 1]
-    np.testing.assert_array_equal(np.asarray(h.barycentrics[:3]), 0)
-    assert np.all(np.asarray(h.barycentrics[4]) > 0)
+    np.testing.assert_array_equal(h.barycentrics[:3], 0)
+    assert np.all(h.barycentrics[4] > 0)
 
 
-def test_occluded_matches_trace_and_batch_shapes(shapes_scene):
-    sc = shapes_scene
-    rng = np.random.default_rng(3)
-    o = jnp.asarray(rng.uniform(-4, 4, (2, 3, 40, 3)) + [0, 0, 4], jnp.float32)
-    d = jnp.asarray(rng.standard_normal((2, 3, 40, 3)), jnp.float32)
-    h = jax.jit(trace)(sc, o, d)
+def test_occluded_matches_trace_and_batch_shapes(shapes_case):
+    sc, o, d, h = shapes_case
     assert h.t.shape == (2, 3, 40) and h.normal.shape == (2, 3, 40, 3)
-    tmax = jnp.asarray(rng.uniform(0, 8, (2, 3, 40)), jnp.float32)
-    occ = jax.jit(occluded)(sc, o, d, tmax)
-    np.testing.assert_array_equal(np.asarray(occ), np.asarray(h.t < tmax))
+    np.testing.assert_array_equal(np.asarray(_occluded(sc, o, d, TMAX)), np.asarray(h.t < TMAX))
     hv = jax.jit(jax.vmap(lambda o, d: trace(sc, o, d)))(o.reshape(6, 40, 3), d.reshape(6, 40, 3))
     np.testing.assert_array_equal(np.asarray(hv.primitive).reshape(2, 3, 40), np.asarray(h.primitive))
 
 
-def test_embree_dispatch_agrees(shapes_scene):
-    pytest.importorskip("embreex")
-    import trimesh
+def test_inside_shard_map(shapes_case):
+    """Works inside shard_map (the way to use several XLA host devices on CPU)."""
+    from jax.sharding import Mesh, PartitionSpec as P
 
-    m = trimesh.creation.icosphere(subdivisions=2)
-    meshes = [RawMesh(positions=m.vertices, indices=m.faces, material=0), _quad(-2.0, 4.0)]
-    shapes = dict(spheres=[RawSphere((0, 0, 3), 0.5, 1)], disks=[RawDisk((2, 2, -1), (0, 0, 1), 0.5, 1)])
-    sj, se = _scene(meshes, **shapes), _scene(meshes, tracer="embree", **shapes)
-    rng = np.random.default_rng(4)
-    o = jnp.asarray(rng.uniform(-3, 3, (200, 3)) + [0, 0, 5], jnp.float32)
-    d = jnp.asarray([0, 0, -1.0]) + 0.3 * jnp.asarray(rng.standard_normal((200, 3)), jnp.float32)
-    ft, fo = jax.jit(trace), jax.jit(occluded)
-    hj, he = ft(sj, o, d), ft(se, o, d)
-    assert np.mean(np.asarray(hj.primitive) == np.asarray(he.primitive)) > 0.98
-    np.testing.assert_allclose(np.asarray(hj.t), np.asarray(he.t), rtol=1e-4)
-    tmax = jnp.asarray(rng.uniform(0, 8, 200), jnp.float32)
-    assert np.mean(np.asarray(fo(sj, o, d, tmax)) == np.asarray(fo(se, o, d, tmax))) > 0.98
+    sc, o, d, h = shapes_case
+    mesh = Mesh(np.array(jax.devices()[:1]), ("x",))
+    f = jax.jit(jax.shard_map(lambda o, d: trace(sc, o, d).t, mesh=mesh, in_specs=(P("x"), P("x")),
+                              out_specs=P("x")))
+    np.testing.assert_array_equal(np.asarray(f(o, d)), np.asarray(h.t))
+
+
+def test_embree_dispatch_agrees(shapes_case):
+    """tracer="embree": the triangles go to Embree, the shapes are merged the same way."""
+    pytest.importorskip("embreex")
+    sc, o, d, h = shapes_case
+    se = _scene(tracer="embree", **SHAPES_SCENE)
+    he = _trace(se, o, d)
+    np.testing.assert_array_equal(np.asarray(he.primitive), np.asarray(h.primitive))
+    np.testing.assert_allclose(np.asarray(he.t), np.asarray(h.t), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(he.normal), np.asarray(h.normal), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(he.material), np.asarray(h.material))
+    np.testing.assert_array_equal(np.asarray(_occluded(se, o, d, TMAX)), np.asarray(_occluded(sc, o, d, TMAX)))
 
 
 @pytest.mark.parametrize("scale,shift", [(10.0, 1e3), (1e-3, 0.0)])
 def test_spawned_rays_never_rehit_their_triangle(scale, shift):
+    """1e3 units from the origin and at millimetre scale: spawned rays never hit their own
+    triangle (without the offset about half of them do)."""
     import trimesh
 
     m = trimesh.creation.icosphere(subdivisions=3)
@@ -286,56 +304,39 @@ def test_spawned_rays_never_rehit_their_triangle(scale, shift):
     ground.positions = ground.positions * scale + shift
     sc = _scene([RawMesh(positions=m.vertices * scale + shift, indices=m.faces, material=0), ground])
     rng = np.random.default_rng(5)
-    n = 4000
+    n = 2000
     c = np.full(3, shift)
     o = c + scale * 3 * rng.standard_normal((n, 3)) / np.sqrt(3)
     d = c + scale * 0.9 * rng.uniform(-1, 1, (n, 3)) - o
     o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
-    f = jax.jit(trace)
-    h = f(sc, o, d)
+    h = _trace(sc, o, d)
     hit = np.asarray(h.primitive) >= 0
     p, s = surface_point(sc, h, o, d)
     w = jnp.asarray(rng.standard_normal((n, 3)), jnp.float32)  # both hemispheres
     o2, d2 = spawn_ray(p, h.normal, w, s)
-    h2 = f(sc, o2, d2)
-    again = (np.asarray(h2.primitive) == np.asarray(h.primitive)) & hit
+    again = (np.asarray(_trace(sc, o2, d2).primitive) == np.asarray(h.primitive)) & hit
     assert hit.sum() > n // 2 and not again.any(), f"{again.sum()} self-intersections"
-    naive = np.asarray(f(sc, p, w).primitive) == np.asarray(h.primitive)  # without the offset
-    assert (naive & hit).sum() > hit.sum() // 4  # (about half re-hit: the test has teeth)
+    naive = np.asarray(_trace(sc, p, w).primitive) == np.asarray(h.primitive)  # without the offset
+    assert (naive & hit).sum() > hit.sum() // 4
 
 
 def test_shadow_rays_reach_the_light():
-    # a floor, a downward-facing emitter quad at z = 2, and a blocker triangle over one corner
+    """Shadow rays to points on an emitter are not blocked by the emitter (nor by the floor)."""
     light = _quad(2.0, 0.5, flip=True, mat=1)
-    sc = _scene([_quad(0.0, 3.0), light])
+    free = _scene([_quad(0.0, 3.0), light, _quad(50.0, 0.25)])  # the third quad is out of the way
+    blocked = _scene([_quad(0.0, 3.0), light, _quad(1.0, 0.25)])  # ... here it blocks, at z = 1
     rng = np.random.default_rng(6)
     n = 2000
-    T = sc.num_triangles
     p = jnp.asarray(np.c_[rng.uniform(-3, 3, (n, 2)), np.zeros(n)], jnp.float32)
-    lv = sc.vertices[T - 2:]  # the light's two triangles
-    k = rng.integers(0, 2, n)
-    u, v = rng.random(n), rng.random(n)
-    su = np.sqrt(u)
+    lv = free.vertices[2:4]  # the light's two triangles
+    su, v = np.sqrt(rng.random(n)), rng.random(n)
     b = np.stack([1 - su, su * (1 - v), su * v], 1)
-    q = jnp.einsum("nk,nkc->nc", jnp.asarray(b, jnp.float32), lv[k])
+    q = jnp.einsum("nk,nkc->nc", jnp.asarray(b, jnp.float32), lv[rng.integers(0, 2, n)])
     ng = jnp.broadcast_to(jnp.array([0, 0, 1.0]), p.shape)
     nq = jnp.broadcast_to(jnp.array([0, 0, -1.0]), p.shape)
     o, d, tmax = spawn_ray_to(p, ng, q, nq)
-    assert not np.asarray(jax.jit(occluded)(sc, o, d, tmax)).any()
-    blocked = _scene([_quad(0.0, 3.0), light, _quad(1.0, 0.25)])  # a small occluder at z = 1
-    occ = np.asarray(jax.jit(occluded)(blocked, o, d, tmax))
-    mid = np.asarray(p + 0.5 * (q - p))  # the segment's midpoint is at z = 1 (both ends offset)
-    through = np.all(np.abs(mid[:, :2]) < 0.24, 1)
-    assert occ[through].all() and through.any() and not occ[np.all(np.abs(mid[:, :2]) > 0.26, 1)].any()
-
-
-def test_inside_shard_map(shapes_scene):
-    """Works inside shard_map (the way to use several XLA host devices on CPU)."""
-    from jax.sharding import Mesh, PartitionSpec as P
-
-    mesh = Mesh(np.array(jax.devices()[:1]), ("x",))
-    o = jnp.asarray(np.random.default_rng(7).uniform(-3, 3, (16, 3)) + [0, 0, 5], jnp.float32)
-    d = jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0]), o.shape)
-    f = jax.jit(jax.shard_map(lambda o, d: trace(shapes_scene, o, d).t, mesh=mesh,
-                              in_specs=(P("x"), P("x")), out_specs=P("x")))
-    np.testing.assert_array_equal(np.asarray(f(o, d)), np.asarray(jax.jit(trace)(shapes_scene, o, d).t))
+    assert not np.asarray(_occluded(free, o, d, tmax)).any()
+    occ = np.asarray(_occluded(blocked, o, d, tmax))
+    mid = np.abs(np.asarray(p + 0.5 * (q - p))[:, :2])  # the segment crosses z = 1 at its midpoint
+    through, clear = np.all(mid < 0.24, 1), np.all(mid > 0.26, 1)
+    assert through.any() and occ[through].all() and not occ[clear].any()
