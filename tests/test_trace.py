@@ -41,7 +41,7 @@ def padded(V: np.ndarray):
     prim[:b.prim.shape[0]] = b.prim
     Vp = np.full((T_MAX, 3, 3), np.nan, np.float32)
     Vp[:T] = V
-    bvh = BVH(jnp.asarray(boxes), jnp.asarray(child), jnp.asarray(tri), jnp.asarray(prim), b.root,
+    bvh = BVH(jnp.asarray(boxes), jnp.asarray(child), jnp.asarray(tri), jnp.asarray(prim), b.root, b.scale,
               stack=STACK, num_triangles=T_MAX)
     return bvh, jnp.asarray(Vp)
 
@@ -53,8 +53,7 @@ def _bvh_all(bvh, V, o, d, tmax, batching):
 
 
 _bvh_fns = {m: jax.jit(lambda b, V, o, d, t, m=m: _bvh_all(b, V, o, d, t, m)) for m in ("loop", "vmap")}
-_brute = jax.jit(brute_trace)
-_brute_occ = jax.jit(brute_occluded)
+_brute_all = jax.jit(lambda V, o, d, t: (*brute_trace(V, o, d), brute_occluded(V, o, d, t)))
 
 
 def soup(kind: str, rng) -> np.ndarray:
@@ -106,10 +105,10 @@ def rays(V: np.ndarray, rng):
     return jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
-def check_exact(V, o, d, tmax, brute=None):
+def check_exact(V, o, d, tmax):
     """Both traversal drivers == brute force, bitwise: t, primitive, barycentrics, occlusion."""
     bvh, Vp = padded(V)
-    expect = (*(brute or _brute(Vp, o, d)), _brute_occ(Vp, o, d, tmax))
+    expect = _brute_all(Vp, o, d, tmax)
     for m in ("loop", "vmap"):
         for name, a, b in zip(("t", "prim", "b1", "b2", "occluded"), _bvh_fns[m](bvh, Vp, o, d, tmax), expect):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"{m}: {name}")
@@ -123,14 +122,13 @@ def test_bvh_equals_brute_force(seed, kind):
     rng = np.random.default_rng(seed)
     V = soup(kind, rng)
     o, d = rays(V, rng)
-    brute = _brute(padded(V)[1], o, d)
     # tmax: random, exactly at the closest hit (that hit must not count), and just past it
-    bt = np.asarray(brute[0])
+    bt = np.asarray(_brute_all(padded(V)[1], o, d, jnp.ones(N_RAYS))[0])
     choice = rng.integers(0, 3, N_RAYS)
     tmax = np.where(choice == 0, 3 * rng.random(N_RAYS), np.where(choice == 1, bt,
                     np.nextafter(bt, np.float32(np.inf))))
     tmax = np.where(np.isfinite(tmax), tmax, 2.0).astype(np.float32)
-    check_exact(V, o, d, jnp.asarray(tmax), brute)
+    check_exact(V, o, d, jnp.asarray(tmax))
 
 
 def _rotation(rng):
@@ -188,16 +186,13 @@ def test_empty_and_tiny():
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU loop hoisting")
-@pytest.mark.parametrize("any_hit", [False, True])
-def test_cpu_loop_is_one_native_loop(any_hit):
-    """The traversal's while loop stays under XLA:CPU's 1 KiB small-loop limit (see _traverse.py);
-    if this fails, the tracer still works but runs 3-8x slower."""
-    bvh, _ = padded(np.random.default_rng(0).random((20, 3, 3)).astype(np.float32))
-    o = jnp.zeros((4, 3))
-    args = (bvh, o, o, jnp.ones(4)) if any_hit else (bvh, o, o)
-    f = jax.jit(lambda b, o, d, t=None: traverse(b, o, d, t, any_hit=any_hit, batching="loop"))
-    hlo = f.lower(*args).compile().as_text()
-    assert "xla_cpu_small_call" in hlo
+def test_cpu_loops_are_native_loops():
+    """Both traversal loops (closest, any hit) stay under XLA:CPU's 1 KiB small-loop limit (see
+    _traverse.py); if this fails, the tracer still works but runs 3-8x slower."""
+    bvh, Vp = padded(np.random.default_rng(0).random((20, 3, 3)).astype(np.float32))
+    o = jnp.zeros((N_RAYS, 3))
+    hlo = _bvh_fns["loop"].lower(bvh, Vp, o, o, jnp.ones(N_RAYS)).compile().as_text()
+    assert hlo.count('xla_cpu_small_call="true"') == 2
 
 
 # ---------------------------------------------------------------- scenes: shapes, API, offsets

@@ -13,14 +13,15 @@ from jaxtyping import Array, Bool, Float
 
 from ._bvh import NO_PRIM
 from ._shapes import prepare_ray, triangles
-from ._traverse import hit_barycentrics
+from ._traverse import hit_barycentrics, scene_scale
 
 
 def _all_t(vertices, o, d):
     T = vertices.shape[0]
     rows = jnp.asarray(vertices, jnp.float32).reshape(T, 9).T  # (9, T)
     load = lambda r: lax.dynamic_slice(rows, (r, 0), (1, T), allow_negative_indices=False)[0]  # noqa: E731
-    return jax.vmap(lambda o, d: triangles(prepare_ray(o, d), load))(o, d)  # (N, T)
+    R = scene_scale(vertices)  # the same margins as the BVH's (see _shapes.BOX_MARGIN)
+    return jax.vmap(lambda o, d: triangles(prepare_ray(o, d, scale=R), load))(o, d)  # (N, T)
 
 
 def brute_trace(vertices: Float[Array, "T 3 3"], origins: Float[Array, "N 3"],

@@ -22,7 +22,6 @@ W = 4  # children per node
 L = 4  # triangles per leaf (at most)
 NBINS = 16  # SAH bins per axis
 EMPTY = -1  # child code of an unused slot (its box is inverted, so it is never entered)
-BOX_PAD = 2.0 ** -20  # relative outward padding of every box (see `_pad_f32`)
 NO_PRIM = 2 ** 31 - 1
 
 
@@ -34,8 +33,9 @@ class BVH(eqx.Module):
         whose triangles are lanes ``0 .. count`` of ``tri[tile]``; an unused slot has an inverted box.
     tri (NL, 9, 4): one tile per leaf, rows (x0, y0, z0, x1, y1, z1, x2, y2, z2), unused lanes NaN
         (a NaN triangle never hits). prim (NL, 4): original triangle id per lane.
-    root: child code of the root (a leaf when T <= 4). stack: traversal stack size, an upper bound
-    on the entries a ray can have pending ((W - 1) per level + W).
+    root: child code of the root (a leaf when T <= 4). scale: the largest |vertex coordinate|
+    (for the traversal's box margin, see `_shapes.BOX_MARGIN`). stack: traversal stack size, an
+    upper bound on the entries a ray can have pending ((W - 1) per level + W).
     """
 
     boxes: Float[Array, "Nw 6 4"]
@@ -43,6 +43,7 @@ class BVH(eqx.Module):
     tri: Float[Array, "NL 9 4"]
     prim: Int[Array, "NL 4"]
     root: Int[Array, ""]
+    scale: Float[Array, ""]
     stack: int = eqx.field(static=True)
     num_triangles: int = eqx.field(static=True)
 
@@ -66,7 +67,8 @@ def build_bvh(vertices) -> BVH:
         boxes = np.zeros((1, 6, W), np.float32)
         boxes[:, :3], boxes[:, 3:] = np.inf, -np.inf
         return BVH(jnp.asarray(boxes), jnp.full((1, W), EMPTY, jnp.int32), jnp.asarray(tri),
-                   jnp.asarray(prim), root=jnp.int32(EMPTY), stack=W + 1, num_triangles=0)
+                   jnp.asarray(prim), root=jnp.int32(EMPTY), scale=jnp.float32(0), stack=W + 1,
+                   num_triangles=0)
     nlo, nhi, left, right, start, count, perm = _binary_sah(v.min(1), v.max(1), L, NBINS)
     leaf = np.flatnonzero(left < 0)
     leaf = leaf[np.argsort(start[leaf])]  # tiles in build order: spatially coherent
@@ -81,7 +83,8 @@ def build_bvh(vertices) -> BVH:
     tri = np.ascontiguousarray(tri.transpose(0, 2, 1))
     boxes, child, root, depth = _collapse(nlo, nhi, left, right, tile, count)
     return BVH(jnp.asarray(boxes), jnp.asarray(child), jnp.asarray(tri), jnp.asarray(prim),
-               root=jnp.int32(root), stack=(W - 1) * depth + W + 1, num_triangles=T)
+               root=jnp.int32(root), scale=jnp.float32(np.abs(v).max()), stack=(W - 1) * depth + W + 1,
+               num_triangles=T)
 
 
 def _collapse(nlo, nhi, left, right, tile, count):
@@ -121,28 +124,11 @@ def _collapse(nlo, nhi, left, right, tile, count):
     C = ch[slot[order]]
     used = C >= 0
     Cz = np.maximum(C, 0)
-    lo32, hi32 = _pad_f32(nlo[Cz], nhi[Cz])  # (Nw, W, 3)
-    boxes = np.empty((order.size, 6, W), np.float32)
-    boxes[:, :3] = np.where(used[..., None], lo32, np.inf).transpose(0, 2, 1)
-    boxes[:, 3:] = np.where(used[..., None], hi32, -np.inf).transpose(0, 2, 1)
+    boxes = np.empty((order.size, 6, W), np.float32)  # exact: boxes of float32 triangles
+    boxes[:, :3] = np.where(used[..., None], nlo[Cz], np.inf).transpose(0, 2, 1)
+    boxes[:, 3:] = np.where(used[..., None], nhi[Cz], -np.inf).transpose(0, 2, 1)
     child = np.where(used, np.where(inner[Cz], wid[Cz], code[Cz]), EMPTY).astype(np.int32)
     return boxes, child, 0, len(levels)
-
-
-def _pad_f32(lo: np.ndarray, hi: np.ndarray):
-    """float32 boxes that contain the float64 boxes enlarged by ``BOX_PAD`` × their magnitude.
-
-    The watertight test decides hits in a translated, sheared frame, so a hit it reports can lie a
-    few ulps outside the triangle's exact box; the padding (2^-20 ≈ 1e-6 relative, ~8 ulps) keeps
-    such hits inside, so the BVH never culls a hit the brute-force oracle finds.
-    """
-    lo, hi = lo.astype(np.float64), hi.astype(np.float64)
-    pad = BOX_PAD * np.maximum(np.abs(lo), np.abs(hi)) + 1e-30
-    lo32 = (lo - pad).astype(np.float32)
-    hi32 = (hi + pad).astype(np.float32)
-    lo32 = np.where(lo32 > lo - pad, np.nextafter(lo32, np.float32(-np.inf)), lo32)
-    hi32 = np.where(hi32 < hi + pad, np.nextafter(hi32, np.float32(np.inf)), hi32)
-    return lo32, hi32
 
 
 def _binary_sah(lo: np.ndarray, hi: np.ndarray, max_leaf: int = 4, nbins: int = 16):

@@ -15,27 +15,42 @@ from jaxtyping import Array, Float, Int
 
 _EPS = 2.0 ** -24  # float32 unit roundoff
 GAMMA3 = 3 * _EPS / (1 - 3 * _EPS)
-# Conservative box tests. pbrt-v4 enlarges a slab's far distance by 1 + 2γ₃, which covers the
-# slab test's own rounding. The watertight triangle test rounds differently (it works in a
-# translated, sheared frame), so a hit it reports, and the t it reports, can differ from the exact
-# ones by a few more ulps. We therefore enlarge both the far distance and the culling distance
-# (the best hit so far, or tmax) by 1 + 2^-18 (~4e-6, ~64 ulps): a box then never loses a hit that
-# the brute-force oracle finds, ties included, at a negligible cost in culling.
+# Conservative box tests: a box must never lose a hit that the brute-force oracle finds, ties
+# included.
+# - pbrt-v4 enlarges a slab's far distance by 1 + 2γ₃, which covers the slab test's own rounding;
+#   we use 1 + 2^-18 (~64 ulps) for the far distance and for the culling distance (best t so far,
+#   or tmax).
+# - The watertight test decides in a translated, sheared frame: it is exact for vertices moved by
+#   a few ulps of |p - o|, and its t is off by a few ulps of max |p_i - o| / |d|_inf. Neither is
+#   small relative to the box or to t when the triangle is large or the origin far away (both
+#   seen in randomised tests). So every box is also enlarged, per ray, by
+#   BOX_MARGIN · (|o|_inf + R), R the scene's largest |coordinate|, which bounds |p - o|_inf:
+#   2^-19 is 32 ulps, several times the test's error, and it also moves every entry distance
+#   down by at least that much over |d|_inf, which covers the t error. It costs nothing per node:
+#   the ray's origin is shifted, outward, separately for the near and the far planes.
+# - Far from the origin a nearly degenerate triangle can pass the edge tests on rounding noise
+#   alone and report a t nowhere near it (seen: a sliver "hit" 2000 units away). `triangles`
+#   therefore also requires the hit point to lie in the triangle's box enlarged by half the margin,
+#   so every hit it reports lies inside the boxes the traversal tests.
 FAR_SCALE = 1.0 + 2.0 ** -18
 CULL_SCALE = 1.0 + 2.0 ** -18
-RAY_ROW = 20  # floats per prepared ray (see `prepare_ray`)
+BOX_MARGIN = 2.0 ** -19
+RAY_ROW = 27  # floats per prepared ray (see `prepare_ray`)
 
 
 class Ray(NamedTuple):
     """Per-ray constants of the slab and watertight tests.
 
+    o_near, o_far: the origin shifted (by the box margin) for the slab test's near and far planes.
     k: the permutation (kx, ky, kz) that puts the largest |d| component last; S: Woop's shear
-    (Sx, Sy, Sz); op: the origin permuted by k; neg: 1 where the direction is negative (the slab
-    test's near plane is then the box's hi side); tmax: end of the ray interval; one: 1.0, computed
-    from the ray so that the compiler cannot see it (see `triangles`).
+    (Sx, Sy, Sz); op, dp: the origin and direction permuted by k; neg: 1 where the direction is
+    negative (the slab test's near plane is then the box's hi side); tmax: end of the ray interval;
+    one: 1.0, computed from the ray so that the compiler cannot see it (see `triangles`); margin:
+    the hit-point tolerance of `triangles` (half the box margin).
     """
 
-    o: Float[Array, "3"]
+    o_near: Float[Array, "3"]
+    o_far: Float[Array, "3"]
     inv: Float[Array, "3"]
     k: Int[Array, "3"]
     S: Float[Array, "3"]
@@ -43,10 +58,15 @@ class Ray(NamedTuple):
     neg: Int[Array, "3"]
     tmax: Float[Array, ""]
     one: Float[Array, ""]
+    dp: Float[Array, "3"]
+    margin: Float[Array, ""]
 
 
-def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf) -> Ray:
-    """Per-ray constants (pbrt-v4's watertight-test set-up); ``1/0 = inf`` is intended."""
+def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf, scale=0.0) -> Ray:
+    """Per-ray constants (pbrt-v4's watertight-test set-up); ``1/0 = inf`` is intended.
+
+    ``scale``: the scene's largest |coordinate| (for the box margin; 0 when there are no boxes).
+    """
     ad = jnp.abs(d)
     kz = jnp.where(ad[0] > ad[1], jnp.where(ad[0] > ad[2], 0, 2), jnp.where(ad[1] > ad[2], 1, 2))
     kx = jnp.where(kz == 2, 0, kz + 1)
@@ -57,14 +77,17 @@ def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf) -> Ray
     S = jnp.stack([-dp[0] / dp[2], -dp[1] / dp[2], 1.0 / dp[2]])
     neg = jnp.signbit(inv).astype(jnp.int32)
     one = 1.0 + 0.0 * jnp.abs(dp[2])  # 0·x is not folded for floats (x may be inf/NaN)
-    return Ray(o, inv, k, S, o[k], neg, jnp.asarray(tmax, jnp.float32), one)
+    margin = BOX_MARGIN * (jnp.max(jnp.abs(o)) + scale)
+    shift = jnp.where(neg == 1, -margin, margin)  # near plane: lo if d >= 0, so start beyond it
+    return Ray(o + shift, o - shift, inv, k, S, o[k], neg, jnp.asarray(tmax, jnp.float32), one, dp,
+               0.5 * margin)
 
 
-def pack_ray(ray: Ray) -> Float[Array, "20"]:
+def pack_ray(ray: Ray) -> Float[Array, "27"]:
     """The Ray as one float32 row (ints bit-cast), for a traversal that reads rays from a table."""
     bits = lambda x: lax.bitcast_convert_type(x, jnp.float32)  # noqa: E731
-    return jnp.concatenate([ray.o, ray.inv, bits(ray.k), ray.S, ray.op, bits(ray.neg), ray.tmax[None],
-                            ray.one[None]])
+    return jnp.concatenate([ray.o_near, ray.o_far, ray.inv, bits(ray.k), ray.S, ray.op, bits(ray.neg),
+                            ray.tmax[None], ray.one[None], ray.dp, ray.margin[None]])
 
 
 def unpack_ray(get) -> Ray:
@@ -77,14 +100,17 @@ class _LazyRay:
     def __init__(self, get, ints):
         self._get, self._ints = get, ints
 
-    o = property(lambda s: s._get(0, 3))
-    inv = property(lambda s: s._get(3, 6))
-    k = property(lambda s: s._ints(s._get(6, 9)))
-    S = property(lambda s: s._get(9, 12))
-    op = property(lambda s: s._get(12, 15))
-    neg = property(lambda s: s._ints(s._get(15, 18)))
-    tmax = property(lambda s: s._get(18, 19)[0])
-    one = property(lambda s: s._get(19, 20)[0])
+    o_near = property(lambda s: s._get(0, 3))
+    o_far = property(lambda s: s._get(3, 6))
+    inv = property(lambda s: s._get(6, 9))
+    k = property(lambda s: s._ints(s._get(9, 12)))
+    S = property(lambda s: s._get(12, 15))
+    op = property(lambda s: s._get(15, 18))
+    neg = property(lambda s: s._ints(s._get(18, 21)))
+    tmax = property(lambda s: s._get(21, 22)[0])
+    one = property(lambda s: s._get(22, 23)[0])
+    dp = property(lambda s: s._get(23, 26))
+    margin = property(lambda s: s._get(26, 27)[0])
 
 
 def triangles(ray: Ray, load, valid=None, *, barycentrics: bool = False):
@@ -106,11 +132,12 @@ def triangles(ray: Ray, load, valid=None, *, barycentrics: bool = False):
     """
     k, S, op, one = ray.k, ray.S, ray.op, ray.one
     m = lambda a, b: (a * b) * one  # noqa: E731
-    pts = []
+    pts, rel = [], []
     for i in range(3):
         X = load(3 * i + k[0]) - op[0]
         Y = load(3 * i + k[1]) - op[1]
         Z = load(3 * i + k[2]) - op[2]
+        rel.append((X, Y, Z))
         pts.append((X + m(S[0], Z), Y + m(S[1], Z), Z))
     (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = pts
     e0 = m(x1, y2) - m(y1, x2)
@@ -122,8 +149,16 @@ def triangles(ray: Ray, load, valid=None, *, barycentrics: bool = False):
     ok = inside & (det != 0)
     if valid is not None:
         ok = ok & valid
-    # Divide last, on the selected values: XLA then keeps the test in one fused loop instead of
-    # recomputing the edge functions in a second one (fewer bytes, see _traverse.py).
+    # The hit point t·d (relative to the origin) must lie in the triangle's box + margin. Tested
+    # as t_scaled·d vs (box ± margin)·det, on either side by the sign of det, so that the division
+    # stays last: XLA then keeps the whole test in one fused loop instead of re-reading the
+    # vertices in a second one (bytes, see _traverse.py).
+    for a in range(3):
+        c = [r[a] for r in rel]
+        q = t_scaled * ray.dp[a]
+        b0 = (jnp.minimum(jnp.minimum(c[0], c[1]), c[2]) - ray.margin) * det
+        b1 = (jnp.maximum(jnp.maximum(c[0], c[1]), c[2]) + ray.margin) * det
+        ok &= (q >= jnp.minimum(b0, b1)) & (q <= jnp.maximum(b0, b1))
     t = jnp.where(ok, t_scaled, jnp.inf) / jnp.where(ok, det, 1.0)
     t = jnp.where(t > 0, t, jnp.inf)
     if barycentrics:

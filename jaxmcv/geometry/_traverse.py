@@ -65,14 +65,14 @@ def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos, zi):
     """
 
     def inner(tb, pb):
-        o, inv, neg = ray.o, ray.inv, ray.neg
+        o0, o1, inv, neg = ray.o_near, ray.o_far, ray.inv, ray.neg
         tn = jnp.zeros(W, jnp.float32)
         tf = jnp.full(W, jnp.inf, jnp.float32)
         for a in range(3):  # slab test; near plane chosen by the ray's direction sign
             near = _ds(bvh.boxes, (code, a + 3 * neg[a], 0), (1, 1, W))[0, 0]
             far = _ds(bvh.boxes, (code, a + 3 - 3 * neg[a], 0), (1, 1, W))[0, 0]
-            t0 = (near - o[a]) * inv[a]
-            t1 = (far - o[a]) * inv[a]
+            t0 = (near - o0[a]) * inv[a]
+            t1 = (far - o1[a]) * inv[a]
             tn = jnp.where(t0 > tn, t0, tn)  # a NaN (0 * inf, ray in the slab's plane) is ignored
             tf = jnp.where(t1 < tf, t1, tf)
         hit = (tn <= tf * FAR_SCALE) & (tn <= tb * CULL_SCALE)
@@ -111,7 +111,7 @@ def _branch(code, tn, tb):
     return jnp.where(tn <= tb * CULL_SCALE, jnp.where(code >= 0, 0, 1), 2)
 
 
-def _loop(bvh: BVH, rows: Float[Array, "N 20"], any_hit: bool):
+def _loop(bvh: BVH, rows: Float[Array, "N 27"], any_hit: bool):
     """The flat CPU driver: one while loop over all N rays (see the module docstring)."""
     N = rows.shape[0]
     ray_of = lambda rr: unpack_ray(lambda a, b: _ds(rows, (rr, a), (1, b - a))[0])  # noqa: E731
@@ -142,7 +142,7 @@ def _loop(bvh: BVH, rows: Float[Array, "N 20"], any_hit: bool):
     return s[5][:N], s[6][:N]
 
 
-def _one(bvh: BVH, row: Float[Array, "20"], any_hit: bool):
+def _one(bvh: BVH, row: Float[Array, "27"], any_hit: bool):
     """The vmap driver's per-ray loop (same node visits as `_loop`)."""
     ray = unpack_ray(lambda a, b: row[a:b])
     zi = _zero(row)
@@ -175,7 +175,7 @@ def traverse(bvh: BVH, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmax=None
     bvh, o, d = lax.stop_gradient((bvh, o, d))  # hits are constants for autodiff
     tm = jnp.full((N,), jnp.inf, jnp.float32) if tmax is None else jnp.broadcast_to(tmax, (N,))
     tm = lax.stop_gradient(tm)
-    rows = jax.vmap(lambda o, d, t: pack_ray(prepare_ray(o, d, t)))(o, d, tm.astype(jnp.float32))
+    rows = jax.vmap(lambda o, d, t: pack_ray(prepare_ray(o, d, t, bvh.scale)))(o, d, tm.astype(jnp.float32))
     batching = batching or default_batching()
     if N == 0:
         t, p = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
@@ -188,13 +188,20 @@ def traverse(bvh: BVH, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmax=None
     return (p != NO_PRIM) if any_hit else (t, p)
 
 
+def scene_scale(vertices) -> Float[Array, ""]:
+    """Largest |coordinate| of the (finite) vertices: what `build_bvh` stores as ``BVH.scale``."""
+    return jnp.nanmax(jnp.abs(vertices)) if vertices.shape[0] else jnp.float32(0)
+
+
 def hit_barycentrics(vertices: Float[Array, "T 3 3"], o, d, prim: Int[Array, " N"]):
     """(b1, b2) of each ray's hit triangle ``prim`` (NO_PRIM: zeros), by the same watertight test."""
     T = vertices.shape[0]
+    R = scene_scale(vertices)
 
     def one(o, d, p):
         v = vertices[jnp.clip(p, 0, T - 1)].reshape(9, 1)
-        _, b1, b2 = triangles(prepare_ray(o, d), lambda r: _ds(v, (r, 0), (1, 1))[0], barycentrics=True)
+        _, b1, b2 = triangles(prepare_ray(o, d, scale=R), lambda r: _ds(v, (r, 0), (1, 1))[0],
+                              barycentrics=True)
         ok = p != NO_PRIM
         return jnp.where(ok, b1[0], 0.0), jnp.where(ok, b2[0], 0.0)
 
