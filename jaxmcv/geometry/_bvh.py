@@ -52,8 +52,9 @@ def build_bvh(vertices) -> BVH:
     """Binned-SAH BVH (16 bins per axis) over float32 triangles ``vertices`` (T, 3, 3).
 
     Works for T = 0 and 1, degenerate (zero-area) triangles and coincident centroids (object-median
-    fallback). Build time measured on the 2-core dev box: 0.4 s for an 82k-triangle icosphere and
-    12 s for 1.3M triangles (single-threaded NumPy).
+    fallback). Build time (single-threaded NumPy, CPU time on the 2-core dev box): 0.5 s for an
+    82k-triangle icosphere, 11 s for 1.3M triangles and 12 s for a 1M-triangle random soup
+    (26-28 s wall clock while the box was shared).
     """
     v = np.asarray(vertices, np.float32)
     if v.ndim != 3 or v.shape[1:] != (3, 3):

@@ -13,8 +13,6 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float, Int
 
-_EPS = 2.0 ** -24  # float32 unit roundoff
-GAMMA3 = 3 * _EPS / (1 - 3 * _EPS)
 # Conservative box tests: a box must never lose a hit that the brute-force oracle finds, ties
 # included.
 # - pbrt-v4 enlarges a slab's far distance by 1 + 2γ₃, which covers the slab test's own rounding;

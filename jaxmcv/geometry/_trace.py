@@ -39,8 +39,10 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
           batching: str | None = None) -> Hit:
     """Closest hit with t in (0, inf) of each ray (directions need not be unit length).
 
-    Jittable and vmappable; any batch shape ``(...)``. ``batching`` ("loop" | "vmap", default by
-    backend) picks the JAX traversal driver; both give the same hits. See `Hit` for the fields.
+    Jittable and vmappable; any batch shape ``(...)``: prefer one call on the whole batch to
+    vmapping, which on CPU turns the traversal loop into a masked one (same hits, much slower).
+    ``batching`` ("loop" | "vmap", default by backend) picks the JAX traversal driver; both give
+    the same hits. See `Hit` for the fields; ties in t go to the lower primitive id.
     """
     shape, o, d = _flat(origins, directions)
     N, T, A = o.shape[0], scene.num_triangles, scene.num_shapes

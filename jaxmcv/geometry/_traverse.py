@@ -13,8 +13,14 @@ One node visit (`_visit`) is shared by two drivers with identical results:
   the branches and keeping the stack out of `lax.switch` (which would copy it every iteration)
   are what keep the body under that limit; tests/test_trace.py checks that it still is. One loop
   for all rays (rather than ``lax.map`` of a per-ray loop) also removes the per-ray thunk overhead
-  of an outer loop, which is not small.
+  of an outer loop, which is not small. Measured (2-core dev box, CPU time, one core): 0.9e6
+  closest-hit and 1.1e6 any-hit rays/s on an 82k-triangle icosphere (Embree: 2.8-3.4e6 and
+  3.6-4.4e6), 4.3e5 / 4.4e5 on 1.3M triangles (Embree 0.9-1.2e6 / 1.2-1.4e6);
+  benchmarks/_traverse_dev.py.
 - ``"vmap"`` (the GPU default): a per-ray while loop, vmapped; lanes step together.
+
+Vmapping a caller of `traverse` batches the CPU loop too (it then runs masked, much slower):
+pass the whole batch instead, any leading shape is accepted by `trace`/`occluded`.
 """
 
 from __future__ import annotations
@@ -194,14 +200,13 @@ def scene_scale(vertices) -> Float[Array, ""]:
 
 
 def hit_barycentrics(vertices: Float[Array, "T 3 3"], o, d, prim: Int[Array, " N"]):
-    """(b1, b2) of each ray's hit triangle ``prim`` (NO_PRIM: zeros), by the same watertight test."""
+    """(b1, b2) of each ray's hit triangle ``prim`` (NO_PRIM: zeros), by the same watertight test
+    (the edge functions do not depend on the box margin, so none is needed here)."""
     T = vertices.shape[0]
-    R = scene_scale(vertices)
 
     def one(o, d, p):
         v = vertices[jnp.clip(p, 0, T - 1)].reshape(9, 1)
-        _, b1, b2 = triangles(prepare_ray(o, d, scale=R), lambda r: _ds(v, (r, 0), (1, 1))[0],
-                              barycentrics=True)
+        _, b1, b2 = triangles(prepare_ray(o, d), lambda r: _ds(v, (r, 0), (1, 1))[0], barycentrics=True)
         ok = p != NO_PRIM
         return jnp.where(ok, b1[0], 0.0), jnp.where(ok, b2[0], 0.0)
 
