@@ -107,10 +107,17 @@ def _positive(kind):
 def make_estimator(args):
     """The estimator named on the command line, with its options."""
     from .estimators._mc import MC
+    from .estimators._rmc import RMC
 
     if args.estimator == "mc":
         return MC(light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
-    raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc")
+    if args.mis != "none":
+        raise SceneError("--mis", f"MIS is only available with --estimator mc, not {args.estimator}")
+    if args.estimator == "rmc":
+        return RMC(order=args.order, solver=args.solver, lr=args.lr, passes=args.passes,
+                   alpha="optimal" if args.alpha == "optimal" else float(args.alpha),
+                   light_sampler=args.light_sampler, sampler=args.sampler)
+    raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc")
 
 
 def _load(args):
@@ -202,7 +209,13 @@ def _add_scene_args(p, look_at: bool = True):
 
 
 def _add_estimator_args(p):
-    p.add_argument("--estimator", default="mc", help="mc (default)")
+    p.add_argument("--estimator", default="mc", choices=("mc", "rmc"),
+                   help="mc: plain Monte Carlo (default); rmc: regression MC (Salaün et al. 2022)")
+    p.add_argument("--order", type=int, default=1, help="rmc: polynomial order (default 1)")
+    p.add_argument("--solver", choices=("ls", "sgd"), default="ls", help="rmc: direct least squares or SGD")
+    p.add_argument("--lr", type=_positive(float), default=0.01, help="rmc --solver sgd: learning rate")
+    p.add_argument("--passes", type=_positive(int), default=1, help="rmc --solver sgd: passes over the samples")
+    p.add_argument("--alpha", default="1", help="rmc: control-variate weight, a number or 'optimal'")
     p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")
     p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
     p.add_argument("--mis", choices=("none", "balance", "power"), default="none",

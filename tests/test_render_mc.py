@@ -113,7 +113,9 @@ def many_light_scene():
 def test_unbiased_against_exhaustive_sum(many_light_scene):
     scene = many_light_scene
     ref, ref_var = exhaustive_reference(scene, 256, jax.random.key(7))
-    for sampler in ("uniform", "power"):
+    # The box has occluders and one-sided emitters that many shading points see from behind or
+    # edge-on (wall and ceiling emitters from their own surfaces), where the tree's importance is 0.
+    for sampler in ("uniform", "power", "tree"):
         est = render(scene, MC(light_sampler=sampler), spp=512, key=jax.random.key(3))
         diff = np.asarray(est.rgb) - np.asarray(ref)
         var = np.asarray(est.variance) + np.asarray(ref_var)

@@ -1,0 +1,93 @@
+"""The RMC estimator end to end (the regression machinery itself is tested in test_regression.py).
+
+The integrand is compiled once per module: MC sample values are computed once, and each RMC
+configuration only runs its per-pixel regression (`RMC.pixel`) on them, as `RMC.estimate` does.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmcv
+from jaxmcv import MC, RMC
+from jaxmcv.estimators._mc import pixel_mean_and_variance
+from jaxmcv.sampling import pixel_samples
+
+P = 36
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return jaxmcv.load_scene("cornell-box:lights=24,seed=2", resolution=(6, 6))
+
+
+@pytest.fixture(scope="module")
+def data(scene):
+    """u (P, 64, DIM) and the MC sample values (P, 64, 3) of the same samples."""
+    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(jax.random.key(0), p), 64))(jnp.arange(P))
+    values = jax.jit(lambda u: MC().sample_values(scene, jnp.arange(P), u))(u)
+    return u, values.reshape(P, 64, 3)
+
+
+def rmc(est, u, values):
+    return jax.jit(jax.vmap(est.pixel))(u, values)
+
+
+def test_order_0_is_mc(data):
+    u, values = data
+    mc, _ = pixel_mean_and_variance(values.reshape(-1, 3), P, 64)
+    for solver in ("ls", "sgd"):
+        rgb, _ = rmc(RMC(order=0, solver=solver, passes=50, lr=0.5), u, values)
+        np.testing.assert_allclose(rgb, mc, rtol=2e-3, atol=1e-6)
+
+
+def test_orders_and_solvers_are_finite_and_close_to_mc(data):
+    u, values = data
+    mc, var = pixel_mean_and_variance(values.reshape(-1, 3), P, 64)
+    for est in (RMC(order=1), RMC(order=3), RMC(order=1, solver="sgd"), RMC(order=1, alpha="optimal"),
+                RMC(order=2, basis_dims="full")):
+        rgb, v = rmc(est, u, values)
+        assert np.isfinite(rgb).all() and np.isfinite(v).all() and (np.asarray(v) >= 0).all()
+        # Same samples: the CV moves the image by at most a few of MC's standard errors.
+        assert np.abs(np.asarray(rgb) - np.asarray(mc)).sum() < 5 * np.sqrt(np.asarray(var)).sum()
+
+
+def test_one_sample_per_pixel_is_finite(data):
+    u, values = data
+    rgb, v = rmc(RMC(order=3), u[:, :1], values[:, :1])
+    assert np.isfinite(rgb).all() and np.isfinite(v).all()
+
+
+def test_gradients_match_finite_differences(data):
+    """d(image mean)/d(alpha) and d/d(lr): the estimate is linear in alpha (Eq. 4), so a central
+    difference with h = 0.05 is exact up to float32 rounding; in lr it is smooth, h = 1e-3."""
+    u, values = data
+
+    @jax.jit
+    def loss(alpha, lr):
+        return jax.vmap(RMC(order=1, solver="sgd", lr=lr, alpha=alpha).pixel)(u, values)[0].mean()
+
+    g_alpha, g_lr = jax.jit(jax.grad(loss, argnums=(0, 1)))(0.7, 0.05)
+    fd_alpha = (loss(0.75, 0.05) - loss(0.65, 0.05)) / 0.1
+    fd_lr = (loss(0.7, 0.051) - loss(0.7, 0.049)) / 0.002
+    np.testing.assert_allclose(g_alpha, fd_alpha, rtol=1e-2, atol=1e-6)
+    np.testing.assert_allclose(g_lr, fd_lr, rtol=5e-2, atol=1e-5)
+    assert abs(float(g_lr)) > 0  # the gradient is not cut
+
+
+def test_render_through_the_public_api(scene):
+    est = jaxmcv.render(scene, RMC(order=1), spp=8, key=jax.random.key(0))
+    assert est.rgb.shape == (6, 6, 3) and np.isfinite(est.rgb).all()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(order=-1), "order"), (dict(order=1.5), "order"), (dict(basis_dims="xyz"), "basis_dims"),
+    (dict(solver="adam"), "solver"), (dict(passes=0), "passes"), (dict(alpha="best"), "alpha"),
+    (dict(light_sampler="magic"), "light_sampler"),
+])
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RMC(**kwargs)
