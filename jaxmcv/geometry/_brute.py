@@ -1,7 +1,10 @@
 """Brute-force ray casting: the oracle the BVH traversal must match exactly.
 
 Same watertight test as the BVH leaves (`_shapes.triangles`), over all T triangles at once, the
-lowest triangle id winning ties in t.
+lowest triangle id winning ties in t. Compare with traced inputs (jit arguments, as the tests do):
+when the vertices AND the rays are compile-time constants, XLA constant-folds this whole
+computation in its interpreter, whose t can differ by 1-2 ulps (the traversal, a while loop, is
+not folded).
 """
 
 from __future__ import annotations
