@@ -1,4 +1,4 @@
-"""The `jaxmcv` command line: info, render, reference."""
+"""The `jaxmcv` command line: info, render, reference, demo."""
 
 from __future__ import annotations
 
@@ -197,6 +197,17 @@ def _cmd_reference(args) -> int:
     return 0
 
 
+def _cmd_demo(args) -> int:
+    from pathlib import Path
+
+    from .demo import run_demo
+
+    cache = None if args.no_compile_cache else Path(args.out) / "cache" / "xla"
+    run_demo(args.out, seconds_per_estimator=args.seconds, resolution=args.resolution, progress=not args.quiet,
+             reference_spp=args.reference_spp, compile_cache=cache)
+    return 0
+
+
 def _add_scene_args(p, look_at: bool = True):
     p.add_argument("scene", help="a .pbrt/.obj/.ply/.gltf/.glb path, or a built-in such as "
                                  "cornell-box, cornell-box:lights=1494, veach-mis, lit-plane:lights=1000")
@@ -246,6 +257,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_estimator_args(ref)
     ref.add_argument("--spp", type=_positive(int), required=True)
     ref.set_defaults(run=_cmd_reference)
+
+    from . import demo as _demo
+
+    dem = sub.add_parser("demo", help="every estimator on a many-light Cornell box at equal render time: "
+                                      "a relMSE/efficiency table, images and results.json")
+    dem.add_argument("--out", default="jaxmcv-demo", metavar="DIR",
+                     help="output folder (default jaxmcv-demo); the reference is cached in DIR/cache")
+    dem.add_argument("--seconds", type=_positive(float), default=_demo.DEFAULT_SECONDS,
+                     help=f"render time per estimator, compilation excluded (default {_demo.DEFAULT_SECONDS:g})")
+    dem.add_argument("--resolution", type=parse_resolution, default=_demo.DEFAULT_RESOLUTION,
+                     help="WxH (default {}x{})".format(*_demo.DEFAULT_RESOLUTION))
+    dem.add_argument("--reference-spp", type=_positive(int), default=_demo.DEFAULT_REFERENCE_SPP,
+                     help=f"samples per pixel of the MC-tree reference (default {_demo.DEFAULT_REFERENCE_SPP})")
+    dem.add_argument("--no-compile-cache", action="store_true",
+                     help="do not keep compiled programs in DIR/cache/xla (JAX's persistent compilation cache)")
+    dem.add_argument("--quiet", action="store_true", help="no progress bars or step messages")
+    dem.set_defaults(run=_cmd_demo)
     return parser
 
 

@@ -1,0 +1,107 @@
+"""`jaxmcv demo`: a tiny equal-time run through the CLI, its table and files, the reference cache."""
+
+from __future__ import annotations
+
+import contextlib
+import io as io_text
+import json
+import re
+
+import numpy as np
+import pytest
+
+from jaxmcv import io
+from jaxmcv.cli import main
+from jaxmcv.demo import ESTIMATORS, format_table, reference_path, run_demo
+from jaxmcv.errors import RenderError
+
+LABELS = ["MC uniform", "MC power", "MC tree", "MC tree stratified", "RMC O1 (tree)", "RMC O3 (tree)"]
+# 8x8 pixels, 0.2 s per estimator, a 256-spp reference. --no-compile-cache: JAX's persistent cache
+# is process-wide, and the test process must not keep writing into a temporary folder.
+TINY = ["--seconds", "0.2", "--resolution", "8x8", "--reference-spp", "256", "--no-compile-cache", "--quiet"]
+ROW = re.compile(r"^(.+?)\s+(\d+)\s+([0-9.]+)\s+([0-9.eE+-]+)\s+([0-9.eE+-]+)\s+([0-9.]+)x$")
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    buf = io_text.StringIO()  # capsys is function-scoped, so the module fixture redirects stdout itself
+    with contextlib.redirect_stdout(buf):
+        code = main(["demo", "--out", str(out), *TINY])
+    return code, buf.getvalue(), out
+
+
+@pytest.mark.slow
+def test_demo_prints_one_row_per_estimator(demo_run):
+    code, text, _ = demo_run
+    assert code == 0, text
+    rows = [m.groups() for m in (ROW.match(line) for line in text.splitlines()) if m]
+    assert [r[0].strip() for r in rows] == LABELS, text
+    for label, spp, seconds, relmse, eff, speedup in rows:
+        spp, seconds, relmse, eff = int(spp), float(seconds), float(relmse), float(eff)
+        assert spp >= 64 and spp % 64 == 0, (label, spp)  # whole passes of 64 spp, at least one
+        assert 0.2 <= seconds < 10, (label, seconds)  # the budget is met, overrun by at most a pass
+        assert 0 < relmse < 10 and eff > 0, (label, relmse, eff)
+        assert eff == pytest.approx(1 / (relmse * seconds), rel=2e-2)
+    assert float(rows[0][5]) == 1.0
+    assert "reference: MC tree, 256 spp, rendered" in text
+
+
+@pytest.mark.slow
+def test_demo_writes_images_and_results(demo_run):
+    code, _, out = demo_run
+    assert code == 0
+    results = json.loads((out / "results.json").read_text())
+    assert [r["name"] for r in results["rows"]] == list(ESTIMATORS)
+    assert results["resolution"] == [8, 8] and results["seconds_per_estimator"] == 0.2
+    ref = io.read_exr(results["reference"]["path"])
+    assert ref.shape == (8, 8, 3) and np.all(np.isfinite(ref)) and ref.mean() > 0
+    assert 0 < results["reference"]["noise_floor"] < 1
+    for r in results["rows"]:
+        img = io.read_exr(out / f"{r['name']}.exr")
+        assert img.shape == (8, 8, 3) and np.all(np.isfinite(img))
+        assert (out / f"{r['name']}.png").stat().st_size > 0
+        assert r["relmse"] > 0 and r["seconds"] >= 0.2 and r["compile_seconds"] >= 0
+    assert (out / "reference.png").is_file()
+    assert not list(out.rglob("*.partial.npz")), "the reference checkpoint is left behind"
+    assert not (out / "cache" / "xla").exists()
+
+
+@pytest.mark.slow
+def test_demo_reuses_the_cached_reference(demo_run, capsys):
+    _, _, out = demo_run
+    exr = reference_path(out, "cornell-box:lights=1494", (8, 8), 256, 0)
+    before = exr.stat().st_mtime_ns
+    # Compiled programs are still in memory, so this costs a few renders of 8x8 pixels.
+    rows = run_demo(out, 0.2, (8, 8), progress=False, estimators=["mc-tree", "rmc-o1"], reference_spp=256)
+    assert exr.stat().st_mtime_ns == before
+    assert "reused" in capsys.readouterr().out
+    assert [r["name"] for r in rows] == ["mc-tree", "rmc-o1"] and rows[0]["speedup"] == 1.0
+    assert json.loads((out / "results.json").read_text())["reference"]["reused"] is True
+
+
+def test_format_table_columns():
+    rows = [{"label": "MC uniform", "spp": 128, "seconds": 2.0, "relmse": 0.5, "efficiency": 1.0},
+            {"label": "MC tree", "spp": 64, "seconds": 2.5, "relmse": 0.1, "efficiency": 4.0}]
+    lines = format_table(rows).splitlines()
+    assert lines[0].split() == ["estimator", "spp", "seconds", "relMSE", "efficiency", "speed-up"]
+    assert ROW.match(lines[3]).groups()[5] == "4.00"
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"seconds_per_estimator": 0}, "positive number of seconds"),
+    ({"estimators": ["mcv"]}, "unknown estimator"),
+    ({"reference_spp": 0}, "positive integer"),
+    ({"resolution": (0, 8)}, "resolution must be positive"),
+])
+def test_bad_arguments_fail_before_rendering(tmp_path, kwargs, message):
+    with pytest.raises(RenderError, match=message):
+        run_demo(tmp_path / "d", **{"resolution": (4, 4), "progress": False, **kwargs})
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("argv", [["demo", "--seconds", "0"], ["demo", "--resolution", "0x8"]])
+def test_cli_rejects_bad_values(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and "Traceback" not in capsys.readouterr().err
