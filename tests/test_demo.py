@@ -42,7 +42,8 @@ def test_demo_prints_one_row_per_estimator(demo_run):
         assert spp >= 64 and spp % 64 == 0, (label, spp)  # whole passes of 64 spp, at least one
         assert 0.2 <= seconds < 10, (label, seconds)  # the budget is met, overrun by at most a pass
         assert 0 < relmse < 10 and eff > 0, (label, relmse, eff)
-        assert eff == pytest.approx(1 / (relmse * seconds), rel=2e-2)
+        # seconds are printed to 0.01 s, so at 0.2 s up to 2.5% off; results.json is checked exactly below
+        assert eff == pytest.approx(1 / (relmse * seconds), rel=3e-2)
     assert float(rows[0][5]) == 1.0
     assert "reference: MC tree, 256 spp, rendered" in text
 
@@ -62,6 +63,7 @@ def test_demo_writes_images_and_results(demo_run):
         assert img.shape == (8, 8, 3) and np.all(np.isfinite(img))
         assert (out / f"{r['name']}.png").stat().st_size > 0
         assert r["relmse"] > 0 and r["seconds"] >= 0.2 and r["compile_seconds"] >= 0
+        assert r["efficiency"] == pytest.approx(1 / (r["relmse"] * r["seconds"]), rel=1e-5)
     assert (out / "reference.png").is_file()
     assert not list(out.rglob("*.partial.npz")), "the reference checkpoint is left behind"
     assert not (out / "cache" / "xla").exists()
