@@ -117,7 +117,8 @@ def render_reference(scene, estimator, *, key, spp: int, out: Path, config: dict
     """A high-spp render in passes, resumable: after each pass the sums go to `out`.partial.npz.
 
     Re-running with the same `config` (scene spec, estimator, seed, resolution, spp) resumes from
-    the checkpoint; a different config starts over. The checkpoint is removed when done.
+    the checkpoint; a different config starts over. The caller removes the checkpoint once it has
+    written the result (so a failed write can still resume).
     """
     from . import io
 
