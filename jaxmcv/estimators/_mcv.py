@@ -1,0 +1,407 @@
+"""Adaptive multiple control variates (Xu & Wang 2025, §4–5; DESIGN §2): one polynomial CV per
+light cluster of each pixel.
+
+Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixel kernels
+`allocate` and `MCV.pixel` are vmapped):
+
+1. Regime (static, from the scene's light count N): N ≤ ``per_light_max``: one cluster per light
+   with V_i = 1/N (paper §5.2 case 1; the light is the cluster, p(l | c) = 1). Otherwise the
+   light-tree regime below.
+2. Clusters (`_clusters`): M = ``rep_points`` sub-pixel centres, a primary hit and a `light_cut`
+   (``max_cut``, ``threshold``) at each, merged into the cuts' common refinement (a partition of all
+   lights), capped at ``max_clusters`` by merging upward, weighted by Eqs. 25–26 with the floor
+   V ← (1 − floor) V + floor / C. A pixel whose rep points all miss (or see no importance) gets
+   the root as its one cluster, i.e. plain light-tree MC for any of its samples that do hit, so
+   it stays unbiased even where a sub-pixel object slips between the rep points.
+3. Allocation (u[CLUSTER]): "random": c_s = inverse CDF of V at u_s[CLUSTER] (the paper);
+   "stratified": systematic sampling, c_s = inverse CDF at (s + ξ)/S with ξ = u_0[CLUSTER], so
+   cluster c gets ⌊V_c S⌋ or ⌈V_c S⌉ samples. V is used as the widths of the float CDF that is
+   actually inverted (these are the exact selection probabilities, up to the uniforms' rounding).
+4. Light: l_s = tree `sample` from the cluster's node with u[LIGHT_CHOICE] at the sample's own
+   shading point, pmf p(l | c); F̂ from `light_contribution`; y_s = Y(F̂_s) / p(l_s | c_s) estimates
+   F_c (Eq. 22). Primary misses give y = 0 and keep their place in the cluster counts; direct
+   emission Le is averaged over all S samples separately.
+5. Per-cluster CV (Eqs. 13–14, G = ∫g = c[0]) over ``basis_dims`` with `sgd_fit` (one pass at
+   ``lr``, the paper) or `fit_ls`, only for clusters with at least ``min_samples_factor`` · K samples
+   in the fit (DESIGN §2; with cross_fit each half needs that many), else the cluster's plain mean.
+   cross_fit: fit on one half (rank parity), evaluate the residual on the other, swap.
+   Unbiased combination, L̂ = Σ_c ⟨F_c⟩ (Eq. 16 with v_c = V_c, since y divides by p(l | c) only):
+   - random: ⟨F_c⟩ = CV_c / P(n_c ≥ 1), P(n_c ≥ 1) = 1 − (1 − V_c)^S, and 0 when n_c = 0;
+   - stratified: clusters with V_c S ≥ 1 + 8 ε S (they always get ≥ 1 sample; the margin covers the
+     CDF's float rounding) use CV_c; the others (0 or 1 samples, or 1–2 within the margin) use the
+     Horvitz–Thompson form (1/(S V_c)) Σ_{s∈c} y_s, which is unbiased for any V_c.
+   Each CV_c is unbiased given n_c with cross_fit (exactly) and nearly so without (the paper's
+   same-sample fit; its bias is measured in tests/test_mcv.py).
+6. RGB (paper §6): rgb = (plain / Y(plain)) · L̂ + mean Le, where plain is the same HT / stratified
+   combination of the RGB values without CVs; where Y(plain) ≤ the smallest normal float (no light
+   reached the pixel) the plain estimate is used, so such a pixel is exactly 0 plus its Le.
+7. Variance (an approximation, documented): Var(L̂) ≈ Σ_c Var_c with s²_c the sample variance of
+   a cluster's residuals y − α g (ddof 1; 0 for n_c = 1) and, for stratified CV clusters,
+   s²_c / (S V_c) (Eq. 10 with n_c = S V_c, so that it is differentiable in V), for HT clusters
+   Σ_{s∈c} y_s² (1 − π_c)/π_c² (π_c = S V_c, the Poisson-sampling HT variance estimate), and for
+   random allocation, where n_c ≥ 1, (⟨CV_c⟩² (1 − P_c)/P_c + s²_c / n_c) / P_c (the binomial count
+   included; weighted by 1/P_c as the estimate is). RGB variance: Var(L̂) · (plain / Y(plain))²
+   + Var(Le)/S (the colour ratio treated as fixed).
+
+Stats per pixel: ``num_clusters``, ``merged`` (1 where the cap had to merge), ``mean_cut_size``
+(over the rep points with a hit; 0 in the per-light regime), ``fitted_clusters`` (clusters whose CV
+was fitted) and ``empty_clusters`` (clusters with V > 0 that got no sample).
+
+Cluster cap and memory. The coefficient state is C × K per pixel (C = cluster slots). With
+``max_clusters=None``, `MCV.prepare(scene)` (or `resolve_max_clusters`) runs the rep-point merge
+over every pixel of the scene's image (a jitted, tiled pass: rep points and cuts only) and sets C to
+the largest count found, so no pixel of that image ever merges. An estimator that is still
+unresolved when `estimate` runs uses the worst case min(M (max_cut − 1) + 1, N) (241 slots at the
+defaults with N ≥ 241): correct, just larger. Measured (float32, K = 4 coefficients at order 1):
+cornell-box with 1494 lights at 32×32 resolves to 34 slots against the bound 241 (the paper's
+Table 1 reports 4–33 clusters), i.e. 544 B instead of 3.9 kB of coefficients per pixel, 36 MB
+instead of 253 MB for a 256² image at that count; cornell-box with 40 lights at 6×6 resolves to 26 against 40 (printed
+by tests/test_clusters.py). ``max_clusters`` set explicitly below the need
+merges (a stat counts where).
+
+Differentiable: ``lr`` (SGD), ``alpha``, ``floor`` and ``importance_power`` (w ↦ w^γ in Eq. 25)
+are traced leaves. Gradients flow through the fits and through V's HT / P(n ≥ 1) factors and the
+variance estimate, not through the discrete allocation, cut or merge decisions (``threshold`` is
+traced too so that sweeping it does not recompile, but it has no gradient). With stratified
+allocation the estimate itself depends on V only through its Horvitz–Thompson clusters; the
+variance estimate (s²_c / (S V_c)) carries the V-gradient a weight tuner wants.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ..integrand import light_contribution, primary, raster_positions
+from ..lights._cut import light_cut
+from ..lights._tree import sample as tree_sample
+from ..sampling import CLUSTER, LIGHT_CHOICE, SAMPLERS
+from ._basis import Basis, features
+from ._clusters import max_clusters_bound, partition, max_open, pixel_clusters, rep_offsets
+from ._regression import DEFAULT_RIDGE, crossfit_masks, cv_estimate, fit_ls, sgd_fit
+from ._rmc import BASIS_DIMS, SOLVERS, luminance
+
+ALLOCATIONS = ("stratified", "random")
+RESOLVE_TILE = 1024  # pixels per tile of the resolve pass
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _concrete(v) -> float | None:
+    """A Python float for a concrete scalar, None for a tracer (no validation under a transform)."""
+    try:
+        return float(v)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return None
+
+
+def _traced(v):
+    return jnp.asarray(v, jnp.result_type(float))
+
+
+def allocate(V: Float[Array, " C"], u: Float[Array, " S"], allocation: str
+             ) -> tuple[Int[Array, " S"], Float[Array, " C"]]:
+    """One pixel's cluster per sample, and the selection probabilities actually used.
+
+    Returns (c (S,), V_eff (C,)), V_eff the widths of the float CDF (Σ = 1 exactly at its end).
+    """
+    S, C = u.shape[0], V.shape[0]
+    cs = jnp.cumsum(V)
+    cdf = cs / jnp.where(cs[-1] > 0, cs[-1], 1.0)          # trailing padding: exactly 1
+    V_eff = jnp.diff(jnp.concatenate([jnp.zeros((1,), cdf.dtype), cdf]))
+    if allocation == "random":
+        t = u
+    else:
+        t = (jnp.arange(S, dtype=u.dtype) + u[0]) / S    # systematic: one ξ per pixel
+    c = jnp.clip(jnp.searchsorted(jax.lax.stop_gradient(cdf), t, side="right"), 0, C - 1)
+    return c.astype(jnp.int32), V_eff
+
+
+def _prob_any(V, S: int):
+    """P(n_c ≥ 1) = 1 − (1 − V)^S under random allocation, stable for small V, 1 at V = 1."""
+    full = V >= 1
+    Vs = jnp.where(full, 0.5, jnp.clip(V, 0.0, 1.0))
+    return jnp.where(full, 1.0, -jnp.expm1(S * jnp.log1p(-Vs)))
+
+
+def _safe_div(x, d):
+    ok = d > 0
+    return jnp.where(ok, x / jnp.where(ok, d, 1.0), 0.0)
+
+
+class MCV(eqx.Module):
+    """Adaptive multiple control variates (module docstring).
+
+    order: total degree of each cluster's polynomial (static, 0..6). solver: "sgd" (one pass,
+    batch 1, learning rate ``lr``, the paper) or "ls" (ridge ``ridge``). rep_points: M, a perfect
+    square. max_cut, threshold: the `light_cut` knobs (threshold relative to the cut's total
+    importance; 0.02 stops splitting once every node's error bound is within 2% of it).
+    max_clusters: None (resolve with `prepare`) or the cluster cap. allocation: "stratified" or
+    "random". cross_fit: fit on one half, evaluate on the other. per_light_max: scenes with at most
+    this many lights use one cluster per light. min_samples_factor: fit a cluster only with
+    ≥ factor · K samples in the fit. floor: share of V spread uniformly over the pixel's clusters
+    (0.02: each of C clusters keeps ≥ 2%/C). basis_dims: as for `RMC` ("light": u[LIGHT_CHOICE],
+    u[LIGHT_POS]). sampler: "independent" or "stratified". alpha: CV coefficient (1, fixed).
+    importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V).
+    """
+
+    lr: Float[Array, ""]
+    threshold: Float[Array, ""]
+    floor: Float[Array, ""]
+    alpha: Float[Array, ""]
+    importance_power: Float[Array, ""]
+    order: int = eqx.field(static=True)
+    solver: str = eqx.field(static=True)
+    rep_points: int = eqx.field(static=True)
+    max_cut: int = eqx.field(static=True)
+    max_clusters: int | None = eqx.field(static=True)
+    allocation: str = eqx.field(static=True)
+    cross_fit: bool = eqx.field(static=True)
+    per_light_max: int = eqx.field(static=True)
+    min_samples_factor: float = eqx.field(static=True)
+    basis_dims: str = eqx.field(static=True)
+    sampler: str = eqx.field(static=True)
+    ridge: float = eqx.field(static=True)
+
+    def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
+                 threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
+                 cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
+                 floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
+                 importance_power=1.0, ridge: float = DEFAULT_RIDGE):
+        if not _is_int(order) or not 0 <= order <= 6:
+            raise ValueError(f"MCV: order={order!r}; expected an integer 0..6")
+        if solver not in SOLVERS:
+            raise ValueError(f"MCV: solver={solver!r}; expected one of {', '.join(SOLVERS)}")
+        if not _is_int(rep_points) or rep_points < 1:
+            raise ValueError(f"MCV: rep_points={rep_points!r}; expected a positive perfect square")
+        rep_offsets(int(rep_points))  # perfect square
+        if not _is_int(max_cut) or max_cut < 1:
+            raise ValueError(f"MCV: max_cut={max_cut!r}; expected an integer >= 1")
+        if max_clusters is not None and (not _is_int(max_clusters) or max_clusters < 1):
+            raise ValueError(f"MCV: max_clusters={max_clusters!r}; expected None or an integer >= 1")
+        if allocation not in ALLOCATIONS:
+            raise ValueError(f"MCV: allocation={allocation!r}; expected one of {', '.join(ALLOCATIONS)}")
+        if not isinstance(cross_fit, (bool, np.bool_)):
+            raise ValueError(f"MCV: cross_fit={cross_fit!r}; expected True or False")
+        if not _is_int(per_light_max) or per_light_max < 0:
+            raise ValueError(f"MCV: per_light_max={per_light_max!r}; expected an integer >= 0")
+        if isinstance(min_samples_factor, bool) or not isinstance(min_samples_factor, (int, float, np.number)) \
+                or not 0 <= min_samples_factor < float("inf"):
+            raise ValueError(f"MCV: min_samples_factor={min_samples_factor!r}; expected a finite number >= 0")
+        if basis_dims not in BASIS_DIMS:
+            raise ValueError(f"MCV: basis_dims={basis_dims!r}; expected one of {', '.join(BASIS_DIMS)}")
+        if sampler not in SAMPLERS:
+            raise ValueError(f"MCV: sampler={sampler!r}; expected one of {', '.join(SAMPLERS)}")
+        checks = (("lr", lr, lambda v: v > 0, "> 0"), ("threshold", threshold, lambda v: v >= 0, ">= 0"),
+                  ("floor", floor, lambda v: 0 <= v <= 1, "in [0, 1]"), ("alpha", alpha, lambda v: True, ""),
+                  ("importance_power", importance_power, lambda v: v >= 0, ">= 0"))
+        for name, v, ok, what in checks:
+            if isinstance(v, (bool, str)) or (np.ndim(v) != 0 if not isinstance(v, jax.core.Tracer) else v.ndim != 0):
+                raise ValueError(f"MCV: {name}={v!r}; expected a number {what}".rstrip())
+            c = _concrete(v)
+            if c is not None and not (np.isfinite(c) and ok(c)):
+                raise ValueError(f"MCV: {name}={v!r}; expected a finite number {what}".rstrip())
+        if not ridge > 0:
+            raise ValueError(f"MCV: ridge={ridge!r}; expected > 0")
+        self.lr, self.threshold, self.floor = _traced(lr), _traced(threshold), _traced(floor)
+        self.alpha, self.importance_power = _traced(alpha), _traced(importance_power)
+        self.order, self.solver, self.rep_points, self.max_cut = int(order), solver, int(rep_points), int(max_cut)
+        self.max_clusters = None if max_clusters is None else int(max_clusters)
+        self.allocation, self.cross_fit, self.per_light_max = allocation, bool(cross_fit), int(per_light_max)
+        self.min_samples_factor, self.basis_dims, self.sampler = float(min_samples_factor), basis_dims, sampler
+        self.ridge = float(ridge)
+
+    # -------------------------------------------------------------------------------- config
+    @property
+    def basis(self) -> Basis:
+        return Basis(len(BASIS_DIMS[self.basis_dims]), self.order)
+
+    @property
+    def min_samples(self) -> float:
+        return self.min_samples_factor * self.basis.num_coeffs
+
+    def per_light(self, scene) -> bool:
+        """Whether `scene` is in the one-cluster-per-light regime (static)."""
+        return scene.num_lights <= self.per_light_max
+
+    def num_slots(self, scene) -> int:
+        """Cluster slots C per pixel (static): N per light; else the cap or the worst-case bound."""
+        N = scene.num_lights
+        if self.per_light(scene):
+            return N
+        bound = max_clusters_bound(N, self.rep_points, self.max_cut)
+        return bound if self.max_clusters is None else min(self.max_clusters, bound)
+
+    def with_max_clusters(self, max_clusters: int | None) -> "MCV":
+        new = object.__new__(MCV)
+        for f in self.__dataclass_fields__:
+            object.__setattr__(new, f, getattr(self, f))
+        object.__setattr__(new, "max_clusters", max_clusters)
+        return new
+
+    def prepare(self, scene) -> "MCV":
+        """This estimator with ``max_clusters`` resolved for `scene` (unchanged if already set)."""
+        if self.max_clusters is not None or self.per_light(scene):
+            return self
+        return self.with_max_clusters(resolve_max_clusters(scene, self))
+
+    # -------------------------------------------------------------------------------- stages
+    def rep_raster(self, scene, pixels: Int[Array, " P"]) -> Float[Array, "PM 2"]:
+        """Raster positions of the P pixels' M rep points (sub-pixel centres), (P * M, 2)."""
+        W = scene.resolution[0]
+        off = jnp.asarray(rep_offsets(self.rep_points), jnp.result_type(float))
+        ij = jnp.stack([pixels % W, pixels // W], axis=-1).astype(off.dtype)
+        return (ij[:, None, :] + off[None]).reshape(-1, 2)
+
+    def rep_cuts(self, scene, rs):
+        """Cuts at the rep points' hits ``rs`` (a Surface of P * M points): (cut nodes (P, M, max_cut),
+        hit (P, M), p, n, cut size)."""
+        M = self.rep_points
+        th = jax.lax.stop_gradient(self.threshold)
+        cut = jax.vmap(lambda p, n: light_cut(scene.light_tree, p, n, self.max_cut, th))(rs.p, rs.ns)
+        shp = lambda a: a.reshape((-1, M) + a.shape[1:])  # noqa: E731
+        return shp(cut.nodes), shp(rs.valid), shp(rs.p), shp(rs.ns), shp(cut.size)
+
+    def clusters(self, scene, rs):
+        """The Clusters of P pixels (many-light regime) from their rep points' hits ``rs`` (a
+        Surface of P * M points), and their mean cut size (P,)."""
+        nodes, hit, p, n, size = self.rep_cuts(scene, rs)
+        cl = pixel_clusters(scene.light_tree, nodes, hit, p, n, self.num_slots(scene),
+                            self.importance_power, self.floor)
+        nh = jnp.sum(hit, axis=1)
+        cut_size = _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(p.dtype), nh.astype(p.dtype))
+        return cl, cut_size
+
+    def fit(self, phi, y, cluster, num_clusters: int, mask):
+        if self.solver == "ls":
+            return fit_ls(phi, y, cluster, num_clusters, mask, ridge=self.ridge, min_samples=self.min_samples)
+        return sgd_fit(phi, y, cluster, num_clusters, lr=self.lr, mask=mask, min_samples=self.min_samples)
+
+    def pixel(self, V_eff, c, y, rgb, phi, Le):
+        """One pixel: (rgb (3,), variance (3,), [fitted, empty] cluster counts (2,)) from its S
+        samples (module doc)."""
+        S, C = y.shape[0], V_eff.shape[0]
+        dt = y.dtype
+        seg = lambda x: jax.ops.segment_sum(x, c, num_segments=C)  # noqa: E731
+        n = seg(jnp.ones((S,), dt))
+        alpha, basis = self.alpha.astype(dt), self.basis
+        if self.allocation == "stratified":
+            cv_form = V_eff * S >= 1 + 8 * jnp.finfo(dt).eps * S
+        else:
+            cv_form = V_eff > 0
+        m = cv_form[c]
+        if self.cross_fit:
+            halves = crossfit_masks(c, C, S, m)
+            est, g, fitted = 0.0, jnp.zeros((S,), dt), jnp.zeros((C,), bool)
+            for fit_half, eval_half in (halves, halves[::-1]):
+                coeffs = self.fit(phi, y, c, C, fit_half)
+                n_eval = seg(eval_half.astype(dt))
+                est = est + n_eval * cv_estimate(coeffs, basis, phi, y, alpha, c, eval_half)
+                g = jnp.where(eval_half, jnp.sum(coeffs[c] * phi, -1), g)
+                fitted = fitted | ((seg(fit_half.astype(dt)) >= max(self.min_samples, 1)) & (n_eval > 0))
+            est = _safe_div(est, n)     # the halves' estimates weighted by their counts (Σ = n)
+            fitted = cv_form & fitted
+        else:
+            coeffs = self.fit(phi, y, c, C, m)
+            est = cv_estimate(coeffs, basis, phi, y, alpha, c, m)
+            g = jnp.sum(coeffs[c] * phi, -1)
+            fitted = cv_form & (n >= max(self.min_samples, 1))
+        # residual variance per cluster (ddof 1)
+        r = y - alpha * g
+        r_mean = _safe_div(seg(r), n)
+        s2 = _safe_div(seg((r - r_mean[c]) ** 2), n - 1)
+        sum_y, sum_rgb = seg(y), seg(rgb)
+        mean_rgb = _safe_div(sum_rgb, n[:, None])
+        if self.allocation == "stratified":
+            pi = V_eff * S
+            F = jnp.where(cv_form, est, _safe_div(sum_y, pi))
+            plain = jnp.where(cv_form[:, None], mean_rgb, _safe_div(sum_rgb, pi[:, None]))
+            var = jnp.where(cv_form, _safe_div(s2, pi),                           # Eq. 10, n_c = S V_c
+                            _safe_div(seg(y * y) * jnp.maximum(1 - pi, 0.0), pi * pi))
+        else:
+            P = _prob_any(V_eff, S)
+            got = n >= 1
+            F = jnp.where(got, _safe_div(est, P), 0.0)
+            plain = jnp.where(got[:, None], _safe_div(mean_rgb, P[:, None]), 0.0)
+            var = jnp.where(got, _safe_div(_safe_div(est * est * (1 - P), P) + _safe_div(s2, n), P), 0.0)
+        Y_est, plain = jnp.sum(F), jnp.sum(plain, axis=0)
+        var_Y = jnp.sum(var)
+        Yp = luminance(plain)
+        ok = Yp > jnp.finfo(dt).tiny
+        ratio = jnp.where(ok, plain / jnp.where(ok, Yp, 1.0), 0.0)
+        light = jnp.where(ok, ratio * Y_est, plain)
+        Le_mean = jnp.mean(Le, axis=0)
+        var_Le = jnp.sum((Le - Le_mean) ** 2, axis=0) / max(S - 1, 1) / S
+        counts = jnp.stack([jnp.sum(fitted), jnp.sum((V_eff > 0) & (n == 0))]).astype(jnp.int32)
+        return light + Le_mean, var_Y * ratio ** 2 + var_Le, counts
+
+    def estimate(self, scene, pixels, u):
+        """The estimator protocol (jaxmcv.render): (rgb (P, 3), variance (P, 3), stats {name: (P,)})."""
+        P, S, D = u.shape
+        N = scene.num_lights
+        uf = u.reshape(P * S, D)
+        raster = raster_positions(jnp.repeat(pixels, S), uf, scene.resolution[0])
+        if self.per_light(scene):
+            surf = primary(scene, raster)
+        else:  # one wavefront for the samples and the rep points (one tracer in the program)
+            both = primary(scene, jnp.concatenate([raster, self.rep_raster(scene, pixels).astype(raster.dtype)]))
+            surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
+            rs = jax.tree_util.tree_map(lambda a: a[P * S:], both)
+        if self.per_light(scene):
+            V = jnp.full((P, N), 1.0 / N, uf.dtype)
+            c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(V, u[:, :, CLUSTER])
+            light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
+            stats = dict(num_clusters=jnp.full((P,), N, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
+                         mean_cut_size=jnp.zeros((P,), uf.dtype))
+        else:
+            cl, cut_size = self.clusters(scene, rs)
+            c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(cl.V, u[:, :, CLUSTER])
+            node = jnp.take_along_axis(cl.nodes, c, axis=1).reshape(-1)
+            light, pmf = jax.vmap(lambda p, n, ul, k: tree_sample(scene.light_tree, p, n, ul, k))(
+                surf.p, surf.ns, uf[:, LIGHT_CHOICE], jnp.maximum(node, 0))
+            stats = dict(num_clusters=cl.count, merged=cl.merged.astype(jnp.int32), mean_cut_size=cut_size)
+        ls = light_contribution(scene, surf, light, uf)
+        inv = _safe_div(jnp.ones_like(pmf), pmf)
+        rgb = ls.F * inv[:, None]
+        y = luminance(rgb)
+        x = uf[:, jnp.asarray(BASIS_DIMS[self.basis_dims])]
+        phi = jax.vmap(features, in_axes=(None, 0))(self.basis, x)
+        shp = lambda a: a.reshape((P, S) + a.shape[1:])  # noqa: E731
+        out, var, counts = jax.vmap(self.pixel)(V_eff, c, shp(y), shp(rgb), shp(phi), shp(surf.Le))
+        stats["fitted_clusters"], stats["empty_clusters"] = counts[:, 0], counts[:, 1]
+        return out, var, stats
+
+
+@functools.partial(jax.jit, static_argnames=("tile",))
+def _max_count(scene, mcv: MCV, pixels, tile: int):
+    N, M, L = scene.num_lights, mcv.rep_points, mcv.max_cut
+    osz, bound = max_open(N, M, L), max_clusters_bound(N, M, L)
+
+    def one_tile(pix):
+        nodes, hit, _, _, _ = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
+        _, _, count = jax.vmap(lambda c, h: partition(scene.light_tree, c, h, osz, bound))(nodes, hit)
+        return jnp.max(count)
+
+    return jnp.max(jax.lax.map(one_tile, pixels.reshape(-1, tile)))
+
+
+def resolve_max_clusters(scene, mcv: MCV) -> int:
+    """The largest cluster count of any pixel of `scene`'s image (before any cap), by a jitted,
+    tiled pass over the rep points and their cuts only; N in the per-light regime."""
+    N = scene.num_lights
+    if mcv.per_light(scene):
+        return N
+    from ..render import _for_jit
+
+    W, H = scene.resolution
+    num = W * H
+    tile = min(RESOLVE_TILE, num)
+    pixels = jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1)
+    return int(_max_count(_for_jit(scene), mcv.with_max_clusters(None), pixels, tile))

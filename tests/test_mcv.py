@@ -1,0 +1,408 @@
+"""MCV, the adaptive multiple control variates estimator (jaxmcv.estimators._mcv).
+
+Oracles: an exhaustive sum over every light at every primary sample (unbiased reference), RMC and a
+hand-computed stratified MC on the same samples (reductions), exact zeros where every sample is
+occluded, and central finite differences in float64 (a subprocess started with the module, since
+jax_enable_x64 is global).
+
+Statistics: a render's estimate averaged over R independent keys; its standard error comes from
+the spread over the keys, the reference's from its own samples. Aggregates over all pixels must lie
+within 3 standard errors, single pixel-channels within 5 (108 of them: a Gaussian exceeds 5σ
+somewhere with probability < 1e-4).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmcv
+from jaxmcv.estimators._basis import features
+from jaxmcv.estimators._mcv import MCV, allocate
+from jaxmcv.estimators._rmc import RMC, luminance
+from jaxmcv.integrand import light_contribution, primary, raster_positions
+from jaxmcv.render import render
+from jaxmcv.sampling import CLUSTER, DIM, pixel_samples
+from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
+
+SPP, KEYS = 32, 48
+# The statistical configuration: K = 4 (order 1 over 3 dims), fit from 4 samples (8 with cross-fit)
+# so that at 32 spp both fitted clusters and clusters without samples occur.
+STAT = dict(min_samples_factor=1)
+
+
+# ----------------------------------------------------------------------------- float64 subprocess
+
+_X64_SCRIPT = r"""
+import json, jax
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx, jax.numpy as jnp
+from jaxmcv.estimators._basis import features
+from jaxmcv.estimators._mcv import MCV, allocate
+from jaxmcv.sampling import CLUSTER, DIM
+out = {}
+m = MCV(solver="sgd", lr=0.05, min_samples_factor=1)
+keys = jax.random.split(jax.random.key(0), 8)
+def one(mm, V, key):
+    u = jax.random.uniform(key, (32, DIM))
+    c, Ve = allocate(V, u[:, CLUSTER], "stratified")
+    y = (1 + jnp.arange(4.0))[c] * 3 * u[:, 2] ** 2 * (1 + u[:, 3])
+    phi = jax.vmap(features, in_axes=(None, 0))(mm.basis, u[:, jnp.array([2, 3, 4])])
+    o, v, _ = mm.pixel(Ve, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi, jnp.zeros((32, 3)))
+    return jnp.sum(o) + jnp.sum(v)
+def loss(lr, V):
+    return jnp.sum(jax.vmap(lambda k: one(eqx.tree_at(lambda e: e.lr, m, lr), V, k))(keys))
+f = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+V = jnp.array([0.5, 0.3, 0.18, 0.02])   # the last cluster: V S = 0.64, Horvitz-Thompson
+v, (g, gV) = f(0.05, V)
+h = 1e-6
+fd = (f(0.05 + h, V)[0] - f(0.05 - h, V)[0]) / (2 * h)
+out["kernel"] = dict(dtype=str(v.dtype), grad=float(g), fd=float(fd), grad_V=[float(t) for t in gV])
+try:
+    import jaxmcv
+    from jaxmcv.render import render
+    s = jaxmcv.load_scene("lit-plane:lights=2", resolution=(2, 2))
+    mr = MCV(lr=0.05, min_samples_factor=1)
+    def rloss(lr):
+        r = render(s, eqx.tree_at(lambda e: e.lr, mr, lr), spp=32, key=jax.random.key(4))
+        return jnp.sum(r.rgb) + 1e-3 * jnp.sum(r.variance)
+    fr = jax.jit(jax.value_and_grad(rloss))
+    v, g = fr(0.05)
+    fd = (fr(0.05 + h)[0] - fr(0.05 - h)[0]) / (2 * h)
+    out["render"] = dict(dtype=str(v.dtype), grad=float(g), fd=float(fd))
+except Exception as e:
+    out["render"] = dict(error=f"{type(e).__name__}: {e}"[:400])
+print(json.dumps(out))
+"""
+_X64_PROC = None
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _x64_subprocess():
+    """Start the float64 gradient run (test_grad_lr_matches_finite_differences) with the module."""
+    global _X64_PROC
+    _X64_PROC = subprocess.Popen([sys.executable, "-c", _X64_SCRIPT], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    yield
+    if _X64_PROC.poll() is None:
+        _X64_PROC.kill()
+    _X64_PROC.wait()
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def exhaustive_values(scene, spp, key):
+    """F̂(x_s, l, y_s) for every light l at every primary sample s (the samples `render` uses for
+    this key and spp): (P, S, N, 3), and each sample's Le (P, S, 3). Adapted from test_render_mc."""
+    W, H = scene.resolution
+    pix = jnp.arange(W * H)
+    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), spp))(pix).reshape(-1, DIM)
+    surf = primary(scene, raster_positions(jnp.repeat(pix, spp), u, W))
+
+    def per_light(_, l):
+        return None, light_contribution(scene, surf, jnp.full(u.shape[0], l), u).F
+
+    _, F = jax.lax.scan(per_light, None, jnp.arange(scene.num_lights))       # (N, P*S, 3)
+    return jnp.moveaxis(F, 0, 1).reshape(W * H, spp, -1, 3), surf.Le.reshape(W * H, spp, 3)
+
+
+_exhaustive = jax.jit(exhaustive_values, static_argnums=1)
+
+
+def scaled(scene, s):
+    """The scene with every emitter's radiance (and the tree's power) times s."""
+    return eqx.tree_at(lambda sc: (sc.lights.L, sc.lights.power, sc.light_tree.phi), scene,
+                       (scene.lights.L * s, scene.lights.power * s, scene.light_tree.phi * s))
+
+
+def renders(scene, est, spp, keys):
+    """rgb (R, H, W, 3) over keys, plus the first render's Estimate."""
+    out = [render(scene, est, spp=spp, key=jax.random.key(int(k))) for k in keys]
+    return np.stack([np.asarray(e.rgb, np.float64) for e in out]), out[0]
+
+
+REF_SPP, REF_KEY = 256, 12345
+
+
+@pytest.fixture(scope="module")
+def cornell():
+    return jaxmcv.load_scene("cornell-box:lights=40,seed=5", resolution=(6, 6))
+
+
+@pytest.fixture(scope="module")
+def reference(cornell):
+    """Exhaustive-sum reference of the 6x6 cornell box: mean (H, W, 3), variance of the mean, the
+    variance of each pixel's channel sum, and the per-light values F (P, S, N, 3), Le (P, S, 3)."""
+    F, Le = (np.asarray(x, np.float64) for x in _exhaustive(cornell, REF_SPP, jax.random.key(REF_KEY)))
+    v = F.sum(axis=2) + Le                                                  # (P, S, 3)
+    W, H = cornell.resolution
+    mean = v.mean(1).reshape(H, W, 3)
+    var = (v.var(1, ddof=1) / v.shape[1]).reshape(H, W, 3)
+    var_sum = (v.sum(-1).var(1, ddof=1) / v.shape[1]).reshape(H, W)
+    return mean, var, var_sum, F, Le
+
+
+@pytest.fixture(scope="module")
+def crossfit_runs(cornell):
+    """Cross-fitted LS, stratified allocation, KEYS renders at SPP."""
+    est = MCV(solver="ls", cross_fit=True, **STAT)     # unresolved: the bound (40 = N) slots
+    rgb, first = renders(cornell, est, SPP, range(KEYS))
+    return est, rgb, first
+
+
+def check_unbiased(rgb, reference, what):
+    """rgb (R, H, W, 3) from independent keys against the reference; returns (z_agg, worst z)."""
+    ref, ref_var, ref_var_sum = reference[:3]
+    R = rgb.shape[0]
+    mean = rgb.mean(0)
+    var = rgb.var(0, ddof=1) / R + ref_var
+    z = (mean - ref) / np.sqrt(np.maximum(var, 1e-30))
+    agg = rgb.sum(axis=(1, 2, 3))                        # per key; channels and pixels correlate
+    z_agg = (agg.mean() - ref.sum()) / math.sqrt(agg.var(ddof=1) / R + ref_var_sum.sum())
+    print(f"\n{what}: aggregate {z_agg:+.2f} SE, worst pixel-channel {np.abs(z).max():.2f} SE, "
+          f"relative bias {(mean.sum() - ref.sum()) / ref.sum():+.4f}")
+    assert abs(z_agg) < 3, f"{what}: aggregate error {z_agg:.2f} standard errors"
+    assert np.abs(z).max() < 5, f"{what}: worst pixel {np.abs(z).max():.2f} standard errors"
+    return z_agg, np.abs(z).max()
+
+
+# ----------------------------------------------------------------------------- unbiasedness, bias
+
+@pytest.mark.slow
+def test_unbiased_crossfit_stratified(cornell, crossfit_runs, reference):
+    """Cross-fitted CVs with stratified allocation match the exhaustive sum on a box with
+    occluders, with clusters that get no samples (Horvitz–Thompson) and fitted clusters present."""
+    est, rgb, first = crossfit_runs
+    stats = {k: np.asarray(v) for k, v in first.stats.items()}
+    assert stats["empty_clusters"].sum() > 0 and stats["fitted_clusters"].sum() > 0
+    assert np.all(stats["num_clusters"] <= est.num_slots(cornell)) and not stats["merged"].any()
+    var = np.asarray(first.variance)
+    assert np.all(np.isfinite(var)) and np.all(var >= 0)
+    check_unbiased(rgb, reference, "cross-fit LS, stratified")
+
+
+@pytest.mark.slow
+def test_same_sample_bias_is_measured(cornell, reference, crossfit_runs):
+    """The paper's estimator (random allocation, one same-sample SGD pass): its bias is printed next
+    to the RMSE of one render and cross-fit's bias, and asserted finite and below that RMSE."""
+    ref = reference[0]
+    est = MCV(allocation="random", **STAT)
+    rgb, first = renders(cornell, est, SPP, range(KEYS))           # the same keys as cross-fit
+    assert np.asarray(first.stats["empty_clusters"]).sum() > 0
+    R = rgb.shape[0]
+    scale = ref.sum()
+    bias = (rgb.mean(0).sum() - scale) / scale
+    se = rgb.sum(axis=(1, 2, 3)).std(ddof=1) / math.sqrt(R) / scale
+    rmse = math.sqrt(np.mean((rgb - ref) ** 2)) / np.sqrt(np.mean(ref ** 2))
+    cf = crossfit_runs[1]
+    cf_bias = (cf.mean(0).sum() - scale) / scale
+    cf_se = cf.sum(axis=(1, 2, 3)).std(ddof=1) / math.sqrt(R) / scale
+    cf_rmse = math.sqrt(np.mean((cf - ref) ** 2)) / np.sqrt(np.mean(ref ** 2))
+    px = (rgb.mean(0) - ref).sum(-1) / np.maximum(ref.sum(-1), 1e-6)
+    print(f"\nsame-sample SGD, random allocation: bias {bias:+.4f} ± {se:.4f} (relative, all pixels), "
+          f"worst pixel {px.flat[np.abs(px).argmax()]:+.3f}; relative RMSE of one render {rmse:.3f}. "
+          f"Cross-fit LS, stratified: bias {cf_bias:+.4f} ± {cf_se:.4f}, RMSE {cf_rmse:.3f} "
+          f"({SPP} spp, {R} keys, reference {REF_SPP} spp)")
+    assert np.all(np.isfinite(rgb))
+    assert abs(bias) < rmse
+
+
+def _synthetic(m: MCV, V, F, S, key):
+    """One synthetic pixel: clusters with known sums F_c, y = F_c · 3 u² (E = F_c) drawn by
+    `allocate`; returns the luminance estimate."""
+    u = jax.random.uniform(key, (S, DIM))
+    c, V_eff = allocate(V, u[:, CLUSTER], m.allocation)
+    y = F[c] * 3 * u[:, 2] ** 2
+    phi = jax.vmap(features, in_axes=(None, 0))(m.basis, u[:, jnp.array([2, 3, 4])])
+    rgb = y[:, None] * jnp.array([1.0, 1.0, 1.0])
+    out, var, _ = m.pixel(V_eff, c, y, rgb, phi, jnp.zeros((S, 3)))
+    return luminance(out), jnp.all(jnp.isfinite(var))
+
+
+def test_kernel_unbiased_for_both_allocations():
+    """The per-pixel kernel on synthetic clusters (V·S from 8 down to 0.16, so CV, mean and HT forms
+    all occur; rare clusters are the brightest): cross-fit is unbiased within 3 SE for both
+    allocations, at 16 and at 1 sample; the (default) same-sample bias is printed."""
+    V = jnp.array([0.5, 0.3, 0.1, 0.06, 0.03, 0.01])
+    F = jnp.array([1.0, 1.0, 2.0, 3.0, 5.0, 8.0])
+    truth = float(F.sum())
+    keys = jax.random.split(jax.random.key(5), 4096)
+    lines = []
+    # (At S = 1 both allocations coincide: t = ξ = u_0, and P(n_c >= 1) = V_c = π_c.)
+    for alloc, cross, S in (("stratified", True, 16), ("random", True, 16), ("stratified", True, 1),
+                            ("stratified", False, 16)):
+        m = MCV(solver="ls", allocation=alloc, cross_fit=cross, min_samples_factor=1)
+        est, ok = jax.jit(jax.vmap(lambda k, m=m, S=S: _synthetic(m, V, F, S, k)))(keys)
+        est = np.asarray(est, np.float64)
+        assert np.all(np.isfinite(est)) and np.all(np.asarray(ok))
+        z = (est.mean() - truth) / (est.std(ddof=1) / math.sqrt(len(est)))
+        lines.append(f"{alloc:10s} cross_fit={cross!s:5s} S={S:2d}: bias {est.mean() / truth - 1:+.4f} "
+                     f"({z:+.2f} SE), rel. RMSE {np.sqrt(np.mean((est - truth) ** 2)) / truth:.3f}")
+        if cross:
+            assert abs(z) < 3, lines[-1]
+    print("\n" + "\n".join(lines))
+
+
+# ----------------------------------------------------------------------------- reductions
+
+def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
+    """max_clusters=1 on 10^4 lights: every pixel's clusters (up to 241) merge upward into the root,
+    and one cluster sampled by the light tree is RMC with the same basis and light_sampler="tree",
+    on the same samples (lit-plane: no emitter in view, so Le = 0)."""
+    scene = jaxmcv.load_scene("lit-plane:lights=10000,seed=1", resolution=(4, 4))
+    P, S = 16, 16
+    pixels = jnp.arange(P, dtype=jnp.int32)
+    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(jax.random.key(3), p), S))(pixels)
+    f = jax.jit(lambda sc, e, pix, uu: e.estimate(sc, pix, uu))
+    mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light")
+    rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree")
+    a, va, stats = f(scene, mcv, pixels, u)
+    b, vb, _ = f(scene, rmc, pixels, u)
+    assert np.all(np.asarray(stats["num_clusters"]) == 1) and np.asarray(stats["merged"]).all()
+    assert np.asarray(stats["fitted_clusters"]).sum() == P
+    assert np.all(np.isfinite(np.asarray(a))) and np.asarray(a).sum() > 0
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(va), np.asarray(vb), rtol=2e-4, atol=1e-9)
+
+
+def test_per_light_order0_is_stratified_mc(cornell, reference):
+    """Per-light clusters (N <= per_light_max) with order 0: the estimate is stratified MC over the
+    lights, computed here by hand from the same samples (systematic allocation (s + ξ)/S) and the
+    exhaustive per-light values of the reference run (same key, same spp)."""
+    key = jax.random.key(REF_KEY)
+    est = render(cornell, MCV(order=0, per_light_max=64), spp=REF_SPP, key=key)
+    F, Le = reference[3], reference[4]
+    P, S, N, _ = F.shape
+    u = np.asarray(jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), S))(jnp.arange(P)))
+    hand = Le.mean(axis=1)
+    for p in range(P):
+        c = np.floor((np.arange(S) + u[p, 0, CLUSTER]) / S * N).astype(int)
+        for light in range(N):
+            hand[p] += F[p, c == light, light].mean(axis=0)
+    np.testing.assert_allclose(np.asarray(est.rgb).reshape(P, 3), hand, rtol=1e-4, atol=1e-6)
+    assert np.all(np.asarray(est.stats["num_clusters"]) == N)
+
+
+# ----------------------------------------------------------------------------- extremes
+
+def test_radiance_scale_tiny_and_huge(cornell, crossfit_runs):
+    """Scaling every emitter by 1e-8 or 1e8 scales the estimate (same compile as the cross-fit
+    runs): finite, and equal to the scaled base image to float tolerance."""
+    est, rgb, first = crossfit_runs
+    base, base_var = rgb[0], np.asarray(first.variance, np.float64)
+    for s in (1e-8, 1e8):
+        e = render(scaled(cornell, s), est, spp=SPP, key=jax.random.key(0))
+        out, var = np.asarray(e.rgb, np.float64), np.asarray(e.variance, np.float64)
+        assert np.all(np.isfinite(out)) and np.all(np.isfinite(var)) and np.all(var >= 0)
+        np.testing.assert_allclose(out / s, base, rtol=2e-3, atol=1e-6 * np.abs(base).max())
+        np.testing.assert_allclose(var / s**2, base_var, rtol=1e-2, atol=1e-6 * base_var.max())
+
+
+def _blocked_scene(block_y):
+    """One light at y = 2 over the plane y = 0, and a blocker quad at height ``block_y``: 1 blocks
+    every shadow ray, -3 (under the plane) none. The camera (y = 0.9, looking down) sees only the
+    plane. Both variants have the same array shapes (one compilation)."""
+    plane = RawMesh(np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 4], [-4, 0, 4]], float),
+                    np.array([[0, 2, 1], [0, 3, 2]]), 0, source="plane")
+    blocker = RawMesh(np.array([[-6, block_y, -6], [6, block_y, -6], [6, block_y, 6], [-6, block_y, 6]], float),
+                      np.array([[0, 1, 2], [0, 2, 3]]), 0, source="blocker")
+    lamp = RawMesh(np.array([[-0.1, 2, -0.1], [0.1, 2, -0.1], [0.0, 2, 0.1]], float),
+                   np.array([[0, 1, 2]]), 1, emission=(4.0, 4.0, 4.0), two_sided=True, source="lamp")
+    cam = RawCamera(look_at((0, 0.9, 0), (0, 0, 0), (0, 0, 1)), 90.0, (4, 4))
+    mats = [RawMaterial("diffuse", name="grey", reflectance=(0.5,) * 3),
+            RawMaterial("diffuse", name="black", reflectance=(0, 0, 0))]
+    return build_scene(RawScene([plane, blocker, lamp], mats, cam, source="blocked"))
+
+
+def test_one_light_one_spp_all_occluded():
+    """One light, 1 spp: with every shadow ray blocked the image is exactly 0 with variance 0;
+    without the blocker it is positive and finite."""
+    est = MCV()
+    for block_y, lit in ((1.0, False), (-3.0, True)):
+        scene = _blocked_scene(block_y)
+        assert scene.num_lights == 1
+        e = render(scene, est, spp=1, key=jax.random.key(2))
+        rgb, var = np.asarray(e.rgb), np.asarray(e.variance)
+        assert np.all(np.isfinite(rgb)) and np.all(np.isfinite(var))
+        if lit:
+            assert np.all(rgb.sum(-1) > 0)
+        else:
+            assert np.all(rgb == 0) and np.all(var == 0)
+
+
+# ----------------------------------------------------------------------------- gradients, API
+
+def test_render_grad_lr_float32():
+    """jax.grad of a rendered loss (Σ rgb + 1e-3 Σ variance) w.r.t. lr agrees with central finite
+    differences in float32 (per-light regime, SGD fits of 16 samples per light)."""
+    scene = jaxmcv.load_scene("lit-plane:lights=2", resolution=(2, 2))
+    m = MCV(lr=0.05, min_samples_factor=1)
+
+    def loss(lr):
+        r = render(scene, eqx.tree_at(lambda e: e.lr, m, lr), spp=32, key=jax.random.key(4))
+        return jnp.sum(r.rgb) + 1e-3 * jnp.sum(r.variance)
+
+    f = jax.jit(jax.value_and_grad(loss))
+    v, g = f(jnp.float32(0.05))
+    h = 2e-3
+    fd = (float(f(jnp.float32(0.05 + h))[0]) - float(f(jnp.float32(0.05 - h))[0])) / (2 * h)
+    print(f"\nfloat32 render: d loss / d lr = {float(g):.6g}, finite difference {fd:.6g}")
+    assert np.isfinite(float(g)) and float(g) != 0
+    assert abs(float(g) - fd) <= 2e-2 * abs(fd) + 1e-4
+
+
+@pytest.fixture(scope="module")
+def x64_result():
+    out, err = _X64_PROC.communicate(timeout=600)
+    assert _X64_PROC.returncode == 0, err[-3000:]
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_kernel_grad_lr_float64(x64_result):
+    """float64: d/d lr of the per-pixel kernel (SGD fits, Σ rgb + Σ variance over 8 pixels) equals
+    central finite differences to 1e-6; the gradient w.r.t. the cluster weights V is finite."""
+    r = x64_result["kernel"]
+    print(f"\nfloat64 kernel: {r}")
+    assert r["dtype"] == "float64"
+    assert r["grad"] != 0 and abs(r["grad"] - r["fd"]) <= 1e-6 * abs(r["fd"])
+    assert all(math.isfinite(t) for t in r["grad_V"]) and any(t != 0 for t in r["grad_V"])
+
+
+def test_render_grad_lr_float64(x64_result):
+    """float64 end to end: the rendered loss's d/d lr equals central finite differences."""
+    r = x64_result["render"]
+    print(f"\nfloat64 render: {r}")
+    if "error" in r and "dynamic_slice" in r["error"]:
+        pytest.xfail("the JAX tracer (jaxmcv.geometry._traverse) fails under jax_enable_x64: " + r["error"])
+    assert "error" not in r, r["error"]
+    assert r["dtype"] == "float64" and abs(r["grad"] - r["fd"]) <= 1e-5 * abs(r["fd"])
+@pytest.mark.parametrize("kw, match", [
+    (dict(order=-1), "order"), (dict(order=1.5), "order"), (dict(solver="adam"), "solver"),
+    (dict(rep_points=15), "perfect square"), (dict(rep_points=0), "rep_points"), (dict(max_cut=0), "max_cut"),
+    (dict(max_clusters=0), "max_clusters"), (dict(allocation="greedy"), "allocation"),
+    (dict(cross_fit="yes"), "cross_fit"), (dict(per_light_max=-1), "per_light_max"),
+    (dict(min_samples_factor=-1), "min_samples_factor"), (dict(floor=1.5), "floor"),
+    (dict(lr=0.0), "lr"), (dict(lr=float("nan")), "lr"), (dict(threshold=-0.1), "threshold"),
+    (dict(basis_dims="xyz"), "basis_dims"), (dict(sampler="sobol"), "sampler"),
+    (dict(importance_power=-1), "importance_power"), (dict(lr=[0.1, 0.2]), "lr")])
+def test_bad_arguments(kw, match):
+    with pytest.raises(ValueError, match=match):
+        MCV(**kw)
+
+
+def test_pytree_and_static_fields():
+    """Continuous knobs are traced leaves; what fixes a shape is static."""
+    m = MCV()
+    leaves = jax.tree_util.tree_leaves(m)
+    assert len(leaves) == 5 and all(x.shape == () for x in leaves)
+    assert m.basis.num_coeffs == 4 and m.min_samples == 12
+    assert m.with_max_clusters(7).max_clusters == 7 and m.max_clusters is None
