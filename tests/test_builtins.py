@@ -266,11 +266,8 @@ def test_bad_options(name, options, match):
 
 def test_build_scene_accepts_builtins():
     """The built-ins pass build_scene's validation, with the expected light counts."""
-    try:
-        from jaxmcv.geometry import build_bvh  # noqa: F401
-        from jaxmcv.scene import build_scene
-    except ImportError as err:
-        pytest.skip(f"build_scene is not usable yet: {err}")
+    from jaxmcv.scene import build_scene
+
     for spec, n in (("cornell-box", 2), ("cornell-box:lights=64", 64), ("veach-mis", 5), ("lit-plane:lights=100", 100)):
         scene = build_scene(from_spec(spec))
         assert scene.lights.area.shape[0] == n, spec
