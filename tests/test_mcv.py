@@ -1,9 +1,10 @@
 """MCV, the adaptive multiple control variates estimator (jaxmcv.estimators._mcv).
 
 Oracles: an exhaustive sum over every light at every primary sample (unbiased reference), RMC and a
-hand-computed stratified MC on the same samples (reductions), exact zeros where every sample is
-occluded, and central finite differences in float64 (a subprocess started with the module, since
-jax_enable_x64 is global).
+hand-computed stratified MC on the same samples (reductions), synthetic clusters with known sums
+(the per-pixel kernel), exact zeros where every sample is occluded, and central finite differences
+(two subprocesses started with the module: float64 needs jax_enable_x64, which is global, and
+both compile on the other core while the tests run).
 
 Statistics: a render's estimate averaged over R independent keys; its standard error comes from
 the spread over the keys, the reference's from its own samples. Aggregates over all pixels must lie
@@ -83,19 +84,49 @@ except Exception as e:
     out["render"] = dict(error=f"{type(e).__name__}: {e}"[:400])
 print(json.dumps(out))
 """
-_X64_PROC = None
+# float32, end to end in the light-tree regime with a cap that merges (the lax.cond / while_loop
+# merge path on the reverse pass): d/d(lr, importance_power, floor) of a rendered loss.
+_GRAD_SCRIPT = r"""
+import json, jax
+import equinox as eqx, jax.numpy as jnp, jaxmcv
+from jaxmcv.estimators._mcv import MCV
+from jaxmcv.render import render
+s = jaxmcv.load_scene("cornell-box:lights=12,seed=2", resolution=(3, 3))
+m = MCV(lr=0.05, min_samples_factor=1, max_cut=4, max_clusters=4)
+def loss(knobs):
+    lr, power, floor = knobs
+    e = eqx.tree_at(lambda e: (e.lr, e.importance_power, e.floor), m, (lr, power, floor))
+    r = render(s, e, spp=32, key=jax.random.key(4))
+    return jnp.sum(r.rgb) + 1e-3 * jnp.sum(r.variance), r.stats["merged"].sum()
+f = jax.jit(jax.value_and_grad(loss, has_aux=True))
+x = (jnp.float32(0.05), jnp.float32(1.0), jnp.float32(0.02))
+(v, merged), g = f(x)
+h = 2e-3
+fd = (float(f((x[0] + h, x[1], x[2]))[0][0]) - float(f((x[0] - h, x[1], x[2]))[0][0])) / (2 * h)
+print(json.dumps(dict(dtype=str(v.dtype), merged=int(merged), grad=[float(t) for t in g], fd=fd)))
+"""
+_PROCS = {}
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _x64_subprocess():
-    """Start the float64 gradient run (test_grad_lr_matches_finite_differences) with the module."""
-    global _X64_PROC
-    _X64_PROC = subprocess.Popen([sys.executable, "-c", _X64_SCRIPT], stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+def _subprocesses():
+    """Start the gradient runs (the float64 one needs jax_enable_x64, which is global) as the
+    module begins, so that they compile on the other core while the tests run."""
+    for name, script in (("x64", _X64_SCRIPT), ("grad", _GRAD_SCRIPT)):
+        _PROCS[name] = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE, text=True,
+                                        env=dict(os.environ, JAX_PLATFORMS="cpu"))
     yield
-    if _X64_PROC.poll() is None:
-        _X64_PROC.kill()
-    _X64_PROC.wait()
+    for proc in _PROCS.values():
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+
+
+def _result(name):
+    out, err = _PROCS[name].communicate(timeout=600)
+    assert _PROCS[name].returncode == 0, err[-3000:]
+    return json.loads(out.strip().splitlines()[-1])
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -236,12 +267,17 @@ def test_kernel_unbiased_for_both_allocations():
     F = jnp.array([1.0, 1.0, 2.0, 3.0, 5.0, 8.0])
     truth = float(F.sum())
     keys = jax.random.split(jax.random.key(5), 4096)
-    lines = []
     # (At S = 1 both allocations coincide: t = ξ = u_0, and P(n_c >= 1) = V_c = π_c.)
-    for alloc, cross, S in (("stratified", True, 16), ("random", True, 16), ("stratified", True, 1),
-                            ("stratified", False, 16)):
-        m = MCV(solver="ls", allocation=alloc, cross_fit=cross, min_samples_factor=1)
-        est, ok = jax.jit(jax.vmap(lambda k, m=m, S=S: _synthetic(m, V, F, S, k)))(keys)
+    configs = (("stratified", True, 16), ("random", True, 16), ("stratified", True, 1), ("stratified", False, 16))
+    models = [MCV(solver="ls", allocation=a, cross_fit=x, min_samples_factor=1) for a, x, _ in configs]
+
+    @jax.jit
+    def run(keys):          # one compilation for all four
+        return [jax.vmap(lambda k, m=m, S=S: _synthetic(m, V, F, S, k))(keys)
+                for m, (_, _, S) in zip(models, configs)]
+
+    lines = []
+    for (alloc, cross, S), (est, ok) in zip(configs, run(keys)):
         est = np.asarray(est, np.float64)
         assert np.all(np.isfinite(est)) and np.all(np.asarray(ok))
         z = (est.mean() - truth) / (est.std(ddof=1) / math.sqrt(len(est)))
@@ -254,6 +290,7 @@ def test_kernel_unbiased_for_both_allocations():
 
 # ----------------------------------------------------------------------------- reductions
 
+@pytest.mark.slow
 def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
     """max_clusters=1 on 10^4 lights: every pixel's clusters (up to 241) merge upward into the root,
     and one cluster sampled by the light tree is RMC with the same basis and light_sampler="tree",
@@ -341,30 +378,21 @@ def test_one_light_one_spp_all_occluded():
 
 # ----------------------------------------------------------------------------- gradients, API
 
-def test_render_grad_lr_float32():
-    """jax.grad of a rendered loss (Σ rgb + 1e-3 Σ variance) w.r.t. lr agrees with central finite
-    differences in float32 (per-light regime, SGD fits of 16 samples per light)."""
-    scene = jaxmcv.load_scene("lit-plane:lights=2", resolution=(2, 2))
-    m = MCV(lr=0.05, min_samples_factor=1)
-
-    def loss(lr):
-        r = render(scene, eqx.tree_at(lambda e: e.lr, m, lr), spp=32, key=jax.random.key(4))
-        return jnp.sum(r.rgb) + 1e-3 * jnp.sum(r.variance)
-
-    f = jax.jit(jax.value_and_grad(loss))
-    v, g = f(jnp.float32(0.05))
-    h = 2e-3
-    fd = (float(f(jnp.float32(0.05 + h))[0]) - float(f(jnp.float32(0.05 - h))[0])) / (2 * h)
-    print(f"\nfloat32 render: d loss / d lr = {float(g):.6g}, finite difference {fd:.6g}")
-    assert np.isfinite(float(g)) and float(g) != 0
-    assert abs(float(g) - fd) <= 2e-2 * abs(fd) + 1e-4
+def test_render_grads_float32():
+    """Light-tree regime with a merging cap: jax.grad of a rendered loss (Σ rgb + 1e-3 Σ variance)
+    w.r.t. lr agrees with central finite differences; w.r.t. importance_power and floor (the
+    weight hooks) it is finite, and not all zero."""
+    r = _result("grad")
+    print(f"\nfloat32 render (cornell-box, 12 lights, max_clusters=4): {r}")
+    g_lr, g_pow, g_floor = r["grad"]
+    assert r["merged"] > 0
+    assert math.isfinite(g_lr) and g_lr != 0 and abs(g_lr - r["fd"]) <= 2e-2 * abs(r["fd"]) + 1e-4
+    assert math.isfinite(g_pow) and math.isfinite(g_floor) and (g_pow != 0 or g_floor != 0)
 
 
 @pytest.fixture(scope="module")
 def x64_result():
-    out, err = _X64_PROC.communicate(timeout=600)
-    assert _X64_PROC.returncode == 0, err[-3000:]
-    return json.loads(out.strip().splitlines()[-1])
+    return _result("x64")
 
 
 def test_kernel_grad_lr_float64(x64_result):

@@ -149,7 +149,9 @@ class MCV(eqx.Module):
     ≥ factor · K samples in the fit. floor: share of V spread uniformly over the pixel's clusters
     (0.02: each of C clusters keeps ≥ 2%/C). basis_dims: as for `RMC` ("light": u[LIGHT_CHOICE],
     u[LIGHT_POS]). sampler: "independent" or "stratified". alpha: CV coefficient (1, fixed).
-    importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V).
+    importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). floor,
+    importance_power, rep_points, max_cut, threshold and max_clusters only act in the light-tree
+    regime (N > per_light_max).
     """
 
     lr: Float[Array, ""]
@@ -240,6 +242,7 @@ class MCV(eqx.Module):
         return bound if self.max_clusters is None else min(self.max_clusters, bound)
 
     def with_max_clusters(self, max_clusters: int | None) -> "MCV":
+        """A copy with another cluster cap (None: unresolved), without re-validating the knobs."""
         new = object.__new__(MCV)
         for f in self.__dataclass_fields__:
             object.__setattr__(new, f, getattr(self, f))
@@ -247,7 +250,9 @@ class MCV(eqx.Module):
         return new
 
     def prepare(self, scene) -> "MCV":
-        """This estimator with ``max_clusters`` resolved for `scene` (unchanged if already set)."""
+        """This estimator with ``max_clusters`` resolved for `scene` by `resolve_max_clusters`
+        (unchanged if already set, or in the per-light regime). Call it before `render`; an
+        unresolved estimator still works, with the worst-case number of cluster slots."""
         if self.max_clusters is not None or self.per_light(scene):
             return self
         return self.with_max_clusters(resolve_max_clusters(scene, self))
@@ -298,16 +303,16 @@ class MCV(eqx.Module):
             cv_form = V_eff > 0
         m = cv_form[c]
         if self.cross_fit:
-            halves = crossfit_masks(c, C, S, m)
-            est, g, fitted = 0.0, jnp.zeros((S,), dt), jnp.zeros((C,), bool)
-            for fit_half, eval_half in (halves, halves[::-1]):
-                coeffs = self.fit(phi, y, c, C, fit_half)
-                n_eval = seg(eval_half.astype(dt))
-                est = est + n_eval * cv_estimate(coeffs, basis, phi, y, alpha, c, eval_half)
-                g = jnp.where(eval_half, jnp.sum(coeffs[c] * phi, -1), g)
-                fitted = fitted | ((seg(fit_half.astype(dt)) >= max(self.min_samples, 1)) & (n_eval > 0))
-            est = _safe_div(est, n)     # the halves' estimates weighted by their counts (Σ = n)
-            fitted = cv_form & fitted
+            even, odd = crossfit_masks(c, C, S, m)
+            fit_m, eval_m = jnp.stack([even, odd]), jnp.stack([odd, even])   # the two halves, vmapped
+            coeffs = jax.vmap(lambda fm: self.fit(phi, y, c, C, fm))(fit_m)            # (2, C, K)
+            n_eval = jax.vmap(lambda em: seg(em.astype(dt)))(eval_m)                  # (2, C)
+            n_fit = n_eval[::-1]
+            est_h = jax.vmap(lambda cf, em: cv_estimate(cf, basis, phi, y, alpha, c, em))(coeffs, eval_m)
+            est = _safe_div(jnp.sum(n_eval * est_h, axis=0), n)   # weighted by the halves' counts
+            g_h = jnp.sum(coeffs[:, c] * phi[None], -1)                                # (2, S)
+            g = jnp.where(eval_m[0], g_h[0], jnp.where(eval_m[1], g_h[1], 0.0))
+            fitted = cv_form & jnp.any((n_fit >= max(self.min_samples, 1)) & (n_eval > 0), axis=0)
         else:
             coeffs = self.fit(phi, y, c, C, m)
             est = cv_estimate(coeffs, basis, phi, y, alpha, c, m)
@@ -348,19 +353,17 @@ class MCV(eqx.Module):
         N = scene.num_lights
         uf = u.reshape(P * S, D)
         raster = raster_positions(jnp.repeat(pixels, S), uf, scene.resolution[0])
-        if self.per_light(scene):
+        if self.per_light(scene):   # paper §5.2 case 1: V_i = 1/N, the light is the cluster
             surf = primary(scene, raster)
-        else:  # one wavefront for the samples and the rep points (one tracer in the program)
-            both = primary(scene, jnp.concatenate([raster, self.rep_raster(scene, pixels).astype(raster.dtype)]))
-            surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
-            rs = jax.tree_util.tree_map(lambda a: a[P * S:], both)
-        if self.per_light(scene):
             V = jnp.full((P, N), 1.0 / N, uf.dtype)
             c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(V, u[:, :, CLUSTER])
             light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
             stats = dict(num_clusters=jnp.full((P,), N, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
                          mean_cut_size=jnp.zeros((P,), uf.dtype))
-        else:
+        else:  # one wavefront for the samples and the rep points (one tracer in the program)
+            both = primary(scene, jnp.concatenate([raster, self.rep_raster(scene, pixels).astype(raster.dtype)]))
+            surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
+            rs = jax.tree_util.tree_map(lambda a: a[P * S:], both)
             cl, cut_size = self.clusters(scene, rs)
             c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(cl.V, u[:, :, CLUSTER])
             node = jnp.take_along_axis(cl.nodes, c, axis=1).reshape(-1)
