@@ -35,7 +35,7 @@ from jaxmcv.render import render
 from jaxmcv.sampling import CLUSTER, DIM, pixel_samples
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
 
-SPP, KEYS = 32, 48
+SPP, KEYS = 32, 128
 # The statistical configuration: K = 4 (order 1 over 3 dims), fit from 4 samples (8 with cross-fit)
 # so that at 32 spp both fitted clusters and clusters without samples occur.
 STAT = dict(min_samples_factor=1)
@@ -84,15 +84,15 @@ except Exception as e:
     out["render"] = dict(error=f"{type(e).__name__}: {e}"[:400])
 print(json.dumps(out))
 """
-# float32, end to end in the light-tree regime with a cap that merges (the lax.cond / while_loop
-# merge path on the reverse pass): d/d(lr, importance_power, floor) of a rendered loss.
+# float32, end to end in the light-tree regime with random allocation and a cap that merges (the
+# lax.cond / while_loop merge path on the reverse pass): d/d(lr, importance_power, floor).
 _GRAD_SCRIPT = r"""
 import json, jax
 import equinox as eqx, jax.numpy as jnp, jaxmcv
 from jaxmcv.estimators._mcv import MCV
 from jaxmcv.render import render
 s = jaxmcv.load_scene("cornell-box:lights=12,seed=2", resolution=(3, 3))
-m = MCV(lr=0.05, min_samples_factor=1, max_cut=4, max_clusters=4)
+m = MCV(lr=0.05, min_samples_factor=1, max_cut=4, max_clusters=4, allocation="random")
 def loss(knobs):
     lr, power, floor = knobs
     e = eqx.tree_at(lambda e: (e.lr, e.importance_power, e.floor), m, (lr, power, floor))
@@ -161,7 +161,7 @@ def renders(scene, est, spp, keys):
     return np.stack([np.asarray(e.rgb, np.float64) for e in out]), out[0]
 
 
-REF_SPP, REF_KEY = 256, 12345
+REF_SPP, REF_KEY = 1024, 12345
 
 
 @pytest.fixture(scope="module")
@@ -223,28 +223,28 @@ def test_unbiased_crossfit_stratified(cornell, crossfit_runs, reference):
 
 @pytest.mark.slow
 def test_same_sample_bias_is_measured(cornell, reference, crossfit_runs):
-    """The paper's estimator (random allocation, one same-sample SGD pass): its bias is printed next
-    to the RMSE of one render and cross-fit's bias, and asserted finite and below that RMSE."""
+    """The paper's same-sample fit (the default: one SGD pass at lr 0.01, stratified allocation):
+    its bias is measured on the same keys as the (unbiased) cross-fit runs, so the paired difference
+    (which only fitted clusters make: the others are identical) resolves it; printed next to the
+    RMSE of one render, and asserted finite and below that RMSE."""
     ref = reference[0]
-    est = MCV(allocation="random", **STAT)
-    rgb, first = renders(cornell, est, SPP, range(KEYS))           # the same keys as cross-fit
-    assert np.asarray(first.stats["empty_clusters"]).sum() > 0
-    R = rgb.shape[0]
-    scale = ref.sum()
-    bias = (rgb.mean(0).sum() - scale) / scale
-    se = rgb.sum(axis=(1, 2, 3)).std(ddof=1) / math.sqrt(R) / scale
-    rmse = math.sqrt(np.mean((rgb - ref) ** 2)) / np.sqrt(np.mean(ref ** 2))
+    rgb, _ = renders(cornell, MCV(**STAT), SPP, range(KEYS))          # the same keys as cross-fit
     cf = crossfit_runs[1]
-    cf_bias = (cf.mean(0).sum() - scale) / scale
-    cf_se = cf.sum(axis=(1, 2, 3)).std(ddof=1) / math.sqrt(R) / scale
+    R, scale = rgb.shape[0], ref.sum()
+    rel = lambda x: x.sum(axis=(1, 2, 3)) / scale  # noqa: E731   per key, relative to the image sum
+    bias, se = rel(rgb).mean() - 1, rel(rgb).std(ddof=1) / math.sqrt(R)
+    cf_bias, cf_se = rel(cf).mean() - 1, rel(cf).std(ddof=1) / math.sqrt(R)
+    d = rel(rgb) - rel(cf)
+    paired, paired_se = d.mean(), d.std(ddof=1) / math.sqrt(R)
+    rmse = math.sqrt(np.mean((rgb - ref) ** 2)) / np.sqrt(np.mean(ref ** 2))
     cf_rmse = math.sqrt(np.mean((cf - ref) ** 2)) / np.sqrt(np.mean(ref ** 2))
-    px = (rgb.mean(0) - ref).sum(-1) / np.maximum(ref.sum(-1), 1e-6)
-    print(f"\nsame-sample SGD, random allocation: bias {bias:+.4f} ± {se:.4f} (relative, all pixels), "
-          f"worst pixel {px.flat[np.abs(px).argmax()]:+.3f}; relative RMSE of one render {rmse:.3f}. "
-          f"Cross-fit LS, stratified: bias {cf_bias:+.4f} ± {cf_se:.4f}, RMSE {cf_rmse:.3f} "
-          f"({SPP} spp, {R} keys, reference {REF_SPP} spp)")
+    px = (rgb.mean(0) - cf.mean(0)).sum(-1) / np.maximum(ref.sum(-1), 1e-6)
+    print(f"\nsame-sample SGD (default): bias vs reference {bias:+.4f} ± {se:.4f}, paired vs cross-fit "
+          f"{paired:+.4f} ± {paired_se:.4f} (relative to the image sum), worst pixel (paired) "
+          f"{px.flat[np.abs(px).argmax()]:+.3f}; relative RMSE of one render {rmse:.3f}. Cross-fit LS: "
+          f"bias {cf_bias:+.4f} ± {cf_se:.4f}, RMSE {cf_rmse:.3f} ({SPP} spp, {R} keys, reference {REF_SPP} spp)")
     assert np.all(np.isfinite(rgb))
-    assert abs(bias) < rmse
+    assert abs(bias) < rmse and abs(paired) < rmse
 
 
 def _synthetic(m: MCV, V, F, S, key):
@@ -379,7 +379,7 @@ def test_one_light_one_spp_all_occluded():
 # ----------------------------------------------------------------------------- gradients, API
 
 def test_render_grads_float32():
-    """Light-tree regime with a merging cap: jax.grad of a rendered loss (Σ rgb + 1e-3 Σ variance)
+    """Light-tree regime, random allocation, a merging cap: jax.grad of a rendered loss (Σ rgb + 1e-3 Σ variance)
     w.r.t. lr agrees with central finite differences; w.r.t. importance_power and floor (the
     weight hooks) it is finite, and not all zero."""
     r = _result("grad")
