@@ -1,28 +1,69 @@
-"""Light tree: host build time and device time per sample vs the number of lights.
+"""Light selection: the light tree's build and sampling cost, and what it buys in image error.
 
-Question: does the SAOH build stay in seconds at 10^5 lights, and does the time per tree sample grow
-like log(#lights)? Scenes: the built-in ``lit-plane:lights=N`` (the paper's Fig. 2) when it loads,
-else N random small triangles in the unit cube. Shading points: uniform on the lit plane (y = 0,
-normal +y), one light sample per point, all points vmapped in one jitted call.
+1. Build and sample cost (the original question): does the SAOH build stay in seconds at 10^5
+   lights, and does the time per tree sample grow like log(#lights)? Scenes: the built-in
+   ``lit-plane:lights=N`` (the paper's Fig. 2) when it loads, else N random small triangles in the
+   unit cube. Shading points: uniform on the lit plane (y = 0, normal +y), one light sample per
+   point, all points vmapped in one jitted call. Correctness is checked before timing (the sampled
+   pmf equals `pmf`; pmf sums to 1 for N ≤ 10^3). Compilation is timed separately; timings are
+   medians over repeats after a warm-up call.
 
-    python benchmarks/light_tree.py [--points 16384] [--repeats 7] [--max-lights 100000]
+2. Light cuts (the paper's Table 1 analogue): per scene, the number of lights and the size of
+   `light_cut(tree, p, n, max_cut, threshold)` at every pixel's primary hit (pixel centre; pixels
+   whose camera ray misses are left out): mean and range, for the (max_cut, threshold) pairs of
+   --cuts (default 16:0.02, the MCV defaults, and 64:0.005).
 
-Correctness is checked before timing (the sampled pmf equals `pmf`; pmf sums to 1 for N ≤ 10^3).
-Compilation is timed separately; timings are medians over repeats after a warm-up call.
+3. Image error (issue 4 "Measured"): relMSE (jaxmcv.metrics.relmse, the paper's metric) of
+   `MC(light_sampler=)` uniform, power and tree (independent samples) and tree with
+   `sampler="stratified"`, light sampling only, at equal spp and at equal time, against a high-spp
+   reference (MC tree, independent samples, key(seed), cached by benchmarks/_common.py; on
+   staircase2 with MIS of BSDF sampling too, since light sampling alone is heavy-tailed there), on
+   ``cornell-box:lights=1494``, ``lit-plane:lights=10000`` and staircase2
+   (../shared/scenes/staircase2/pbrt-v4/scene-v4.pbrt; skipped with a message when absent), 48x48.
+   - equal spp: each estimator is compiled ahead of time (timed apart) and warmed up, its image
+     checked finite; then --reps rounds in which every estimator renders once (key fold_in(k, round),
+     independent of the reference's keys), in rotating order. relMSE: mean ± s.e. over the rounds,
+     and the median; time: the median.
+   - equal time: `jaxmcv.progressive.render_passes(seconds=T)` with passes of the smallest spp
+     level (compiled already), --time-reps rounds, rotating order; it renders whole passes until
+     the budget is spent, so it overshoots by under one pass: the table gives the spp reached and
+     the seconds actually spent. Stratified MC is stratified within each pass.
+   The reference's own noise adds ≈ mean(var_ref / (ref² + ε)) to every relMSE; that floor is
+   printed, and the gains (ratios of relMSE) are taken after subtracting it.
+
+    python benchmarks/light_tree.py            # the official run; writes its tables into RESULTS.md
+    python benchmarks/light_tree.py --quick    # smoke run: 16x16, small reference, nothing written
+    python benchmarks/light_tree.py --only build,cuts,error   # any subset of the three parts
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmcv.lights import build_light_tree, pmf, sample
-from jaxmcv.scene._model import TRIANGLE, Lights
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402  (puts the repository on sys.path)
+
+import jaxmcv  # noqa: E402
+from jaxmcv.lights import build_light_tree, light_cut, pmf, sample  # noqa: E402
+from jaxmcv.scene._model import TRIANGLE, Lights  # noqa: E402
+
+SECTION = "## Light selection (benchmarks/light_tree.py)"
+SCENES = ("cornell-box:lights=1494", "lit-plane:lights=10000", str(C.STAIRCASE))
+CUT_SCENES = ("cornell-box", "veach-mis") + SCENES  # Table 1 also lists the few-light scenes
+ESTIMATORS = {  # name -> MC configuration
+    "uniform": dict(light_sampler="uniform"),
+    "power": dict(light_sampler="power"),
+    "tree": dict(light_sampler="tree"),
+    "tree strat.": dict(light_sampler="tree", sampler="stratified"),
+}
 
 
 def lights_from_triangles(tri: np.ndarray, L: np.ndarray) -> Lights:
@@ -85,12 +126,8 @@ def timed(f, *args, repeats):
     return statistics.median(ts)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--points", type=int, default=16384)
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--max-lights", type=int, default=100_000)
-    args = ap.parse_args()
+def build_table(args) -> list[str]:
+    """Part 1: build time and time per sample / pmf vs the number of lights (printed as it goes)."""
     M = args.points
     key = jax.random.PRNGKey(0)
     kp, ku = jax.random.split(key)
@@ -99,10 +136,11 @@ def main():
     Nn = jnp.tile(jnp.array([0.0, 1.0, 0.0]), (M, 1))
     U = jax.random.uniform(ku, (M,))
 
-    print(f"# light tree: build and sampling vs #lights — devices {jax.devices()}, JAX {jax.__version__}")
-    print(f"# {M} shading points per call, 1 sample each; median of {args.repeats} after warm-up")
-    print("| lights | scene | build (s) | max depth | compile (s) | sample (ns/sample) | pmf (ns/eval) |")
-    print("|---:|---|---:|---:|---:|---:|---:|")
+    lines = [f"Build and sampling vs #lights: {M} shading points per call, 1 sample each; median of "
+             f"{args.repeats} after warm-up.", "",
+             "| lights | scene | build (s) | max depth | compile (s) | sample (ns/sample) | pmf (ns/eval) |",
+             "|---:|---|---:|---:|---:|---:|---:|"]
+    print("\n".join(lines), flush=True)
     for n in [1, 10, 100, 1_000, 10_000, 100_000]:
         if n > args.max_lights:
             break
@@ -126,8 +164,190 @@ def main():
             np.testing.assert_allclose(np.asarray(allp.sum(0)), 1.0, atol=1e-5)
         t_s = timed(sample_all, tree, P, Nn, U, repeats=args.repeats)
         t_p = timed(pmf_all, tree, P, Nn, ls, repeats=args.repeats)
-        print(f"| {tree.num_lights} | {source} | {statistics.median(builds):.3f} | {int(tree.depth.max())} "
-              f"| {compile_s:.2f} | {t_s / M * 1e9:.0f} | {t_p / M * 1e9:.0f} |", flush=True)
+        lines.append(f"| {tree.num_lights} | {source} | {statistics.median(builds):.3f} | {int(tree.depth.max())} "
+                     f"| {compile_s:.2f} | {t_s / M * 1e9:.0f} | {t_p / M * 1e9:.0f} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+# --------------------------------------------------------------------------------------------
+# part 2: light cuts at the primary hits (Table 1 analogue)
+
+
+def primary_hits(scene):
+    """Position, shading normal and validity of every pixel centre's primary hit."""
+    from jaxmcv.integrand import primary, raster_positions
+    from jaxmcv.sampling import DIM
+
+    W, H = scene.resolution
+    pix = jnp.arange(W * H, dtype=jnp.int32)
+    u = jnp.full((W * H, DIM), 0.5)
+    surf = jax.jit(lambda s: primary(s, raster_positions(pix, u, W)))(scene)
+    return surf.p, surf.ns, np.asarray(surf.valid)
+
+
+@jax.jit
+def _cut_sizes(tree, P, Nn, threshold, max_cut_marker):
+    return jax.vmap(lambda p, n: light_cut(tree, p, n, max_cut_marker.shape[0], threshold).size)(P, Nn)
+
+
+def cut_sizes(scene, max_cut: int, threshold: float) -> np.ndarray:
+    P, Nn, valid = primary_hits(scene)
+    sizes = _cut_sizes(scene.light_tree, P, Nn, jnp.float32(threshold), jnp.zeros(max_cut))
+    return np.asarray(sizes)[valid]
+
+
+def cut_table(args) -> list[str]:
+    """Part 2: one row per scene, one column per (max_cut, threshold): mean cut size (range)."""
+    cuts = [(int(a), float(b)) for a, b in (c.split(":") for c in args.cuts.split(","))]
+    res = (16, 16) if args.quick else (args.res, args.res)
+    rows, saturated = [], []
+    for spec in CUT_SCENES:
+        if spec in SCENES and spec not in args.scenes:
+            continue
+        scene = C.load(spec, res, args.tracer)
+        if scene is None:
+            continue
+        row = [C.scene_label(spec), scene.num_lights]
+        for max_cut, th in cuts:
+            s = cut_sizes(scene, max_cut, th)
+            at_max = float(np.mean(s >= max_cut))
+            row.append(f"{s.mean():.2f} ({s.min()}–{s.max()})" + (f" [{at_max:.0%} at max]" if at_max > 0 else ""))
+        rows.append(row + [int(s.size)])
+        print("  cuts:", " | ".join(str(x) for x in rows[-1]), flush=True)
+    return [f"Size of `jaxmcv.lights.light_cut(tree, p, ns, max_cut, threshold)` at the primary hit of every pixel "
+            f"centre ({res[0]}x{res[1]}; pixels whose camera ray misses left out): mean (min–max), and the share "
+            "of pixels whose cut stopped at max_cut. The cut splits the node of largest error bound until that "
+            "bound is ≤ threshold · Σ importance, or it has max_cut nodes, or only single lights remain. "
+            "Columns: max_cut:threshold (16:0.02 are the MCV defaults). The paper's Table 1: avg. cut size 7.9 "
+            "(staircase2, 21 lights) and 10.28 (Cornell box, 1494 lights; 4–33 control variates).", ""] + \
+        C.markdown_table(["scene", "lights"] + [f"{m}:{t:g}" for m, t in cuts] + ["pixels"], rows)
+
+
+# --------------------------------------------------------------------------------------------
+# part 3: image error at equal spp and equal time
+
+
+def summary(rows, floors) -> list[str]:
+    """One line per scene: the tree's gains over uniform and power, and stratification's over the
+    tree, at the largest spp level and at equal time (all pixels; emitter-free pixels in brackets)."""
+    out = []
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        f, f_free = floors[scene]
+        cells = []
+        top = max(r["level"] for r in rows if r["scene"] == scene and r["mode"] == "spp")
+        for mode, level, what in (("spp", top, f"{top} spp"), ("time", None, "equal time")):
+            g = {r["name"]: r["s"] for r in rows if r["scene"] == scene and r["mode"] == mode
+                 and (level is None or r["level"] == level)}
+            if not g:
+                continue
+
+            def gain(a, b):
+                x = C.above_floor(g[a].mean, f) / C.above_floor(g[b].mean, f)
+                med = C.above_floor(g[a].median, f) / C.above_floor(g[b].median, f)
+                txt = f"{C.ratio(x)} [median {C.ratio(med)}]"
+                if g[a].errors_free:
+                    xf = C.above_floor(g[a].mean_free, f_free) / C.above_floor(g[b].mean_free, f_free)
+                    txt += f" ({C.ratio(xf)})"
+                return txt
+
+            cells.append(f"{what}: tree vs uniform {gain('MC uniform', 'MC tree')}, vs power "
+                         f"{gain('MC power', 'MC tree')}; stratified tree vs tree {gain('MC tree', 'MC tree strat.')}")
+        out.append(f"- {scene}: " + "; ".join(cells))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", default="build,cuts,error", help="comma list of parts: build, cuts, error")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 16x16, 256-spp reference, 2 rounds, "
+                    "10^4 lights at most in the build table; nothing written")
+    ap.add_argument("--points", type=int, default=16384, help="build table: shading points per call")
+    ap.add_argument("--repeats", type=int, default=7, help="build table: timed repeats")
+    ap.add_argument("--max-lights", type=int, default=None, help="build table: up to this many lights (10^5)")
+    ap.add_argument("--cuts", default="16:0.02,64:0.2,64:0.1,64:0.05,64:0.02",
+                    help="light cut knobs, comma list of max_cut:threshold")
+    ap.add_argument("--scenes", default=",".join(SCENES), help="comma list of scene specs for the error tables")
+    ap.add_argument("--res", type=int, default=48, help="image width = height (default 48)")
+    ap.add_argument("--spp", default="16,64", help="comma list of spp levels (equal-spp table)")
+    ap.add_argument("--reps", type=int, default=None, help="renders per estimator and spp (default 6)")
+    ap.add_argument("--seconds", type=float, default=None, help="equal-time budget per render (default 2; 0: skip)")
+    ap.add_argument("--time-reps", type=int, default=None, help="equal-time renders per estimator (default 4)")
+    ap.add_argument("--ref-spp", type=int, default=None, help="reference spp (default 8192)")
+    ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
+    ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
+    ap.add_argument("--reuse-stale-reference", action="store_true",
+                    help="use a cached reference even if jaxmcv's sources changed since it was made")
+    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
+                    help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    parts = set(args.only.split(","))
+    args.scenes = args.scenes.split(",")
+    args.spp = [int(x) for x in args.spp.split(",")]
+    args.reps = args.reps or (2 if args.quick else 6)
+    args.time_reps = args.time_reps or (2 if args.quick else 4)
+    args.seconds = args.seconds if args.seconds is not None else (0.5 if args.quick else 2.0)
+    args.ref_spp = args.ref_spp or (256 if args.quick else 8192)
+    args.max_lights = args.max_lights or (10_000 if args.quick else 100_000)
+    if args.quick:
+        args.spp = [min(s, 16) for s in args.spp][:1]
+    write = args.write if args.write is not None else not args.quick
+    res = (16, 16) if args.quick else (args.res, args.res)
+
+    head = C.header([f"- tracer={args.tracer} · light selection only (no MIS) · resolution {res[0]}x{res[1]} · "
+                     f"references: MC tree, independent (+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), "
+                     f"{args.ref_spp} spp, key({args.seed})"])
+    print("\n".join(head), flush=True)
+    out = []
+    if "build" in parts:
+        out += ["### Build and sample cost", ""] + build_table(args) + [""]
+    if "cuts" in parts:
+        out += ["### Light cuts (Table 1 analogue)", ""] + cut_table(args) + [""]
+    if "error" in parts:
+        rows, floors, refs = [], {}, []
+        ests = {f"MC {n}": jaxmcv.MC(**cfg) for n, cfg in ESTIMATORS.items()}
+        for spec in args.scenes:
+            scene = C.load(spec, res, args.tracer)
+            label = C.scene_label(spec)
+            if scene is None:
+                refs.append(f"- {label}: skipped, {spec} is not there")
+                continue
+            free = ~C.emitter_pixels(scene)
+            print(f"{label} at {res[0]}x{res[1]}: {scene.num_lights} lights, {scene.num_triangles} triangles; "
+                  f"{1 - free.mean():.0%} of the pixels see an emitter", flush=True)
+            ref = C.reference(spec, scene, args.ref_spp, args.seed, reuse_stale=args.reuse_stale_reference,
+                              progress=not args.quick)
+            floors[label] = (ref.floor, ref.floor_on(free))
+            refs.append(ref.describe(f"{label} ({scene.num_lights} lights; {1 - free.mean():.0%} of the pixels "
+                                     "see an emitter)"))
+            print(refs[-1], flush=True)
+            rows += C.compare(label, scene, ests, ref, spps=args.spp, reps=args.reps, seconds=args.seconds,
+                              time_reps=args.time_reps, seed=args.seed, free=free)
+        spp_tab, time_tab = C.error_tables(rows, floors, ("MC uniform", "MC tree"))
+        out += ["### Image error: MC with uniform, power and tree selection", ""] + refs + [
+            "",
+            f"Equal spp: {args.reps} renders per estimator and spp, interleaved (relMSE: mean ± s.e. over the "
+            "renders, "
+            f"and the median; time: median render time, compilation apart). Equal time: "
+            f"`render_passes(seconds={args.seconds:g})` in passes of {min(args.spp)} spp, {args.time_reps} renders "
+            "per estimator, interleaved; whole passes, so the seconds spent overshoot the budget by under a pass "
+            "(stratified MC is stratified within each pass). relMSE = mean over pixels and channels of "
+            "(test − ref)² / (ref² + 1e-2), including the reference's noise floor above (its share of the "
+            "relMSE is a column); gain vs X = (relMSE_X − floor) / (relMSE − floor), > 1: better than X. "
+            "Emitter-free pixels: those where none of 64 random sub-pixel camera rays hits an emitter; a pixel "
+            "that sees one carries the pixel-footprint noise of the emitter's edge, which light selection does "
+            "not touch.",
+            "", "Equal spp:", ""] + spp_tab + ["", "Equal time:", ""] + time_tab + [
+            "", "Gains (ratios of mean relMSE, floor taken off; [median]: of the median relMSE over the renders, "
+            "which a rare firefly does not move; (…): mean relMSE on the emitter-free pixels):", ""]
+        out += summary(rows, floors) + [""]
+    head.append(f"- load average at end: {C.loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")
+    lines = [f"Command: `{C.command('light_tree.py', argv)}`", ""] + head + [""] + out
+    print()
+    print("\n".join(lines))
+    if write:
+        C.write_section(SECTION, lines)
 
 
 if __name__ == "__main__":
