@@ -1,12 +1,13 @@
 """jaxmcv: Monte Carlo estimators for many-light direct illumination in JAX.
 
-Public names: load_scene, render, Estimate, trace, occluded, Hit, the estimators MC and RMC, the
+Public names: load_scene, render, Estimate, trace, occluded, Hit, the estimators MC, RMC and MCV, the
 metrics module, and the errors SceneError and RenderError.
 """
 
 from . import metrics
 from .errors import RenderError, SceneError
 from .estimators._mc import MC
+from .estimators._mcv import MCV
 from .estimators._rmc import RMC
 from .geometry import Hit, occluded, trace
 from .render import Estimate, render
@@ -14,5 +15,5 @@ from .scene import Scene, load_scene
 
 __version__ = "0.1.0"
 
-__all__ = ["MC", "RMC", "Estimate", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
+__all__ = ["MC", "MCV", "RMC", "Estimate", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
            "occluded", "render", "trace"]

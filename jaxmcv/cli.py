@@ -1,4 +1,4 @@
-"""The `jaxmcv` command line: info, render, reference, demo."""
+"""The `jaxmcv` command line: info, stats, render, reference, demo."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from .errors import RenderError, SceneError
 
@@ -23,7 +25,6 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 def scene_summary(scene) -> dict:
     """The facts `jaxmcv info` prints, as plain Python values."""
-    import numpy as np
 
     cam = scene.camera
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
@@ -80,6 +81,63 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def cut_stats(scene, mcv) -> dict:
+    """The Table 1 analogue for one scene and MCV configuration: lights, regime, the mean cut size
+    and the number of CVs per pixel (over the pixels whose rep points hit), and the coefficient
+    memory the resolved ``max_clusters`` needs against the worst case."""
+    from .estimators._clusters import max_clusters_bound
+    from .estimators._mcv import cluster_maps
+
+    maps = cluster_maps(scene, mcv)
+    seen = maps["rep_hits"] > 0
+    n = maps["num_clusters"][seen] if seen.any() else np.zeros(1)
+    cut = maps["mean_cut_size"][seen] if seen.any() else np.zeros(1)
+    N = scene.num_lights
+    K = mcv.basis.num_coeffs
+    slots = int(np.max(maps["num_clusters"]))
+    bound = N if mcv.per_light(scene) else max_clusters_bound(N, mcv.rep_points, mcv.max_cut)
+    return {
+        "lights": N, "regime": "per-light" if mcv.per_light(scene) else "light tree",
+        "pixels": int(seen.size), "pixels_with_a_hit": int(seen.sum()),
+        "mean_cut_size": float(np.mean(cut)), "cut_size_range": [float(np.min(cut)), float(np.max(cut))],
+        "mean_cvs": float(np.mean(n)), "cv_range": [int(np.min(n)), int(np.max(n))],
+        "max_clusters": slots, "max_clusters_bound": int(bound), "coefficients_per_cv": int(K),
+        "coefficient_bytes_per_pixel": slots * K * 4, "worst_case_bytes_per_pixel": int(bound) * K * 4,
+        "maps": maps,
+    }
+
+
+def _cmd_stats(args) -> int:
+    from . import io
+    from .estimators._mcv import MCV
+
+    scene = _load(args)
+    mcv = MCV(rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold,
+              per_light_max=args.per_light_max)
+    st = cut_stats(scene, mcv)
+    maps = st.pop("maps")
+    if args.out:
+        exr, png, _ = _outputs(args.out)
+        io.write_exr(exr, maps["num_clusters"], channels={k: v for k, v in maps.items()})
+        io.write_colormap_png(png, maps["num_clusters"], vmin=0.0)
+        st["outputs"] = [str(exr), str(png)]
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    W, H = scene.resolution
+    print(f"{args.scene} at {W}x{H}: {st['lights']} lights, {st['regime']} regime "
+          f"(rep points {mcv.rep_points}, max_cut {mcv.max_cut}, threshold {float(mcv.threshold):g})")
+    print(f"  pixels whose rep points hit: {st['pixels_with_a_hit']} of {st['pixels']}")
+    print(f"  mean cut size: {st['mean_cut_size']:.2f} (range {st['cut_size_range'][0]:.2f}–{st['cut_size_range'][1]:.2f})")
+    print(f"  CVs per pixel: mean {st['mean_cvs']:.2f}, range {st['cv_range'][0]}–{st['cv_range'][1]}")
+    print(f"  max_clusters resolves to {st['max_clusters']} (worst case {st['max_clusters_bound']}): "
+          f"{st['coefficient_bytes_per_pixel']} B of float32 coefficients (order {mcv.order}) per pixel instead of "
+          f"{st['worst_case_bytes_per_pixel']} B")
+    if args.out:
+        print(f"  wrote {st['outputs'][0]} (layers num_clusters, mean_cut_size, rep_hits) and {st['outputs'][1]}")
+    return 0
+
+
 def parse_look_at(text: str):
     """'ex,ey,ez,tx,ty,tz,ux,uy,uz' -> dict(eye=, target=, up=)."""
     try:
@@ -107,6 +165,7 @@ def _positive(kind):
 def make_estimator(args):
     """The estimator named on the command line, with its options."""
     from .estimators._mc import MC
+    from .estimators._mcv import MCV
     from .estimators._rmc import RMC
 
     if args.estimator == "mc":
@@ -114,10 +173,23 @@ def make_estimator(args):
     if args.mis != "none":
         raise SceneError("--mis", f"MIS is only available with --estimator mc, not {args.estimator}")
     if args.estimator == "rmc":
-        return RMC(order=args.order, solver=args.solver, lr=args.lr, passes=args.passes,
+        return RMC(order=args.order, solver=args.solver or "ls", lr=args.lr, passes=args.passes,
                    alpha="optimal" if args.alpha == "optimal" else float(args.alpha),
                    light_sampler=args.light_sampler, sampler=args.sampler)
-    raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc")
+    if args.estimator == "mcv":
+        if args.alpha == "optimal":
+            raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
+        return MCV(order=args.order, solver=args.solver or "sgd", lr=args.lr, rep_points=args.rep_points,
+                   max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
+                   allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
+                   alpha=float(args.alpha))
+    raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")
+
+
+def _prepared(estimator, scene):
+    """The estimator resolved for the scene (MCV: its cluster slots from a pre-pass)."""
+    prepare = getattr(estimator, "prepare", None)
+    return prepare(scene) if prepare is not None else estimator
 
 
 def _load(args):
@@ -152,6 +224,8 @@ def _sidecar(args, scene, estimator, report) -> dict:
         "jax_version": jax.__version__, "device": str(jax.devices()[0]), "tracer": scene.tracer,
         "samples_per_second": report.spp * scene.resolution[0] * scene.resolution[1] / max(report.seconds, 1e-9),
         "mean_rgb": [float(x) for x in report.rgb.reshape(-1, 3).mean(0)],
+        "stats": {k: {"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v))}
+                  for k, v in report.stats.items()},
     }
 
 
@@ -159,11 +233,19 @@ def _write_outputs(args, scene, estimator, report):
     from . import io
 
     exr, png, sidecar = _outputs(args.out)
-    io.write_exr(exr, report.rgb, channels={"variance": report.variance.mean(axis=-1)})
+    layers = {"variance": report.variance.mean(axis=-1)}
+    layers.update({f"stats.{k}": v for k, v in report.stats.items()})
+    io.write_exr(exr, report.rgb, channels=layers)
     io.write_png(png, report.rgb)
     io.write_json(sidecar, _sidecar(args, scene, estimator, report))
     print(f"wrote {exr}, {png}, {sidecar}: {report.spp} spp in {report.seconds:.2f} s "
           f"(+ {report.compile_seconds:.1f} s compile)")
+    if "num_clusters" in report.stats:  # MCV: the CVs per pixel (paper Fig. 5)
+        n = report.stats["num_clusters"]
+        cv_png = exr.with_suffix(".cvs.png")
+        lo, hi = io.write_colormap_png(cv_png, n, vmin=0.0)
+        print(f"wrote {cv_png}: control variates per pixel, mean {np.mean(n):.2f}, range {np.min(n):g}–{np.max(n):g} "
+              f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters)")
 
 
 def _cmd_render(args) -> int:
@@ -173,7 +255,7 @@ def _cmd_render(args) -> int:
 
     _outputs(args.out)  # fail before rendering, not after
     scene = _load(args)
-    estimator = make_estimator(args)
+    estimator = _prepared(make_estimator(args), scene)
     report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, seconds=args.time,
                            progress=not args.quiet)
     _write_outputs(args, scene, estimator, report)
@@ -187,7 +269,7 @@ def _cmd_reference(args) -> int:
 
     exr, _, _ = _outputs(args.out)
     scene = _load(args)
-    estimator = make_estimator(args)
+    estimator = _prepared(make_estimator(args), scene)
     config = {"scene": args.scene, "resolution": scene.resolution, "estimator": repr(estimator),
               "seed": args.seed, "spp": args.spp}
     report = render_reference(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, out=exr,
@@ -219,14 +301,32 @@ def _add_scene_args(p, look_at: bool = True):
         p.add_argument("--fov", type=_positive(float), help="field of view in degrees (shorter axis), with --look-at")
 
 
+def _add_cluster_args(p):
+    """The light-cut knobs of MCV's many-light regime (render, reference and stats)."""
+    p.add_argument("--rep-points", type=_positive(int), default=16,
+                   help="mcv: representative points per pixel, a perfect square (default 16)")
+    p.add_argument("--max-cut", type=_positive(int), default=16, help="mcv: light-cut size cap (default 16)")
+    p.add_argument("--threshold", type=float, default=0.02,
+                   help="mcv: light-cut error threshold, relative to the cut's importance (default 0.02)")
+
+
 def _add_estimator_args(p):
-    p.add_argument("--estimator", default="mc", choices=("mc", "rmc"),
-                   help="mc: plain Monte Carlo (default); rmc: regression MC (Salaün et al. 2022)")
-    p.add_argument("--order", type=int, default=1, help="rmc: polynomial order (default 1)")
-    p.add_argument("--solver", choices=("ls", "sgd"), default="ls", help="rmc: direct least squares or SGD")
-    p.add_argument("--lr", type=_positive(float), default=0.01, help="rmc --solver sgd: learning rate")
+    p.add_argument("--estimator", default="mc", choices=("mc", "rmc", "mcv"),
+                   help="mc: plain Monte Carlo (default); rmc: regression MC (Salaün et al. 2022); "
+                        "mcv: adaptive multiple control variates (Xu & Wang 2025)")
+    p.add_argument("--order", type=int, default=1, help="rmc, mcv: polynomial order (default 1)")
+    p.add_argument("--solver", choices=("ls", "sgd"), default=None,
+                   help="rmc, mcv: direct least squares or one SGD pass (default: ls for rmc, sgd for mcv)")
+    p.add_argument("--lr", type=_positive(float), default=0.01, help="--solver sgd: learning rate (default 0.01)")
     p.add_argument("--passes", type=_positive(int), default=1, help="rmc --solver sgd: passes over the samples")
-    p.add_argument("--alpha", default="1", help="rmc: control-variate weight, a number or 'optimal'")
+    p.add_argument("--alpha", default="1", help="rmc: control-variate weight, a number or 'optimal'; mcv: a number")
+    _add_cluster_args(p)
+    p.add_argument("--max-clusters", type=_positive(int), default=None,
+                   help="mcv: cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
+    p.add_argument("--allocation", choices=("stratified", "random"), default="stratified",
+                   help="mcv: samples per cluster, floor(V n) plus random remainder, or each drawn by V")
+    p.add_argument("--cross-fit", action="store_true",
+                   help="mcv: unbiased variant, fit on one half of each cluster's samples, evaluate on the other")
     p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")
     p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
     p.add_argument("--mis", choices=("none", "balance", "power"), default="none",
@@ -243,6 +343,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(info, look_at=False)
     info.add_argument("--json", action="store_true", help="print JSON instead of text")
     info.set_defaults(run=_cmd_info)
+
+    stats = sub.add_parser("stats", help="the MCV clusters of a scene (paper Table 1): lights, mean cut size, "
+                                          "CVs per pixel, memory; optionally their map as EXR and PNG")
+    _add_scene_args(stats)
+    _add_cluster_args(stats)
+    stats.add_argument("--per-light-max", type=int, default=8,
+                       help="scenes with at most this many lights get one CV per light (default 8)")
+    stats.add_argument("--out", help="also write the CVs-per-pixel map: PATH.exr and PATH.png")
+    stats.add_argument("--json", action="store_true", help="print JSON instead of text")
+    stats.set_defaults(run=_cmd_stats)
 
     rend = sub.add_parser("render", help="render an image: EXR, PNG preview and JSON sidecar")
     _add_scene_args(rend)

@@ -96,6 +96,31 @@ def write_png(path, rgb, exposure: float = 0.0) -> None:
         Image.fromarray(out, "RGB").save(tmp, format="PNG")
 
 
+def write_colormap_png(path, values, vmin: float | None = None, vmax: float | None = None,
+                       cmap: str = "viridis") -> tuple[float, float]:
+    """A false-colour PNG of a scalar map (H, W), e.g. the CVs per pixel (paper Fig. 5).
+
+    Values are mapped linearly from [vmin, vmax] (default: the map's finite range) through the
+    matplotlib colour map `cmap`; non-finite values are black. Returns the (vmin, vmax) used.
+    """
+    from matplotlib import colormaps
+    from PIL import Image
+
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 2:
+        raise RenderError(f"{path}: expected an (H, W) map, got shape {v.shape}")
+    finite = np.isfinite(v)
+    lo = float(np.min(v[finite])) if vmin is None and finite.any() else float(vmin or 0.0)
+    hi = float(np.max(v[finite])) if vmax is None and finite.any() else float(vmax if vmax is not None else 1.0)
+    t = np.clip((v - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(v)
+    rgb = colormaps[cmap](np.where(finite, t, 0.0))[..., :3]
+    rgb[~finite] = 0.0
+    out = np.round(rgb * 255).astype(np.uint8)
+    with atomic_path(path, ".png") as tmp:
+        Image.fromarray(out, "RGB").save(tmp, format="PNG")
+    return lo, hi
+
+
 def write_json(path, data: dict) -> None:
     with atomic_path(path, ".json") as tmp:
         Path(tmp).write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")

@@ -104,3 +104,39 @@ def test_reference_resumes_from_its_checkpoint(capsys, tmp_path, monkeypatch):
     assert main(argv) == 0
     assert len(resumed) == 2  # 256 spp in passes of 64: two were done before the interruption
     assert out.exists() and not (tmp_path / "ref.exr.partial.npz").exists()
+
+
+def test_stats_prints_table1_and_writes_the_cv_map(capsys, tmp_path):
+    out = tmp_path / "cvs.exr"
+    code, stdout, err = run(capsys, "stats", "cornell-box:lights=40", "--resolution", "6x6", "--json",
+                            "--out", str(out))
+    assert code == 0, err
+    st = json.loads(stdout)
+    assert st["lights"] == 40 and st["regime"] == "light tree" and st["pixels"] == 36
+    lo, hi = st["cv_range"]
+    # Every pixel of the box sees a wall, so each has at least one cut node; the resolved cap is
+    # the largest count and cannot exceed the worst case min(M (max_cut - 1) + 1, N) = 40.
+    assert 1 <= lo <= st["mean_cvs"] <= hi == st["max_clusters"] <= st["max_clusters_bound"] == 40
+    assert 1 <= st["cut_size_range"][0] <= st["mean_cut_size"] <= st["cut_size_range"][1] <= 16
+    assert st["coefficient_bytes_per_pixel"] == hi * 4 * 4  # order 1 over (u_light, u_pos): K = 4
+    img = io.read_exr(out)
+    assert img.shape == (6, 6, 3) and img[..., 0].max() == hi and out.with_suffix(".png").exists()
+    code, stdout, _ = run(capsys, "stats", "veach-mis", "--resolution", "4x4")
+    assert code == 0 and "per-light regime" in stdout and "mean 5.00, range 5–5" in stdout
+
+
+def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
+    out = tmp_path / "mcv.exr"
+    code, stdout, err = run(capsys, "render", "cornell-box:lights=40", "--resolution", "6x6", "--spp", "8",
+                            "--estimator", "mcv", "--out", str(out), "--quiet")
+    assert code == 0, err
+    assert np.isfinite(io.read_exr(out)).all() and out.with_suffix(".cvs.png").exists()
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["estimator"] == "MCV" and meta["estimator_config"]["solver"] == "sgd"
+    n = meta["stats"]["num_clusters"]
+    # The CLI resolves max_clusters by the pre-pass, so no pixel merges and the map's maximum is
+    # the resolved cap itself.
+    assert meta["estimator_config"]["max_clusters"] == n["max"] and meta["stats"]["merged"]["max"] == 0
+    code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", "--estimator", "mcv", "--alpha", "optimal",
+                       "--out", str(tmp_path / "x.exr"))
+    assert code == 2 and "--alpha" in err and "Traceback" not in err

@@ -383,28 +383,48 @@ class MCV(eqx.Module):
 
 
 @functools.partial(jax.jit, static_argnames=("tile",))
-def _max_count(scene, mcv: MCV, pixels, tile: int):
+def _counts(scene, mcv: MCV, pixels, tile: int):
+    """Per pixel: the cluster count before any cap (P,), the mean cut size over the rep points
+    with a hit (P,), and how many rep points hit (P,)."""
     N, M, L = scene.num_lights, mcv.rep_points, mcv.max_cut
     osz, bound = max_open(N, M, L), max_clusters_bound(N, M, L)
 
     def one_tile(pix):
-        nodes, hit, _, _, _ = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
+        nodes, hit, _, _, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
         _, _, count = jax.vmap(lambda c, h: partition(scene.light_tree, c, h, osz, bound))(nodes, hit)
-        return jnp.max(count)
+        nh = jnp.sum(hit, axis=1)
+        cut = _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(jnp.float32), nh.astype(jnp.float32))
+        return count, cut, nh
 
-    return jnp.max(jax.lax.map(one_tile, pixels.reshape(-1, tile)))
+    return tuple(a.reshape(-1) for a in jax.lax.map(one_tile, pixels.reshape(-1, tile)))
+
+
+def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
+    """Host-side maps (H, W) of the many-light regime's clusters for every pixel of `scene`'s image,
+    by a jitted, tiled pass over the rep points and their cuts only (no samples):
+
+    ``num_clusters`` (before any ``max_clusters`` cap: the number of CVs the pixel would get),
+    ``mean_cut_size`` (over the rep points with a hit) and ``rep_hits`` (rep points that hit).
+    In the per-light regime every pixel has N clusters and no cuts (mean_cut_size 0).
+    """
+    W, H = scene.resolution
+    num = W * H
+    if mcv.per_light(scene):
+        return {"num_clusters": np.full((H, W), scene.num_lights, np.int32),
+                "mean_cut_size": np.zeros((H, W), np.float32),
+                "rep_hits": np.full((H, W), mcv.rep_points, np.int32)}
+    from ..render import _for_jit
+
+    tile = min(RESOLVE_TILE, num)
+    pixels = jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1)
+    out = _counts(_for_jit(scene), mcv.with_max_clusters(None), pixels, tile)
+    names = ("num_clusters", "mean_cut_size", "rep_hits")
+    return {k: np.asarray(v)[:num].reshape(H, W) for k, v in zip(names, out)}
 
 
 def resolve_max_clusters(scene, mcv: MCV) -> int:
-    """The largest cluster count of any pixel of `scene`'s image (before any cap), by a jitted,
-    tiled pass over the rep points and their cuts only; N in the per-light regime."""
-    N = scene.num_lights
+    """The largest cluster count of any pixel of `scene`'s image (before any cap), by
+    `cluster_maps`; N in the per-light regime."""
     if mcv.per_light(scene):
-        return N
-    from ..render import _for_jit
-
-    W, H = scene.resolution
-    num = W * H
-    tile = min(RESOLVE_TILE, num)
-    pixels = jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1)
-    return int(_max_count(_for_jit(scene), mcv.with_max_clusters(None), pixels, tile))
+        return scene.num_lights
+    return int(np.max(cluster_maps(scene, mcv)["num_clusters"]))
