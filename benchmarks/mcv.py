@@ -1,0 +1,234 @@
+"""Adaptive multiple control variates (Xu & Wang 2025) against every baseline: relMSE at equal spp
+and equal time, the gain split into its sources, and the clusters per scene.
+
+Question (issue 6 "Measured"): does `jaxmcv.MCV` beat MC (uniform, power, tree, and tree with the
+stratified sampler), RMC O1 and RMC O3, and by how much? Where does the gain come from:
+stratifying the samples over the clusters (MCV order 0: each cluster's plain mean), or the CVs on
+top (order 1)? Which allocation (random, the paper's; stratified) and which fit (same-sample, the
+paper's; cross-fit) win?
+
+Scenes: veach-mis (5 lights: the per-light regime), staircase2 (21), cornell-box:lights=40 (a
+generated tens-of-lights scene) and cornell-box:lights=1494 (the paper's count), at 48x48 (veach-mis
+48x32). Light sampling only, no MIS, for every estimator (the same integrand); RMC uses power
+selection, as in benchmarks/rmc.py. References: as in benchmarks/_common.py (MC tree, 8192 spp,
+with MIS on staircase2 and veach-mis), cached.
+
+Equal spp: `_common.compare` (compiled ahead of time, warmed up, checked finite, renders
+interleaved in rotating order; relMSE mean ± s.e. and median; median time). Equal time: each
+estimator's spp is set from its own equal-spp time so that one render takes about the budget
+(spp = 16 · floor(budget / (time at the equal-spp level) · level / 16), at least 16); it is compiled
+at that spp and rendered `time_reps` times, interleaved, as ONE render (regression estimators fit
+on all their samples, as the paper's equal-time figures do), and the table shows the spp and the
+seconds actually spent.
+
+    python benchmarks/mcv.py            # the run in RESULTS.md
+    python benchmarks/mcv.py --quick    # smoke run: 16x16, small references, nothing written
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402  (puts the repository on sys.path)
+
+import jaxmcv  # noqa: E402
+from jaxmcv.cli import cut_stats  # noqa: E402
+from jaxmcv.render import compile_render  # noqa: E402
+
+SECTION = "## Multiple control variates (benchmarks/mcv.py)"
+SCENES = {"veach-mis": (48, 32), "staircase2": (48, 48), "cornell-box:lights=40": (48, 48),
+          "cornell-box:lights=1494": (48, 48)}
+ESTIMATORS = {
+    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform"),
+    "MC power": lambda: jaxmcv.MC(light_sampler="power"),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree"),
+    "MC tree strat.": lambda: jaxmcv.MC(light_sampler="tree", sampler="stratified"),
+    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls"),
+    "RMC O3": lambda: jaxmcv.RMC(order=3, solver="ls"),
+    # the gain split: order 0 is each cluster's plain mean (stratification over clusters, no CV)
+    "MCV O0": lambda: jaxmcv.MCV(order=0),
+    # the paper's estimator: one SGD pass at lr 0.01, same-sample fit, random allocation
+    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random"),
+    # the defaults: stratified allocation, same-sample fit
+    "MCV": lambda: jaxmcv.MCV(order=1),
+    "MCV cross-fit": lambda: jaxmcv.MCV(order=1, cross_fit=True),
+    "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified"),
+}
+BASELINES = ("MC uniform", "MC tree strat.")
+
+
+def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed, free):
+    """One render per estimator at the spp that its equal-spp time says fits `seconds`."""
+    key = jax.random.fold_in(jax.random.key(seed + 1), 10**6)
+    runs = {}
+    for name, est in ests.items():
+        t = next(r for r in spp_rows if r["name"] == name)["s"].time
+        spp = max(16, 16 * int(seconds / t * level / 16))
+        run, _ = compile_render(scene, est, spp=spp)
+        run(jax.random.fold_in(key, 999)).rgb.block_until_ready()  # warm-up
+        runs[name] = (run, spp, C.Summary())
+    for r, order in C.rotations(list(runs), reps):
+        for name in order:
+            run, spp, summ = runs[name]
+            t0 = time.perf_counter()
+            img = np.asarray(run(jax.random.fold_in(key, r)).rgb)
+            summ.times.append(time.perf_counter() - t0)
+            summ.spps.append(spp)
+            summ.errors.append(C.error(img, ref))
+            if free is not None and free.any() and not free.all():
+                summ.errors_free.append(C.error(img, ref, free))
+    rows = []
+    for name, (_, spp, s) in runs.items():
+        rows.append(dict(scene=label, mode="time", level=seconds, name=name, s=s, compile=None))
+        print(f"  {seconds:g} s  {name:14s} relMSE {C.pm(s.mean, s.se)} (median {C.e3(s.median)})  "
+              f"{spp} spp in {s.time:.2f} s", flush=True)
+    return rows
+
+
+def mcv_stats(scene, est, spp: int, seed: int) -> dict:
+    """Per-pixel MCV stats of one render (means over the image)."""
+    run, _ = compile_render(scene, est, spp=spp)
+    st = run(jax.random.key(seed + 5)).stats
+    return {k: float(np.mean(np.asarray(v))) for k, v in st.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run: 16x16, small references, 2 rounds; "
+                    "nothing written")
+    ap.add_argument("--scenes", default=",".join(SCENES), help="comma list of scene specs")
+    ap.add_argument("--estimators", default=",".join(ESTIMATORS), help="comma list of estimator names")
+    ap.add_argument("--spp", type=int, default=64, help="the equal-spp level (default 64)")
+    ap.add_argument("--reps", type=int, default=None, help="renders per estimator at equal spp (default 6)")
+    ap.add_argument("--seconds", type=float, default=None, help="equal-time budget per render (default 2; 0: skip)")
+    ap.add_argument("--time-reps", type=int, default=None, help="equal-time renders per estimator (default 4)")
+    ap.add_argument("--ref-spp", type=int, default=None, help="reference spp (default 8192)")
+    ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
+    ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
+    ap.add_argument("--reuse-stale-reference", action="store_true",
+                    help="use a cached reference even if jaxmcv's sources changed since it was made")
+    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
+                    help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    reps = args.reps or (2 if args.quick else 6)
+    time_reps = args.time_reps or (2 if args.quick else 4)
+    seconds = args.seconds if args.seconds is not None else (0.5 if args.quick else 2.0)
+    ref_spp = args.ref_spp or (256 if args.quick else 8192)
+    spp = 16 if args.quick else args.spp
+    names = args.estimators.split(",")
+    unknown = [n for n in names if n not in ESTIMATORS]
+    if unknown:
+        raise SystemExit(f"--estimators: unknown {unknown}; expected names from {list(ESTIMATORS)}")
+    write = args.write if args.write is not None else not args.quick
+
+    head = C.header([f"- tracer={args.tracer} · light sampling only (no MIS) · references: MC tree, independent "
+                     f"(+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), {ref_spp} spp, key({args.seed})"])
+    print("\n".join(head), flush=True)
+    rows, floors, refs, clusters = [], {}, [], []
+    for spec in args.scenes.split(","):
+        res = (16, 16) if args.quick else SCENES.get(spec, (48, 48))
+        scene = C.load(spec, res, args.tracer)
+        label = C.scene_label(spec)
+        if scene is None:
+            refs.append(f"- {label}: skipped, {spec} is not there")
+            continue
+        free = ~C.emitter_pixels(scene)
+        ref = C.reference(spec, scene, ref_spp, args.seed, reuse_stale=args.reuse_stale_reference,
+                          progress=not args.quick)
+        floors[label] = (ref.floor, ref.floor_on(free))
+        refs.append(ref.describe(f"{label} at {res[0]}x{res[1]} ({scene.num_lights} lights; "
+                                 f"{1 - free.mean():.0%} of the pixels see an emitter)"))
+        print(refs[-1], flush=True)
+        ests = {}
+        for n in names:
+            est = ESTIMATORS[n]()
+            ests[n] = est.prepare(scene) if hasattr(est, "prepare") else est
+        got = C.compare(label, scene, ests, ref, spps=[spp], reps=reps, seconds=0, time_reps=0, seed=args.seed,
+                        free=free)
+        rows += got
+        if seconds > 0:
+            rows += equal_time(label, scene, ests, ref, got, seconds=seconds, reps=time_reps, level=spp,
+                               seed=args.seed, free=free)
+        mcv_name = next((n for n in names if n == "MCV"), next((n for n in names if n.startswith("MCV")), None))
+        if mcv_name:
+            st = cut_stats(scene, ests[mcv_name])
+            st.pop("maps")
+            rs = mcv_stats(scene, ests[mcv_name], spp, args.seed)
+            clusters.append([label, st["lights"], st["regime"], f"{st['mean_cut_size']:.2f}"
+                             f" ({st['cut_size_range'][0]:.1f}–{st['cut_size_range'][1]:.1f})"
+                             if st["regime"] != "per-light" else "—",
+                             f"{st['mean_cvs']:.2f} ({st['cv_range'][0]}–{st['cv_range'][1]})",
+                             f"{st['max_clusters']} / {st['max_clusters_bound']}",
+                             f"{st['coefficient_bytes_per_pixel']} / {st['worst_case_bytes_per_pixel']}",
+                             f"{rs.get('fitted_clusters', math.nan):.2f}", f"{rs.get('empty_clusters', math.nan):.2f}"])
+
+    spp_tab, time_tab = C.error_tables(rows, floors, BASELINES)
+
+    def gain(scene, mode, a, b):
+        """relMSE_a / relMSE_b (floor off): > 1 means b is better."""
+        f = floors[scene][0]
+        g = {r["name"]: r for r in rows if r["scene"] == scene and r["mode"] == mode}
+        if a not in g or b not in g:
+            return "—"
+        return C.ratio(C.above_floor(g[a]["s"].mean, f) / C.above_floor(g[b]["s"].mean, f))
+
+    split = []
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        for mode, what in (("spp", f"{spp} spp"), ("time", f"{seconds:g} s")):
+            if not any(r["scene"] == scene and r["mode"] == mode for r in rows):
+                continue
+            split.append([scene, what, gain(scene, mode, "MC uniform", "MCV"), gain(scene, mode, "RMC O1", "MCV"),
+                          gain(scene, mode, "MC tree strat.", "MCV"), gain(scene, mode, "MC tree", "MCV O0"),
+                          gain(scene, mode, "MCV O0", "MCV"), gain(scene, mode, "MCV paper", "MCV"),
+                          gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MC tree strat.", "MCV strat.")])
+    out = ["### Error at equal spp and equal time", ""] + refs + [
+        "",
+        "Estimators: MC with uniform, power, tree selection, and tree with the stratified sampler "
+        "(`sampler=\"stratified\"`); RMC O1 and O3 (direct solve, power selection, Salaün's 2-D basis); MCV: "
+        "`MCV O0` order 0 (each cluster's plain mean: the stratification over clusters alone), `MCV paper` "
+        "(order 1, one SGD pass at lr 0.01, same-sample fit, random allocation), `MCV` (the defaults: the same "
+        "with stratified allocation), `MCV cross-fit` (unbiased), `MCV strat.` (defaults + the stratified "
+        "sampler). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
+        "",
+        f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
+        "time: median, compilation apart). Equal time: one render per estimator at the spp its own equal-spp "
+        f"time says fits {seconds:g} s (a multiple of 16), {time_reps} renders each, interleaved; the spp and "
+        "seconds are what was reached and spent. relMSE = mean over pixels and channels of (test − ref)² / "
+        "(ref² + 1e-2), including the reference's noise floor (its share is a column); gain vs X = "
+        "(relMSE_X − floor) / (relMSE − floor), > 1: better than X.",
+        "", "Equal spp:", ""] + spp_tab + ["", "Equal time:", ""] + time_tab + [
+        "", "### Where the gain comes from", "",
+        "Ratios of mean relMSE (floor off; > 1: the second is better). MCV vs MC uniform, vs RMC O1, vs MC tree "
+        "strat. are the issue's targets (≥ 5×, > 1×, ≥ 1.5×). Stratification over clusters: MC tree → MCV O0; "
+        "the CVs on top: MCV O0 → MCV; allocation: MCV paper (random) → MCV (stratified); fit: MCV "
+        "(same-sample) → MCV cross-fit; with the stratified sampler on both sides: MC tree strat. → MCV strat.",
+        ""] + C.markdown_table(["scene", "budget", "uniform → MCV", "RMC O1 → MCV", "tree strat. → MCV",
+                                "tree → MCV O0", "MCV O0 → MCV", "random → stratified alloc.",
+                                "same-sample → cross-fit", "tree strat. → MCV strat."], split) + [
+        "", "### Clusters (Table 1 analogue)", "",
+        "`jaxmcv stats` on each scene at the benchmark's resolution (the MCV defaults: 16 rep points, max_cut 16, "
+        "threshold 0.02); cut size over the rep points with a hit, mean (range of the per-pixel means); CVs per "
+        "pixel, mean (range); slots = the resolved max_clusters against the worst case min(M (max_cut − 1) + 1, N); "
+        f"coefficient bytes per pixel (float32, order 1); fitted / empty = clusters per pixel that got a CV fit / no "
+        f"sample, in one {spp}-spp render of `MCV`.", ""] + C.markdown_table(
+        ["scene", "lights", "regime", "cut size", "CVs per pixel", "slots / worst", "bytes / worst", "fitted",
+         "empty"], clusters) + [""]
+    head.append(f"- load average at end: {C.loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")
+    lines = [f"Command: `{C.command('mcv.py', argv)}`", ""] + head + [""] + out
+    print()
+    print("\n".join(lines))
+    if write:
+        C.write_section(SECTION, lines)
+
+
+if __name__ == "__main__":
+    main()
