@@ -31,9 +31,24 @@
    The reference's own noise adds ≈ mean(var_ref / (ref² + ε)) to every relMSE; that floor is
    printed, and the gains (ratios of relMSE) are taken after subtracting it.
 
+4. staircase2's heavy tails (optional, ``--only tails``; not in the default run): part 3's six
+   renders per estimator are too few on staircase2, where light sampling's relMSE is heavy-tailed
+   (rare fireflies on the glossy floor set the mean). At 48x48 against the same reference: MC
+   uniform, power and tree (independent samples, light sampling only) at 16 and 64 spp,
+   --tails-reps renders each (default 300), and uniform and tree with MIS of BSDF sampling
+   (`mis="power"`) at 64 spp, --tails-mis-reps renders (default 32). One compiled render per
+   estimator and spp; render k of every estimator at a given spp uses the key
+   fold_in(fold_in(key(seed + 2), spp), k), so the renders are paired. Per row: mean ± s.e.,
+   median, geometric mean, max and the worst 1 %'s share of the summed relMSE; per spp: the gain of
+   tree over uniform (and power) as ratios of means, medians and geometric means, and the share
+   of paired renders where tree has the lower relMSE. It writes only its own subsection
+   ("### staircase2: heavy tails") into the section and keeps the rest; a run of parts 1–3 keeps
+   an existing tails subsection.
+
     python benchmarks/light_tree.py            # the official run; writes its tables into RESULTS.md
     python benchmarks/light_tree.py --quick    # smoke run: 16x16, small reference, nothing written
-    python benchmarks/light_tree.py --only build,cuts,error   # any subset of the three parts
+    python benchmarks/light_tree.py --only build,cuts,error   # any subset of the parts (also: tails)
+    python benchmarks/light_tree.py --only tails               # part 4 alone (~10 min on 2 cores)
 """
 
 from __future__ import annotations
@@ -56,6 +71,7 @@ from jaxmcv.lights import build_light_tree, light_cut, pmf, sample  # noqa: E402
 from jaxmcv.scene._model import TRIANGLE, Lights  # noqa: E402
 
 SECTION = "## Light selection (benchmarks/light_tree.py)"
+TAILS = "### staircase2: heavy tails"
 SCENES = ("cornell-box:lights=1494", "lit-plane:lights=10000", str(C.STAIRCASE))
 CUT_SCENES = ("cornell-box", "veach-mis") + SCENES  # Table 1 also lists the few-light scenes
 ESTIMATORS = {  # name -> MC configuration
@@ -228,7 +244,7 @@ def cut_table(args) -> list[str]:
 # part 3: image error at equal spp and equal time
 
 
-def summary(rows, floors) -> list[str]:
+def summary(rows, floors, reps) -> list[str]:
     """One line per scene: the tree's gains over uniform and power, and stratification's over the
     tree, at the largest spp level and at equal time (all pixels; emitter-free pixels in brackets)."""
     out = []
@@ -253,13 +269,145 @@ def summary(rows, floors) -> list[str]:
 
             cells.append(f"{what}: tree vs uniform {gain('MC uniform', 'MC tree')}, vs power "
                          f"{gain('MC power', 'MC tree')}; stratified tree vs tree {gain('MC tree', 'MC tree strat.')}")
-        out.append(f"- {scene}: " + "; ".join(cells))
+        out.append(f"- {scene}: " + "; ".join(cells)
+                   + (f". Its {reps}-render means are set by rare fireflies: see \"staircase2: heavy tails\" below "
+                      "(`--only tails`)." if scene == "staircase2" else ""))
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# part 4: staircase2's heavy-tailed relMSE, many paired renders
+
+TAIL_ESTIMATORS = {  # name -> MC configuration: light sampling only, at every spp of --tails-spp
+    "MC uniform": dict(light_sampler="uniform"),
+    "MC power": dict(light_sampler="power"),
+    "MC tree": dict(light_sampler="tree"),
+}
+TAIL_MIS = {  # with MIS of BSDF sampling, at the largest spp only
+    "MC uniform + MIS": dict(light_sampler="uniform", mis="power"),
+    "MC tree + MIS": dict(light_sampler="tree", mis="power"),
+}
+
+
+def tails_table(args, res) -> list[str]:
+    """Part 4: relMSE distribution over many paired renders on staircase2 (printed as it goes)."""
+    from jaxmcv.render import compile_render
+
+    spec = str(C.STAIRCASE)
+    scene = C.load(spec, res, args.tracer)
+    if scene is None:
+        return [f"skipped: {spec} is not there"]
+    ref = C.reference(spec, scene, args.ref_spp, args.seed, reuse_stale=args.reuse_stale_reference,
+                      progress=not args.quick)
+    ref_line = ref.describe(f"staircase2 ({scene.num_lights} lights)")
+    print(ref_line, flush=True)
+    key = jax.random.key(args.seed + 2)  # apart from the reference's key(seed) and part 3's key(seed + 1)
+    plan = [(spp, name, cfg, args.tails_reps) for spp in args.tails_spp for name, cfg in TAIL_ESTIMATORS.items()]
+    plan += [(max(args.tails_spp), name, cfg, args.tails_mis_reps) for name, cfg in TAIL_MIS.items()]
+    errs = {}  # (spp, name) -> relMSE of render k, k = 0..reps-1
+    for spp, name, cfg, reps in plan:
+        t0 = time.perf_counter()
+        run, cs = compile_render(scene, jaxmcv.MC(**cfg), spp=spp)
+        k_spp = jax.random.fold_in(key, spp)
+        e = []
+        for k in range(reps):
+            img = np.asarray(run(jax.random.fold_in(k_spp, k)).rgb)
+            if not np.all(np.isfinite(img)):
+                raise SystemExit(f"staircase2: {name} at {spp} spp gave non-finite pixels (render {k})")
+            e.append(C.error(img, ref))
+        errs[spp, name] = np.asarray(e)
+        print(f"  {spp:4d} spp  {name:17s} {reps} renders: mean {C.pm(np.mean(e), np.std(e, ddof=1) / np.sqrt(reps))}"
+              f", median {C.e3(np.median(e))}, max {C.e3(np.max(e))}  ({time.perf_counter() - t0:.0f} s, "
+              f"compile {cs:.1f} s)", flush=True)
+
+    rows = []
+    for (spp, name), e in errs.items():
+        top = max(1, int(round(0.01 * len(e))))
+        rows.append([spp, name, len(e), C.pm(float(e.mean()), float(e.std(ddof=1) / np.sqrt(len(e)))),
+                     C.e3(float(np.median(e))), C.e3(C.geomean(e)), C.e3(float(e.max())),
+                     f"{np.sort(e)[-top:].sum() / e.sum():.0%}"])
+    gains = []
+    for spp in dict.fromkeys(s for s, _ in errs):
+        for tree, bases in (("MC tree", ("MC uniform", "MC power")), ("MC tree + MIS", ("MC uniform + MIS",))):
+            for base in bases:
+                if (spp, tree) not in errs or (spp, base) not in errs:
+                    continue
+                a, b = errs[spp, base], errs[spp, tree]
+                n = min(len(a), len(b))  # paired: render k of both used the same key
+                win = float(np.mean(b[:n] < a[:n]))
+                gains.append([spp, f"{tree} vs {base}", n, C.ratio(a.mean() / b.mean()),
+                              C.ratio(float(np.median(a) / np.median(b))), C.ratio(C.geomean(a) / C.geomean(b)),
+                              f"{win:.0%} ± {np.sqrt(win * (1 - win) / n):.0%}"])
+    lo = min(float(np.median(e)) for e in errs.values())
+    return [
+        f"The equal-spp table above has {args.reps} renders per estimator, too few on staircase2: its relMSE "
+        "is heavy-tailed. "
+        "The cause (found by a per-sample census of such renders; not a bug): the glossy FloorTiles (coateddiffuse, roughness "
+        "0.01), seen at grazing angles near the big quad light (lights 12/13), get per-sample values "
+        "F̂ ~ 1e4 when the sampled point on the light falls in the near-mirror highlight. These fireflies "
+        "come from sampling a point on the light, so every light selection has them (uniform larger ones "
+        "than tree); MIS with BSDF sampling removes them. One firefly more or less moves a mean over "
+        f"{args.reps} renders by several times, so the table's {args.reps}-render means (and the gains from "
+        "them) on staircase2 are not reliable; the medians, geometric means and paired wins over many "
+        "renders below are, and with MIS the tails are gone.",
+        "",
+        ref_line,
+        "",
+        f"{res[0]}x{res[1]}, independent samples, light sampling only unless the row says MIS (power "
+        "heuristic, with BSDF sampling). One compiled render per estimator and spp; render k of every "
+        f"estimator at a given spp has the key fold_in(fold_in(key({args.seed + 2}), spp), k), so renders "
+        "are paired across estimators (the MIS rows use the first keys of the same list). relMSE as above, "
+        f"the reference's noise floor ({ref.floor:.1e}) included (≤ {ref.floor / lo:.1%} of any median here). "
+        "Worst 1 %: the share of the summed relMSE of a row carried by its worst 1 % of renders.",
+        "",
+    ] + C.markdown_table(["spp", "estimator", "renders", "relMSE (mean ± s.e.)", "median", "geometric mean",
+                          "max", "worst 1 %"], rows, "rlrlrrrr") + [
+        "",
+        "Gain of the tree (X / tree, > 1: tree better) as the ratio of mean, median and geometric-mean "
+        "relMSE, and the share of paired renders (same key) where the tree's relMSE is lower (± binomial s.e.):",
+        "",
+    ] + C.markdown_table(["spp", "comparison", "pairs", "ratio of means", "ratio of medians",
+                          "ratio of geometric means", "tree lower"], gains, "rlrrrrr")
+
+
+def subsection(text: str, heading: str) -> tuple[int, int] | None:
+    """(start, end) of the "### heading" block in `text` (up to the next ### or ## heading), or None."""
+    start = text.find(heading + "\n")
+    if start < 0 or (start > 0 and text[start - 1] != "\n"):
+        return None
+    ends = [i for i in (text.find("\n### ", start + 1), text.find("\n## ", start + 1)) if i >= 0]
+    return start, (min(ends) + 1 if ends else len(text))
+
+
+def write_results(lines: list[str], tails: list[str] | None) -> None:
+    """Parts 1–3 (`lines`, may be empty) replace the section, as before, keeping an existing tails
+    subsection they did not render; a tails-only run replaces (or appends) just its subsection."""
+    text = C.RESULTS.read_text() if C.RESULTS.exists() else ""
+    old = ""
+    if SECTION in text:
+        start = text.index(SECTION)
+        nxt = text.find("\n## ", start + len(SECTION))
+        old = text[start + len(SECTION):(len(text) if nxt < 0 else nxt + 1)].strip("\n") + "\n"
+    block = "\n".join(tails).rstrip() + "\n" if tails is not None else None
+    if lines:
+        body = "\n".join(lines).rstrip() + "\n"
+        span = subsection(old, TAILS)
+        if block is None and span is not None:
+            block = old[span[0]:span[1]].rstrip() + "\n"
+    else:
+        body = old
+        span = subsection(body, TAILS)
+        if span is not None:
+            body = body[:span[0]] + body[span[1]:]
+    if block is not None:
+        body = body.rstrip() + "\n\n" + block
+    C.write_section(SECTION, body.rstrip().split("\n"), C.RESULTS)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", default="build,cuts,error", help="comma list of parts: build, cuts, error")
+    ap.add_argument("--only", default="build,cuts,error",
+                    help="comma list of parts: build, cuts, error, tails (part 4; not in the default)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 16x16, 256-spp reference, 2 rounds, "
                     "10^4 lights at most in the build table; nothing written")
     ap.add_argument("--points", type=int, default=16384, help="build table: shading points per call")
@@ -274,6 +422,11 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=None, help="equal-time budget per render (default 2; 0: skip)")
     ap.add_argument("--time-reps", type=int, default=None, help="equal-time renders per estimator (default 4)")
     ap.add_argument("--ref-spp", type=int, default=None, help="reference spp (default 8192)")
+    ap.add_argument("--tails-reps", type=int, default=None,
+                    help="tails: renders per estimator and spp, light sampling only (default 300)")
+    ap.add_argument("--tails-mis-reps", type=int, default=None,
+                    help="tails: renders per estimator with MIS, at the largest spp (default 32)")
+    ap.add_argument("--tails-spp", default="16,64", help="tails: comma list of spp levels")
     ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
     ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
     ap.add_argument("--reuse-stale-reference", action="store_true",
@@ -283,6 +436,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     parts = set(args.only.split(","))
+    if parts - {"build", "cuts", "error", "tails"}:
+        ap.error(f"--only: unknown parts {', '.join(sorted(parts - {'build', 'cuts', 'error', 'tails'}))}")
+    args.tails_spp = [int(x) for x in args.tails_spp.split(",")]
+    args.tails_reps = args.tails_reps or (4 if args.quick else 300)
+    args.tails_mis_reps = args.tails_mis_reps or (2 if args.quick else 32)
     args.scenes = args.scenes.split(",")
     args.spp = [int(x) for x in args.spp.split(",")]
     args.reps = args.reps or (2 if args.quick else 6)
@@ -295,8 +453,9 @@ def main(argv=None):
     write = args.write if args.write is not None else not args.quick
     res = (16, 16) if args.quick else (args.res, args.res)
 
-    head = C.header([f"- tracer={args.tracer} · light selection only (no MIS) · resolution {res[0]}x{res[1]} · "
-                     f"references: MC tree, independent (+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), "
+    head = C.header([f"- tracer={args.tracer} · light selection only (no MIS"
+                     + ("; the tails part adds MIS rows" if "tails" in parts else "")
+                     + f") · resolution {res[0]}x{res[1]} · references: MC tree, independent (+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), "
                      f"{args.ref_spp} spp, key({args.seed})"])
     print("\n".join(head), flush=True)
     out = []
@@ -341,13 +500,20 @@ def main(argv=None):
             "", "Equal spp:", ""] + spp_tab + ["", "Equal time:", ""] + time_tab + [
             "", "Gains (ratios of mean relMSE, floor taken off; [median]: of the median relMSE over the renders, "
             "which a rare firefly does not move; (…): mean relMSE on the emitter-free pixels):", ""]
-        out += summary(rows, floors) + [""]
+        out += summary(rows, floors, args.reps) + [""]
+    tails = None
+    if "tails" in parts:
+        t_tails = time.perf_counter()
+        tails = tails_table(args, res)
+        tails_head = [f"Command: `{C.command('light_tree.py', argv)}`", ""] + head + [
+            f"- load average at end: {C.loadavg()} · this part {time.perf_counter() - t_tails:.0f} s"]
+        tails = [TAILS, ""] + (tails_head + [""] if not out else []) + tails
     head.append(f"- load average at end: {C.loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")
-    lines = [f"Command: `{C.command('light_tree.py', argv)}`", ""] + head + [""] + out
+    lines = [f"Command: `{C.command('light_tree.py', argv)}`", ""] + head + [""] + out if out else []
     print()
-    print("\n".join(lines))
+    print("\n".join(lines + (tails or [])))
     if write:
-        C.write_section(SECTION, lines)
+        write_results(lines, tails)
 
 
 if __name__ == "__main__":
