@@ -24,7 +24,12 @@ import sys
 import time
 from pathlib import Path
 
-import jax
+# XLA:CPU's multi-threaded Eigen pool can wedge a computation forever under load (tests/conftest.py
+# says more); a benchmark that runs for an hour should not. Recorded in every header (XLA_FLAGS).
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 

@@ -44,7 +44,7 @@ from jaxmcv.cli import cut_stats  # noqa: E402
 from jaxmcv.render import compile_render  # noqa: E402
 
 SECTION = "## Multiple control variates (benchmarks/mcv.py)"
-SCENES = {"veach-mis": (48, 32), "staircase2": (48, 48), "cornell-box:lights=40": (48, 48),
+SCENES = {"veach-mis": (48, 32), str(C.STAIRCASE): (48, 48), "cornell-box:lights=40": (48, 48),
           "cornell-box:lights=1494": (48, 48)}
 ESTIMATORS = {
     "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform"),
@@ -55,11 +55,16 @@ ESTIMATORS = {
     "RMC O3": lambda: jaxmcv.RMC(order=3, solver="ls"),
     # the gain split: order 0 is each cluster's plain mean (stratification over clusters, no CV)
     "MCV O0": lambda: jaxmcv.MCV(order=0),
-    # the paper's estimator: one SGD pass at lr 0.01, same-sample fit, random allocation
-    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random"),
-    # the defaults: stratified allocation, same-sample fit
+    # the paper's estimator: one SGD pass at lr 0.01 from zero, same-sample fit, random allocation
+    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random", sgd_init="zero"),
+    # the paper's, from zero, with stratified allocation
+    "MCV zero": lambda: jaxmcv.MCV(order=1, sgd_init="zero"),
+    # the defaults: stratified allocation, SGD from the cluster mean, same-sample fit
     "MCV": lambda: jaxmcv.MCV(order=1),
     "MCV cross-fit": lambda: jaxmcv.MCV(order=1, cross_fit=True),
+    # the direct solve in place of the single SGD pass
+    "MCV ls": lambda: jaxmcv.MCV(order=1, solver="ls"),
+    "MCV ls cross-fit": lambda: jaxmcv.MCV(order=1, solver="ls", cross_fit=True),
     "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified"),
 }
 BASELINES = ("MC uniform", "MC tree strat.")
@@ -188,16 +193,18 @@ def main(argv=None):
                 continue
             split.append([scene, what, gain(scene, mode, "MC uniform", "MCV"), gain(scene, mode, "RMC O1", "MCV"),
                           gain(scene, mode, "MC tree strat.", "MCV"), gain(scene, mode, "MC tree", "MCV O0"),
-                          gain(scene, mode, "MCV O0", "MCV"), gain(scene, mode, "MCV paper", "MCV"),
-                          gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MC tree strat.", "MCV strat.")])
+                          gain(scene, mode, "MCV O0", "MCV"), gain(scene, mode, "MCV paper", "MCV zero"), gain(scene, mode, "MCV zero", "MCV"),
+                          gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MCV", "MCV ls"),
+                          gain(scene, mode, "MCV O0", "MCV ls"), gain(scene, mode, "MC tree strat.", "MCV strat.")])
     out = ["### Error at equal spp and equal time", ""] + refs + [
         "",
         "Estimators: MC with uniform, power, tree selection, and tree with the stratified sampler "
         "(`sampler=\"stratified\"`); RMC O1 and O3 (direct solve, power selection, Salaün's 2-D basis); MCV: "
         "`MCV O0` order 0 (each cluster's plain mean: the stratification over clusters alone), `MCV paper` "
-        "(order 1, one SGD pass at lr 0.01, same-sample fit, random allocation), `MCV` (the defaults: the same "
-        "with stratified allocation), `MCV cross-fit` (unbiased), `MCV strat.` (defaults + the stratified "
-        "sampler). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
+        "(order 1, one SGD pass at lr 0.01 from zero coefficients, same-sample fit, random allocation), `MCV zero` "
+        "(the same with stratified allocation), `MCV` (the defaults: stratified allocation, the SGD started at "
+        "each cluster's mean), `MCV cross-fit` (unbiased), `MCV ls` and `MCV ls cross-fit` (the direct ridge solve in place of the "
+        "SGD pass), `MCV strat.` (defaults + the stratified sampler). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
         "",
         f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
         "time: median, compilation apart). Equal time: one render per estimator at the spp its own equal-spp "
@@ -209,11 +216,12 @@ def main(argv=None):
         "", "### Where the gain comes from", "",
         "Ratios of mean relMSE (floor off; > 1: the second is better). MCV vs MC uniform, vs RMC O1, vs MC tree "
         "strat. are the issue's targets (≥ 5×, > 1×, ≥ 1.5×). Stratification over clusters: MC tree → MCV O0; "
-        "the CVs on top: MCV O0 → MCV; allocation: MCV paper (random) → MCV (stratified); fit: MCV "
-        "(same-sample) → MCV cross-fit; with the stratified sampler on both sides: MC tree strat. → MCV strat.",
+        "the CVs on top: MCV O0 → MCV; allocation: MCV paper (random) → MCV zero (stratified); SGD start: MCV zero → MCV; fit: MCV "
+        "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler on both sides: MC tree strat. → MCV strat.",
         ""] + C.markdown_table(["scene", "budget", "uniform → MCV", "RMC O1 → MCV", "tree strat. → MCV",
-                                "tree → MCV O0", "MCV O0 → MCV", "random → stratified alloc.",
-                                "same-sample → cross-fit", "tree strat. → MCV strat."], split) + [
+                                "tree → MCV O0", "MCV O0 → MCV", "random → stratified alloc.", "SGD from 0 → from the mean",
+                                "same-sample → cross-fit", "sgd → ls", "MCV O0 → MCV ls",
+                                "tree strat. → MCV strat."], split) + [
         "", "### Clusters (Table 1 analogue)", "",
         "`jaxmcv stats` on each scene at the benchmark's resolution (the MCV defaults: 16 rep points, max_cut 16, "
         "threshold 0.02); cut size over the rep points with a hit, mean (range of the per-pixel means); CVs per "

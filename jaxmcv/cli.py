@@ -182,7 +182,7 @@ def make_estimator(args):
         return MCV(order=args.order, solver=args.solver or "sgd", lr=args.lr, rep_points=args.rep_points,
                    max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
                    allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
-                   alpha=float(args.alpha))
+                   alpha=float(args.alpha), sgd_init=args.sgd_init)
     raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")
 
 
@@ -325,6 +325,8 @@ def _add_estimator_args(p):
                    help="mcv: cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
     p.add_argument("--allocation", choices=("stratified", "random"), default="stratified",
                    help="mcv: samples per cluster, floor(V n) plus random remainder, or each drawn by V")
+    p.add_argument("--sgd-init", choices=("mean", "zero"), default="mean",
+                   help="mcv --solver sgd: start each cluster's fit at its mean (default) or at 0 (the paper)")
     p.add_argument("--cross-fit", action="store_true",
                    help="mcv: unbiased variant, fit on one half of each cluster's samples, evaluate on the other")
     p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")

@@ -288,6 +288,23 @@ def test_kernel_unbiased_for_both_allocations():
     print("\n" + "\n".join(lines))
 
 
+def test_sgd_started_at_the_mean_keeps_a_constant_exact():
+    """A cluster whose samples all have the same value y = 2: from the mean (the default) the SGD
+    gradient is 0 at the start, so the fit stays at g = 2 with zero residuals; from zero (the
+    paper's start) one pass at lr 0.01 over 24 samples moves the constant only part of the way
+    (1 − 0.99^24 ≈ 21% if the features were constant 1) and picks up slopes on the way."""
+    u = jax.random.uniform(jax.random.key(2), (24, 3))
+    phi = jax.vmap(features, in_axes=(None, 0))(MCV().basis, u)
+    y = jnp.full((24,), 2.0)
+    c = jnp.zeros((24,), jnp.int32)
+    mask = jnp.ones((24,), bool)
+    mean_fit = MCV(min_samples_factor=1).fit(phi, y, c, 1, mask)
+    zero_fit = MCV(min_samples_factor=1, sgd_init="zero").fit(phi, y, c, 1, mask)
+    np.testing.assert_array_equal(np.asarray(mean_fit), [[2.0, 0.0, 0.0, 0.0]])
+    assert float(jnp.abs(y - phi @ mean_fit[0]).max()) == 0.0
+    assert 0.2 < float(zero_fit[0, 0]) < 1.2 and float(jnp.abs(zero_fit[0, 1:]).max()) > 1e-3
+
+
 # ----------------------------------------------------------------------------- reductions
 
 @pytest.mark.slow
@@ -300,7 +317,8 @@ def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
     pixels = jnp.arange(P, dtype=jnp.int32)
     u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(jax.random.key(3), p), S))(pixels)
     f = jax.jit(lambda sc, e, pix, uu: e.estimate(sc, pix, uu))
-    mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light")
+    # sgd_init="zero": RMC's SGD starts at 0 (Salaün's), MCV's default starts at the mean
+    mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light", sgd_init="zero")
     rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree")
     a, va, stats = f(scene, mcv, pixels, u)
     b, vb, _ = f(scene, rmc, pixels, u)
@@ -421,7 +439,8 @@ def test_render_grad_lr_float64(x64_result):
     (dict(min_samples_factor=-1), "min_samples_factor"), (dict(floor=1.5), "floor"),
     (dict(lr=0.0), "lr"), (dict(lr=float("nan")), "lr"), (dict(threshold=-0.1), "threshold"),
     (dict(basis_dims="xyz"), "basis_dims"), (dict(sampler="sobol"), "sampler"),
-    (dict(importance_power=-1), "importance_power"), (dict(lr=[0.1, 0.2]), "lr")])
+    (dict(importance_power=-1), "importance_power"), (dict(lr=[0.1, 0.2]), "lr"),
+    (dict(sgd_init="random"), "sgd_init")])
 def test_bad_arguments(kw, match):
     with pytest.raises(ValueError, match=match):
         MCV(**kw)

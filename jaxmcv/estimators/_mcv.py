@@ -25,6 +25,13 @@ Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixe
    ``lr``, the paper) or `fit_ls`, only for clusters with at least ``min_samples_factor`` · K samples
    in the fit (DESIGN §2; with cross_fit each half needs that many), else the cluster's plain mean.
    cross_fit: fit on one half (rank parity), evaluate the residual on the other, swap.
+   SGD start (``sgd_init``, beyond the paper): "mean" (default) starts each cluster's coefficients
+   at its fit samples' mean in the constant term and 0 elsewhere; "zero" is the paper's start. From
+   zero, one pass at lr 0.01 over tens of samples leaves the constant far from converged (64 steps:
+   1 − 0.99^64 ≈ 47%), so the slope terms absorb the mean through the random sums Σ y φ_k and add
+   noise of the size of the mean, not of the residual. Measured (lit-plane:lights=1, 8x8, 128 spp,
+   32 keys, relative variance): order 0 1.56e-5, SGD from zero 5.79e-5 (and −0.85% bias), from the
+   mean 1.29e-5 (no visible bias), direct solve 1.28e-5.
    Unbiased combination, L̂ = Σ_c ⟨F_c⟩ (Eq. 16 with v_c = V_c, since y divides by p(l | c) only):
    - random: ⟨F_c⟩ = CV_c / P(n_c ≥ 1), P(n_c ≥ 1) = 1 − (1 − V_c)^S, and 0 when n_c = 0;
    - stratified: clusters with V_c S ≥ 1 + 8 ε S (they always get ≥ 1 sample; the margin covers the
@@ -83,10 +90,11 @@ from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, LIGHT_CHOICE, SAMPLERS
 from ._basis import Basis, features
 from ._clusters import max_clusters_bound, partition, max_open, pixel_clusters, rep_offsets
-from ._regression import DEFAULT_RIDGE, crossfit_masks, cv_estimate, fit_ls, sgd_fit
+from ._regression import DEFAULT_RIDGE, _valid, crossfit_masks, cv_estimate, fit_ls, sgd_fit
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
 ALLOCATIONS = ("stratified", "random")
+SGD_INITS = ("mean", "zero")
 RESOLVE_TILE = 1024  # pixels per tile of the resolve pass
 
 
@@ -149,7 +157,8 @@ class MCV(eqx.Module):
     ≥ factor · K samples in the fit. floor: share of V spread uniformly over the pixel's clusters
     (0.02: each of C clusters keeps ≥ 2%/C). basis_dims: as for `RMC` ("light": u[LIGHT_CHOICE],
     u[LIGHT_POS]). sampler: "independent" or "stratified". alpha: CV coefficient (1, fixed).
-    importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). floor,
+    importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). sgd_init:
+    "mean" or "zero" (the paper), the SGD's starting coefficients (module doc). floor,
     importance_power, rep_points, max_cut, threshold and max_clusters only act in the light-tree
     regime (N > per_light_max).
     """
@@ -171,12 +180,13 @@ class MCV(eqx.Module):
     basis_dims: str = eqx.field(static=True)
     sampler: str = eqx.field(static=True)
     ridge: float = eqx.field(static=True)
+    sgd_init: str = eqx.field(static=True)
 
     def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
                  threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
                  cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
                  floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
-                 importance_power=1.0, ridge: float = DEFAULT_RIDGE):
+                 importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean"):
         if not _is_int(order) or not 0 <= order <= 6:
             raise ValueError(f"MCV: order={order!r}; expected an integer 0..6")
         if solver not in SOLVERS:
@@ -201,6 +211,8 @@ class MCV(eqx.Module):
             raise ValueError(f"MCV: basis_dims={basis_dims!r}; expected one of {', '.join(BASIS_DIMS)}")
         if sampler not in SAMPLERS:
             raise ValueError(f"MCV: sampler={sampler!r}; expected one of {', '.join(SAMPLERS)}")
+        if sgd_init not in SGD_INITS:
+            raise ValueError(f"MCV: sgd_init={sgd_init!r}; expected one of {', '.join(SGD_INITS)}")
         checks = (("lr", lr, lambda v: v > 0, "> 0"), ("threshold", threshold, lambda v: v >= 0, ">= 0"),
                   ("floor", floor, lambda v: 0 <= v <= 1, "in [0, 1]"), ("alpha", alpha, lambda v: True, ""),
                   ("importance_power", importance_power, lambda v: v >= 0, ">= 0"))
@@ -219,6 +231,7 @@ class MCV(eqx.Module):
         self.allocation, self.cross_fit, self.per_light_max = allocation, bool(cross_fit), int(per_light_max)
         self.min_samples_factor, self.basis_dims, self.sampler = float(min_samples_factor), basis_dims, sampler
         self.ridge = float(ridge)
+        self.sgd_init = sgd_init
 
     # -------------------------------------------------------------------------------- config
     @property
@@ -287,7 +300,14 @@ class MCV(eqx.Module):
     def fit(self, phi, y, cluster, num_clusters: int, mask):
         if self.solver == "ls":
             return fit_ls(phi, y, cluster, num_clusters, mask, ridge=self.ridge, min_samples=self.min_samples)
-        return sgd_fit(phi, y, cluster, num_clusters, lr=self.lr, mask=mask, min_samples=self.min_samples)
+        c0 = None
+        if self.sgd_init == "mean":  # start at the cluster's mean: the constant, the rest 0
+            valid, cl = _valid(y.shape[0], num_clusters, cluster, mask)
+            n = jax.ops.segment_sum(valid.astype(y.dtype), cl, num_segments=num_clusters)
+            mean = _safe_div(jax.ops.segment_sum(jnp.where(valid, y, 0), cl, num_segments=num_clusters), n)
+            c0 = jnp.zeros((num_clusters, phi.shape[1]), y.dtype).at[:, 0].set(mean)
+        return sgd_fit(phi, y, cluster, num_clusters, lr=self.lr, mask=mask, min_samples=self.min_samples,
+                       coeffs0=c0)
 
     def pixel(self, V_eff, c, y, rgb, phi, Le):
         """One pixel: (rgb (3,), variance (3,), [fitted, empty] cluster counts (2,)) from its S
