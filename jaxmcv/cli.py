@@ -162,6 +162,18 @@ def _positive(kind):
     return parse
 
 
+def _order(text: str):
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 6:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..6 or 'auto', got {text!r}")
+    return value
+
+
 def make_estimator(args):
     """The estimator named on the command line, with its options."""
     from .estimators._mc import MC
@@ -173,23 +185,39 @@ def make_estimator(args):
     if args.mis != "none":
         raise SceneError("--mis", f"MIS is only available with --estimator mc, not {args.estimator}")
     if args.estimator == "rmc":
+        if args.order == "auto":
+            raise SceneError("--order", "'auto' is only available with --estimator mcv")
         return RMC(order=args.order, solver=args.solver or "ls", lr=args.lr, passes=args.passes,
                    alpha="optimal" if args.alpha == "optimal" else float(args.alpha),
                    light_sampler=args.light_sampler, sampler=args.sampler)
     if args.estimator == "mcv":
         if args.alpha == "optimal":
             raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
-        return MCV(order=args.order, solver=args.solver or "sgd", lr=args.lr, rep_points=args.rep_points,
+        return MCV(order=1 if args.order == "auto" else args.order, solver=args.solver or "sgd", lr=args.lr, rep_points=args.rep_points,
                    max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
                    allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
                    alpha=float(args.alpha), sgd_init=args.sgd_init)
     raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")
 
 
-def _prepared(estimator, scene):
-    """The estimator resolved for the scene (MCV: its cluster slots from a pre-pass)."""
+def _prepared(estimator, scene, args=None):
+    """The estimator resolved for the scene (MCV: its cluster slots from a pre-pass, and with
+    ``--order auto`` its order from a pilot render, `jaxmcv.estimators._pilot`)."""
     prepare = getattr(estimator, "prepare", None)
-    return prepare(scene) if prepare is not None else estimator
+    if prepare is None:
+        return estimator
+    if args is not None and getattr(args, "order", None) == "auto":
+        import jax
+
+        from .estimators._pilot import _init_kwargs, choose_order
+
+        spp = args.spp or 64
+        order, rows = choose_order(scene, estimator, key=jax.random.key(args.seed + 0x9170), pilot_spp=spp)
+        for r in rows:
+            print(f"pilot order {r.order}: relative variance {r.relvar:.3e} x {r.seconds:.2f} s = {r.cost:.3e}"
+                  + ("  <- chosen" if r.order == order else ""))
+        estimator = type(estimator)(**{**_init_kwargs(estimator), "order": order})
+    return estimator.prepare(scene)
 
 
 def _load(args):
@@ -255,7 +283,7 @@ def _cmd_render(args) -> int:
 
     _outputs(args.out)  # fail before rendering, not after
     scene = _load(args)
-    estimator = _prepared(make_estimator(args), scene)
+    estimator = _prepared(make_estimator(args), scene, args)
     report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, seconds=args.time,
                            progress=not args.quiet)
     _write_outputs(args, scene, estimator, report)
@@ -269,7 +297,7 @@ def _cmd_reference(args) -> int:
 
     exr, _, _ = _outputs(args.out)
     scene = _load(args)
-    estimator = _prepared(make_estimator(args), scene)
+    estimator = _prepared(make_estimator(args), scene, args)
     config = {"scene": args.scene, "resolution": scene.resolution, "estimator": repr(estimator),
               "seed": args.seed, "spp": args.spp}
     report = render_reference(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, out=exr,
@@ -314,7 +342,9 @@ def _add_estimator_args(p):
     p.add_argument("--estimator", default="mc", choices=("mc", "rmc", "mcv"),
                    help="mc: plain Monte Carlo (default); rmc: regression MC (Salaün et al. 2022); "
                         "mcv: adaptive multiple control variates (Xu & Wang 2025)")
-    p.add_argument("--order", type=int, default=1, help="rmc, mcv: polynomial order (default 1)")
+    p.add_argument("--order", type=_order, default=1,
+                   help="rmc, mcv: polynomial order (default 1); mcv also 'auto': the order of 0, 1, 2 with "
+                        "the lowest relative variance x time in a pilot render at the same spp")
     p.add_argument("--solver", choices=("ls", "sgd"), default=None,
                    help="rmc, mcv: direct least squares or one SGD pass (default: ls for rmc, sgd for mcv)")
     p.add_argument("--lr", type=_positive(float), default=0.01, help="--solver sgd: learning rate (default 0.01)")

@@ -45,6 +45,7 @@ WARMUP_STREAM = 0x3A2
 
 def _estimators():
     from .estimators._mc import MC
+    from .estimators._mcv import MCV
     from .estimators._rmc import RMC
 
     # name -> (label, estimator). RMC uses the light tree, like the MC tree rows it builds on.
@@ -55,10 +56,11 @@ def _estimators():
         "mc-tree-stratified": ("MC tree stratified", MC(light_sampler="tree", sampler="stratified")),
         "rmc-o1": ("RMC O1 (tree)", RMC(order=1, light_sampler="tree")),
         "rmc-o3": ("RMC O3 (tree)", RMC(order=3, light_sampler="tree")),
+        "mcv": ("MCV", MCV()),
     }
 
 
-ESTIMATORS = ("mc-uniform", "mc-power", "mc-tree", "mc-tree-stratified", "rmc-o1", "rmc-o3")
+ESTIMATORS = ("mc-uniform", "mc-power", "mc-tree", "mc-tree-stratified", "rmc-o1", "rmc-o3", "mcv")
 REFERENCE_ESTIMATOR = "mc-tree"
 
 
@@ -228,6 +230,8 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
     rows = []
     for name in names:
         label, estimator = table[name]
+        if hasattr(estimator, "prepare"):  # MCV: its cluster slots from a pre-pass over the image
+            estimator = estimator.prepare(sc)
         if name not in prep:
             _log(progress, f"compiling {label}")
             prep[name] = _prepare(sc, estimator, pass_spp, seed)

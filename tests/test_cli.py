@@ -140,3 +140,16 @@ def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
     code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", "--estimator", "mcv", "--alpha", "optimal",
                        "--out", str(tmp_path / "x.exr"))
     assert code == 2 and "--alpha" in err and "Traceback" not in err
+
+
+def test_render_mcv_order_auto_runs_the_pilot(capsys, tmp_path):
+    out = tmp_path / "auto.exr"
+    code, stdout, err = run(capsys, "render", "lit-plane:lights=12", "--resolution", "4x4", "--spp", "32",
+                            "--estimator", "mcv", "--order", "auto", "--out", str(out), "--quiet")
+    assert code == 0, err
+    assert stdout.count("pilot order") == 3 and stdout.count("<- chosen") == 1
+    chosen = int(next(l for l in stdout.splitlines() if "<- chosen" in l).split()[2].rstrip(":"))
+    assert json.loads(out.with_suffix(".json").read_text())["estimator_config"]["order"] == chosen
+    code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", "--estimator", "rmc", "--order", "auto",
+                       "--out", str(tmp_path / "x.exr"))
+    assert code == 2 and "'auto' is only available with --estimator mcv" in err

@@ -15,7 +15,7 @@ from jaxmcv.cli import main
 from jaxmcv.demo import ESTIMATORS, format_table, reference_path, run_demo
 from jaxmcv.errors import RenderError
 
-LABELS = ["MC uniform", "MC power", "MC tree", "MC tree stratified", "RMC O1 (tree)", "RMC O3 (tree)"]
+LABELS = ["MC uniform", "MC power", "MC tree", "MC tree stratified", "RMC O1 (tree)", "RMC O3 (tree)", "MCV"]
 # 8x8 pixels, 0.2 s per estimator, a 256-spp reference. --no-compile-cache: JAX's persistent cache
 # is process-wide, and the test process must not keep writing into a temporary folder.
 TINY = ["--seconds", "0.2", "--resolution", "8x8", "--reference-spp", "256", "--no-compile-cache", "--quiet"]
@@ -92,7 +92,7 @@ def test_format_table_columns():
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"seconds_per_estimator": 0}, "positive number of seconds"),
-    ({"estimators": ["mcv"]}, "unknown estimator"),
+    ({"estimators": ["mcv-o9"]}, "unknown estimator"),
     ({"reference_spp": 0}, "positive integer"),
     ({"resolution": (0, 8)}, "resolution must be positive"),
 ])
