@@ -225,18 +225,21 @@ def summarise(gains, spps) -> list[str]:
             f"(geometric mean {geo(gs):.2f}×), at equal time {min(gt):.2f}–{max(gt):.2f}× (geometric mean "
             f"{geo(gt):.2f}×). At {hi} spp the stratified sampler alone costs {c_ratio:.1f}× the independent one, "
             f"{c_share:.0%} of a stratified render's time (median over the {hi}-spp cells).", ""]
-    if not worse and geo(gs) > 1:
-        verdict = ("**Default: `sampler=\"stratified\"`** for renders: in no resolved cell is it significantly "
-                   "worse at equal spp, "
-                   "and its estimate is unbiased like the independent one's (every coordinate is still uniform). "
-                   "Keep `\"independent\"` where a test needs i.i.d. samples (sample-variance estimates, "
-                   "chi-square tests).")
-        if geo(gt) < 1:
-            verdict += (" At equal time it does not pay yet: its cost has to come down (e.g. hash-based "
-                        "permutations or an Owen-scrambled (0,2)-sequence instead of a sort per dimension and pixel).")
+    # The default is chosen at equal time (what a user trading speed for accuracy gets): stratified
+    # must win there on the geometric mean by more than the spread of the cells, and lose nowhere.
+    worse_t = [g for g in gt if g < 1]
+    if not worse and geo(gt) > 1.2 and not worse_t:
+        verdict = ("**Default: `sampler=\"stratified\"`**: better at equal time in every resolved cell, never "
+                   "significantly worse at equal spp, and unbiased like the independent one (every coordinate is "
+                   "still uniform). Keep `\"independent\"` where a test needs i.i.d. samples.")
     else:
-        verdict = ("**Default: keep `sampler=\"independent\"`**: stratified is not better at equal spp in every "
-                   "resolved cell (see above).")
+        verdict = (f"**Default: keep `sampler=\"independent\"`**: at equal time the stratified sampler's gain is "
+                   f"{geo(gt):.2f}× on the geometric mean and below 1 in {len(worse_t)} of {len(gt)} resolved cells, "
+                   "because its sort-based permutations cost about as much as they save; at equal spp it gains "
+                   f"{geo(gs):.2f}×. Choose `sampler=\"stratified\"` for light-tree renders of many-light scenes, "
+                   "where it gains most at equal time (benchmarks/light_tree.py: 1.24× on cornell-box:lights=1494, "
+                   "8.3× on lit-plane:lights=10000). Making it the default needs a cheaper permutation (hash-based, "
+                   "or an Owen-scrambled (0,2)-sequence) in place of a sort per dimension and pixel.")
     return out + [verdict, "", "For comparison, Mitsuba's `multijitter` sampler reportedly gave about 13× lower "
                   "relMSE "
                   "than `independent` at equal time on a many-light scene (not measured here); jaxmcv's stratified "
