@@ -257,6 +257,16 @@ def reference(spec, scene, spp: int, seed: int, *, pass_spp: int = 256, reuse_st
 # measuring
 
 
+def release() -> None:
+    """Let JAX free the programs compiled so far. Each compiled render keeps its code mapped (about
+    1200 memory mappings for an MCV render) while JAX's caches hold it; past vm.max_map_count (65530)
+    LLVM fails with "Cannot allocate memory" and the process crashes. Call between scenes/phases."""
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
+
+
 def rotations(items: list, rounds: int):
     """Round r yields the items rotated by r, so that each goes first equally often."""
     for r in range(rounds):
@@ -346,6 +356,7 @@ def compare(label: str, scene, estimators: dict, ref: "Reference", *, spps, reps
             summ.errors_free.append(error(img, ref, free))
 
     for spp in spps:
+        release()
         runs = {}
         for name, est in estimators.items():
             run, cs = compile_render(scene, est, spp=spp)
@@ -366,6 +377,7 @@ def compare(label: str, scene, estimators: dict, ref: "Reference", *, spps, reps
             print(f"  {spp:4d} spp  {name:14s} relMSE {pm(summ.mean, summ.se)} (median {e3(summ.median)})"
                   f"  {summ.time * 1e3:7.1f} ms  (compile {cs:.1f} s)", flush=True)
     if seconds > 0:
+        release()
         k_t = jax.random.fold_in(key, 10**6)
         summ = {n: Summary() for n in estimators}
         for r, order in rotations(list(estimators), time_reps):

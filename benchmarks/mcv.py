@@ -73,6 +73,7 @@ BASELINES = ("MC uniform", "MC tree strat.")
 def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed, free):
     """One render per estimator at the spp that its equal-spp time says fits `seconds`."""
     key = jax.random.fold_in(jax.random.key(seed + 1), 10**6)
+    C.release()
     runs = {}
     for name, est in ests.items():
         t = next(r for r in spp_rows if r["name"] == name)["s"].time
@@ -164,6 +165,7 @@ def main(argv=None):
             rows += equal_time(label, scene, ests, ref, got, seconds=seconds, reps=time_reps, level=spp,
                                seed=args.seed, free=free)
         mcv_name = next((n for n in names if n == "MCV"), next((n for n in names if n.startswith("MCV")), None))
+        C.release()
         if mcv_name:
             st = cut_stats(scene, ests[mcv_name])
             st.pop("maps")

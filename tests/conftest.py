@@ -15,6 +15,21 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 
 import pytest  # noqa: E402
 
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Drop JAX's caches after each test module. Every compiled render keeps its code mapped (about
+    1200 memory mappings for an MCV render) until the caches let go of it, and one xdist worker runs
+    many modules: past vm.max_map_count (65530 by default) LLVM fails with "Cannot allocate memory"
+    and the process crashes (seen in benchmarks/mcv.py after about 50 programs)."""
+    yield
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_SCENES = REPO.parent / "shared" / "scenes"
 
