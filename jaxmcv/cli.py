@@ -193,8 +193,8 @@ def make_estimator(args):
     if args.estimator == "mcv":
         if args.alpha == "optimal":
             raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
-        return MCV(order=1 if args.order == "auto" else args.order, solver=args.solver or "sgd", lr=args.lr, rep_points=args.rep_points,
-                   max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
+        return MCV(order=1 if args.order == "auto" else args.order, solver=args.solver or "sgd", lr=args.lr,
+                   rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
                    allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
                    alpha=float(args.alpha), sgd_init=args.sgd_init)
     raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")

@@ -144,7 +144,7 @@ def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
 
 def test_render_mcv_order_auto_runs_the_pilot(capsys, tmp_path):
     out = tmp_path / "auto.exr"
-    code, stdout, err = run(capsys, "render", "lit-plane:lights=12", "--resolution", "4x4", "--spp", "32",
+    code, stdout, err = run(capsys, "render", "lit-plane:lights=2", "--resolution", "4x4", "--spp", "32",
                             "--estimator", "mcv", "--order", "auto", "--out", str(out), "--quiet")
     assert code == 0, err
     assert stdout.count("pilot order") == 3 and stdout.count("<- chosen") == 1

@@ -19,7 +19,7 @@ def test_pick_lowest_cost_and_ties_go_to_the_lower_order():
 
 
 def test_choose_order_measures_every_candidate():
-    scene = jaxmcv.load_scene("lit-plane:lights=12", resolution=(4, 4))
+    scene = jaxmcv.load_scene("lit-plane:lights=2", resolution=(4, 4))  # per-light regime: cheap to compile
     order, rows = choose_order(scene, jaxmcv.MCV(), key=jax.random.key(1), pilot_spp=32, orders=(0, 1))
     assert [r.order for r in rows] == [0, 1]
     assert all(math.isfinite(r.relvar) and r.relvar > 0 and r.seconds > 0 for r in rows)
