@@ -181,12 +181,14 @@ def main(argv=None):
     spp_tab, time_tab = C.error_tables(rows, floors, BASELINES)
 
     def gain(scene, mode, a, b):
-        """relMSE_a / relMSE_b (floor off): > 1 means b is better."""
+        """relMSE_a / relMSE_b (floor off), at equal time times seconds_a / seconds_b (the efficiency
+        ratio: the spp is set from a one-level timing, so the seconds spent differ): > 1: b is better."""
         f = floors[scene][0]
         g = {r["name"]: r for r in rows if r["scene"] == scene and r["mode"] == mode}
         if a not in g or b not in g:
             return "—"
-        return C.ratio(C.above_floor(g[a]["s"].mean, f) / C.above_floor(g[b]["s"].mean, f))
+        t = g[a]["s"].time / g[b]["s"].time if mode == "time" else 1.0
+        return C.ratio(C.above_floor(g[a]["s"].mean, f) / C.above_floor(g[b]["s"].mean, f) * t)
 
     split = []
     for scene in dict.fromkeys(r["scene"] for r in rows):
@@ -216,7 +218,9 @@ def main(argv=None):
         "(relMSE_X − floor) / (relMSE − floor), > 1: better than X.",
         "", "Equal spp:", ""] + spp_tab + ["", "Equal time:", ""] + time_tab + [
         "", "### Where the gain comes from", "",
-        "Ratios of mean relMSE (floor off; > 1: the second is better). MCV vs MC uniform, vs RMC O1, vs MC tree "
+        "Ratios of mean relMSE (floor off; > 1: the second is better); at equal time, of relMSE × seconds spent "
+        "(the efficiency ratio: an estimator whose render time grows less than linearly in spp, like MCV with its "
+        "per-pixel cluster pass, spends less than the budget at the spp its timing gave). MCV vs MC uniform, vs RMC O1, vs MC tree "
         "strat. are the issue's targets (≥ 5×, > 1×, ≥ 1.5×). Stratification over clusters: MC tree → MCV O0; "
         "the CVs on top: MCV O0 → MCV; allocation: MCV paper (random) → MCV zero (stratified); SGD start: MCV zero → MCV; fit: MCV "
         "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler on both sides: MC tree strat. → MCV strat.",
