@@ -277,7 +277,8 @@ def test_kernel_unbiased_for_both_allocations():
                 for m, (_, _, S) in zip(models, configs)]
 
     lines = []
-    for (alloc, cross, S), (est, ok) in zip(configs, run(keys)):
+    # block_until_ready waits without holding the GIL (np.asarray on an unfinished array does not)
+    for (alloc, cross, S), (est, ok) in zip(configs, jax.block_until_ready(run(keys))):
         est = np.asarray(est, np.float64)
         assert np.all(np.isfinite(est)) and np.all(np.asarray(ok))
         z = (est.mean() - truth) / (est.std(ddof=1) / math.sqrt(len(est)))

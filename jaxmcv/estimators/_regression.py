@@ -158,11 +158,25 @@ def stats_update(stats: Stats, phi: Float[Array, "B K"], y: Float[Array, " B"],
     return stats_merge(stats, batch)
 
 
+@functools.cache
+def _lapack_ready(dtype) -> None:
+    """Run one tiny Cholesky eagerly, once per process and dtype, while tracing (on the caller's
+    thread, which holds the GIL). jaxlib initialises its CPU LAPACK kernels lazily, on first use;
+    when that first use happened inside a running computation that the main thread was waiting
+    for through the buffer protocol (np.asarray on an unfinished array, which keeps the GIL), two
+    XLA worker threads were left blocked on a mutex in jaxlib/cpu/_lapack.so and the process hung
+    for good (seen in tests/test_mcv.py, the probable cause of a CI run that never finished)."""
+    with jax.ensure_compile_time_eval():  # eager even when called under a trace
+        L = jnp.linalg.cholesky(jnp.eye(2, dtype=dtype))
+        jax.block_until_ready(cho_solve((L, True), jnp.ones(2, dtype)))
+
+
 def _solve_one(mean_phi, mean_y, M_phiphi, M_phiy, W, ridge, refine):
     """Ridge LS with an unpenalised intercept: c' from the centred system, c0 = ȳ − c'·φ̄'."""
     K = mean_phi.shape[-1]
     if K == 1:
         return mean_y[None]
+    _lapack_ready(jnp.dtype(M_phiphi.dtype))
     A, b = _safe_div(M_phiphi[1:, 1:], W), _safe_div(M_phiy[1:], W)       # Cov(φ'), Cov(φ', y)
     s = (jnp.trace(A) + jnp.sum(mean_phi ** 2)) / K                         # tr(XᵀX / W) / K
     s = jnp.where((s > 0) & jnp.isfinite(s), s, 1)
