@@ -24,8 +24,9 @@ import sys
 import time
 from pathlib import Path
 
-# XLA:CPU's multi-threaded Eigen pool can wedge a computation forever under load (tests/conftest.py
-# says more); a benchmark that runs for an hour should not. Recorded in every header (XLA_FLAGS).
+# A precaution (tests/conftest.py says more): XLA:CPU's multi-threaded Eigen pool can wedge a
+# computation forever under load; a benchmark that runs for an hour should not. Recorded in every
+# header (XLA_FLAGS).
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-# XLA:CPU's multi-threaded Eigen pool can wedge: a computation never completes and the process
-# waits in BlockUntilReady forever, with every pool thread idle (seen here under load in
-# tests/test_mcv.py, and reported upstream, e.g. jax-ml/jax#25861 and PyAutoFit#1528, where this
-# flag is the workaround). It must be set before jax is imported; subprocesses inherit it.
-# Measured cost: +7% on a 64-spp light-tree render, 0% on MCV (cornell-box:lights=1494, 48x48).
+# A precaution: XLA:CPU's multi-threaded Eigen pool can wedge a computation forever (reported
+# upstream, jax-ml/jax#25861 and PyAutoFit#1528, where this flag is the workaround). The hang seen
+# here in tests/test_mcv.py turned out to be another one (jaxlib's lazy LAPACK initialisation,
+# fixed in jaxmcv.estimators._regression._lapack_ready); the flag stays, at a measured cost of +7%
+# on a 64-spp light-tree render and 0% on MCV. It must be set before jax starts its backend;
+# subprocesses inherit it.
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 
