@@ -428,10 +428,10 @@ def test_render_grad_lr_float64(x64_result):
     """float64 end to end: the rendered loss's d/d lr equals central finite differences."""
     r = x64_result["render"]
     print(f"\nfloat64 render: {r}")
-    if "error" in r and "dynamic_slice" in r["error"]:
-        pytest.xfail("the JAX tracer (jaxmcv.geometry._traverse) fails under jax_enable_x64: " + r["error"])
     assert "error" not in r, r["error"]
     assert r["dtype"] == "float64" and abs(r["grad"] - r["fd"]) <= 1e-5 * abs(r["fd"])
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(order=-1), "order"), (dict(order=1.5), "order"), (dict(solver="adam"), "solver"),
     (dict(rep_points=15), "perfect square"), (dict(rep_points=0), "rep_points"), (dict(max_cut=0), "max_cut"),

@@ -62,6 +62,15 @@ def _upper(wo: Float[Array, "3"]):
     return jnp.stack([jnp.ones_like(sign), jnp.ones_like(sign), sign])
 
 
+def _switch(kind, branches, *like):
+    """lax.switch over the material kinds with every branch's outputs in one float dtype (that of
+    ``like``'s arrays and the parameters promoted): under jax_enable_x64 float32 scene parameters
+    meet float64 directions, and the branches would otherwise disagree. A no-op in float32."""
+    dtype = jnp.result_type(*like)
+    cast = lambda fn: (lambda: jax.tree_util.tree_map(lambda x: x.astype(dtype), fn()))  # noqa: E731
+    return jax.lax.switch(kind, [cast(b) for b in branches])
+
+
 def f(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, "3"]:
     """BSDF value f(wo, wi), sr⁻¹, RGB, without the cosine."""
     m = _upper(wo)
@@ -74,7 +83,7 @@ def f(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float
         lambda: coated_f(p.reflectance, p.alpha, p.eta[0], wo, wi),                # COATED_DIFFUSE
         lambda: zero,                                                              # DIELECTRIC
     ]
-    return jax.lax.switch(_branch(p.kind), branches)
+    return _switch(_branch(p.kind), branches, wo, wi, p.reflectance)
 
 
 def pdf(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, ""]:
@@ -89,7 +98,7 @@ def pdf(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Flo
         lambda: coated_pdf(p.reflectance, p.alpha, p.eta[0], wo, wi),
         lambda: zero,
     ]
-    return jax.lax.switch(_branch(p.kind), branches)
+    return _switch(_branch(p.kind), branches, wo, wi, p.reflectance)
 
 
 def sample(params: BSDFParams, wo: Float[Array, "3"], u: Float[Array, "3"]):
@@ -112,6 +121,6 @@ def sample(params: BSDFParams, wo: Float[Array, "3"], u: Float[Array, "3"]):
         lambda: coated_sample(p.reflectance, p.alpha, p.eta[0], wo, u),
         dielectric,
     ]
-    wi, pdf_, f_ = jax.lax.switch(_branch(p.kind), branches)
+    wi, pdf_, f_ = _switch(_branch(p.kind), branches, wo, u, p.reflectance)
     ok = pdf_ > 0
     return wi * m, jnp.where(ok, pdf_, 0.0), jnp.where(ok, f_, 0.0)

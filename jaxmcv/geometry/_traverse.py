@@ -36,12 +36,18 @@ from ._shapes import CULL_SCALE, FAR_SCALE, pack_ray, prepare_ray, triangles, un
 _L = 4
 
 
+def _i32(start):
+    """Start indices as int32, so that they agree under jax_enable_x64 (where Python ints become
+    int64 and the traced ones stay int32); the same program without x64."""
+    return tuple(jnp.asarray(s, jnp.int32) for s in start)
+
+
 def _ds(x, start, size):
-    return lax.dynamic_slice(x, start, size, allow_negative_indices=False)
+    return lax.dynamic_slice(x, _i32(start), size, allow_negative_indices=False)
 
 
 def _dus(x, update, start):
-    return lax.dynamic_update_slice(x, update, start, allow_negative_indices=False)
+    return lax.dynamic_update_slice(x, update, _i32(start), allow_negative_indices=False)
 
 
 def _sort_desc(key, payload):
@@ -84,7 +90,7 @@ def _visit(bvh: BVH, ray, code, tb, pb, any_hit: bool, pos, zi):
         hit = (tn <= tf * FAR_SCALE) & (tn <= tb * CULL_SCALE)
         key, kids = _sort_desc(jnp.where(hit, tn, -jnp.inf), _ds(bvh.child, (code, 0), (1, W))[0])
         push = jnp.stack([kids, lax.bitcast_convert_type(key, jnp.int32)], 1)
-        return push, jnp.sum((key > -jnp.inf).astype(jnp.int32)), tb, pb
+        return push, jnp.sum(key > -jnp.inf, dtype=jnp.int32), tb, pb
 
     def leaf(tb, pb):
         c = -(code + 1)
