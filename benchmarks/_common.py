@@ -19,7 +19,6 @@ import platform
 import re
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -36,6 +35,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+from _host import cpu_model, loadavg, revision, usable_cores  # noqa: E402,F401  (re-exported)
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
@@ -54,39 +56,6 @@ _NOT_REFERENCE = ("jaxmcv/cli.py", "jaxmcv/demo.py", "jaxmcv/__main__.py", "jaxm
 
 # --------------------------------------------------------------------------------------------
 # the header
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        return os.cpu_count() or 1
-
-
-def revision() -> str:
-    """The commit measured, and whether jaxmcv/ had uncommitted changes."""
-    try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "jaxmcv"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return f"commit {head}" + (" + uncommitted changes in jaxmcv/" if dirty else "")
-    except Exception:  # noqa: BLE001 - not a git checkout
-        return "unknown revision"
-
-
-def loadavg() -> str:
-    return " / ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def header(extra: list[str] = ()) -> list[str]:
@@ -266,6 +235,28 @@ def release() -> None:
 
     jax.clear_caches()
     gc.collect()
+
+
+def add_common_args(ap) -> None:
+    """The options every error benchmark takes: --tracer, --seed, --reuse-stale-reference, --write."""
+    import argparse
+
+    ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
+    ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
+    ap.add_argument("--reuse-stale-reference", action="store_true",
+                    help="use a cached reference even if jaxmcv's sources changed since it was made")
+    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
+                    help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
+
+
+def finish(script: str, argv, section: str, head: list[str], out: list[str], t_start: float, write: bool) -> None:
+    """Close the header (load at the end, whole run time), print the section, write it if asked."""
+    head.append(f"- load average at end: {loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")
+    lines = [f"Command: `{command(script, argv)}`", ""] + head + [""] + out
+    print()
+    print("\n".join(lines))
+    if write:
+        write_section(section, lines)
 
 
 def rotations(items: list, rounds: int):

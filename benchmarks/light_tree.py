@@ -217,7 +217,7 @@ def cut_table(args) -> list[str]:
     """Part 2: one row per scene, one column per (max_cut, threshold): mean cut size (range)."""
     cuts = [(int(a), float(b)) for a, b in (c.split(":") for c in args.cuts.split(","))]
     res = (16, 16) if args.quick else (args.res, args.res)
-    rows, saturated = [], []
+    rows = []
     for spec in CUT_SCENES:
         if spec in SCENES and spec not in args.scenes:
             continue
@@ -427,12 +427,7 @@ def main(argv=None):
     ap.add_argument("--tails-mis-reps", type=int, default=None,
                     help="tails: renders per estimator with MIS, at the largest spp (default 32)")
     ap.add_argument("--tails-spp", default="16,64", help="tails: comma list of spp levels")
-    ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
-    ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
-    ap.add_argument("--reuse-stale-reference", action="store_true",
-                    help="use a cached reference even if jaxmcv's sources changed since it was made")
-    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
-                    help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
+    C.add_common_args(ap)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     parts = set(args.only.split(","))

@@ -117,12 +117,7 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=None, help="equal-time budget per render (default 2; 0: skip)")
     ap.add_argument("--time-reps", type=int, default=None, help="equal-time renders per estimator (default 4)")
     ap.add_argument("--ref-spp", type=int, default=None, help="reference spp (default 8192)")
-    ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
-    ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
-    ap.add_argument("--reuse-stale-reference", action="store_true",
-                    help="use a cached reference even if jaxmcv's sources changed since it was made")
-    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
-                    help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
+    C.add_common_args(ap)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     reps = args.reps or (2 if args.quick else 6)
@@ -236,12 +231,7 @@ def main(argv=None):
         f"sample, in one {spp}-spp render of `MCV`.", ""] + C.markdown_table(
         ["scene", "lights", "regime", "cut size", "CVs per pixel", "slots / worst", "bytes / worst", "fitted",
          "empty"], clusters) + [""]
-    head.append(f"- load average at end: {C.loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")
-    lines = [f"Command: `{C.command('mcv.py', argv)}`", ""] + head + [""] + out
-    print()
-    print("\n".join(lines))
-    if write:
-        C.write_section(SECTION, lines)
+    C.finish("mcv.py", argv, SECTION, head, out, t_start, write)
 
 
 if __name__ == "__main__":

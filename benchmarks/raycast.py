@@ -44,6 +44,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
+from _host import cpu_model, loadavg, usable_cores  # noqa: E402
 import jaxmcv  # noqa: E402
 from jaxmcv.geometry import _embree  # noqa: E402
 
@@ -363,16 +364,6 @@ def _m(rps):
 # report
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _jaxlib_version() -> str:
     try:
         import jaxlib
@@ -388,10 +379,7 @@ def header(args) -> list[str]:
         ev = embreex.__version__
     except Exception:  # pragma: no cover
         ev = "not installed"
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        cores = os.cpu_count()
+    cores = usable_cores()
     return [
         f"- device: {jax.devices()} · JAX {jax.__version__} (jaxlib {_jaxlib_version()})",
         f"- CPU: {cpu_model()} · {cores} usable cores (os.cpu_count() = {os.cpu_count()}) · "
@@ -401,7 +389,7 @@ def header(args) -> list[str]:
         f"- {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} · N = {args.n} rays per measurement, "
         f"median of {args.runs} interleaved rounds",
         f"- XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r} · load average at start (1/5/15 min): "
-        + " / ".join(f"{x:.2f}" for x in os.getloadavg()) + " (a shared machine: other jobs run beside this one)",
+        + loadavg() + " (a shared machine: other jobs run beside this one)",
     ]
 
 
@@ -480,7 +468,7 @@ def main(argv=None):
               flush=True)
         rows += measure(b, ray_sets(b, args.n), args.runs, args.min_agree)
 
-    head.append("- load average at end: " + " / ".join(f"{x:.2f}" for x in os.getloadavg()))
+    head.append("- load average at end: " + loadavg())
     cmd = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/raycast.py"] + (argv or sys.argv[1:]))
     lines = [f"Command: `{cmd}`", ""] + head + [""] + table(rows) + [
         "",

@@ -215,12 +215,7 @@ def main(argv=None):
     ap.add_argument("--fig2-spp", type=int, default=1024, help="fig2: spp (default 1024, the paper's)")
     ap.add_argument("--fig2-reps", type=int, default=3, help="fig2: renders per estimator (default 3)")
     ap.add_argument("--fig2-ref-spp", type=int, default=16384, help="fig2: reference spp (default 16384)")
-    ap.add_argument("--tracer", default="embree", help="jaxmcv tracer for every render (default embree)")
-    ap.add_argument("--seed", type=int, default=0, help="reference key; renders use other keys")
-    ap.add_argument("--reuse-stale-reference", action="store_true",
-                    help="use a cached reference even if jaxmcv's sources changed since it was made")
-    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
-                    help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
+    C.add_common_args(ap)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     parts = set(args.only.split(","))
@@ -318,12 +313,7 @@ def main(argv=None):
             args.fig2_spp, args.fig2_ref_spp, args.fig2_reps, args.fig2_lights = 64, 1024, 2, "1,16"
         out += ["### The paper's Fig. 2 analogue: RMC's error ratio to MC vs the number of lights", ""] + \
             fig2(args) + [""]
-    head.append(f"- load average at end: {C.loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")
-    lines = [f"Command: `{C.command('rmc.py', argv)}`", ""] + head + [""] + out
-    print()
-    print("\n".join(lines))
-    if write:
-        C.write_section(SECTION, lines)
+    C.finish("rmc.py", argv, SECTION, head, out, t_start, write)
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
+from _host import cpu_model, loadavg, revision, usable_cores  # noqa: E402
 import jaxmcv  # noqa: E402
 from jaxmcv.metrics import EPSILON, relmse  # noqa: E402
 from jaxmcv.progressive import render_reference  # noqa: E402
@@ -267,33 +268,6 @@ def padding_notes(args, spps) -> list[str]:
             + "; ".join(notes) + "."]
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def revision() -> str:
-    """Which jaxmcv was measured: the commit, and whether jaxmcv/ had uncommitted changes."""
-    import subprocess
-
-    stamp = REPO / ".commit"  # written by a clean `git archive` export
-    if stamp.exists():
-        return f"commit {stamp.read_text().strip()} (clean export)"
-    try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "jaxmcv"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return f"commit {head}" + (" + uncommitted changes in jaxmcv/" if dirty else "")
-    except Exception:  # pragma: no cover - not a git checkout
-        return "unknown revision"
-
-
 def write_results(lines: list[str]):
     path = HERE / "RESULTS.md"
     text = path.read_text() if path.exists() else "# Benchmark results\n"
@@ -329,10 +303,10 @@ def main(argv=None):
     head = [
         f"- device: {jax.devices()} · JAX {jax.__version__} · jaxmcv {jaxmcv.__version__}, {revision()} · "
         f"tracer={args.tracer}",
-        f"- CPU: {cpu_model()} · {len(os.sched_getaffinity(0))} usable cores · Python {platform.python_version()}",
+        f"- CPU: {cpu_model()} · {usable_cores()} usable cores · Python {platform.python_version()}",
         f"- {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} · {reps} renders per configuration and spp "
         f"(relMSE: mean ± s.e.; time: median) · references below",
-        "- load average at start (1/5/15 min): " + " / ".join(f"{x:.2f}" for x in os.getloadavg())
+        "- load average at start (1/5/15 min): " + loadavg()
         + " (a shared 2-core machine)",
     ]
     print("\n".join(head), flush=True)
@@ -352,7 +326,7 @@ def main(argv=None):
         for mis in modes:
             rows += run_scene(spec, res, spps, reps, args.tracer, ref, floor, args.seed, mis)
     tab, gains = tables(rows, spps)
-    head.append("- load average at end: " + " / ".join(f"{x:.2f}" for x in os.getloadavg()))
+    head.append("- load average at end: " + loadavg())
     summary = summarise(gains, spps)
     cmd = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/samplers.py"] + (argv or sys.argv[1:]))
     lines = [f"Command: `{cmd}`", ""] + head + refs + [

@@ -53,6 +53,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
+from _host import cpu_model, loadavg, revision, usable_cores  # noqa: E402
 import jaxmcv  # noqa: E402
 from jaxmcv.render import compile_render  # noqa: E402
 
@@ -463,33 +464,6 @@ def reading(out, tracers, variant, profs) -> list[str]:
     return lines
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def revision() -> str:
-    """Which jaxmcv was measured: the commit, and whether jaxmcv/ had uncommitted changes."""
-    import subprocess
-
-    stamp = REPO / ".commit"  # written by a clean `git archive` export
-    if stamp.exists():
-        return f"commit {stamp.read_text().strip()} (clean export)"
-    try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "jaxmcv"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return f"commit {head}" + (" + uncommitted changes in jaxmcv/" if dirty else "")
-    except Exception:  # pragma: no cover - not a git checkout
-        return "unknown revision"
-
-
 def header(args, variant, notes) -> list[str]:
     import drjit as dr
     import mitsuba as mi
@@ -499,10 +473,7 @@ def header(args, variant, notes) -> list[str]:
         ev = embreex.__version__
     except Exception:  # pragma: no cover
         ev = "not installed"
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        cores = os.cpu_count()
+    cores = usable_cores()
     lines = [
         f"- device: {jax.devices()} · JAX {jax.__version__} · jaxmcv {jaxmcv.__version__}, {revision()} · "
         f"embreex {ev}",
@@ -512,7 +483,7 @@ def header(args, variant, notes) -> list[str]:
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
         f"- {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} · {args.res}x{args.res} pixels, {args.spp} spp "
         f"(= {args.res * args.res * args.spp:,} samples per render), median of {args.runs} interleaved rounds",
-        "- load average at start (1/5/15 min): " + " / ".join(f"{x:.2f}" for x in os.getloadavg())
+        "- load average at start (1/5/15 min): " + loadavg()
         + " (a shared 2-core machine: other jobs run beside this one)",
     ]
     lines += [f"- **{n}**" for n in notes]
@@ -628,7 +599,7 @@ def main(argv=None):
         if prof_lines and not prof_lines[0].startswith("- "):
             prof_lines += [f"| {k} | " + " | ".join(_sps(x) for x in v) + " |" for k, v in rows.items()]
 
-    head.append("- load average at end: " + " / ".join(f"{x:.2f}" for x in os.getloadavg()))
+    head.append("- load average at end: " + loadavg())
     cmd = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/vs_mitsuba.py"] + (argv or sys.argv[1:]))
     ref = out["Mitsuba direct, light only, box"]
     best = max((out[f"jaxmcv {t}, MC power, light only"]["sps"], t) for t in tracers)

@@ -209,14 +209,14 @@ def _prepared(estimator, scene, args=None):
     if args is not None and getattr(args, "order", None) == "auto":
         import jax
 
-        from .estimators._pilot import _init_kwargs, choose_order
+        from .estimators._pilot import choose_order, with_order
 
         spp = args.spp or 64
         order, rows = choose_order(scene, estimator, key=jax.random.key(args.seed + 0x9170), pilot_spp=spp)
         for r in rows:
             print(f"pilot order {r.order}: relative variance {r.relvar:.3e} x {r.seconds:.2f} s = {r.cost:.3e}"
                   + ("  <- chosen" if r.order == order else ""))
-        estimator = type(estimator)(**{**_init_kwargs(estimator), "order": order})
+        estimator = with_order(estimator, order)
     return estimator.prepare(scene)
 
 

@@ -117,6 +117,8 @@ def test_stats_prints_table1_and_writes_the_cv_map(capsys, tmp_path):
     # Every pixel of the box sees a wall, so each has at least one cut node; the resolved cap is
     # the largest count and cannot exceed the worst case min(M (max_cut - 1) + 1, N) = 40.
     assert 1 <= lo <= st["mean_cvs"] <= hi == st["max_clusters"] <= st["max_clusters_bound"] == 40
+    # Cut sizes are ordered min <= mean <= max, at least 1 (a cut holds the root or more) and at most
+    # max_cut = 16 (the default); exact bounds, not tolerances.
     assert 1 <= st["cut_size_range"][0] <= st["mean_cut_size"] <= st["cut_size_range"][1] <= 16
     assert st["coefficient_bytes_per_pixel"] == hi * 4 * 4  # order 1 over (u_light, u_pos): K = 4
     img = io.read_exr(out)

@@ -82,7 +82,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ..integrand import light_contribution, primary, raster_positions
 from ..lights._cut import light_cut
@@ -90,7 +90,7 @@ from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, LIGHT_CHOICE, SAMPLERS
 from ._basis import Basis, features
 from ._clusters import max_clusters_bound, partition, max_open, pixel_clusters, rep_offsets
-from ._regression import DEFAULT_RIDGE, _valid, crossfit_masks, cv_estimate, fit_ls, sgd_fit
+from ._regression import DEFAULT_RIDGE, _per_cluster, _valid, crossfit_masks, cv_estimate, fit_ls, sgd_fit
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
 ALLOCATIONS = ("stratified", "random")
@@ -142,6 +142,12 @@ def _prob_any(V, S: int):
 def _safe_div(x, d):
     ok = d > 0
     return jnp.where(ok, x / jnp.where(ok, d, 1.0), 0.0)
+
+
+def _mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> Float[Array, " P"]:
+    """Each pixel's mean cut size over its rep points that hit (0 where none did)."""
+    nh = jnp.sum(hit, axis=1).astype(dtype)
+    return _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(dtype), nh)
 
 
 class MCV(eqx.Module):
@@ -293,9 +299,7 @@ class MCV(eqx.Module):
         nodes, hit, p, n, size = self.rep_cuts(scene, rs)
         cl = pixel_clusters(scene.light_tree, nodes, hit, p, n, self.num_slots(scene),
                             self.importance_power, self.floor)
-        nh = jnp.sum(hit, axis=1)
-        cut_size = _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(p.dtype), nh.astype(p.dtype))
-        return cl, cut_size
+        return cl, _mean_cut_size(hit, size, p.dtype)
 
     def fit(self, phi, y, cluster, num_clusters: int, mask):
         if self.solver == "ls":
@@ -303,8 +307,7 @@ class MCV(eqx.Module):
         c0 = None
         if self.sgd_init == "mean":  # start at the cluster's mean: the constant, the rest 0
             valid, cl = _valid(y.shape[0], num_clusters, cluster, mask)
-            n = jax.ops.segment_sum(valid.astype(y.dtype), cl, num_segments=num_clusters)
-            mean = _safe_div(jax.ops.segment_sum(jnp.where(valid, y, 0), cl, num_segments=num_clusters), n)
+            _, (mean,) = _per_cluster(num_clusters, cl, valid, y)
             c0 = jnp.zeros((num_clusters, phi.shape[1]), y.dtype).at[:, 0].set(mean)
         return sgd_fit(phi, y, cluster, num_clusters, lr=self.lr, mask=mask, min_samples=self.min_samples,
                        coeffs0=c0)
@@ -412,9 +415,7 @@ def _counts(scene, mcv: MCV, pixels, tile: int):
     def one_tile(pix):
         nodes, hit, _, _, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
         _, _, count = jax.vmap(lambda c, h: partition(scene.light_tree, c, h, osz, bound))(nodes, hit)
-        nh = jnp.sum(hit, axis=1)
-        cut = _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(jnp.float32), nh.astype(jnp.float32))
-        return count, cut, nh
+        return count, _mean_cut_size(hit, size, jnp.float32), jnp.sum(hit, axis=1)
 
     return tuple(a.reshape(-1) for a in jax.lax.map(one_tile, pixels.reshape(-1, tile)))
 

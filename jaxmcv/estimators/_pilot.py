@@ -53,7 +53,7 @@ def choose_order(scene, mcv, *, key, pilot_spp: int = 64, orders=(0, 1, 2), tole
         raise ValueError(f"choose_order: orders={orders!r}; expected a non-empty list of integers 0..6")
     rows = []
     for k in orders:
-        est = type(mcv)(**{**_init_kwargs(mcv), "order": k, "cross_fit": True}).prepare(scene)
+        est = with_order(mcv, k, cross_fit=True).prepare(scene)
         run, _ = compile_render(scene, est, spp=pilot_spp)
         run(jax.random.fold_in(key, 10**6)).rgb.block_until_ready()  # warm-up
         times = []
@@ -75,6 +75,7 @@ def pick(rows: list[PilotRow], tolerance: float = 0.05) -> int:
     return min(r.order for r in rows if r.cost <= best * (1 + tolerance))
 
 
-def _init_kwargs(mcv) -> dict:
-    """The constructor arguments that rebuild `mcv` (its fields are its arguments)."""
-    return {f.name: getattr(mcv, f.name) for f in dataclasses.fields(mcv)}
+def with_order(mcv, order: int, **changes):
+    """`mcv` rebuilt (and so re-validated) with another ``order`` and any other ``changes``: its
+    fields are its constructor's arguments."""
+    return type(mcv)(**{**{f.name: getattr(mcv, f.name) for f in dataclasses.fields(mcv)}, "order": order, **changes})
