@@ -271,14 +271,15 @@ def test_kernel_unbiased_for_both_allocations():
     configs = (("stratified", True, 16), ("random", True, 16), ("stratified", True, 1), ("stratified", False, 16))
     models = [MCV(solver="ls", allocation=a, cross_fit=x, min_samples_factor=1) for a, x, _ in configs]
 
-    @jax.jit
-    def run(keys):          # one compilation for all four
-        return [jax.vmap(lambda k, m=m, S=S: _synthetic(m, V, F, S, k))(keys)
-                for m, (_, _, S) in zip(models, configs)]
+    # One program per model, run one after another: with all four in one program XLA ran their
+    # batched Cholesky custom calls concurrently, and twice in CI that left two XLA threads blocked
+    # on a mutex inside jaxlib/cpu/_lapack.so for good (a jaxlib problem, noted for follow-up).
+    def run(m, S):
+        return jax.block_until_ready(jax.jit(jax.vmap(lambda k: _synthetic(m, V, F, S, k)))(keys))
 
     lines = []
-    # block_until_ready waits without holding the GIL (np.asarray on an unfinished array does not)
-    for (alloc, cross, S), (est, ok) in zip(configs, jax.block_until_ready(run(keys))):
+    for (alloc, cross, S), m in zip(configs, models):
+        est, ok = run(m, S)
         est = np.asarray(est, np.float64)
         assert np.all(np.isfinite(est)) and np.all(np.asarray(ok))
         z = (est.mean() - truth) / (est.std(ddof=1) / math.sqrt(len(est)))
