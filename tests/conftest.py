@@ -7,8 +7,8 @@ from pathlib import Path
 
 # A precaution: XLA:CPU's multi-threaded Eigen pool can wedge a computation forever (reported
 # upstream, jax-ml/jax#25861 and PyAutoFit#1528, where this flag is the workaround). The hang seen
-# here in tests/test_mcv.py turned out to be another one (jaxlib's lazy LAPACK initialisation,
-# fixed in jaxmcv.estimators._regression._lapack_ready); the flag stays, at a measured cost of +7%
+# here in tests/test_mcv.py turned out to be another one (concurrent jaxlib LAPACK custom calls;
+# the solves no longer use LAPACK, see _regression._cholesky); the flag stays, at a measured cost of +7%
 # on a 64-spp light-tree render and 0% on MCV. It must be set before jax starts its backend;
 # subprocesses inherit it.
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):

@@ -161,7 +161,7 @@ def rep_cuts(scene):
 def test_scene_pixels_partition_and_weights(scene, tree, rep_cuts):
     """Every pixel's clusters cover every light once, including pixels whose rep points chose
     different cuts; V sums to 1 with the floor's share; the cap merges without dropping lights."""
-    nodes_mc, hit, p, n, size = rep_cuts
+    nodes_mc, _, hit, p, n, size = rep_cuts
     nodes_mc = np.asarray(nodes_mc)
     differ = [q for q in range(36) if len({tuple(sorted(c[c >= 0])) for c in nodes_mc[q]}) > 1]
     dedupe = np.full((36, nodes_mc[0].size), -1, np.int32)   # plain de-duplication by node id
@@ -195,10 +195,27 @@ def test_scene_pixels_partition_and_weights(scene, tree, rep_cuts):
           f"with nested cuts {len(nested)}")
 
 
+def test_partition_from_split_nodes_matches_walk(tree, rep_cuts):
+    """The fast merge from the cuts' split nodes (what MCV runs) equals the walk up the tree from
+    the cut nodes, on every pixel of the 6x6 cornell box, with some rep points masked out."""
+    nodes_mc, opened, hit, *_ = rep_cuts
+    N, (_, M, L) = tree.num_lights, nodes_mc.shape
+    osz, size = cl.max_open(N, M, L), cl.max_clusters_bound(N, M, L)
+    hit = np.asarray(hit).copy()
+    hit[::5, ::3] = False
+    hit[7] = False                                            # a pixel with no hit at all
+    hit = jnp.asarray(hit)
+    walk = jax.vmap(lambda c, h: cl.partition(tree, c, h, osz, size))(nodes_mc, hit)
+    fast = jax.vmap(lambda o, h: cl.partition_from_opened(tree, o, h, osz, size))(opened, hit)
+    for a, b in zip(walk, fast):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(walk[2]).max() > 1 and int(walk[2][7]) == 1
+
+
 def test_resolve_max_clusters_and_memory(scene, rep_cuts):
     """`resolve_max_clusters` is the largest count over the image; `prepare` sets it (and keeps an
     explicit cap); the per-light regime needs N. Prints the coefficient memory it saves."""
-    nodes_mc, hit, p, n, _ = rep_cuts
+    nodes_mc, _, hit, p, n, _ = rep_cuts
     full = _clusters_from_cuts(scene.light_tree, nodes_mc, hit, p, n, 1.0, 0.02, None)
     mcv = MCV()
     got = resolve_max_clusters(scene, mcv)

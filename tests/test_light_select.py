@@ -118,8 +118,17 @@ def test_cut_is_partition(cut_tree, max_cut, threshold):
     cuts = _cuts(tree, P, Nn, max_cut, threshold)
     sizes = np.asarray(cuts.size)
     assert ((sizes >= 1) & (sizes <= max_cut)).all()
+    parent, opened = np.asarray(tree.parent), np.asarray(cuts.opened)
     for j in range(len(P)):
         _check_partition(tree, cuts.nodes[j], sizes[j])
+        # the split nodes: exactly the strict ancestors of the cut's nodes (NumPy walk), s − 1 of them
+        anc = set()
+        for k in np.asarray(cuts.nodes[j])[: sizes[j]]:
+            while parent[k] >= 0:
+                k = parent[k]
+                anc.add(int(k))
+        got = opened[j][opened[j] >= 0]
+        assert len(got) == sizes[j] - 1 and set(got.tolist()) == anc
     imp, err = np.asarray(cuts.importance), np.asarray(cuts.error)
     assert np.isfinite(imp).all() and np.isfinite(err).all()
     assert ((err >= 0) & (err <= imp * (1 + 1e-6))).all()

@@ -273,7 +273,8 @@ def test_kernel_unbiased_for_both_allocations():
 
     # One program per model, run one after another: with all four in one program XLA ran their
     # batched Cholesky custom calls concurrently, and twice in CI that left two XLA threads blocked
-    # on a mutex inside jaxlib/cpu/_lapack.so for good (a jaxlib problem, noted for follow-up).
+    # on a mutex inside jaxlib/cpu/_lapack.so for good. The solve no longer calls LAPACK
+    # (_regression._cholesky); the programs stay separate, which costs nothing here.
     def run(m, S):
         return jax.block_until_ready(jax.jit(jax.vmap(lambda k: _synthetic(m, V, F, S, k)))(keys))
 

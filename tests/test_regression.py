@@ -307,6 +307,16 @@ def test_sgd_single_pass_matches_reference_loop():
     # A cluster's coefficients depend only on its own samples, in stream order (masked others).
     alone = sgd_fit(X, y, cl * 0, C3, 0.01, mask=cl == 1)
     np.testing.assert_allclose(got[1], alone[0], rtol=1e-6, atol=1e-7)
+    # Two passes from given coefficients, some samples masked: the per-sample path (a scan over
+    # the samples sorted by cluster) against the NumPy loop in stream order.
+    c0 = np.random.default_rng(10).normal(size=(C3, 10)) * 0.1
+    keep = np.random.default_rng(11).random(N) < 0.7
+    got2 = sgd_fit(X, y, cl, C3, 0.01, passes=2, mask=jnp.asarray(keep), coeffs0=jnp.asarray(c0, jnp.float32))
+    ref2 = c0.copy()
+    for _ in range(2):
+        for i in np.flatnonzero(keep):
+            ref2[cn[i]] -= 0.01 * (ref2[cn[i]] @ Xn[i] - yn[i]) * Xn[i]
+    np.testing.assert_allclose(got2, ref2, rtol=1e-5, atol=1e-6)
     # Batches average each cluster's own samples; min_samples zeroes sparse clusters.
     np.testing.assert_array_equal(sgd_fit(X, y, cl, C3, 0.01, batch_size=4, min_samples=1000), 0)
 
@@ -445,3 +455,43 @@ def test_gradients_match_finite_differences(x64_and_x32):
     np.testing.assert_allclose(g_lr32, fd_lr32, rtol=2e-2)
     np.testing.assert_allclose(g_a32, fd_a32, rtol=2e-2)
     np.testing.assert_allclose([g_lr32, g_a32], [g_lr, g_a], rtol=1e-3)
+
+
+# ----------------------------------------------------------------------- the LAPACK-free solve
+
+@pytest.mark.parametrize("n", [1, 3, 19])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_plain_cholesky_solve_matches_numpy(n, dtype):
+    """`_cholesky` / `_cho_solve` (plain jnp, used in place of jaxlib's LAPACK, whose concurrent
+    custom calls hung CI) against NumPy on random SPD systems (condition ≲ 1e3): relative error
+    within 1e-4 in float32 (≈ κ ε) and 1e-10 in float64; a matrix that is not positive definite
+    gives NaN, which `solve_ls` turns into the zero (plain-mean) fit."""
+    from jaxmcv.estimators._regression import _cho_solve, _cholesky
+
+    with jax.enable_x64(dtype == jnp.float64):
+        rng = np.random.default_rng(n)
+        Q = np.linalg.qr(rng.normal(size=(n, n)))[0]
+        A = (Q * np.geomspace(1.0, 1e-3, n)) @ Q.T
+        b = rng.normal(size=n)
+        L = _cholesky(jnp.asarray(A, dtype))
+        x = _cho_solve(L, jnp.asarray(b, dtype))
+        tol = 1e-4 if dtype == jnp.float32 else 1e-10
+        np.testing.assert_allclose(np.asarray(L, np.float64), np.linalg.cholesky(A), rtol=tol, atol=tol)
+        ref = np.linalg.solve(A, b)
+        assert np.abs(np.asarray(x, np.float64) - ref).max() <= tol * 1e3 * np.abs(ref).max()
+        if n > 1:
+            assert np.isnan(np.asarray(_cholesky(jnp.asarray(-A, dtype)))).any()
+
+
+def test_fit_ls_compiles_without_lapack():
+    """The direct fit's program holds no LAPACK custom call (the CI hang's trigger)."""
+    _, X, cl = _samples(B23, N, 3, C=C3)
+    y = jnp.asarray(np.random.default_rng(3).normal(size=N), jnp.float32)
+    import re
+
+    hlo = fit_ls.lower(X, y, cl, C3).compile().as_text()
+    targets = set(re.findall(r'custom_call_target="([^"]+)"', hlo))
+    assert not [t for t in targets if re.search("lapack|potrf|trsm|getrf", t, re.I)], targets
+    # the check can fail: jnp.linalg.cholesky compiles to a LAPACK custom call here
+    ref = jax.jit(jnp.linalg.cholesky).lower(jnp.eye(3)).compile().as_text()
+    assert re.search(r'custom_call_target="[^"]*potrf', ref)

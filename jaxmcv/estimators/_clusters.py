@@ -43,7 +43,7 @@ from ..lights._importance import node_importance
 from ..lights._tree_build import LightTree
 
 __all__ = ["Clusters", "rep_offsets", "max_open", "max_clusters_bound", "open_nodes", "frontier", "pixel_clusters",
-           "partition", "merge_clusters", "cluster_weights", "covers_once"]
+           "partition", "partition_from_opened", "merge_clusters", "cluster_weights", "covers_once"]
 
 
 class Clusters(NamedTuple):
@@ -145,6 +145,21 @@ def partition(tree: LightTree, cut_nodes: Int[Array, "M C"], hit: Bool[Array, " 
     return O, nodes, count
 
 
+def partition_from_opened(tree: LightTree, opened: Int[Array, "M L"], hit: Bool[Array, " M"],
+                          open_size: int, size: int) -> tuple[Int[Array, " O"], Int[Array, " size"], Int[Array, ""]]:
+    """`partition` from the cuts' split nodes (`Cut.opened`, padded -1) instead of their nodes.
+
+    A cut's split nodes are exactly the strict ancestors of its nodes, so the open set O is their
+    union over the rep points with a hit: one sorted de-duplication, no walk up the tree (the walk
+    in `open_nodes` dominated the cost of the whole MCV cluster pass). Same result as `partition`
+    on the same cuts (tests/test_clusters.py)."""
+    K = tree.num_nodes
+    o = jnp.where(hit[:, None] & (opened >= 0), opened, K).reshape(-1)
+    O = _dedupe(o.astype(jnp.int32), open_size, K)
+    nodes, count = frontier(tree, O, size)
+    return O, nodes, count
+
+
 def _weights(tree, nodes, p, n, hit, power):
     """Eqs. 25–26 before the floor: (V (C,), uniform (C,)) from the rep points' normalised
     importances; uniform over the valid nodes where no rep point carries information."""
@@ -226,8 +241,11 @@ def covers_once(tree: LightTree, nodes: Int[Array, " C"]) -> Bool[Array, ""]:
 
 def pixel_clusters(tree: LightTree, cut_nodes: Int[Array, "P M L"], hit: Bool[Array, "P M"],
                    p: Float[Array, "P M 3"], n: Float[Array, "P M 3"], max_clusters: int | None,
-                   power=1.0, floor=0.0) -> Clusters:
+                   power=1.0, floor=0.0, opened: Int[Array, "P M O"] | None = None) -> Clusters:
     """The clusters of a batch of P pixels from their rep points' cuts (``cut_nodes`` padded -1).
+
+    ``opened``: the cuts' split nodes (`Cut.opened`), if known: the same clusters, much faster
+    (`partition_from_opened`).
 
     Static shapes: M and L from the inputs; the output has C = min(max_clusters, bound) slots
     (bound = `max_clusters_bound`; None: the bound). The per-pixel kernels are vmapped; the merge
@@ -239,7 +257,10 @@ def pixel_clusters(tree: LightTree, cut_nodes: Int[Array, "P M L"], hit: Bool[Ar
     open_size = max_open(N, M, L)
     bound = max_clusters_bound(N, M, L)
     C = bound if max_clusters is None else min(int(max_clusters), bound)
-    O, nodes0, count0 = jax.vmap(lambda c, h: partition(tree, c, h, open_size, bound))(cut_nodes, hit)
+    if opened is None:
+        O, nodes0, count0 = jax.vmap(lambda c, h: partition(tree, c, h, open_size, bound))(cut_nodes, hit)
+    else:
+        O, nodes0, count0 = jax.vmap(lambda o, h: partition_from_opened(tree, o, h, open_size, bound))(opened, hit)
     if C >= bound:
         nodes, count = nodes0, count0
     else:

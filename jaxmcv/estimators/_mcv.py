@@ -89,7 +89,7 @@ from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, LIGHT_CHOICE, SAMPLERS
 from ._basis import Basis, features
-from ._clusters import max_clusters_bound, partition, max_open, pixel_clusters, rep_offsets
+from ._clusters import max_clusters_bound, max_open, partition_from_opened, pixel_clusters, rep_offsets
 from ._regression import DEFAULT_RIDGE, _per_cluster, _valid, crossfit_masks, cv_estimate, fit_ls, sgd_fit
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
@@ -286,19 +286,19 @@ class MCV(eqx.Module):
 
     def rep_cuts(self, scene, rs):
         """Cuts at the rep points' hits ``rs`` (a Surface of P * M points): (cut nodes (P, M, max_cut),
-        hit (P, M), p, n, cut size)."""
+        split nodes (P, M, max_cut − 1), hit (P, M), p, n, cut size)."""
         M = self.rep_points
         th = jax.lax.stop_gradient(self.threshold)
         cut = jax.vmap(lambda p, n: light_cut(scene.light_tree, p, n, self.max_cut, th))(rs.p, rs.ns)
         shp = lambda a: a.reshape((-1, M) + a.shape[1:])  # noqa: E731
-        return shp(cut.nodes), shp(rs.valid), shp(rs.p), shp(rs.ns), shp(cut.size)
+        return shp(cut.nodes), shp(cut.opened), shp(rs.valid), shp(rs.p), shp(rs.ns), shp(cut.size)
 
     def clusters(self, scene, rs):
         """The Clusters of P pixels (many-light regime) from their rep points' hits ``rs`` (a
         Surface of P * M points), and their mean cut size (P,)."""
-        nodes, hit, p, n, size = self.rep_cuts(scene, rs)
+        nodes, opened, hit, p, n, size = self.rep_cuts(scene, rs)
         cl = pixel_clusters(scene.light_tree, nodes, hit, p, n, self.num_slots(scene),
-                            self.importance_power, self.floor)
+                            self.importance_power, self.floor, opened=opened)
         return cl, _mean_cut_size(hit, size, p.dtype)
 
     def fit(self, phi, y, cluster, num_clusters: int, mask):
@@ -413,8 +413,8 @@ def _counts(scene, mcv: MCV, pixels, tile: int):
     osz, bound = max_open(N, M, L), max_clusters_bound(N, M, L)
 
     def one_tile(pix):
-        nodes, hit, _, _, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
-        _, _, count = jax.vmap(lambda c, h: partition(scene.light_tree, c, h, osz, bound))(nodes, hit)
+        _, opened, hit, _, _, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
+        _, _, count = jax.vmap(lambda o, h: partition_from_opened(scene.light_tree, o, h, osz, bound))(opened, hit)
         return count, _mean_cut_size(hit, size, jnp.float32), jnp.sum(hit, axis=1)
 
     return tuple(a.reshape(-1) for a in jax.lax.map(one_tile, pixels.reshape(-1, tile)))

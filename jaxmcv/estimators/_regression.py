@@ -15,7 +15,7 @@ K and n come from the shapes); callers vmap them over pixels. Nothing NaNs on de
 
 Ridge rule (`solve_ls`). The fit has an unpenalised intercept (φ_0 = 1 in `Basis`): with the
 centred moments A = Cov(φ'), b = Cov(φ', y) of the non-constant features φ' (weighted, from `Stats`)
-we solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky, then `refine` steps of
+we solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky (`_cholesky`, plain jnp, no LAPACK), then `refine` steps of
 c' ← c' + (A + λsI)⁻¹(b − A c') (iterated Tikhonov), and set c_0 = ȳ − c'·φ̄'. The ridge is needed
 because A is singular whenever a cluster has fewer distinct samples than coefficients (n < K,
 identical or collinear samples), where a plain Cholesky returns NaN. The scale s makes λ relative
@@ -38,7 +38,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optax
-from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._basis import Basis, integral
@@ -158,17 +157,36 @@ def stats_update(stats: Stats, phi: Float[Array, "B K"], y: Float[Array, " B"],
     return stats_merge(stats, batch)
 
 
-@functools.cache
-def _lapack_ready(dtype) -> None:
-    """Run one tiny Cholesky eagerly, once per process and dtype, while tracing (on the caller's
-    thread, which holds the GIL). jaxlib initialises its CPU LAPACK kernels lazily, on first use;
-    when that first use happened inside a running computation that the main thread was waiting
-    for through the buffer protocol (np.asarray on an unfinished array, which keeps the GIL), two
-    XLA worker threads were left blocked on a mutex in jaxlib/cpu/_lapack.so and the process hung
-    for good (seen in tests/test_mcv.py, the probable cause of a CI run that never finished)."""
-    with jax.ensure_compile_time_eval():  # eager even when called under a trace
-        L = jnp.linalg.cholesky(jnp.eye(2, dtype=dtype))
-        jax.block_until_ready(cho_solve((L, True), jnp.ones(2, dtype)))
+def _cholesky(A: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """Lower Cholesky factor of a small SPD matrix, column by column (left-looking), in plain jnp:
+    NaN where A is not positive definite (as LAPACK's). Not jnp.linalg.cholesky: jaxlib's CPU
+    LAPACK custom calls, run concurrently from several XLA threads on these tiny batched systems,
+    left two threads blocked for good on a mutex in jaxlib/cpu/_lapack.so (tests/test_mcv.py hung
+    in CI, jaxlib 0.10.2). n is K − 1 ≤ 83 here, and the loop is vectorised over the batch."""
+    n = A.shape[-1]
+    idx = jnp.arange(n)
+
+    def column(j, L):
+        v = A[:, j] - L @ L[j]                     # L's columns ≥ j are still 0
+        d = jnp.sqrt(v[j])
+        return L.at[:, j].set(jnp.where(idx >= j, v / d, 0))
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(A))
+
+
+def _cho_solve(L: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
+    """x = (L Lᵀ)⁻¹ b by forward then back substitution (plain jnp, see `_cholesky`)."""
+    n = b.shape[-1]
+
+    def fwd(i, z):
+        return z.at[i].set((b[i] - L[i] @ z) / L[i, i])        # z's entries ≥ i are still 0
+
+    def bwd(k, x):
+        i = n - 1 - k
+        return x.at[i].set((z[i] - L[:, i] @ x) / L[i, i])     # x's entries ≤ i are still 0
+
+    z = jax.lax.fori_loop(0, n, fwd, jnp.zeros_like(b))
+    return jax.lax.fori_loop(0, n, bwd, jnp.zeros_like(b))
 
 
 def _solve_one(mean_phi, mean_y, M_phiphi, M_phiy, W, ridge, refine):
@@ -176,14 +194,13 @@ def _solve_one(mean_phi, mean_y, M_phiphi, M_phiy, W, ridge, refine):
     K = mean_phi.shape[-1]
     if K == 1:
         return mean_y[None]
-    _lapack_ready(jnp.dtype(M_phiphi.dtype))
     A, b = _safe_div(M_phiphi[1:, 1:], W), _safe_div(M_phiy[1:], W)       # Cov(φ'), Cov(φ', y)
     s = (jnp.trace(A) + jnp.sum(mean_phi ** 2)) / K                         # tr(XᵀX / W) / K
     s = jnp.where((s > 0) & jnp.isfinite(s), s, 1)
-    L = jnp.linalg.cholesky(A + ridge * s * jnp.eye(K - 1, dtype=A.dtype))
-    c = cho_solve((L, True), b)
+    L = _cholesky(A + ridge * s * jnp.eye(K - 1, dtype=A.dtype))
+    c = _cho_solve(L, b)
     for _ in range(refine):                      # iterated Tikhonov: removes the ridge bias
-        c = c + cho_solve((L, True), b - A @ c)
+        c = c + _cho_solve(L, b - A @ c)
     c = jnp.concatenate([(mean_y - c @ mean_phi[1:])[None], c])
     ok = (W > 0) & jnp.all(jnp.isfinite(c))
     return jnp.where(ok, c, 0)
@@ -234,21 +251,59 @@ def sgd_fit(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array,
     C, B = num_clusters, batch_size
     dtype = jnp.result_type(phi, y)
     valid, cl = _valid(n, C, cluster, mask)
+    phi = jnp.where(valid[:, None], phi, 0).astype(dtype)
+    y = jnp.where(valid, y, 0).astype(dtype)
+    opt = optax.sgd(lr)
+    c0 = jnp.zeros((C, K), dtype) if coeffs0 is None else jnp.asarray(coeffs0, dtype)
+    count = jax.ops.segment_sum(valid.astype(dtype), cl, num_segments=C)
+    if B == 1:
+        c = _sgd_per_sample(opt, phi, y, cl, valid, c0, passes)
+    else:
+        c = _sgd_batched(opt, phi, y, cl, valid, c0, passes, B)
+    return jnp.where((count >= min_samples)[:, None], c, 0)
+
+
+def _sgd_per_sample(opt, phi, y, cl, valid, c0, passes):
+    """Batch 1: each cluster's SGD sees only its own samples, in stream order, so the clusters are
+    run one after another over the samples sorted stably by cluster, with a (K,) carry reset to the
+    cluster's coefficients at each cluster's first sample: O(n K) work instead of the O(n C K) of
+    updating a (C, K) table per sample (the same updates, in the same order, per cluster)."""
+    n, C = y.shape[0], c0.shape[0]
+    order = jnp.argsort(cl, stable=True)
+    phi_s, y_s, cl_s, v_s = phi[order], y[order], cl[order], valid[order]
+    first = jnp.concatenate([jnp.ones((1,), bool), cl_s[1:] != cl_s[:-1]])
+    last = jax.ops.segment_max(jnp.arange(n), cl_s, num_segments=C)       # < 0 where no sample
+    loss = lambda w, phi_i, y_i: 0.5 * (w @ phi_i - y_i) ** 2  # noqa: E731
+
+    def step(w, x):
+        phi_i, y_i, first_i, v_i, start_i = x
+        w = jnp.where(first_i, start_i, w)
+        updates, _ = opt.update(jax.grad(loss)(w, phi_i, y_i), opt.init(w), w)  # plain SGD: no state
+        w = jnp.where(v_i, optax.apply_updates(w, updates), w)
+        return w, w
+
+    def one_pass(c, _):
+        _, ws = jax.lax.scan(step, jnp.zeros_like(c0[0]), (phi_s, y_s, first, v_s, c[cl_s]))
+        return jnp.where((last >= 0)[:, None], ws[jnp.maximum(last, 0)], c), None
+
+    return jax.lax.scan(one_pass, c0, None, length=passes)[0]
+
+
+def _sgd_batched(opt, phi, y, cl, valid, c0, passes, B):
+    """Batches of B consecutive samples (tail padded and masked); each step averages each cluster's
+    loss over its own samples in the batch."""
+    n, C = y.shape[0], c0.shape[0]
     nb = -(-n // B)
     pad = nb * B - n
-    padded = lambda x: jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1)).reshape((nb, B) + x.shape[1:])
-    batches = (padded(jnp.where(valid[:, None], phi, 0).astype(dtype)),
-               padded(jnp.where(valid, y, 0).astype(dtype)), padded(cl), padded(valid))
+    padded = lambda x: jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1)).reshape((nb, B) + x.shape[1:])  # noqa: E731
+    batches = (padded(phi), padded(y), padded(cl), padded(valid))
 
     def loss(c, batch):
         phi_b, y_b, cl_b, m_b = batch
         r = jnp.sum(c[cl_b] * phi_b, axis=-1) - y_b
         per_cluster = jax.ops.segment_sum(jnp.where(m_b, 0.5 * r * r, 0), cl_b, num_segments=C)
-        count = jax.ops.segment_sum(m_b.astype(dtype), cl_b, num_segments=C)
+        count = jax.ops.segment_sum(m_b.astype(phi.dtype), cl_b, num_segments=C)
         return jnp.sum(_safe_div(per_cluster, count))
-
-    opt = optax.sgd(lr)
-    c0 = jnp.zeros((C, K), dtype) if coeffs0 is None else jnp.asarray(coeffs0, dtype)
 
     def step(carry, batch):
         c, state = carry
@@ -259,8 +314,7 @@ def sgd_fit(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array,
         return jax.lax.scan(step, carry, batches)[0], None
 
     (c, _), _ = jax.lax.scan(one_pass, (c0, opt.init(c0)), None, length=passes)
-    count = jax.ops.segment_sum(valid.astype(dtype), cl, num_segments=C)
-    return jnp.where((count >= min_samples)[:, None], c, 0)
+    return c
 
 
 def _per_cluster(C, cl, valid, *values):

@@ -33,13 +33,17 @@ from ._tree_build import LightTree
 
 
 class Cut(eqx.Module):
-    """A light cut: ``nodes`` (max_cut,) node ids padded with -1, ``size`` (), and each node's
-    ``importance`` and ``error`` (see module doc) at the shading point (0 in the padding)."""
+    """A light cut: ``nodes`` (max_cut,) node ids padded with -1, ``size`` (), each node's
+    ``importance`` and ``error`` (see module doc) at the shading point (0 in the padding), and
+    ``opened`` (max(max_cut − 1, 1),): the nodes that were split, in split order, padded with -1.
+    A cut of size s made s − 1 splits, and its split nodes are exactly the strict ancestors of its
+    nodes (MCV's cluster merge needs that set, `_clusters.partition_from_opened`)."""
 
     nodes: Int[Array, " C"]
     size: Int[Array, ""]
     importance: Float[Array, " C"]
     error: Float[Array, " C"]
+    opened: Int[Array, " O"]
 
 
 def error_from_geometry(g: NodeGeometry, theta_o: Float[Array, ""], imp: Float[Array, ""]) -> Float[Array, ""]:
@@ -99,13 +103,14 @@ def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_c
     imps = jnp.zeros((max_cut,), dt).at[0].set(imp0)
     errs = jnp.zeros((max_cut,), dt).at[0].set(err0)
     keys = jnp.full((max_cut,), -1.0, dt).at[0].set(key0)
+    opened = jnp.full((max(max_cut - 1, 1),), -1, jnp.int32)
 
     def go_on(state):
-        _, _, _, _, size, done = state
+        size, done = state[-2:]
         return (~done) & (size < max_cut)
 
     def split(state):
-        nodes, imps, errs, keys, size, _ = state
+        nodes, imps, errs, keys, opened, size, _ = state
         k = jnp.argmax(keys)
         best = keys[k]
         total = jnp.sum(imps)
@@ -117,12 +122,13 @@ def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_c
         def put(arr, va, vb):
             return jnp.where(stop, arr, arr.at[k].set(va).at[size].set(vb))
 
-        return (put(nodes, a, b), put(imps, ia, ib), put(errs, ea, eb), put(keys, ka, kb),
+        opened = jnp.where(stop, opened, opened.at[size - 1].set(node))
+        return (put(nodes, a, b), put(imps, ia, ib), put(errs, ea, eb), put(keys, ka, kb), opened,
                 jnp.where(stop, size, size + 1), stop)
 
-    state = (nodes, imps, errs, keys, jnp.int32(1), jnp.asarray(False))
-    nodes, imps, errs, _, size, _ = jax.lax.while_loop(go_on, split, state)
-    return Cut(nodes=nodes, size=size, importance=imps, error=errs)
+    state = (nodes, imps, errs, keys, opened, jnp.int32(1), jnp.asarray(False))
+    nodes, imps, errs, _, opened, size, _ = jax.lax.while_loop(go_on, split, state)
+    return Cut(nodes=nodes, size=size, importance=imps, error=errs, opened=opened)
 
 
 def cut_slot(tree: LightTree, cut: Cut, light: Int[Array, ""]) -> Int[Array, ""]:
