@@ -15,8 +15,9 @@ with MIS on staircase2 and veach-mis), cached.
 
 Equal spp: `_common.compare` (compiled ahead of time, warmed up, checked finite, renders
 interleaved in rotating order; relMSE mean ± s.e. and median; median time). Equal time: each
-estimator's spp is set from its own equal-spp time so that one render takes about the budget
-(spp = 16 · floor(budget / (time at the equal-spp level) · level / 16), at least 16); it is compiled
+estimator's spp is set so that one render takes about the budget, from two timings (its equal-spp
+time, and one render at the spp that time alone predicts) fitted by t = a + b · spp, rounded down to a
+multiple of 16 (at least 16); it is compiled
 at that spp and rendered `time_reps` times, interleaved, as ONE render (regression estimators fit
 on all their samples, as the paper's equal-time figures do), and the table shows the spp and the
 seconds actually spent.
@@ -54,12 +55,14 @@ ESTIMATORS = {
     "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls"),
     "RMC O3": lambda: jaxmcv.RMC(order=3, solver="ls"),
     # the gain split: order 0 is each cluster's plain mean (stratification over clusters, no CV)
-    "MCV O0": lambda: jaxmcv.MCV(order=0),
+    "MCV O0": lambda: jaxmcv.MCV(order=0, emission_cv=False),
     # the paper's estimator: one SGD pass at lr 0.01 from zero, same-sample fit, random allocation
-    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random", sgd_init="zero"),
+    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random", sgd_init="zero", emission_cv=False),
     # the paper's, from zero, with stratified allocation
-    "MCV zero": lambda: jaxmcv.MCV(order=1, sgd_init="zero"),
-    # the defaults: stratified allocation, SGD from the cluster mean, same-sample fit
+    "MCV zero": lambda: jaxmcv.MCV(order=1, sgd_init="zero", emission_cv=False),
+    # the defaults without the emission CV (beyond the paper), then the defaults: stratified
+    # allocation, SGD from the cluster mean, same-sample fit, the rep points' emission as a CV
+    "MCV no em. CV": lambda: jaxmcv.MCV(order=1, emission_cv=False),
     "MCV": lambda: jaxmcv.MCV(order=1),
     "MCV cross-fit": lambda: jaxmcv.MCV(order=1, cross_fit=True),
     # the direct solve in place of the single SGD pass
@@ -71,15 +74,29 @@ BASELINES = ("MC uniform", "MC tree strat.")
 
 
 def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed, free):
-    """One render per estimator at the spp that its equal-spp time says fits `seconds`."""
+    """One render per estimator at the spp that fits `seconds`, from a two-point timing: the
+    equal-spp time t0 at `level` and one timed render t1 at the spp that t0 alone predicts, fitted by
+    t = a + b · spp (a: the per-pixel work that does not grow with spp, e.g. MCV's cluster pass)."""
     key = jax.random.fold_in(jax.random.key(seed + 1), 10**6)
     C.release()
     runs = {}
     for name, est in ests.items():
-        t = next(r for r in spp_rows if r["name"] == name)["s"].time
-        spp = max(16, 16 * int(seconds / t * level / 16))
-        run, _ = compile_render(scene, est, spp=spp)
+        t0 = next(r for r in spp_rows if r["name"] == name)["s"].time
+        spp1 = max(16, 16 * int(seconds / t0 * level / 16))
+        run, _ = compile_render(scene, est, spp=spp1)
         run(jax.random.fold_in(key, 999)).rgb.block_until_ready()  # warm-up
+        tic = time.perf_counter()
+        run(jax.random.fold_in(key, 998)).rgb.block_until_ready()
+        t1 = time.perf_counter() - tic
+        b = (t1 - t0) / (spp1 - level) if spp1 != level else t0 / level
+        a = t0 - b * level
+        spp = max(16, 16 * int((seconds - a) / b / 16)) if b > 0 else spp1
+        if abs(spp - spp1) > 0.05 * spp1:   # refit only when the line moves the spp by > 5%
+            run, _ = compile_render(scene, est, spp=spp)
+            run(jax.random.fold_in(key, 999)).rgb.block_until_ready()
+        else:
+            spp = spp1
+        print(f"  calibrate {name:14s} {level} spp {t0:.2f} s, {spp1} spp {t1:.2f} s -> {spp} spp", flush=True)
         runs[name] = (run, spp, C.Summary())
     for r, order in C.rotations(list(runs), reps):
         for name in order:
@@ -192,37 +209,41 @@ def main(argv=None):
                 continue
             split.append([scene, what, gain(scene, mode, "MC uniform", "MCV"), gain(scene, mode, "RMC O1", "MCV"),
                           gain(scene, mode, "MC tree strat.", "MCV"), gain(scene, mode, "MC tree", "MCV O0"),
-                          gain(scene, mode, "MCV O0", "MCV"), gain(scene, mode, "MCV paper", "MCV zero"), gain(scene, mode, "MCV zero", "MCV"),
+                          gain(scene, mode, "MCV O0", "MCV no em. CV"), gain(scene, mode, "MCV no em. CV", "MCV"),
+                          gain(scene, mode, "MCV paper", "MCV zero"), gain(scene, mode, "MCV zero", "MCV no em. CV"),
                           gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MCV", "MCV ls"),
-                          gain(scene, mode, "MCV O0", "MCV ls"), gain(scene, mode, "MC tree strat.", "MCV strat.")])
+                          gain(scene, mode, "MC tree strat.", "MCV strat."), gain(scene, mode, "MC uniform", "MCV strat.")])
     out = ["### Error at equal spp and equal time", ""] + refs + [
         "",
         "Estimators: MC with uniform, power, tree selection, and tree with the stratified sampler "
         "(`sampler=\"stratified\"`); RMC O1 and O3 (direct solve, power selection, Salaün's 2-D basis); MCV: "
         "`MCV O0` order 0 (each cluster's plain mean: the stratification over clusters alone), `MCV paper` "
         "(order 1, one SGD pass at lr 0.01 from zero coefficients, same-sample fit, random allocation), `MCV zero` "
-        "(the same with stratified allocation), `MCV` (the defaults: stratified allocation, the SGD started at "
-        "each cluster's mean), `MCV cross-fit` (unbiased), `MCV ls` and `MCV ls cross-fit` (the direct ridge solve in place of the "
+        "(the same with stratified allocation), `MCV no em. CV` (the defaults without the emission CV: stratified "
+        "allocation, the SGD started at each cluster's mean), `MCV` (the defaults, with the rep points' emission as a "
+        "control variate for the emission the camera sees, beyond the paper), `MCV cross-fit` (unbiased), `MCV ls` and `MCV ls cross-fit` (the direct ridge solve in place of the "
         "SGD pass), `MCV strat.` (defaults + the stratified sampler). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
         "",
         f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
-        "time: median, compilation apart). Equal time: one render per estimator at the spp its own equal-spp "
-        f"time says fits {seconds:g} s (a multiple of 16), {time_reps} renders each, interleaved; the spp and "
+        "time: median, compilation apart). Equal time: one render per estimator at the spp that fits "
+        f"{seconds:g} s by a two-point timing (t = a + b spp; a multiple of 16), {time_reps} renders each, interleaved; the spp and "
         "seconds are what was reached and spent. relMSE = mean over pixels and channels of (test − ref)² / "
         "(ref² + 1e-2), including the reference's noise floor (its share is a column); gain vs X = "
         "(relMSE_X − floor) / (relMSE − floor), > 1: better than X.",
         "", "Equal spp:", ""] + spp_tab + ["", "Equal time:", ""] + time_tab + [
         "", "### Where the gain comes from", "",
         "Ratios of mean relMSE (floor off; > 1: the second is better); at equal time, of relMSE × seconds spent "
-        "(the efficiency ratio: an estimator whose render time grows less than linearly in spp, like MCV with its "
-        "per-pixel cluster pass, spends less than the budget at the spp its timing gave). MCV vs MC uniform, vs RMC O1, vs MC tree "
+        "(the efficiency ratio, which corrects for what is left of the gap between the budget and the seconds "
+        "spent). MCV vs MC uniform, vs RMC O1, vs MC tree "
         "strat. are the issue's targets (≥ 5×, > 1×, ≥ 1.5×). Stratification over clusters: MC tree → MCV O0; "
-        "the CVs on top: MCV O0 → MCV; allocation: MCV paper (random) → MCV zero (stratified); SGD start: MCV zero → MCV; fit: MCV "
-        "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler on both sides: MC tree strat. → MCV strat.",
+        "the light CVs on top: MCV O0 → MCV no em. CV; the emission CV: MCV no em. CV → MCV; allocation: MCV paper (random) → "
+        "MCV zero (stratified); SGD start: MCV zero → MCV no em. CV; fit: MCV "
+        "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler: "
+        "MC tree strat. → MCV strat., MC uniform → MCV strat.",
         ""] + C.markdown_table(["scene", "budget", "uniform → MCV", "RMC O1 → MCV", "tree strat. → MCV",
-                                "tree → MCV O0", "MCV O0 → MCV", "random → stratified alloc.", "SGD from 0 → from the mean",
-                                "same-sample → cross-fit", "sgd → ls", "MCV O0 → MCV ls",
-                                "tree strat. → MCV strat."], split) + [
+                                "tree → MCV O0", "MCV O0 → no em. CV", "emission CV", "random → stratified alloc.",
+                                "SGD from 0 → from the mean", "same-sample → cross-fit", "sgd → ls",
+                                "tree strat. → MCV strat.", "uniform → MCV strat."], split) + [
         "", "### Clusters (Table 1 analogue)", "",
         "`jaxmcv stats` on each scene at the benchmark's resolution (the MCV defaults: 16 rep points, max_cut 16, "
         "threshold 0.02); cut size over the rep points with a hit, mean (range of the per-pixel means); CVs per "

@@ -196,7 +196,7 @@ def make_estimator(args):
         return MCV(order=1 if args.order == "auto" else args.order, solver=args.solver or "sgd", lr=args.lr,
                    rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
                    allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
-                   alpha=float(args.alpha), sgd_init=args.sgd_init)
+                   alpha=float(args.alpha), sgd_init=args.sgd_init, emission_cv=args.emission_cv)
     raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")
 
 
@@ -359,6 +359,9 @@ def _add_estimator_args(p):
                    help="mcv --solver sgd: start each cluster's fit at its mean (default) or at 0 (the paper)")
     p.add_argument("--cross-fit", action="store_true",
                    help="mcv: unbiased variant, fit on one half of each cluster's samples, evaluate on the other")
+    p.add_argument("--emission-cv", action=argparse.BooleanOptionalAction, default=True,
+                   help="mcv: the rep points' emission as a control variate for the emission the camera sees "
+                        "(default on; --no-emission-cv: the plain mean)")
     p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")
     p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
     p.add_argument("--mis", choices=("none", "balance", "power"), default="none",

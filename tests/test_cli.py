@@ -135,6 +135,12 @@ def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
     assert np.isfinite(io.read_exr(out)).all() and out.with_suffix(".cvs.png").exists()
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["estimator"] == "MCV" and meta["estimator_config"]["solver"] == "sgd"
+    assert meta["estimator_config"]["emission_cv"] is True
+    from jaxmcv.cli import build_parser, make_estimator
+
+    args = build_parser().parse_args(["render", "cornell-box", "--spp", "1", "--out", "x.exr", "--estimator", "mcv",
+                                      "--no-emission-cv"])
+    assert make_estimator(args).emission_cv is False
     n = meta["stats"]["num_clusters"]
     # The CLI resolves max_clusters by the pre-pass, so no pixel merges and the map's maximum is
     # the resolved cap itself.

@@ -58,7 +58,8 @@ def one(mm, V, key):
     c, Ve = allocate(V, u[:, CLUSTER], "stratified")
     y = (1 + jnp.arange(4.0))[c] * 3 * u[:, 2] ** 2 * (1 + u[:, 3])
     phi = jax.vmap(features, in_axes=(None, 0))(mm.basis, u[:, jnp.array([2, 3, 4])])
-    o, v, _ = mm.pixel(Ve, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi, jnp.zeros((32, 3)))
+    o, v, _ = mm.pixel(Ve, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi, *(jnp.zeros((32, 3)),) * 2,
+                        jnp.zeros(3))
     return jnp.sum(o) + jnp.sum(v)
 def loss(lr, V):
     return jnp.sum(jax.vmap(lambda k: one(eqx.tree_at(lambda e: e.lr, m, lr), V, k))(keys))
@@ -255,8 +256,61 @@ def _synthetic(m: MCV, V, F, S, key):
     y = F[c] * 3 * u[:, 2] ** 2
     phi = jax.vmap(features, in_axes=(None, 0))(m.basis, u[:, jnp.array([2, 3, 4])])
     rgb = y[:, None] * jnp.array([1.0, 1.0, 1.0])
-    out, var, _ = m.pixel(V_eff, c, y, rgb, phi, jnp.zeros((S, 3)))
+    z = jnp.zeros((S, 3))
+    out, var, _ = m.pixel(V_eff, c, y, rgb, phi, z, z, z[0])
     return luminance(out), jnp.all(jnp.isfinite(var))
+
+
+def _footprint_Le(u):
+    """A synthetic emitter footprint over the pixel, u (..., 2) in [0, 1)²: radiance 2 on the
+    half-plane u_x + 0.3 u_y < 0.62 (area 0.62 − 0.15 = 0.47) and 5 on a disc of radius 0.05 at
+    (0.8, 0.3), smaller than a 4x4 cell (area π/400, disjoint from the half-plane); RGB (1, ½, ¼)."""
+    edge = (u[..., 0] + 0.3 * u[..., 1] < 0.62).astype(jnp.float32)
+    disc = (jnp.sum((u - jnp.array([0.8, 0.3])) ** 2, -1) < 0.05 ** 2).astype(jnp.float32)
+    return (2 * edge + 5 * disc)[..., None] * jnp.array([1.0, 0.5, 0.25])
+
+
+def test_emission_cv_unbiased_and_reduces_variance():
+    """The rep points' emission as a CV for the camera-seen emission (module doc, 8) on a synthetic
+    footprint with a known integral (2 · 0.47 + 5 π/400 per unit colour): over 4096 keys at S = 16,
+    the cross-fit (split-α) estimate lies within 3 standard errors of it, the same-sample one's
+    bias is measured and below a tenth of one estimate's RMSE, and the variance is lower than the
+    plain mean's by more than 2× (measured 2.3–2.5×: the edge crosses 5 of the 16 cells, and the
+    rep points miss the disc)."""
+    from jaxmcv.estimators._clusters import rep_offsets
+    from jaxmcv.estimators._mcv import emission_cv, emission_estimate
+
+    exact = (2 * 0.47 + 5 * math.pi / 400) * np.array([1.0, 0.5, 0.25])
+    Le_rep = _footprint_Le(jnp.asarray(rep_offsets(16), jnp.float32))
+    S, R = 16, 4096
+
+    def one(key, cross_fit, use_cv):
+        u = jax.random.uniform(key, (S, 2))
+        Le = _footprint_Le(u)
+        g, G = emission_cv(Le_rep, u)
+        if not use_cv:
+            g, G = jnp.zeros_like(g), jnp.zeros_like(G)
+        return emission_estimate(Le, g, G, cross_fit)
+
+    keys = jax.random.split(jax.random.key(17), R)
+    out = {}
+    for cf, cv in ((True, True), (False, True), (False, False)):
+        est, var = jax.jit(jax.vmap(lambda k: one(k, cf, cv)))(keys)
+        est, var = np.asarray(est, np.float64), np.asarray(var, np.float64)
+        assert np.all(np.isfinite(est)) and np.all(var >= 0)
+        out[cf, cv] = est
+    for (cf, cv), est in out.items():
+        z = (est.mean(0) - exact) / (est.std(0, ddof=1) / math.sqrt(R))
+        print(f"\nemission cross_fit={cf} cv={cv}: mean {est.mean(0)[0]:.5f} vs {exact[0]:.5f} "
+              f"({z[0]:+.2f} SE), variance {est.var(0)[0]:.3e}")
+    cf = out[True, True]
+    assert np.all(np.abs(cf.mean(0) - exact) < 3 * cf.std(0, ddof=1) / math.sqrt(R))
+    ss = out[False, True]
+    rmse = np.sqrt(np.mean((ss - exact) ** 2, axis=0))
+    assert np.all(np.abs(ss.mean(0) - exact) < 0.1 * rmse)
+    plain = out[False, False]
+    assert np.all(np.abs(plain.mean(0) - exact) < 3 * plain.std(0, ddof=1) / math.sqrt(R))
+    assert np.all(plain.var(0) > 2 * cf.var(0)) and np.all(plain.var(0) > 2 * ss.var(0))
 
 
 def test_kernel_unbiased_for_both_allocations():
@@ -335,9 +389,10 @@ def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
 def test_per_light_order0_is_stratified_mc(cornell, reference):
     """Per-light clusters (N <= per_light_max) with order 0: the estimate is stratified MC over the
     lights, computed here by hand from the same samples (systematic allocation (s + ξ)/S) and the
-    exhaustive per-light values of the reference run (same key, same spp)."""
+    exhaustive per-light values of the reference run (same key, same spp); emission by its plain
+    mean (emission_cv=False), as stratified MC has it."""
     key = jax.random.key(REF_KEY)
-    est = render(cornell, MCV(order=0, per_light_max=64), spp=REF_SPP, key=key)
+    est = render(cornell, MCV(order=0, per_light_max=64, emission_cv=False), spp=REF_SPP, key=key)
     F, Le = reference[3], reference[4]
     P, S, N, _ = F.shape
     u = np.asarray(jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), S))(jnp.arange(P)))

@@ -20,7 +20,7 @@ Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixe
 4. Light: l_s = tree `sample` from the cluster's node with u[LIGHT_CHOICE] at the sample's own
    shading point, pmf p(l | c); F̂ from `light_contribution`; y_s = Y(F̂_s) / p(l_s | c_s) estimates
    F_c (Eq. 22). Primary misses give y = 0 and keep their place in the cluster counts; direct
-   emission Le is averaged over all S samples separately.
+   emission Le is estimated over all S samples separately (item 8).
 5. Per-cluster CV (Eqs. 13–14, G = ∫g = c[0]) over ``basis_dims`` with `sgd_fit` (one pass at
    ``lr``, the paper) or `fit_ls`, only for clusters with at least ``min_samples_factor`` · K samples
    in the fit (DESIGN §2; with cross_fit each half needs that many), else the cluster's plain mean.
@@ -49,6 +49,17 @@ Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixe
    random allocation, where n_c ≥ 1, (⟨CV_c⟩² (1 − P_c)/P_c + s²_c / n_c) / P_c (the binomial count
    included; weighted by 1/P_c as the estimate is). RGB variance: Var(L̂) · (plain / Y(plain))²
    + Var(Le)/S (the colour ratio treated as fixed).
+8. Emission seen by the camera (``emission_cv``, beyond the paper): the rep points already trace
+   the centres of the M = k × k sub-pixel cells, so their emission is a piecewise-constant control
+   variate in the pixel-jitter dimensions, g(u) = Le(rep point of the cell holding u[JITTER]), with
+   the exact integral G = mean_m Le(rep point m) (equal cells, box filter). The estimate
+   α G + mean_s (Le_s − α g(u_s)) (`emission_estimate`; α from the samples, Eq. 5) is unbiased
+   for any fixed α and any sample distribution uniform over the pixel (both samplers); where
+   emitters are larger than a cell its residual is nonzero only in the cells an emitter's edge
+   crosses. It attacks the emitter-footprint noise that no light selection touches (38% of the
+   pixels of cornell-box:lights=1494). Var(Le) is the residual's sample variance / S. The
+   per-light regime traces the M rep points for it too (M primary rays per pixel);
+   ``emission_cv=False`` is the plain mean.
 
 Stats per pixel: ``num_clusters``, ``merged`` (1 where the cap had to merge), ``mean_cut_size``
 (over the rep points with a hit; 0 in the per-light regime), ``fitted_clusters`` (clusters whose CV
@@ -87,7 +98,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ..integrand import light_contribution, primary, raster_positions
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
-from ..sampling import CLUSTER, LIGHT_CHOICE, SAMPLERS
+from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
 from ._basis import Basis, features
 from ._clusters import max_clusters_bound, max_open, partition_from_opened, pixel_clusters, rep_offsets
 from ._regression import DEFAULT_RIDGE, _per_cluster, _valid, crossfit_masks, cv_estimate, fit_ls, sgd_fit
@@ -144,6 +155,48 @@ def _safe_div(x, d):
     return jnp.where(ok, x / jnp.where(ok, d, 1.0), 0.0)
 
 
+def emission_cv(Le_rep: Float[Array, "M 3"], jitter: Float[Array, "S 2"]
+                ) -> tuple[Float[Array, "S 3"], Float[Array, " 3"]]:
+    """One pixel's emission control variate (module doc, 8): g(u_s) = Le of the rep point whose
+    sub-pixel cell holds u_s[JITTER] (S, 3), and its exact integral over the pixel (3,)."""
+    M = Le_rep.shape[0]
+    k = int(round(M ** 0.5))
+    ij = jnp.clip(jnp.floor(jitter * k).astype(jnp.int32), 0, k - 1)
+    return Le_rep[ij[:, 1] * k + ij[:, 0]], jnp.mean(Le_rep, axis=0)   # `rep_offsets` order
+
+
+def _emission_alpha(Le, Le_g, w):
+    """α = Cov(Le, g) / Var(g) over the samples weighted by w (S,) (all channels pooled), in [0, 1];
+    0 where g does not vary."""
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    dg = Le_g - jnp.sum(w[:, None] * Le_g, axis=0) / n
+    dl = Le - jnp.sum(w[:, None] * Le, axis=0) / n
+    var_g = jnp.sum(w[:, None] * dg * dg)
+    cov = jnp.sum(w[:, None] * dl * dg)
+    return jnp.clip(jnp.where(var_g > 0, cov / jnp.where(var_g > 0, var_g, 1.0), 0.0), 0.0, 1.0)
+
+
+def emission_estimate(Le: Float[Array, "S 3"], Le_g: Float[Array, "S 3"], Le_G: Float[Array, " 3"],
+                      cross_fit: bool = False) -> tuple[Float[Array, " 3"], Float[Array, " 3"]]:
+    """(α G + mean(Le − α g), its variance estimate: the residual's sample variance / S).
+
+    α (`_emission_alpha`, Eq. 5's Cov/Var, clipped to [0, 1]) matters: where emitters are smaller
+    than a sub-pixel cell, the cell centres' emission is a poor predictor and α = 1 added noise
+    (measured on cornell-box:lights=1494). Same-sample α (``cross_fit=False``) is biased by O(1/S);
+    with ``cross_fit`` the even samples use the α of the odd ones and vice versa, which is
+    unbiased for independent samples. Le_g = 0 gives the plain mean."""
+    S = Le.shape[0]
+    if cross_fit:
+        even = (jnp.arange(S) % 2 == 0).astype(Le.dtype)
+        a_even, a_odd = _emission_alpha(Le, Le_g, 1 - even), _emission_alpha(Le, Le_g, even)
+        alpha = jnp.where(even > 0, a_even, a_odd)                           # (S,)
+    else:
+        alpha = jnp.broadcast_to(_emission_alpha(Le, Le_g, jnp.ones((S,), Le.dtype)), (S,))
+    r = Le - alpha[:, None] * Le_g
+    mean = jnp.mean(r, axis=0)
+    return jnp.mean(alpha) * Le_G + mean, jnp.sum((r - mean) ** 2, axis=0) / max(S - 1, 1) / S
+
+
 def _mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> Float[Array, " P"]:
     """Each pixel's mean cut size over its rep points that hit (0 where none did)."""
     nh = jnp.sum(hit, axis=1).astype(dtype)
@@ -164,7 +217,8 @@ class MCV(eqx.Module):
     (0.02: each of C clusters keeps ≥ 2%/C). basis_dims: as for `RMC` ("light": u[LIGHT_CHOICE],
     u[LIGHT_POS]). sampler: "independent" or "stratified". alpha: CV coefficient (1, fixed).
     importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). sgd_init:
-    "mean" or "zero" (the paper), the SGD's starting coefficients (module doc). floor,
+    "mean" or "zero" (the paper), the SGD's starting coefficients (module doc). emission_cv: the
+    rep points' emission as a control variate for the emission the camera sees (module doc, 8). floor,
     importance_power, rep_points, max_cut, threshold and max_clusters only act in the light-tree
     regime (N > per_light_max).
     """
@@ -187,12 +241,14 @@ class MCV(eqx.Module):
     sampler: str = eqx.field(static=True)
     ridge: float = eqx.field(static=True)
     sgd_init: str = eqx.field(static=True)
+    emission_cv: bool = eqx.field(static=True)
 
     def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
                  threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
                  cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
                  floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
-                 importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean"):
+                 importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean",
+                 emission_cv: bool = True):
         if not _is_int(order) or not 0 <= order <= 6:
             raise ValueError(f"MCV: order={order!r}; expected an integer 0..6")
         if solver not in SOLVERS:
@@ -217,6 +273,8 @@ class MCV(eqx.Module):
             raise ValueError(f"MCV: basis_dims={basis_dims!r}; expected one of {', '.join(BASIS_DIMS)}")
         if sampler not in SAMPLERS:
             raise ValueError(f"MCV: sampler={sampler!r}; expected one of {', '.join(SAMPLERS)}")
+        if not isinstance(emission_cv, (bool, np.bool_)):
+            raise ValueError(f"MCV: emission_cv={emission_cv!r}; expected True or False")
         if sgd_init not in SGD_INITS:
             raise ValueError(f"MCV: sgd_init={sgd_init!r}; expected one of {', '.join(SGD_INITS)}")
         checks = (("lr", lr, lambda v: v > 0, "> 0"), ("threshold", threshold, lambda v: v >= 0, ">= 0"),
@@ -238,6 +296,7 @@ class MCV(eqx.Module):
         self.min_samples_factor, self.basis_dims, self.sampler = float(min_samples_factor), basis_dims, sampler
         self.ridge = float(ridge)
         self.sgd_init = sgd_init
+        self.emission_cv = bool(emission_cv)
 
     # -------------------------------------------------------------------------------- config
     @property
@@ -312,9 +371,9 @@ class MCV(eqx.Module):
         return sgd_fit(phi, y, cluster, num_clusters, lr=self.lr, mask=mask, min_samples=self.min_samples,
                        coeffs0=c0)
 
-    def pixel(self, V_eff, c, y, rgb, phi, Le):
+    def pixel(self, V_eff, c, y, rgb, phi, Le, Le_g, Le_G):
         """One pixel: (rgb (3,), variance (3,), [fitted, empty] cluster counts (2,)) from its S
-        samples (module doc)."""
+        samples (module doc); Le_g (S, 3), Le_G (3,): the emission CV and its integral (0: none)."""
         S, C = y.shape[0], V_eff.shape[0]
         dt = y.dtype
         seg = lambda x: jax.ops.segment_sum(x, c, num_segments=C)  # noqa: E731
@@ -365,8 +424,7 @@ class MCV(eqx.Module):
         ok = Yp > jnp.finfo(dt).tiny
         ratio = jnp.where(ok, plain / jnp.where(ok, Yp, 1.0), 0.0)
         light = jnp.where(ok, ratio * Y_est, plain)
-        Le_mean = jnp.mean(Le, axis=0)
-        var_Le = jnp.sum((Le - Le_mean) ** 2, axis=0) / max(S - 1, 1) / S
+        Le_mean, var_Le = emission_estimate(Le, Le_g, Le_G, self.cross_fit)
         counts = jnp.stack([jnp.sum(fitted), jnp.sum((V_eff > 0) & (n == 0))]).astype(jnp.int32)
         return light + Le_mean, var_Y * ratio ** 2 + var_Le, counts
 
@@ -376,17 +434,25 @@ class MCV(eqx.Module):
         N = scene.num_lights
         uf = u.reshape(P * S, D)
         raster = raster_positions(jnp.repeat(pixels, S), uf, scene.resolution[0])
+        M = self.rep_points
+        rep = self.rep_raster(scene, pixels).astype(raster.dtype)
         if self.per_light(scene):   # paper §5.2 case 1: V_i = 1/N, the light is the cluster
-            surf = primary(scene, raster)
+            if self.emission_cv:    # the rep points only for the emission CV
+                both = primary(scene, jnp.concatenate([raster, rep]))
+                surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
+                Le_rep = both.Le[P * S:]
+            else:
+                surf = primary(scene, raster)
             V = jnp.full((P, N), 1.0 / N, uf.dtype)
             c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(V, u[:, :, CLUSTER])
             light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
             stats = dict(num_clusters=jnp.full((P,), N, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
                          mean_cut_size=jnp.zeros((P,), uf.dtype))
         else:  # one wavefront for the samples and the rep points (one tracer in the program)
-            both = primary(scene, jnp.concatenate([raster, self.rep_raster(scene, pixels).astype(raster.dtype)]))
+            both = primary(scene, jnp.concatenate([raster, rep]))
             surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
             rs = jax.tree_util.tree_map(lambda a: a[P * S:], both)
+            Le_rep = rs.Le
             cl, cut_size = self.clusters(scene, rs)
             c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(cl.V, u[:, :, CLUSTER])
             node = jnp.take_along_axis(cl.nodes, c, axis=1).reshape(-1)
@@ -400,7 +466,11 @@ class MCV(eqx.Module):
         x = uf[:, jnp.asarray(BASIS_DIMS[self.basis_dims])]
         phi = jax.vmap(features, in_axes=(None, 0))(self.basis, x)
         shp = lambda a: a.reshape((P, S) + a.shape[1:])  # noqa: E731
-        out, var, counts = jax.vmap(self.pixel)(V_eff, c, shp(y), shp(rgb), shp(phi), shp(surf.Le))
+        if self.emission_cv:
+            Le_g, Le_G = jax.vmap(emission_cv)(Le_rep.reshape(P, M, 3), u[:, :, JITTER])
+        else:
+            Le_g, Le_G = jnp.zeros((P, S, 3), y.dtype), jnp.zeros((P, 3), y.dtype)
+        out, var, counts = jax.vmap(self.pixel)(V_eff, c, shp(y), shp(rgb), shp(phi), shp(surf.Le), Le_g, Le_G)
         stats["fitted_clusters"], stats["empty_clusters"] = counts[:, 0], counts[:, 1]
         return out, var, stats
 
