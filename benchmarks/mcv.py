@@ -76,7 +76,8 @@ BASELINES = ("MC uniform", "MC tree strat.")
 def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed, free):
     """One render per estimator at the spp that fits `seconds`, from a two-point timing: the
     equal-spp time t0 at `level` and one timed render t1 at the spp that t0 alone predicts, fitted by
-    t = a + b · spp (a: the per-pixel work that does not grow with spp, e.g. MCV's cluster pass)."""
+    t = a + b · spp (a: the per-pixel work that does not grow with spp, e.g. MCV's cluster pass),
+    kept within [½, 2] × the one-timing spp."""
     key = jax.random.fold_in(jax.random.key(seed + 1), 10**6)
     C.release()
     runs = {}
@@ -90,7 +91,9 @@ def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed,
         t1 = time.perf_counter() - tic
         b = (t1 - t0) / (spp1 - level) if spp1 != level else t0 / level
         a = t0 - b * level
-        spp = max(16, 16 * int((seconds - a) / b / 16)) if b > 0 else spp1
+        line = (seconds - a) / b if b > 0 else 2.0 * spp1
+        line = min(max(line, 0.5 * spp1), 2.0 * spp1)    # one noisy timing must not extrapolate far
+        spp = max(16, 16 * int(line / 16))
         if abs(spp - spp1) > 0.05 * spp1:   # refit only when the line moves the spp by > 5%
             run, _ = compile_render(scene, est, spp=spp)
             run(jax.random.fold_in(key, 999)).rgb.block_until_ready()
