@@ -69,6 +69,8 @@ ESTIMATORS = {
     "MCV ls": lambda: jaxmcv.MCV(order=1, solver="ls"),
     "MCV ls cross-fit": lambda: jaxmcv.MCV(order=1, solver="ls", cross_fit=True),
     "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified"),
+    # 4 rep points (2x2) instead of the paper's 16: a quarter of the cluster pass
+    "MCV M=4": lambda: jaxmcv.MCV(order=1, rep_points=4),
 }
 BASELINES = ("MC uniform", "MC tree strat.")
 
@@ -215,7 +217,8 @@ def main(argv=None):
                           gain(scene, mode, "MCV O0", "MCV no em. CV"), gain(scene, mode, "MCV no em. CV", "MCV"),
                           gain(scene, mode, "MCV paper", "MCV zero"), gain(scene, mode, "MCV zero", "MCV no em. CV"),
                           gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MCV", "MCV ls"),
-                          gain(scene, mode, "MC tree strat.", "MCV strat."), gain(scene, mode, "MC uniform", "MCV strat.")])
+                          gain(scene, mode, "MC tree strat.", "MCV strat."), gain(scene, mode, "MC uniform", "MCV strat."),
+                          gain(scene, mode, "MCV", "MCV M=4")])
     out = ["### Error at equal spp and equal time", ""] + refs + [
         "",
         "Estimators: MC with uniform, power, tree selection, and tree with the stratified sampler "
@@ -225,7 +228,7 @@ def main(argv=None):
         "(the same with stratified allocation), `MCV no em. CV` (the defaults without the emission CV: stratified "
         "allocation, the SGD started at each cluster's mean), `MCV` (the defaults, with the rep points' emission as a "
         "control variate for the emission the camera sees, beyond the paper), `MCV cross-fit` (unbiased), `MCV ls` and `MCV ls cross-fit` (the direct ridge solve in place of the "
-        "SGD pass), `MCV strat.` (defaults + the stratified sampler). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
+        "SGD pass), `MCV strat.` (defaults + the stratified sampler), `MCV M=4` (defaults with 4 rep points). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
         "",
         f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
         "time: median, compilation apart). Equal time: one render per estimator at the spp that fits "
@@ -242,11 +245,11 @@ def main(argv=None):
         "the light CVs on top: MCV O0 → MCV no em. CV; the emission CV: MCV no em. CV → MCV; allocation: MCV paper (random) → "
         "MCV zero (stratified); SGD start: MCV zero → MCV no em. CV; fit: MCV "
         "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler: "
-        "MC tree strat. → MCV strat., MC uniform → MCV strat.",
+        "MC tree strat. → MCV strat., MC uniform → MCV strat.; rep points: MCV (16) → MCV M=4.",
         ""] + C.markdown_table(["scene", "budget", "uniform → MCV", "RMC O1 → MCV", "tree strat. → MCV",
                                 "tree → MCV O0", "MCV O0 → no em. CV", "emission CV", "random → stratified alloc.",
                                 "SGD from 0 → from the mean", "same-sample → cross-fit", "sgd → ls",
-                                "tree strat. → MCV strat.", "uniform → MCV strat."], split) + [
+                                "tree strat. → MCV strat.", "uniform → MCV strat.", "16 → 4 rep points"], split) + [
         "", "### Clusters (Table 1 analogue)", "",
         "`jaxmcv stats` on each scene at the benchmark's resolution (the MCV defaults: 16 rep points, max_cut 16, "
         "threshold 0.02); cut size over the rep points with a hit, mean (range of the per-pixel means); CVs per "
