@@ -13,7 +13,10 @@ Every kernel here is for ONE pixel (vmap it outside), with fixed shapes:
   it, so a rep point that picked a node and another that picked its descendant do not count the
   descendant's lights twice (plain de-duplication by node id would). A cut of size s has exactly
   s − 1 open nodes (it was made by s − 1 splits), so |O| ≤ min(M (max_cut − 1), N − 1) =
-  `max_open(...)`, and there are at most that + 1 clusters (`max_clusters_bound`).
+  `max_open(...)`, and there are at most that + 1 clusters (`max_clusters_bound`). Those s − 1
+  open nodes are exactly the nodes the cut split (`Cut.opened`), so MCV forms O as their union
+  (`partition_from_opened`: one sort) rather than walking every cut node up the tree (`open_nodes`,
+  kept for cuts of any origin and as the tests' oracle).
 - Cap (`merge_clusters`): with more than `max_clusters` clusters, repeatedly close the open node
   whose two children are both clusters and whose combined weight (the children's V, Eqs. 25–26,
   before the floor) is smallest: it becomes one cluster. Lights are never dropped.

@@ -15,12 +15,12 @@ K and n come from the shapes); callers vmap them over pixels. Nothing NaNs on de
 
 Ridge rule (`solve_ls`). The fit has an unpenalised intercept (φ_0 = 1 in `Basis`): with the
 centred moments A = Cov(φ'), b = Cov(φ', y) of the non-constant features φ' (weighted, from `Stats`)
-we solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky (`_cholesky`, plain jnp, no LAPACK), then `refine` steps of
-c' ← c' + (A + λsI)⁻¹(b − A c') (iterated Tikhonov), and set c_0 = ȳ − c'·φ̄'. The ridge is needed
-because A is singular whenever a cluster has fewer distinct samples than coefficients (n < K,
-identical or collinear samples), where a plain Cholesky returns NaN. The scale s makes λ relative
-to the data (independent of the units of φ and of the weights). An undetermined fit shrinks towards
-the constant c = (ȳ, 0, …, 0), whose CV estimate is the plain mean (identical samples give exactly
+we solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky (`_cholesky`, plain jnp, no LAPACK),
+then `refine` steps of c' ← c' + (A + λsI)⁻¹(b − A c') (iterated Tikhonov), and set
+c_0 = ȳ − c'·φ̄'. The ridge is needed because A is singular whenever a cluster has fewer distinct
+samples than coefficients (n < K, identical or collinear samples), where a plain Cholesky returns
+NaN. The scale s makes λ relative to the data (independent of the units of φ and of the weights).
+An undetermined fit shrinks towards the constant c = (ȳ, 0, …, 0), whose CV estimate is the plain mean (identical samples give exactly
 the mean, not an arbitrary minimum-norm intercept). λ = 1e-4 keeps the float32 factorisation safely
 positive definite (λ/K ≫ ε); the refinement steps remove the ridge bias in every well-determined
 direction (a factor (λ/(σ+λ))^(refine+1) for an eigenvalue σ of A), so exact polynomial data is
