@@ -13,20 +13,20 @@ K and n come from the shapes); callers vmap them over pixels. Nothing NaNs on de
 - Bias: fitting and evaluating on the same samples is slightly biased (paper §7); `crossfit_estimate`
   fits on one half of each cluster's samples and evaluates on the other, then swaps.
 
-Ridge rule (`solve_ls`). The fit has an unpenalised intercept (φ_0 = 1 in `Basis`): with the
-centred moments A = Cov(φ'), b = Cov(φ', y) of the non-constant features φ' (weighted, from `Stats`)
-we solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky (`_cholesky`, plain jnp, no LAPACK),
-then `refine` steps of c' ← c' + (A + λsI)⁻¹(b − A c') (iterated Tikhonov), and set
-c_0 = ȳ − c'·φ̄'. The ridge is needed because A is singular whenever a cluster has fewer distinct
-samples than coefficients (n < K, identical or collinear samples), where a plain Cholesky returns
-NaN. The scale s makes λ relative to the data (independent of the units of φ and of the weights).
-An undetermined fit shrinks towards the constant c = (ȳ, 0, …, 0), whose CV estimate is the plain mean (identical samples give exactly
-the mean, not an arbitrary minimum-norm intercept). λ = 1e-4 keeps the float32 factorisation safely
-positive definite (λ/K ≫ ε); the refinement steps remove the ridge bias in every well-determined
-direction (a factor (λ/(σ+λ))^(refine+1) for an eigenvalue σ of A), so exact polynomial data is
-fitted to float precision, while directions with σ ≲ λ stay damped. y needs no internal rescaling:
-the system is linear in y and A, s, λ do not depend on y, so scaling y scales c; the moments are
-centred, and float32 holds (y − ȳ)² up to |y| ~ 1e19.
+Ridge rule (`solve_ls`). The fit has an unpenalised intercept (φ_0 = 1 in `Basis`): with the centred
+moments A = Cov(φ'), b = Cov(φ', y) of the non-constant features φ' (weighted, from `Stats`) we
+solve (A + λ s I) c' = b, s = tr(XᵀX/W)/K, by Cholesky (`_cholesky`, plain jnp, no LAPACK), then
+`refine` steps of c' ← c' + (A + λsI)⁻¹(b − A c') (iterated Tikhonov), and set c_0 = ȳ − c'·φ̄'. The
+ridge is needed because A is singular whenever a cluster has fewer distinct samples than
+coefficients (n < K, identical or collinear samples), where a plain Cholesky returns NaN. The scale
+s makes λ relative to the data (independent of the units of φ and of the weights). An undetermined
+fit shrinks towards the constant c = (ȳ, 0, …, 0), whose CV estimate is the plain mean (identical
+samples give exactly the mean, not an arbitrary minimum-norm intercept). λ = 1e-4 keeps the float32
+factorisation safely positive definite (λ/K ≫ ε); the refinement steps remove the ridge bias in
+every well-determined direction (a factor (λ/(σ+λ))^(refine+1) for an eigenvalue σ of A), so exact
+polynomial data is fitted to float precision, while directions with σ ≲ λ stay damped. y needs no
+internal rescaling: the system is linear in y and A, s, λ do not depend on y, so scaling y scales c;
+the moments are centred, and float32 holds (y − ȳ)² up to |y| ~ 1e19.
 """
 
 from __future__ import annotations
