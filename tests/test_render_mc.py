@@ -123,6 +123,20 @@ def test_unbiased_against_exhaustive_sum(many_light_scene):
         assert abs(agg) < 3, f"{sampler}: aggregate {agg:.2f} SE"
         z = diff / np.sqrt(np.maximum(var, 1e-30))
         assert np.abs(z).max() < 5, f"{sampler}: worst pixel {np.abs(z).max():.2f} SE"
+    # The stratified sampler (sort-free permutations, jaxmcv.sampling): 32 renders of 64 spp (a full
+    # 8x8 grid per 2-D pair), the standard error from their spread (the per-render variance
+    # estimate assumes i.i.d. samples), same thresholds (with 31 degrees of freedom a correct
+    # sampler exceeds 5 SE in one of the 192 pixel-channels with probability ≈ 0.4%).
+    R = 32
+    imgs = np.stack([np.asarray(render(scene, MC(light_sampler="tree", sampler="stratified"), spp=64,
+                                       key=jax.random.key(100 + r)).rgb) for r in range(R)])
+    diff = imgs.mean(0) - np.asarray(ref)
+    var = imgs.var(0, ddof=1) / R + np.asarray(ref_var)
+    agg_r = imgs.sum(axis=(1, 2, 3))
+    agg = (agg_r.mean() - float(np.sum(ref))) / math.sqrt(agg_r.var(ddof=1) / R + float(np.sum(ref_var)))
+    assert abs(agg) < 3, f"stratified: aggregate {agg:.2f} SE"
+    z = diff / np.sqrt(np.maximum(var, 1e-30))
+    assert np.abs(z).max() < 5, f"stratified: worst pixel {np.abs(z).max():.2f} SE"
 
 
 def test_determinism_and_tile_independence(many_light_scene):
