@@ -17,7 +17,8 @@ Equal spp: `_common.compare` (compiled ahead of time, warmed up, checked finite,
 interleaved in rotating order; relMSE mean ± s.e. and median; median time). Equal time: each
 estimator's spp is set so that one render takes about the budget, from two timings (its equal-spp
 time, and one render at the spp that time alone predicts) fitted by t = a + b · spp, rounded down to a
-multiple of 16 (at least 16); it is compiled
+multiple of 16 (at least 16; with the stratified sampler a square (4k)², so that every 2-D pair
+gets its full grid); it is compiled
 at that spp and rendered `time_reps` times, interleaved, as ONE render (regression estimators fit
 on all their samples, as the paper's equal-time figures do), and the table shows the spp and the
 seconds actually spent.
@@ -75,6 +76,16 @@ ESTIMATORS = {
 BASELINES = ("MC uniform", "MC tree strat.")
 
 
+def _round_spp(x: float, square: bool) -> int:
+    """A multiple of 16 at most x (at least 16); with the stratified sampler a square (4k)², so
+    that every 2-D pair gets its full jittered grid (a non-square count falls back to Latin
+    hypercubes, which stratify the pixel footprint far less: the run at 55b0f24 compared MCV
+    strat. at 768 spp with MC tree strat. at 784 = 28² and lost on the emitter pixels)."""
+    if square:
+        return 16 * max(1, math.isqrt(int(max(x, 16))) // 4) ** 2
+    return max(16, 16 * int(x / 16))
+
+
 def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed, free):
     """One render per estimator at the spp that fits `seconds`, from a two-point timing: the
     equal-spp time t0 at `level` and one timed render t1 at the spp that t0 alone predicts, fitted by
@@ -85,7 +96,8 @@ def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed,
     runs = {}
     for name, est in ests.items():
         t0 = next(r for r in spp_rows if r["name"] == name)["s"].time
-        spp1 = max(16, 16 * int(seconds / t0 * level / 16))
+        square = getattr(est, "sampler", "independent") == "stratified"
+        spp1 = _round_spp(seconds / t0 * level, square)
         run, _ = compile_render(scene, est, spp=spp1)
         run(jax.random.fold_in(key, 999)).rgb.block_until_ready()  # warm-up
         tic = time.perf_counter()
@@ -95,7 +107,7 @@ def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed,
         a = t0 - b * level
         line = (seconds - a) / b if b > 0 else 2.0 * spp1
         line = min(max(line, 0.5 * spp1), 2.0 * spp1)    # one noisy timing must not extrapolate far
-        spp = max(16, 16 * int(line / 16))
+        spp = _round_spp(line, square)
         if abs(spp - spp1) > 0.05 * spp1:   # refit only when the line moves the spp by > 5%
             run, _ = compile_render(scene, est, spp=spp)
             run(jax.random.fold_in(key, 999)).rgb.block_until_ready()
@@ -232,7 +244,8 @@ def main(argv=None):
         "",
         f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
         "time: median, compilation apart). Equal time: one render per estimator at the spp that fits "
-        f"{seconds:g} s by a two-point timing (t = a + b spp; a multiple of 16), {time_reps} renders each, interleaved; the spp and "
+        f"{seconds:g} s by a two-point timing (t = a + b spp; a multiple of 16, with the stratified sampler a square (4k)²), "
+        f"{time_reps} renders each, interleaved; the spp and "
         "seconds are what was reached and spent. relMSE = mean over pixels and channels of (test − ref)² / "
         "(ref² + 1e-2), including the reference's noise floor (its share is a column); gain vs X = "
         "(relMSE_X − floor) / (relMSE − floor), > 1: better than X.",
