@@ -56,7 +56,7 @@ def one_minus_epsilon(dtype=jnp.float32):
     return jnp.nextafter(jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype))
 
 
-_ODD = (0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D)  # odd multipliers (the golden ratio's and two hash primes)
+_ODD = (0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D)  # odd multipliers: 2^32 / golden ratio, MurmurHash3 finaliser constants
 
 
 def permutation(key: Key[Array, ""], n: int) -> Int[Array, " n"]:

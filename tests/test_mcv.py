@@ -58,8 +58,8 @@ def one(mm, V, key):
     c, Ve = allocate(V, u[:, CLUSTER], "stratified")
     y = (1 + jnp.arange(4.0))[c] * 3 * u[:, 2] ** 2 * (1 + u[:, 3])
     phi = jax.vmap(features, in_axes=(None, 0))(mm.basis, u[:, jnp.array([2, 3, 4])])
-    o, v, _ = mm.pixel(Ve, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi, *(jnp.zeros((32, 3)),) * 2,
-                        jnp.zeros(3))
+    z = jnp.zeros((32, 3))                                     # no emission, no emission CV
+    o, v, _ = mm.pixel(Ve, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi, z, z, z[0])
     return jnp.sum(o) + jnp.sum(v)
 def loss(lr, V):
     return jnp.sum(jax.vmap(lambda k: one(eqx.tree_at(lambda e: e.lr, m, lr), V, k))(keys))
