@@ -316,6 +316,7 @@ def test_sgd_single_pass_matches_reference_loop():
     for _ in range(2):
         for i in np.flatnonzero(keep):
             ref2[cn[i]] -= 0.01 * (ref2[cn[i]] @ Xn[i] - yn[i]) * Xn[i]
+    # the same tolerance as above: float32 updates against the float64 loop over ~2N steps
     np.testing.assert_allclose(got2, ref2, rtol=1e-5, atol=1e-6)
     # Batches average each cluster's own samples; min_samples zeroes sparse clusters.
     np.testing.assert_array_equal(sgd_fit(X, y, cl, C3, 0.01, batch_size=4, min_samples=1000), 0)
@@ -476,6 +477,7 @@ def test_plain_cholesky_solve_matches_numpy(n, dtype):
         L = _cholesky(jnp.asarray(A, dtype))
         x = _cho_solve(L, jnp.asarray(b, dtype))
         tol = 1e-4 if dtype == jnp.float32 else 1e-10
+        # tol: ≈ κ ε with κ ≤ 1e3 (the docstring); the solve's error scales with κ once more
         np.testing.assert_allclose(np.asarray(L, np.float64), np.linalg.cholesky(A), rtol=tol, atol=tol)
         ref = np.linalg.solve(A, b)
         assert np.abs(np.asarray(x, np.float64) - ref).max() <= tol * 1e3 * np.abs(ref).max()

@@ -101,7 +101,8 @@ from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
 from ._basis import Basis, features
 from ._clusters import max_clusters_bound, max_open, partition_from_opened, pixel_clusters, rep_offsets
-from ._regression import DEFAULT_RIDGE, _per_cluster, _valid, crossfit_masks, cv_estimate, fit_ls, sgd_fit
+from ._regression import (DEFAULT_RIDGE, _per_cluster, _safe_div, _valid, crossfit_masks, cv_estimate, fit_ls,
+                          sgd_fit)
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
 ALLOCATIONS = ("stratified", "random")
@@ -150,11 +151,6 @@ def _prob_any(V, S: int):
     return jnp.where(full, 1.0, -jnp.expm1(S * jnp.log1p(-Vs)))
 
 
-def _safe_div(x, d):
-    ok = d > 0
-    return jnp.where(ok, x / jnp.where(ok, d, 1.0), 0.0)
-
-
 def emission_cv(Le_rep: Float[Array, "M 3"], jitter: Float[Array, "S 2"]
                 ) -> tuple[Float[Array, "S 3"], Float[Array, " 3"]]:
     """One pixel's emission control variate (module doc, 8): g(u_s) = Le of the rep point whose
@@ -171,9 +167,7 @@ def _emission_alpha(Le, Le_g, w):
     n = jnp.maximum(jnp.sum(w), 1.0)
     dg = Le_g - jnp.sum(w[:, None] * Le_g, axis=0) / n
     dl = Le - jnp.sum(w[:, None] * Le, axis=0) / n
-    var_g = jnp.sum(w[:, None] * dg * dg)
-    cov = jnp.sum(w[:, None] * dl * dg)
-    return jnp.clip(jnp.where(var_g > 0, cov / jnp.where(var_g > 0, var_g, 1.0), 0.0), 0.0, 1.0)
+    return jnp.clip(_safe_div(jnp.sum(w[:, None] * dl * dg), jnp.sum(w[:, None] * dg * dg)), 0.0, 1.0)
 
 
 def emission_estimate(Le: Float[Array, "S 3"], Le_g: Float[Array, "S 3"], Le_G: Float[Array, " 3"],
