@@ -9,7 +9,8 @@ paper's; cross-fit) win?
 
 Scenes: veach-mis (5 lights: the per-light regime), staircase2 (21), cornell-box:lights=40 (a
 generated tens-of-lights scene) and cornell-box:lights=1494 (the paper's count), at 48x48 (veach-mis
-48x32). Light sampling only, no MIS, for every estimator (the same integrand); RMC uses power
+48x32). Light sampling only, no MIS, for every estimator (the same integrand) except `MC tree MIS` and
+`MCV MIS` (one BSDF sample per sample too, power heuristic), on the MIS-reference scenes only; RMC uses power
 selection, as in benchmarks/rmc.py. References: as in benchmarks/_common.py (MC tree, 8192 spp,
 with MIS on staircase2 and veach-mis), cached.
 
@@ -72,7 +73,11 @@ ESTIMATORS = {
     "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified"),
     # 4 rep points (2x2) instead of the paper's 16: a quarter of the cluster pass
     "MCV M=4": lambda: jaxmcv.MCV(order=1, rep_points=4),
+    # MIS with one BSDF sample per sample (power heuristic), only on the glossy scenes (MIS_ONLY)
+    "MC tree MIS": lambda: jaxmcv.MC(light_sampler="tree", mis="power"),
+    "MCV MIS": lambda: jaxmcv.MCV(order=1, mis="power"),
 }
+MIS_ONLY = ("MC tree MIS", "MCV MIS")   # rendered only on the scenes in _common.MIS_REFERENCE
 BASELINES = ("MC uniform", "MC tree strat.")
 
 
@@ -165,7 +170,7 @@ def main(argv=None):
         raise SystemExit(f"--estimators: unknown {unknown}; expected names from {list(ESTIMATORS)}")
     write = args.write if args.write is not None else not args.quick
 
-    head = C.header([f"- tracer={args.tracer} · light sampling only (no MIS) · references: MC tree, independent "
+    head = C.header([f"- tracer={args.tracer} · light sampling only (no MIS) except the rows named MIS · references: MC tree, independent "
                      f"(+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), {ref_spp} spp, key({args.seed})"])
     print("\n".join(head), flush=True)
     rows, floors, refs, clusters = [], {}, [], []
@@ -185,6 +190,8 @@ def main(argv=None):
         print(refs[-1], flush=True)
         ests = {}
         for n in names:
+            if n in MIS_ONLY and label not in C.MIS_REFERENCE:
+                continue
             est = ESTIMATORS[n]()
             ests[n] = est.prepare(scene) if hasattr(est, "prepare") else est
         got = C.compare(label, scene, ests, ref, spps=[spp], reps=reps, seconds=0, time_reps=0, seed=args.seed,
@@ -230,7 +237,8 @@ def main(argv=None):
                           gain(scene, mode, "MCV paper", "MCV zero"), gain(scene, mode, "MCV zero", "MCV no em. CV"),
                           gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MCV", "MCV ls"),
                           gain(scene, mode, "MC tree strat.", "MCV strat."), gain(scene, mode, "MC uniform", "MCV strat."),
-                          gain(scene, mode, "MCV", "MCV M=4")])
+                          gain(scene, mode, "MCV", "MCV M=4"), gain(scene, mode, "MC tree MIS", "MCV MIS"),
+                          gain(scene, mode, "MCV", "MCV MIS")])
     out = ["### Error at equal spp and equal time", ""] + refs + [
         "",
         "Estimators: MC with uniform, power, tree selection, and tree with the stratified sampler "
@@ -240,7 +248,10 @@ def main(argv=None):
         "(the same with stratified allocation), `MCV no em. CV` (the defaults without the emission CV: stratified "
         "allocation, the SGD started at each cluster's mean), `MCV` (the defaults, with the rep points' emission as a "
         "control variate for the emission the camera sees, beyond the paper), `MCV cross-fit` (unbiased), `MCV ls` and `MCV ls cross-fit` (the direct ridge solve in place of the "
-        "SGD pass), `MCV strat.` (defaults + the stratified sampler), `MCV M=4` (defaults with 4 rep points). Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
+        "SGD pass), `MCV strat.` (defaults + the stratified sampler), `MCV M=4` (defaults with 4 rep points); on "
+        f"{', '.join(C.MIS_REFERENCE)} only, with one BSDF sample per sample and the power heuristic: `MC tree MIS` "
+        "and `MCV MIS` (the defaults + `mis=\"power\"`; the light strategy's pdf is the pixel's cluster mixture). "
+        "Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
         "",
         f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
         "time: median, compilation apart). Equal time: one render per estimator at the spp that fits "
@@ -258,11 +269,13 @@ def main(argv=None):
         "the light CVs on top: MCV O0 → MCV no em. CV; the emission CV: MCV no em. CV → MCV; allocation: MCV paper (random) → "
         "MCV zero (stratified); SGD start: MCV zero → MCV no em. CV; fit: MCV "
         "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler: "
-        "MC tree strat. → MCV strat., MC uniform → MCV strat.; rep points: MCV (16) → MCV M=4.",
+        "MC tree strat. → MCV strat., MC uniform → MCV strat.; rep points: MCV (16) → MCV M=4; with MIS (glossy "
+        "scenes only): MC tree MIS → MCV MIS, and what MIS adds to MCV: MCV → MCV MIS.",
         ""] + C.markdown_table(["scene", "budget", "uniform → MCV", "RMC O1 → MCV", "tree strat. → MCV",
                                 "tree → MCV O0", "MCV O0 → no em. CV", "emission CV", "random → stratified alloc.",
                                 "SGD from 0 → from the mean", "same-sample → cross-fit", "sgd → ls",
-                                "tree strat. → MCV strat.", "uniform → MCV strat.", "16 → 4 rep points"], split) + [
+                                "tree strat. → MCV strat.", "uniform → MCV strat.", "16 → 4 rep points",
+                                "MC tree MIS → MCV MIS", "MCV → MCV MIS"], split) + [
         "", "### Clusters (Table 1 analogue)", "",
         "`jaxmcv stats` on each scene at the benchmark's resolution (the MCV defaults: 16 rep points, max_cut 16, "
         "threshold 0.02); cut size over the rep points with a hit, mean (range of the per-pixel means); CVs per "

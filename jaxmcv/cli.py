@@ -183,7 +183,8 @@ def make_estimator(args):
     if args.estimator == "mc":
         return MC(light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
     if args.mis != "none":
-        raise SceneError("--mis", f"MIS is only available with --estimator mc, not {args.estimator}")
+        if args.estimator == "rmc":
+            raise SceneError("--mis", "MIS is available with --estimator mc or mcv, not rmc")
     if args.estimator == "rmc":
         if args.order == "auto":
             raise SceneError("--order", "'auto' is only available with --estimator mcv")
@@ -196,7 +197,8 @@ def make_estimator(args):
         return MCV(order=1 if args.order == "auto" else args.order, solver=args.solver or "sgd", lr=args.lr,
                    rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
                    allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
-                   alpha=float(args.alpha), sgd_init=args.sgd_init, emission_cv=args.emission_cv)
+                   alpha=float(args.alpha), sgd_init=args.sgd_init, emission_cv=args.emission_cv,
+                   mis=args.mis)
     raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")
 
 
@@ -365,7 +367,7 @@ def _add_estimator_args(p):
     p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")
     p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
     p.add_argument("--mis", choices=("none", "balance", "power"), default="none",
-                   help="combine light sampling with BSDF sampling")
+                   help="mc, mcv: combine light sampling with BSDF sampling (one BSDF ray per sample)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output PATH.exr; PATH.png and PATH.json are written beside it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

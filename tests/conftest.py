@@ -42,3 +42,26 @@ def shared_scene(*parts: str) -> Path:
         pytest.skip(f"public scene {path} not found: the public scenes live in ../shared/scenes "
                     "next to the clone (Bitterli's rendering resources); CI has them")
     return path
+
+
+def glossy_scene():
+    """A rough conductor floor and a diffuse wall under a sphere light and a triangle light.
+
+    The camera sees the floor's glossy highlight but no light directly. Roughness 0.1 keeps light
+    sampling's variance finite enough for a mean test; on Veach-MIS's
+    alpha-0.005 plates the light-sampled estimator is so heavy-tailed (single samples of 4e4 for a
+    pixel value of 0.16) that its sample variance is no basis for a test.
+    """
+    import numpy as np
+
+    from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, RawSphere, build_scene, look_at
+
+    floor = RawMesh(np.array([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3]], float), np.array([[0, 2, 1], [0, 3, 2]]), 0)
+    wall = RawMesh(np.array([[-3, 0, -2], [3, 0, -2], [3, 3, -2], [-3, 3, -2]], float), np.array([[0, 1, 2], [0, 2, 3]]), 1)
+    tri = RawMesh(np.array([[-1.5, 1.5, -1.0], [-0.5, 1.5, -1.0], [-1.0, 1.5, 0.0]], float), np.array([[0, 1, 2]]), 1,
+                  emission=(2.0, 3.0, 4.0))
+    mats = [RawMaterial("conductor", name="metal", alpha=(0.1, 0.1), eta=(0.2, 0.9, 1.1), k=(3.9, 2.4, 2.1)),
+            RawMaterial("diffuse", name="wall", reflectance=(0.6, 0.6, 0.6))]
+    cam = RawCamera(look_at((0, 0.8, 3), (0.3, 0, -0.3), (0, 1, 0)), 30.0, (12, 8))
+    return build_scene(RawScene([floor, wall, tri], mats, cam, spheres=[RawSphere((1.0, 1.2, -0.5), 0.2, 1, emission=(20.0, 20.0, 20.0))],
+                                source="glossy-test"))

@@ -10,6 +10,7 @@ import pytest
 from conftest import shared_scene
 from jaxmcv import io
 from jaxmcv.cli import main
+from jaxmcv.errors import SceneError
 
 
 def run(capsys, *argv):
@@ -141,6 +142,13 @@ def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
     args = build_parser().parse_args(["render", "cornell-box", "--spp", "1", "--out", "x.exr", "--estimator", "mcv",
                                       "--no-emission-cv"])
     assert make_estimator(args).emission_cv is False
+    args = build_parser().parse_args(["render", "cornell-box", "--spp", "1", "--out", "x.exr", "--estimator", "mcv",
+                                      "--mis", "balance"])
+    assert make_estimator(args).mis == "balance"
+    args = build_parser().parse_args(["render", "cornell-box", "--spp", "1", "--out", "x.exr", "--estimator", "rmc",
+                                      "--mis", "power"])
+    with pytest.raises(SceneError, match="--mis.*not rmc"):
+        make_estimator(args)
     n = meta["stats"]["num_clusters"]
     # The CLI resolves max_clusters by the pre-pass, so no pixel merges and the map's maximum is
     # the resolved cap itself.

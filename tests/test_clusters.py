@@ -19,6 +19,7 @@ import jaxmcv
 from jaxmcv.estimators import _clusters as cl
 from jaxmcv.estimators._mcv import MCV, resolve_max_clusters
 from jaxmcv.integrand import primary
+from jaxmcv.lights._tree import pmf as tree_pmf
 
 
 @pytest.fixture(scope="module")
@@ -210,6 +211,33 @@ def test_partition_from_split_nodes_matches_walk(tree, rep_cuts):
     for a, b in zip(walk, fast):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.asarray(walk[2]).max() > 1 and int(walk[2][7]) == 1
+
+
+def test_mixture_pmf_sums_to_one_and_finds_each_lights_cluster(scene, tree, rep_cuts):
+    """MCV's MIS pdf: over all 40 lights, Σ_l V_c(l) p(l | c(l)) = Σ_c V_c = 1 at every pixel's
+    rep points (a wrong cluster gives p(l | c) = 0, a missing V_c a sum of C); `cluster_of` agrees
+    with a NumPy search of the nodes' light ranges, and each term with V_c times the tree pmf."""
+    nodes_mc, opened, hit, p, n, _ = rep_cuts
+    full = cl.pixel_clusters(tree, nodes_mc, hit, p, n, None, 1.0, 0.02, opened=opened)
+    lights = jnp.arange(scene.num_lights)
+    f = jax.jit(jax.vmap(jax.vmap(lambda nd, V, pp, nn, l: (cl.mixture_pmf(tree, nd, V, pp, nn, l),
+                                                            cl.cluster_of(tree, nd, l)),
+                                  in_axes=(None, None, None, None, 0)),
+                         in_axes=(0, 0, 0, 0, None)))
+    t, pos, nodes = _tree_np(tree), np.asarray(tree.inv_perm), np.asarray(full.nodes)
+    k_np = np.array([[np.flatnonzero((nodes[px] >= 0) & (t["begin"][np.maximum(nodes[px], 0)] <= pos[l])
+                                     & (pos[l] < t["end"][np.maximum(nodes[px], 0)]))[0] for l in range(40)]
+                     for px in range(36)])                                   # (36, 40): one holder each
+    direct = jax.jit(jax.vmap(jax.vmap(lambda V, pp, nn, l, nd: V * tree_pmf(tree, pp, nn, l, nd),
+                                       in_axes=(0, None, None, 0, 0)), in_axes=(0, 0, 0, None, 0)))
+    for m in (0, 5, 15):
+        q, k = (np.asarray(a) for a in f(full.nodes, full.V, p[:, m], n[:, m], lights))
+        np.testing.assert_allclose(q.sum(axis=1), 1.0, rtol=1e-5)
+        np.testing.assert_array_equal(k, k_np)
+        want = direct(np.take_along_axis(np.asarray(full.V), k_np, 1), p[:, m], n[:, m], lights,
+                      np.take_along_axis(nodes, k_np, 1))
+        np.testing.assert_allclose(q, np.asarray(want), rtol=1e-5, atol=1e-12)
+    assert np.asarray(full.count).max() > 4
 
 
 def test_resolve_max_clusters_and_memory(scene, rep_cuts):

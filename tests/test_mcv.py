@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 import jaxmcv
+from conftest import glossy_scene
 from jaxmcv.estimators._basis import features
 from jaxmcv.estimators._mcv import MCV, allocate
 from jaxmcv.estimators._rmc import RMC, luminance
@@ -405,6 +406,56 @@ def test_per_light_order0_is_stratified_mc(cornell, reference):
     assert np.all(np.asarray(est.stats["num_clusters"]) == N)
 
 
+# ----------------------------------------------------------------------------- MIS
+
+@pytest.mark.slow
+def test_mis_crossfit_unbiased_many_lights(cornell, reference):
+    """MIS (balance) with BSDF sampling in the light-tree regime: the BSDF sample's light pdf is
+    the pixel's cluster mixture V_c p(l | c); any slip in it (wrong cluster, missing V_c) breaks
+    w_light + w_bsdf = 1 and biases the image. Cross-fitted LS, so the estimate is unbiased; 3 SE
+    aggregate, 5 SE worst pixel-channel (`check_unbiased`), over 64 keys (half of the other
+    unbiasedness tests' KEYS, for the suite's time; the SE comes from the same keys)."""
+    est = MCV(solver="ls", cross_fit=True, mis="balance", **STAT)
+    rgb, first = renders(cornell, est, SPP, range(1000, 1064))
+    assert np.all(np.isfinite(np.asarray(first.variance)))
+    check_unbiased(rgb, reference, "cross-fit LS + MIS balance")
+
+
+@pytest.fixture(scope="module")
+def glossy():
+    """The glossy test scene (2 lights), its exhaustive-sum reference (4096 spp) as (mean, var,
+    var_sum), and renders of MCV with and without MIS in both regimes."""
+    scene = glossy_scene()
+    F, Le = (np.asarray(x, np.float64) for x in _exhaustive(scene, 4096, jax.random.key(77)))
+    v = F.sum(axis=2) + Le
+    W, H = scene.resolution
+    ref = (v.mean(1).reshape(H, W, 3), (v.var(1, ddof=1) / v.shape[1]).reshape(H, W, 3),
+           (v.sum(-1).var(1, ddof=1) / v.shape[1]).reshape(H, W))
+    keys = range(200, 224)
+    runs = {}
+    for regime, plm in (("per light", 8), ("tree", 0)):
+        for mis in ("none", "power"):
+            est = MCV(solver="ls", cross_fit=True, per_light_max=plm, mis=mis, **STAT)
+            runs[regime, mis] = renders(scene, est, 128, keys)[0]
+    return scene, ref, runs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("regime", ["per light", "tree"])
+def test_mis_glossy_unbiased_and_lower_variance(glossy, regime):
+    """On a rough-conductor floor, MCV with MIS (power heuristic) matches the exhaustive sum in
+    either regime (3 SE aggregate, 5 SE worst pixel-channel over 24 keys) and its variance over
+    the keys is lower than light sampling's (the reason MIS exists; summed over the image; with
+    these keys the ratio is 0.51 per light and 0.74 in the tree regime)."""
+    scene, ref, runs = glossy
+    assert scene.num_lights == 2
+    check_unbiased(runs[regime, "power"], ref, f"MIS power, {regime}")
+    var_mis = runs[regime, "power"].var(0, ddof=1).sum()
+    var_plain = runs[regime, "none"].var(0, ddof=1).sum()
+    print(f"variance over keys: MIS {var_mis:.3e}, light sampling {var_plain:.3e}")
+    assert var_mis < var_plain
+
+
 # ----------------------------------------------------------------------------- extremes
 
 def test_radiance_scale_tiny_and_huge(cornell, crossfit_runs):
@@ -498,7 +549,7 @@ def test_render_grad_lr_float64(x64_result):
     (dict(lr=0.0), "lr"), (dict(lr=float("nan")), "lr"), (dict(threshold=-0.1), "threshold"),
     (dict(basis_dims="xyz"), "basis_dims"), (dict(sampler="sobol"), "sampler"),
     (dict(importance_power=-1), "importance_power"), (dict(lr=[0.1, 0.2]), "lr"),
-    (dict(sgd_init="random"), "sgd_init")])
+    (dict(sgd_init="random"), "sgd_init"), (dict(mis="always"), "mis")])
 def test_bad_arguments(kw, match):
     with pytest.raises(ValueError, match=match):
         MCV(**kw)

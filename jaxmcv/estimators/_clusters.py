@@ -43,10 +43,12 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..lights._importance import node_importance
+from ..lights._tree import pmf as tree_pmf
 from ..lights._tree_build import LightTree
 
 __all__ = ["Clusters", "rep_offsets", "max_open", "max_clusters_bound", "open_nodes", "frontier", "pixel_clusters",
-           "partition", "partition_from_opened", "merge_clusters", "cluster_weights", "covers_once"]
+           "partition", "partition_from_opened", "merge_clusters", "cluster_weights", "covers_once",
+           "cluster_of", "mixture_pmf"]
 
 
 class Clusters(NamedTuple):
@@ -240,6 +242,26 @@ def covers_once(tree: LightTree, nodes: Int[Array, " C"]) -> Bool[Array, ""]:
     pos = jnp.arange(N)
     inside = valid[:, None] & (tree.begin[k][:, None] <= pos) & (pos < tree.end[k][:, None])
     return jnp.all(jnp.sum(inside, axis=0) == 1)
+
+
+def cluster_of(tree: LightTree, nodes: Int[Array, " C"], light: Int[Array, ""]) -> Int[Array, ""]:
+    """The slot of the cluster (``nodes``: a partition, padded -1) that holds ``light`` (an
+    ORIGINAL light index), by its position in tree order; -1 if no slot does."""
+    pos = tree.inv_perm[light]
+    k = jnp.maximum(nodes, 0)
+    inside = (nodes >= 0) & (tree.begin[k] <= pos) & (pos < tree.end[k])
+    i = jnp.argmax(inside).astype(jnp.int32)
+    return jnp.where(inside[i], i, -1)
+
+
+def mixture_pmf(tree: LightTree, nodes: Int[Array, " C"], V: Float[Array, " C"], p: Float[Array, "3"],
+                n: Float[Array, "3"], light: Int[Array, ""]) -> Float[Array, ""]:
+    """P(light) when a cluster is chosen with probabilities V and the tree is descended inside it
+    at (p, n): V_c p(light | c) for the one cluster c that holds the light (0 if none). Summed over
+    all lights it is Σ V = 1 (tests/test_mcv.py)."""
+    k = cluster_of(tree, nodes, light)
+    kc = jnp.maximum(k, 0)
+    return jnp.where(k >= 0, V[kc] * tree_pmf(tree, p, n, light, jnp.maximum(nodes[kc], 0)), 0.0)
 
 
 def pixel_clusters(tree: LightTree, cut_nodes: Int[Array, "P M L"], hit: Bool[Array, "P M"],

@@ -30,6 +30,24 @@ def mis_weight(p_a, p_b, mode: str):
     return jnp.where(a + b > 0, a / jnp.where(a + b > 0, a + b, 1.0), 0.0)
 
 
+def bsdf_pdf_towards(surf, wi):
+    """The BSDF sampling pdf (solid angle) of direction wi (N, 3) at each primary hit (N,)."""
+
+    def one(params, ns, wo, w):
+        fr = _bsdf.frame(ns)
+        return _bsdf.pdf(params, _bsdf.to_local(fr, wo), _bsdf.to_local(fr, w))
+
+    return jax.vmap(one)(surf.params, surf.ns, surf.wo, wi)
+
+
+def light_pdf_at_hit(scene, bs, pmf_hit):
+    """The light strategy's pdf (solid angle) of a BSDF sample's direction (N,): the selection pmf
+    of the light it hit (N,) times the area pdf, converted; 0 where it hit no light."""
+    lc = jnp.maximum(bs.light, 0)
+    p = pmf_hit / scene.lights.area[lc] * bs.dist2 / jnp.maximum(bs.cos_y, 1e-30)
+    return jnp.where(bs.light >= 0, p, 0.0)
+
+
 def pixel_mean_and_variance(values, P: int, S: int):
     """values (P*S, 3) -> the per-pixel mean (P, 3) and the variance of that mean (P, 3)."""
     v = values.reshape(P, S, 3)
@@ -70,18 +88,11 @@ class MC(eqx.Module):
         value = surf.Le + ls.F * inv_pmf[:, None]
         if self.mis == "none":
             return value
-
-        def bsdf_pdf(params, ns, wo, wi):
-            fr = _bsdf.frame(ns)
-            return _bsdf.pdf(params, _bsdf.to_local(fr, wo), _bsdf.to_local(fr, wi))
-
-        p_bsdf_at_light = jax.vmap(bsdf_pdf)(surf.params, surf.ns, surf.wo, ls.wi)
-        w_light = mis_weight(pmf * ls.pdf_w, p_bsdf_at_light, self.mis)
+        w_light = mis_weight(pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
         bs = bsdf_contribution(scene, surf, u)
         lc = jnp.maximum(bs.light, 0)
         pmf_hit = jax.vmap(lambda p, n, l: selection_pmf(scene, self.light_sampler, p, n, l))(surf.p, surf.ns, lc)
-        p_light_at_bsdf = pmf_hit / scene.lights.area[lc] * bs.dist2 / jnp.maximum(bs.cos_y, 1e-30)
-        w_bsdf = mis_weight(bs.pdf_bsdf, jnp.where(bs.light >= 0, p_light_at_bsdf, 0.0), self.mis)
+        w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, pmf_hit), self.mis)
         return surf.Le + ls.F * (inv_pmf * w_light)[:, None] + bs.F * w_bsdf[:, None]
 
     def estimate(self, scene, pixels, u):

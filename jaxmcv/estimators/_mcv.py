@@ -61,6 +61,16 @@ Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixe
    per-light regime traces the M rep points for it too (M primary rays per pixel);
    ``emission_cv=False`` is the plain mean.
 
+9. MIS with BSDF sampling (``mis`` "balance" or "power", beyond the paper; "none", the paper's
+   light sampling only, is the default): each sample also casts one BSDF-sampled ray (u[BSDF_LOBE],
+   u[BSDF_DIR]), as `MC` does. The light strategy's pdf of a direction toward light l is the
+   pixel's selection mixture V_c p(l | c) times the area pdf (c the one cluster holding l,
+   `_clusters.mixture_pmf`; V_c = 1/N per light). V_c is a fixed selection probability under either
+   allocation, so the MIS weights w_light + w_bsdf = 1 are fixed functions of the direction: each
+   cluster's F_c becomes the expectation of the MIS-weighted light sample, which its CV and
+   HT / stratified forms estimate unbiasedly as before, and the weighted BSDF samples are added as
+   a plain per-pixel mean (its variance: sample variance / S).
+
 Stats per pixel: ``num_clusters``, ``merged`` (1 where the cap had to merge), ``mean_cut_size``
 (over the rep points with a hit; 0 in the per-light regime), ``fitted_clusters`` (clusters whose CV
 was fitted) and ``empty_clusters`` (clusters with V > 0 that got no sample).
@@ -95,12 +105,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ..integrand import light_contribution, primary, raster_positions
+from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
 from ._basis import Basis, features
-from ._clusters import max_clusters_bound, max_open, partition_from_opened, pixel_clusters, rep_offsets
+from ._mc import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, pixel_mean_and_variance
+from ._clusters import (max_clusters_bound, max_open, mixture_pmf, partition_from_opened, pixel_clusters,
+                        rep_offsets)
 from ._regression import (DEFAULT_RIDGE, _per_cluster, _safe_div, _valid, crossfit_masks, cv_estimate, fit_ls,
                           sgd_fit)
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
@@ -212,7 +224,8 @@ class MCV(eqx.Module):
     u[LIGHT_POS]). sampler: "independent" or "stratified". alpha: CV coefficient (1, fixed).
     importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). sgd_init:
     "mean" or "zero" (the paper), the SGD's starting coefficients (module doc). emission_cv: the
-    rep points' emission as a control variate for the emission the camera sees (module doc, 8). floor,
+    rep points' emission as a control variate for the emission the camera sees (module doc, 8). mis:
+    "none", "balance" or "power", MIS with one BSDF sample per sample (module doc, 9). floor,
     importance_power, rep_points, max_cut, threshold and max_clusters only act in the light-tree
     regime (N > per_light_max).
     """
@@ -236,13 +249,14 @@ class MCV(eqx.Module):
     ridge: float = eqx.field(static=True)
     sgd_init: str = eqx.field(static=True)
     emission_cv: bool = eqx.field(static=True)
+    mis: str = eqx.field(static=True)
 
     def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
                  threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
                  cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
                  floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
                  importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean",
-                 emission_cv: bool = True):
+                 emission_cv: bool = True, mis: str = "none"):
         if not _is_int(order) or not 0 <= order <= 6:
             raise ValueError(f"MCV: order={order!r}; expected an integer 0..6")
         if solver not in SOLVERS:
@@ -269,6 +283,8 @@ class MCV(eqx.Module):
             raise ValueError(f"MCV: sampler={sampler!r}; expected one of {', '.join(SAMPLERS)}")
         if not isinstance(emission_cv, (bool, np.bool_)):
             raise ValueError(f"MCV: emission_cv={emission_cv!r}; expected True or False")
+        if mis not in MIS_MODES:
+            raise ValueError(f"MCV: mis={mis!r}; expected one of {', '.join(MIS_MODES)}")
         if sgd_init not in SGD_INITS:
             raise ValueError(f"MCV: sgd_init={sgd_init!r}; expected one of {', '.join(SGD_INITS)}")
         checks = (("lr", lr, lambda v: v > 0, "> 0"), ("threshold", threshold, lambda v: v >= 0, ">= 0"),
@@ -291,6 +307,7 @@ class MCV(eqx.Module):
         self.ridge = float(ridge)
         self.sgd_init = sgd_init
         self.emission_cv = bool(emission_cv)
+        self.mis = mis
 
     # -------------------------------------------------------------------------------- config
     @property
@@ -455,6 +472,18 @@ class MCV(eqx.Module):
             stats = dict(num_clusters=cl.count, merged=cl.merged.astype(jnp.int32), mean_cut_size=cut_size)
         ls = light_contribution(scene, surf, light, uf)
         inv = _safe_div(jnp.ones_like(pmf), pmf)
+        if self.mis != "none":   # module doc, 9
+            V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
+            inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
+            bs = bsdf_contribution(scene, surf, uf)
+            lb, pix = jnp.maximum(bs.light, 0), jnp.repeat(jnp.arange(P), S)
+            if self.per_light(scene):
+                p_hit = V_eff[pix, lb]
+            else:
+                p_hit = jax.vmap(functools.partial(mixture_pmf, scene.light_tree))(
+                    cl.nodes[pix], V_eff[pix], surf.p, surf.ns, lb)
+            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), self.mis)
+            bsdf_mean, bsdf_var = pixel_mean_and_variance(bs.F * w_bsdf[:, None], P, S)
         rgb = ls.F * inv[:, None]
         y = luminance(rgb)
         x = uf[:, jnp.asarray(BASIS_DIMS[self.basis_dims])]
@@ -466,6 +495,8 @@ class MCV(eqx.Module):
             Le_g, Le_G = jnp.zeros((P, S, 3), y.dtype), jnp.zeros((P, 3), y.dtype)
         out, var, counts = jax.vmap(self.pixel)(V_eff, c, shp(y), shp(rgb), shp(phi), shp(surf.Le), Le_g, Le_G)
         stats["fitted_clusters"], stats["empty_clusters"] = counts[:, 0], counts[:, 1]
+        if self.mis != "none":
+            out, var = out + bsdf_mean, var + bsdf_var
         return out, var, stats
 
 
