@@ -234,13 +234,14 @@ def summarise(gains, spps) -> list[str]:
                    "significantly worse at equal spp, and unbiased like the independent one (every coordinate is "
                    "still uniform). Keep `\"independent\"` where a test needs i.i.d. samples.")
     else:
+        tree_t = [g[1] for k, g in res.items() if k[2] == "tree"] or [float("nan")]
+        losers = ", ".join(f"{k[0]} {k[2]} at {k[1]} spp ({g[1]:.2f}×)" for k, g in res.items() if g[1] < 1)
         verdict = (f"**Default: keep `sampler=\"independent\"`**: at equal time the stratified sampler's gain is "
-                   f"{geo(gt):.2f}× on the geometric mean and below 1 in {len(worse_t)} of {len(gt)} resolved cells, "
-                   "because its sort-based permutations cost about as much as they save; at equal spp it gains "
-                   f"{geo(gs):.2f}×. Choose `sampler=\"stratified\"` for light-tree renders of many-light scenes, "
-                   "where it gains most at equal time (benchmarks/light_tree.py: 1.24× on cornell-box:lights=1494, "
-                   "8.3× on lit-plane:lights=10000). Making it the default needs a cheaper permutation (hash-based, "
-                   "or an Owen-scrambled (0,2)-sequence) in place of a sort per dimension and pixel.")
+                   f"{geo(gt):.2f}× on the geometric mean but below 1 in {len(worse_t)} of {len(gt)} resolved cells "
+                   f"({losers}); at equal spp it gains {geo(gs):.2f}×. The sampler's own cost is not the reason "
+                   f"(at {hi} spp it costs {c_ratio:.1f}× the independent one). Choose `sampler=\"stratified\"` for "
+                   f"light-tree renders: at equal time it gains {min(tree_t):.2f}–{max(tree_t):.2f}× (geometric "
+                   f"mean {geo(tree_t):.2f}×) in the resolved tree cells here.")
     return out + [verdict, "", "For comparison, Mitsuba's `multijitter` sampler reportedly gave about 13× lower "
                   "relMSE "
                   "than `independent` at equal time on a many-light scene (not measured here); jaxmcv's stratified "
