@@ -197,3 +197,39 @@ def test_cut_extremes_finite():
         assert np.isfinite(np.asarray(cuts.importance)).all() and np.isfinite(np.asarray(cuts.error)).all()
         for j in range(len(P)):
             _check_partition(tree, cuts.nodes[j], cuts.size[j])
+
+
+def _error_bound_np(t_w, t_b, t_i, t_o, d2, r2, has_n):
+    """The module doc's error bound with explicit angles (float64 NumPy), for imp = 1."""
+    d, r = np.sqrt(d2), np.sqrt(r2)
+    rho_d = (np.maximum(d - r, 0.0) / (d + r)) ** 2
+    spread = t_o + t_b
+    ce_hi, ce_lo = np.cos(np.maximum(t_w - spread, 0)), np.maximum(np.cos(np.minimum(t_w + spread, np.pi)), 0)
+    ci_hi, ci_lo = np.cos(np.maximum(t_i - t_b, 0)), np.maximum(np.cos(np.minimum(t_i + t_b, np.pi)), 0)
+    rho_e = np.where(ce_hi > 0, ce_lo / np.where(ce_hi > 0, ce_hi, 1), 1)
+    rho_i = np.where(has_n, np.where(ci_hi > 0, ci_lo / np.where(ci_hi > 0, ci_hi, 1), 1), 1)
+    return 1 - np.clip(rho_d * rho_e * rho_i, 0, 1)
+
+
+def test_error_bound_matches_the_angle_formula():
+    """`error_from_geometry` works on (cos, sin) pairs; against the angles of the module doc, over
+    random geometry with the edge cases: x inside the bounding sphere (θ_b = π), sphere and
+    two-sided cones (θ_o = π), axis-aligned and opposite directions (θ_w = 0, π), no normal.
+    float32 pairs against float64 angles: 1e-5 absolute covers the inputs' rounding (measured
+    max 1.1e-6)."""
+    from jaxmcv.lights._cut import error_from_geometry
+    from jaxmcv.lights._importance import NodeGeometry
+
+    rng = np.random.default_rng(3)
+    n = 50000
+    t_w = np.where(rng.uniform(size=n) < 0.1, rng.choice([0.0, np.pi], n), rng.uniform(0, np.pi, n))
+    t_b = np.where(rng.uniform(size=n) < 0.1, np.pi, rng.uniform(0, np.pi / 2, n))
+    t_i = rng.uniform(0, np.pi / 2, n)
+    t_o = rng.choice([0.0, 0.3, 1.0, np.pi / 2, 2.5, np.pi], n)
+    d2, r2 = rng.uniform(0.01, 4, n), rng.uniform(0, 1, n)
+    has_n = rng.uniform(size=n) < 0.9
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    g = NodeGeometry(f(np.maximum(d2, r2)), f(np.cos(t_w)), f(np.sin(t_w)), f(np.cos(t_b)), f(np.sin(t_b)),
+                     f(np.cos(t_i)), f(np.sin(t_i)), jnp.asarray(has_n), f(r2), f(d2))
+    got = np.asarray(jax.jit(error_from_geometry)(g, f(np.cos(t_o)), f(np.sin(t_o)), jnp.ones(n, jnp.float32)))
+    np.testing.assert_allclose(got, _error_bound_np(t_w, t_b, t_i, t_o, d2, r2, has_n), rtol=0, atol=1e-5)

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._importance import NodeGeometry, importance_from_geometry, node_geometry
+from ._importance import NodeGeometry, cos_sub_clamped, importance_from_cones, node_geometry
 from ._tree_build import LightTree
 
 
@@ -46,18 +46,27 @@ class Cut(eqx.Module):
     opened: Int[Array, " O"]
 
 
-def error_from_geometry(g: NodeGeometry, theta_o: Float[Array, ""], imp: Float[Array, ""]) -> Float[Array, ""]:
-    """Error bound e = I · (1 − ρ) (module doc) from a node's `node_geometry` and importance."""
+def _cos_add_clamped(sin_a, cos_a, sin_b, cos_b):
+    """max(cos(min(a + b, π)), 0) for a, b in [0, π], from their cosines and sines (a + b ≥ π
+    exactly when cos a ≤ −cos b, and then the result is 0)."""
+    return jnp.where(cos_a <= -cos_b, 0.0, jnp.maximum(cos_a * cos_b - sin_a * sin_b, 0.0))
+
+
+def error_from_geometry(g: NodeGeometry, cos_o: Float[Array, ""], sin_o: Float[Array, ""],
+                        imp: Float[Array, ""]) -> Float[Array, ""]:
+    """Error bound e = I · (1 − ρ) (module doc) from a node's `node_geometry`, its cone's cos θ_o,
+    sin θ_o and its importance. Angles as (cos, sin) pairs (no arctan or cos per node and point):
+    the spread θ_o + θ_b is clamped at π first (θ_w − π ≤ 0 and θ_w + π ≥ π leave both bounds as
+    they are); a sum of two angles in [0, π] reaches π exactly when cos a ≤ −cos b."""
     d, r = jnp.sqrt(g.d2_true), jnp.sqrt(g.r2)
     rho_d = jnp.where(d + r > 0, (jnp.maximum(d - r, 0.0) / jnp.where(d + r > 0, d + r, 1.0)) ** 2, 0.0)
-    t_w = jnp.arctan2(g.sin_w, g.cos_w)
-    t_b = jnp.arctan2(g.sin_b, g.cos_b)
-    t_i = jnp.arctan2(g.sin_i, g.cos_i)
-    spread = theta_o + t_b
-    ce_hi = jnp.cos(jnp.maximum(t_w - spread, 0.0))
-    ce_lo = jnp.maximum(jnp.cos(jnp.minimum(t_w + spread, jnp.pi)), 0.0)
-    ci_hi = jnp.cos(jnp.maximum(t_i - t_b, 0.0))
-    ci_lo = jnp.maximum(jnp.cos(jnp.minimum(t_i + t_b, jnp.pi)), 0.0)
+    wide = cos_o <= -g.cos_b                                       # θ_o + θ_b ≥ π: spread = π
+    c_sp = jnp.where(wide, -1.0, cos_o * g.cos_b - sin_o * g.sin_b)   # spread = min(θ_o + θ_b, π)
+    s_sp = jnp.where(wide, 0.0, jnp.maximum(sin_o * g.cos_b + cos_o * g.sin_b, 0.0))
+    ce_hi = cos_sub_clamped(g.sin_w, g.cos_w, s_sp, c_sp)            # cos(max(θ_w − spread, 0))
+    ce_lo = _cos_add_clamped(g.sin_w, g.cos_w, s_sp, c_sp)           # max(cos(min(θ_w + spread, π)), 0)
+    ci_hi = cos_sub_clamped(g.sin_i, g.cos_i, g.sin_b, g.cos_b)
+    ci_lo = _cos_add_clamped(g.sin_i, g.cos_i, g.sin_b, g.cos_b)
     rho_e = jnp.where(ce_hi > 0, ce_lo / jnp.where(ce_hi > 0, ce_hi, 1.0), 1.0)
     rho_i = jnp.where(g.has_n, jnp.where(ci_hi > 0, ci_lo / jnp.where(ci_hi > 0, ci_hi, 1.0), 1.0), 1.0)
     rho = jnp.clip(rho_d * rho_e * rho_i, 0.0, 1.0)
@@ -68,8 +77,8 @@ def node_stats(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"],
                n: Float[Array, "3"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """(importance, error bound) of ``node`` at p, n, sharing one `node_geometry`."""
     g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
-    imp = importance_from_geometry(g, tree.theta_o[node], tree.theta_e[node], tree.phi[node])
-    return imp, error_from_geometry(g, tree.theta_o[node], imp)
+    imp = importance_from_cones(g, tree.cos_o[node], tree.sin_o[node], tree.cos_e[node], tree.phi[node])
+    return imp, error_from_geometry(g, tree.cos_o[node], tree.sin_o[node], imp)
 
 
 def node_error(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"], n: Float[Array, "3"]) -> Float[Array, ""]:

@@ -84,12 +84,18 @@ def node_geometry(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, 
 def importance_from_geometry(g: NodeGeometry, theta_o: Float[Array, ""], theta_e: Float[Array, ""],
                              phi: Float[Array, ""]) -> Float[Array, ""]:
     """`importance` from a precomputed `node_geometry`."""
-    cos_o, sin_o = jnp.cos(theta_o), jnp.sin(theta_o)
+    return importance_from_cones(g, jnp.cos(theta_o), jnp.sin(theta_o), jnp.cos(theta_e), phi)
+
+
+def importance_from_cones(g: NodeGeometry, cos_o: Float[Array, ""], sin_o: Float[Array, ""],
+                          cos_e: Float[Array, ""], phi: Float[Array, ""]) -> Float[Array, ""]:
+    """`importance_from_geometry` with the cone's cos θ_o, sin θ_o and cos θ_e given (`LightTree`
+    stores them: no trigonometry per node and sample)."""
     # θ_x = max(0, θ_w − θ_o), then θ′ = max(0, θ_x − θ_b).
     cos_x = cos_sub_clamped(g.sin_w, g.cos_w, sin_o, cos_o)
     sin_x = sin_sub_clamped(g.sin_w, g.cos_w, sin_o, cos_o)
     cos_p = cos_sub_clamped(sin_x, cos_x, g.sin_b, g.cos_b)
-    emit = jnp.where(cos_p > jnp.cos(theta_e), cos_p, 0.0)
+    emit = jnp.where(cos_p > cos_e, cos_p, 0.0)
     recv = jnp.where(g.has_n, cos_sub_clamped(g.sin_i, g.cos_i, g.sin_b, g.cos_b), 1.0)
     big = jnp.finfo(g.d2.dtype).max
     imp = jnp.minimum(jnp.maximum(phi, 0.0) * emit * jnp.maximum(recv, 0.0) / g.d2, big)
@@ -109,5 +115,5 @@ def importance(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"
 def node_importance(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"],
                     n: Float[Array, "3"]) -> Float[Array, ""]:
     """`importance` of node ``node`` of ``tree`` at p, n."""
-    return importance(tree.lo[node], tree.hi[node], tree.w[node], tree.theta_o[node], tree.theta_e[node],
-                      tree.phi[node], tree.two_sided[node], p, n)
+    g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
+    return importance_from_cones(g, tree.cos_o[node], tree.sin_o[node], tree.cos_e[node], tree.phi[node])

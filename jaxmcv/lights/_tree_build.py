@@ -42,7 +42,8 @@ NUM_BUCKETS = 12
 class LightTree(eqx.Module):
     """Flattened light BVH, K = 2N − 1 nodes in depth-first order (first child at index + 1).
 
-    Per node: bounds lo/hi, orientation cone (w, theta_o, theta_e; radians), power phi, two_sided,
+    Per node: bounds lo/hi, orientation cone (w, theta_o, theta_e; radians; and cos_o, sin_o,
+    cos_e, their cosines and sine, so that the per-sample kernels need no trigonometry), power phi, two_sided,
     the light range [begin, end) in tree order, ``second_or_light`` (second child's index for an
     interior node, the ORIGINAL light index for a leaf), parent (-1 at the root) and depth.
     perm (N,): tree order -> original light index; inv_perm its inverse; leaf_of (N,): original
@@ -54,6 +55,9 @@ class LightTree(eqx.Module):
     w: Float[Array, "K 3"]
     theta_o: Float[Array, " K"]
     theta_e: Float[Array, " K"]
+    cos_o: Float[Array, " K"]
+    sin_o: Float[Array, " K"]
+    cos_e: Float[Array, " K"]
     phi: Float[Array, " K"]
     two_sided: Bool[Array, " K"]
     begin: Int[Array, " K"]
@@ -354,6 +358,8 @@ def build_light_tree(lights: Lights) -> LightTree:
     return LightTree(
         lo=jnp.asarray(out["lo"], f), hi=jnp.asarray(out["hi"], f), w=jnp.asarray(out["w"], f),
         theta_o=jnp.asarray(out["theta_o"], f), theta_e=jnp.asarray(out["theta_e"], f),
+        cos_o=jnp.asarray(np.cos(out["theta_o"]), f), sin_o=jnp.asarray(np.sin(out["theta_o"]), f),
+        cos_e=jnp.asarray(np.cos(out["theta_e"]), f),
         phi=jnp.asarray(out["phi"], f), two_sided=jnp.asarray(out["two_sided"]),
         begin=i32(out["begin"]), end=i32(out["end"]), second_or_light=i32(out["second_or_light"]),
         parent=i32(out["parent"]), depth=i32(out["depth"]), perm=i32(order), inv_perm=i32(inv),
