@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib.util
 import math
 import os
 import platform
@@ -439,7 +440,7 @@ def reading(out, tracers, variant, profs) -> list[str]:
         "mean: on this all-diffuse scene with a small light, a BSDF sample's weight against the light sample is "
         "nearly 0, and both estimators use the same light samples for a given seed. jaxmcv's balance-heuristic MIS "
         "behaves the same way.",
-        f"- Scene files: same geometry (vertex sets within 1e-6, equal areas), reflectances, light radiance "
+        "- Scene files: same geometry (vertex sets within 1e-6, equal areas), reflectances, light radiance "
         "(17, 12, 4) and orientation; Mitsuba's `rectangle`/`cube` shapes with `twosided` diffuse BSDFs are "
         "the pbrt file's triangle meshes with `diffuse` materials (two-sided in pbrt).",
         f"- (b) jaxmcv reaches {', '.join(f'{_sps(v)} samples/s ({t})' for t, v in sps.items())}, "
@@ -524,10 +525,8 @@ def main(argv=None):
     args.runs = args.runs or (3 if args.quick else 7)
     write = args.write if args.write is not None else not args.quick
     stages = args.stages if args.stages is not None else not args.quick
-    try:
-        import mitsuba as mi  # noqa: F401
-    except ImportError:
-        raise SystemExit("Mitsuba 3 is not installed: pip install 'jaxmcv[peers]'") from None
+    if importlib.util.find_spec("mitsuba") is None:
+        raise SystemExit("Mitsuba 3 is not installed: pip install 'jaxmcv[peers]'")
     variant, notes = pick_variant((args.variant,) if args.variant else ("llvm_ad_rgb", "scalar_rgb"))
     if notes:
         notes = [f"fell back to {variant}: " + "; ".join(notes)]
@@ -627,7 +626,7 @@ def main(argv=None):
         "",
         f"- jaxmcv's best light-only throughput (tracer={best[1]}) is **{best[0] / ref['sps']:.3f}×** Mitsuba "
         f"{variant}'s (goal ≥ 0.5).",
-    ] + ([f"- tracer=jax vs tracer=embree, same keys: " + "; ".join(tracer_note)] if tracer_note else []) + (
+    ] + (["- tracer=jax vs tracer=embree, same keys: " + "; ".join(tracer_note)] if tracer_note else []) + (
         ["", "**Where jaxmcv's time goes** (each stage of MC power, light only, jitted and timed alone; a stage's "
          "cost per sample is 1 / its rate; alone, each stage also writes its outputs to memory, so the costs can add "
          "up to more than the full render's):", ""]

@@ -182,10 +182,9 @@ def make_estimator(args):
 
     if args.estimator == "mc":
         return MC(light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
-    if args.mis != "none":
-        if args.estimator == "rmc":
-            raise SceneError("--mis", "MIS is available with --estimator mc or mcv, not rmc")
     if args.estimator == "rmc":
+        if args.mis != "none":
+            raise SceneError("--mis", "MIS is available with --estimator mc or mcv, not rmc")
         if args.order == "auto":
             raise SceneError("--order", "'auto' is only available with --estimator mcv")
         return RMC(order=args.order, solver=args.solver or "ls", lr=args.lr, passes=args.passes,

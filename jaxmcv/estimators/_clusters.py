@@ -258,7 +258,7 @@ def mixture_pmf(tree: LightTree, nodes: Int[Array, " C"], V: Float[Array, " C"],
                 n: Float[Array, "3"], light: Int[Array, ""]) -> Float[Array, ""]:
     """P(light) when a cluster is chosen with probabilities V and the tree is descended inside it
     at (p, n): V_c p(light | c) for the one cluster c that holds the light (0 if none). Summed over
-    all lights it is Σ V = 1 (tests/test_mcv.py)."""
+    all lights it is Σ V = 1 (tests/test_clusters.py)."""
     k = cluster_of(tree, nodes, light)
     kc = jnp.maximum(k, 0)
     return jnp.where(k >= 0, V[kc] * tree_pmf(tree, p, n, light, jnp.maximum(nodes[kc], 0)), 0.0)

@@ -43,7 +43,8 @@ class LightTree(eqx.Module):
     """Flattened light BVH, K = 2N − 1 nodes in depth-first order (first child at index + 1).
 
     Per node: bounds lo/hi, orientation cone (w, theta_o, theta_e; radians; and cos_o, sin_o,
-    cos_e, their cosines and sine, so that the per-sample kernels need no trigonometry), power phi, two_sided,
+    cos_e, their cosines and sine, so that the per-sample kernels need no trigonometry: set at build;
+    an edit of theta_o or theta_e must update them too), power phi, two_sided,
     the light range [begin, end) in tree order, ``second_or_light`` (second child's index for an
     interior node, the ORIGINAL light index for a leaf), parent (-1 at the root) and depth.
     perm (N,): tree order -> original light index; inv_perm its inverse; leaf_of (N,): original
