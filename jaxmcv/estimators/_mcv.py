@@ -38,7 +38,10 @@ Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixe
      CDF's float rounding) use CV_c; the others (0 or 1 samples, or 1–2 within the margin) use the
      Horvitz–Thompson form (1/(S V_c)) Σ_{s∈c} y_s, which is unbiased for any V_c.
    Each CV_c is unbiased given n_c with cross_fit (exactly) and nearly so without (the paper's
-   same-sample fit; its bias is measured in tests/test_mcv.py).
+   same-sample fit; its bias is measured in tests/test_mcv.py). "Exactly" needs the two halves
+   to be independent, i.e. ``sampler="independent"`` (the default): the stratified sampler
+   places the samples of a pixel jointly, so a half's fit depends a little on the other half's
+   points and cross_fit is then only nearly unbiased (like the same-sample fit, not measured).
 6. RGB (paper §6): rgb = (plain / Y(plain)) · L̂ + mean Le, where plain is the same HT / stratified
    combination of the RGB values without CVs; where Y(plain) ≤ the smallest normal float (no light
    reached the pixel) the plain estimate is used, so such a pixel is exactly 0 plus its Le.
