@@ -32,11 +32,14 @@ from pathlib import Path
 DEFAULT_SCENE = "cornell-box:lights=1494"
 DEFAULT_RESOLUTION = (32, 32)
 DEFAULT_SECONDS = 2.0
-# Samples per pixel of one pass. RMC fits its polynomial to the samples of one pass, and a fit
-# needs several samples per coefficient (order 3 over 2 dimensions has 10): 64 gives 6 or more.
-# A square, so that the stratified sampler stratifies 2-D pairs on a grid.
-DEFAULT_PASS_SPP = 64
-DEFAULT_REFERENCE_SPP = 1024
+# Samples per pixel of one pass. Regression estimators fit on the samples of one pass (RMC O3
+# over 2 dimensions has 10 coefficients; MCV fits per cluster and recomputes its cuts per pass),
+# and the stratified sampler stratifies within a pass (a square: a full 16 x 16 grid per 2-D
+# pair). Measured in this demo: passes of 64 spp put MC tree stratified at 1.47x and MCV
+# stratified at 0.86x MC uniform; passes of 256 at 2.56x and 2.33x (one run each).
+DEFAULT_PASS_SPP = 256
+# The reference's own noise adds about 1.0e-3 to each relMSE at 32x32 (4.2e-3 at 1024 spp).
+DEFAULT_REFERENCE_SPP = 4096
 # The reference's keys: fold_in(key(seed), REFERENCE_STREAM), then one fold_in per pass. The
 # estimators' passes use fold_in(key(seed), pass), so no render shares its random numbers.
 REFERENCE_STREAM = 0x5EF
@@ -57,10 +60,13 @@ def _estimators():
         "rmc-o1": ("RMC O1 (tree)", RMC(order=1, light_sampler="tree")),
         "rmc-o3": ("RMC O3 (tree)", RMC(order=3, light_sampler="tree")),
         "mcv": ("MCV", MCV()),
+        # the configuration benchmarks/mcv.py measures best at equal time on many-light scenes
+        "mcv-stratified": ("MCV stratified", MCV(sampler="stratified")),
     }
 
 
-ESTIMATORS = ("mc-uniform", "mc-power", "mc-tree", "mc-tree-stratified", "rmc-o1", "rmc-o3", "mcv")
+ESTIMATORS = ("mc-uniform", "mc-power", "mc-tree", "mc-tree-stratified", "rmc-o1", "rmc-o3", "mcv",
+              "mcv-stratified")
 REFERENCE_ESTIMATOR = "mc-tree"
 
 

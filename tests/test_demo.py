@@ -12,10 +12,11 @@ import pytest
 
 from jaxmcv import io
 from jaxmcv.cli import main
-from jaxmcv.demo import ESTIMATORS, format_table, reference_path, run_demo
+from jaxmcv.demo import DEFAULT_PASS_SPP, ESTIMATORS, format_table, reference_path, run_demo
 from jaxmcv.errors import RenderError
 
-LABELS = ["MC uniform", "MC power", "MC tree", "MC tree stratified", "RMC O1 (tree)", "RMC O3 (tree)", "MCV"]
+LABELS = ["MC uniform", "MC power", "MC tree", "MC tree stratified", "RMC O1 (tree)", "RMC O3 (tree)", "MCV",
+          "MCV stratified"]
 # 8x8 pixels, 0.2 s per estimator, a 256-spp reference. --no-compile-cache: JAX's persistent cache
 # is process-wide, and the test process must not keep writing into a temporary folder.
 TINY = ["--seconds", "0.2", "--resolution", "8x8", "--reference-spp", "256", "--no-compile-cache", "--quiet"]
@@ -39,7 +40,7 @@ def test_demo_prints_one_row_per_estimator(demo_run):
     assert [r[0].strip() for r in rows] == LABELS, text
     for label, spp, seconds, relmse, eff, speedup in rows:
         spp, seconds, relmse, eff = int(spp), float(seconds), float(relmse), float(eff)
-        assert spp >= 64 and spp % 64 == 0, (label, spp)  # whole passes of 64 spp, at least one
+        assert spp >= DEFAULT_PASS_SPP and spp % DEFAULT_PASS_SPP == 0, (label, spp)  # whole passes, >= 1
         assert 0.2 <= seconds < 10, (label, seconds)  # the budget is met, overrun by at most a pass
         assert 0 < relmse < 10 and eff > 0, (label, relmse, eff)
         # seconds are printed to 0.01 s, so at 0.2 s up to 2.5% off; results.json is checked exactly below
