@@ -214,8 +214,8 @@ def test_partition_from_split_nodes_matches_walk(tree, rep_cuts):
 
 
 def test_mixture_pmf_sums_to_one_and_finds_each_lights_cluster(scene, tree, rep_cuts):
-    """MCV's MIS pdf: over all 40 lights, Σ_l V_c(l) p(l | c(l)) = Σ_c V_c = 1 at every pixel's
-    rep points (a wrong cluster gives p(l | c) = 0, a missing V_c a sum of C); `cluster_of` agrees
+    """MCV's MIS pdf: over all 40 lights, Σ_l V_c(l) p(l | c(l)) = Σ_c V_c = 1 at 3 of the 16 rep
+    points of every pixel (a wrong cluster gives p(l | c) = 0, a missing V_c a sum of C); `cluster_of` agrees
     with a NumPy search of the nodes' light ranges, and each term with V_c times the tree pmf."""
     nodes_mc, opened, hit, p, n, _ = rep_cuts
     full = cl.pixel_clusters(tree, nodes_mc, hit, p, n, None, 1.0, 0.02, opened=opened)
