@@ -406,6 +406,19 @@ def test_per_light_order0_is_stratified_mc(cornell, reference):
     assert np.all(np.asarray(est.stats["num_clusters"]) == N)
 
 
+@pytest.mark.slow
+def test_stratified_sampler_matches_the_exhaustive_sum(cornell, reference):
+    """`sampler="stratified"` (the configuration benchmarks/mcv.py measures best) with cross-fitted
+    LS: its two halves are placed jointly, so cross-fit is only nearly unbiased (module doc, 5);
+    over 64 keys the mean still matches the exhaustive sum (3 SE aggregate, 5 SE worst
+    pixel-channel, `check_unbiased`), so any bias from that dependence is below what 64 keys
+    resolve."""
+    est = MCV(solver="ls", cross_fit=True, sampler="stratified", **STAT)
+    rgb, first = renders(cornell, est, SPP, range(2000, 2064))
+    assert np.all(np.isfinite(np.asarray(first.variance)))
+    check_unbiased(rgb, reference, "cross-fit LS, stratified sampler")
+
+
 # ----------------------------------------------------------------------------- MIS
 
 @pytest.mark.slow
