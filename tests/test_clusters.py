@@ -232,10 +232,12 @@ def test_mixture_pmf_sums_to_one_and_finds_each_lights_cluster(scene, tree, rep_
                                        in_axes=(0, None, None, 0, 0)), in_axes=(0, 0, 0, None, 0)))
     for m in (0, 5, 15):
         q, k = (np.asarray(a) for a in f(full.nodes, full.V, p[:, m], n[:, m], lights))
+        # 1e-5: float32 sums of 40 products of ~11 child probabilities each (a bug is off by ≥ 1/C)
         np.testing.assert_allclose(q.sum(axis=1), 1.0, rtol=1e-5)
         np.testing.assert_array_equal(k, k_np)
         want = direct(np.take_along_axis(np.asarray(full.V), k_np, 1), p[:, m], n[:, m], lights,
                       np.take_along_axis(nodes, k_np, 1))
+        # the same float32 products in another program (fusion may reorder them); atol for pmf 0
         np.testing.assert_allclose(q, np.asarray(want), rtol=1e-5, atol=1e-12)
     assert np.asarray(full.count).max() > 4
 

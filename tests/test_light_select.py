@@ -232,4 +232,5 @@ def test_error_bound_matches_the_angle_formula():
     g = NodeGeometry(f(np.maximum(d2, r2)), f(np.cos(t_w)), f(np.sin(t_w)), f(np.cos(t_b)), f(np.sin(t_b)),
                      f(np.cos(t_i)), f(np.sin(t_i)), jnp.asarray(has_n), f(r2), f(d2))
     got = np.asarray(jax.jit(error_from_geometry)(g, f(np.cos(t_o)), f(np.sin(t_o)), jnp.ones(n, jnp.float32)))
+    # 1e-5: float32 inputs against float64 angles (measured max 1.1e-6; a wrong clamp is off by O(1))
     np.testing.assert_allclose(got, _error_bound_np(t_w, t_b, t_i, t_o, d2, r2, has_n), rtol=0, atol=1e-5)

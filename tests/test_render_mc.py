@@ -120,10 +120,7 @@ def test_unbiased_against_exhaustive_sum(many_light_scene):
         est = render(scene, MC(light_sampler=sampler), spp=512, key=jax.random.key(3))
         diff = np.asarray(est.rgb) - np.asarray(ref)
         var = np.asarray(est.variance) + np.asarray(ref_var)
-        agg = diff.sum() / math.sqrt(var.sum())
-        assert abs(agg) < 3, f"{sampler}: aggregate {agg:.2f} SE"
-        z = diff / np.sqrt(np.maximum(var, 1e-30))
-        assert np.abs(z).max() < 5, f"{sampler}: worst pixel {np.abs(z).max():.2f} SE"
+        _assert_within_se(sampler, diff, var, diff.sum() / math.sqrt(var.sum()))
     # The stratified sampler (sort-free permutations, jaxmcv.sampling): 32 renders of 64 spp (a full
     # 8x8 grid per 2-D pair), the standard error from their spread (the per-render variance
     # estimate assumes i.i.d. samples), same thresholds (with 31 degrees of freedom a correct
@@ -135,9 +132,14 @@ def test_unbiased_against_exhaustive_sum(many_light_scene):
     var = imgs.var(0, ddof=1) / R + np.asarray(ref_var)
     agg_r = imgs.sum(axis=(1, 2, 3))
     agg = (agg_r.mean() - float(np.sum(ref))) / math.sqrt(agg_r.var(ddof=1) / R + float(np.sum(ref_var)))
-    assert abs(agg) < 3, f"stratified: aggregate {agg:.2f} SE"
+    _assert_within_se("stratified", diff, var, agg)
+
+
+def _assert_within_se(what, diff, var, agg):
+    """The image's aggregate error ``agg`` (in SE) within 3, every pixel-channel's diff within 5 SE."""
+    assert abs(agg) < 3, f"{what}: aggregate {agg:.2f} SE"
     z = diff / np.sqrt(np.maximum(var, 1e-30))
-    assert np.abs(z).max() < 5, f"stratified: worst pixel {np.abs(z).max():.2f} SE"
+    assert np.abs(z).max() < 5, f"{what}: worst pixel {np.abs(z).max():.2f} SE"
 
 
 def test_determinism_and_tile_independence(many_light_scene):
