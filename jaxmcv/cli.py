@@ -162,6 +162,18 @@ def _positive(kind):
     return parse
 
 
+def _finite_positive(text: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a positive, finite number of seconds, got {text!r}")
+    return value
+
+
 def _order(text: str):
     if text == "auto":
         return text
@@ -183,13 +195,11 @@ def make_estimator(args):
     if args.estimator == "mc":
         return MC(light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
     if args.estimator == "rmc":
-        if args.mis != "none":
-            raise SceneError("--mis", "MIS is available with --estimator mc or mcv, not rmc")
         if args.order == "auto":
             raise SceneError("--order", "'auto' is only available with --estimator mcv")
         return RMC(order=args.order, solver=args.solver or "ls", lr=args.lr, passes=args.passes,
                    alpha="optimal" if args.alpha == "optimal" else float(args.alpha),
-                   light_sampler=args.light_sampler, sampler=args.sampler)
+                   light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
     if args.estimator == "mcv":
         if args.alpha == "optimal":
             raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
@@ -240,6 +250,36 @@ def _outputs(out: str):
     return path, path.with_suffix(".png"), path.with_suffix(".json")
 
 
+def _check_writable(out: str) -> None:
+    """Fail before any rendering if the outputs cannot be written: the folder must exist and take
+    a file, and no output path may be a folder."""
+    import os
+    import tempfile
+
+    for p in _outputs(out):
+        if p.is_dir():
+            raise SceneError("--out", f"{p} is a folder; expected a file path")
+    folder = Path(out).parent if str(Path(out).parent) else Path(".")
+    if not folder.is_dir():
+        raise SceneError("--out", f"cannot write {out}: folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".jaxmcv-write-check.", dir=folder)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise SceneError("--out", f"cannot write {out}: folder {folder}: {e.strerror}") from None
+
+
+def _checkpoint_path(args) -> Path:
+    return Path(args.checkpoint) if getattr(args, "checkpoint", None) else Path(str(args.out) + ".partial.npz")
+
+
+def _render_config(args, scene) -> dict:
+    """What identifies a render in its checkpoint (the estimator, key and budget are added by
+    `render_passes`)."""
+    return {"scene": args.scene, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer}
+
+
 def _sidecar(args, scene, estimator, report) -> dict:
     import dataclasses
 
@@ -277,35 +317,32 @@ def _write_outputs(args, scene, estimator, report):
               f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters)")
 
 
-def _cmd_render(args) -> int:
+def _run_passes(args, *, spp, seconds, reference: bool) -> int:
     import jax
 
     from .progressive import render_passes
 
-    _outputs(args.out)  # fail before rendering, not after
+    _check_writable(args.out)  # fail before rendering, not after
     scene = _load(args)
+    for w in scene.info.warnings:
+        print(f"jaxmcv: warning: {w}", file=sys.stderr)
     estimator = _prepared(make_estimator(args), scene, args)
-    report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, seconds=args.time,
-                           progress=not args.quiet)
+    ckpt = _checkpoint_path(args)
+    report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds,
+                           pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
+                           config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
+                           log=lambda m: print(m, file=sys.stderr))
     _write_outputs(args, scene, estimator, report)
+    ckpt.unlink(missing_ok=True)  # the outputs are written: the checkpoint is done with
     return 0
+
+
+def _cmd_render(args) -> int:
+    return _run_passes(args, spp=args.spp, seconds=args.time, reference=False)
 
 
 def _cmd_reference(args) -> int:
-    import jax
-
-    from .progressive import render_reference
-
-    exr, _, _ = _outputs(args.out)
-    scene = _load(args)
-    estimator = _prepared(make_estimator(args), scene, args)
-    config = {"scene": args.scene, "resolution": scene.resolution, "estimator": repr(estimator),
-              "seed": args.seed, "spp": args.spp}
-    report = render_reference(scene, estimator, key=jax.random.key(args.seed), spp=args.spp, out=exr,
-                              config=config, progress=not args.quiet)
-    _write_outputs(args, scene, estimator, report)
-    Path(str(exr) + ".partial.npz").unlink()  # the reference is written: the checkpoint is done with
-    return 0
+    return _run_passes(args, spp=args.spp, seconds=None, reference=True)
 
 
 def _cmd_demo(args) -> int:
@@ -369,6 +406,9 @@ def _add_estimator_args(p):
                    help="mc, mcv: combine light sampling with BSDF sampling (one BSDF ray per sample)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output PATH.exr; PATH.png and PATH.json are written beside it")
+    p.add_argument("--checkpoint", metavar="PATH.npz",
+                   help="the resumable state (default PATH.exr.partial.npz): a killed render re-run with the same "
+                        "command resumes from it; deleted once the outputs are written")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -395,7 +435,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_estimator_args(rend)
     budget = rend.add_mutually_exclusive_group(required=True)
     budget.add_argument("--spp", type=_positive(int), help="samples per pixel")
-    budget.add_argument("--time", type=_positive(float), metavar="SECONDS", help="render for this long (equal time)")
+    budget.add_argument("--time", type=_finite_positive, metavar="SECONDS",
+                        help="render for this long (equal time; compilation excluded), every sample in the fits")
+    rend.add_argument("--pass-spp", type=_positive(int), default=32,
+                      help="samples per pixel of one pass (default 32); the fits see every sample whatever the passes")
+    rend.add_argument("--checkpoint-every", type=float, default=10.0, metavar="SECONDS",
+                      help="write the resumable state at most this often (default 10; 0: after every pass)")
     rend.set_defaults(run=_cmd_render)
 
     ref = sub.add_parser("reference", help="a high-spp reference in chunks, resumable after an interruption")
@@ -430,6 +475,11 @@ def main(argv: list[str] | None = None) -> int:
     except (SceneError, RenderError, ValueError) as e:
         print(f"jaxmcv: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        resumable = args.command in ("render", "reference")
+        print("jaxmcv: interrupted" + ("; re-run the same command to resume from its checkpoint" if resumable else ""),
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -32,12 +32,9 @@ from pathlib import Path
 DEFAULT_SCENE = "cornell-box:lights=1494"
 DEFAULT_RESOLUTION = (32, 32)
 DEFAULT_SECONDS = 2.0
-# Samples per pixel of one pass. Regression estimators fit on the samples of one pass (RMC O3
-# over 2 dimensions has 10 coefficients; MCV fits per cluster and recomputes its cuts per pass),
-# and the stratified sampler stratifies within a pass (a square: a full 16 x 16 grid per 2-D
-# pair). Measured in this demo: passes of 64 spp put MC tree stratified at 1.47x and MCV
-# stratified at 0.86x MC uniform; passes of 256 at 2.56x and 2.33x (one run each).
-DEFAULT_PASS_SPP = 256
+# Samples per pixel of one pass. Every estimator fits its CVs on all the samples of a render, so
+# the pass size only sets how finely the time budget is cut (and the per-pass overhead).
+DEFAULT_PASS_SPP = 64
 # The reference's own noise adds about 1.0e-3 to each relMSE at 32x32 (4.2e-3 at 1024 spp).
 DEFAULT_REFERENCE_SPP = 4096
 # The reference's keys: fold_in(key(seed), REFERENCE_STREAM), then one fold_in per pass. The
@@ -140,14 +137,16 @@ def _reference(scene, scene_spec, *, out_dir, spp, pass_spp, seed, progress):
 
 
 def _prepare(scene, estimator, pass_spp: int, seed: int) -> float:
-    """Compile the pass program and run it once, off the clock; returns the seconds taken."""
+    """Compile the programs of a render in passes and run one pass, off the clock; returns the
+    seconds taken (`render_passes` then finds the programs compiled)."""
     import jax
 
-    from .render import compile_render
+    from .progressive import Passes
 
     t0 = time.perf_counter()
-    run, _ = compile_render(scene, estimator, spp=pass_spp)
-    jax.block_until_ready(run(jax.random.fold_in(jax.random.key(seed), WARMUP_STREAM)).rgb)
+    prog = Passes(scene, estimator, pass_spp=pass_spp)
+    state = prog.step(prog.init(), jax.random.bits(jax.random.key(seed ^ WARMUP_STREAM), (2,), "uint32"), 0, pass_spp)
+    prog.finalize(state)
     return time.perf_counter() - t0
 
 

@@ -1,9 +1,20 @@
-"""Renders in passes: to a sample count, to a time budget, or resumable from a checkpoint.
+"""Renders in passes: to a sample count, to a time budget, resumable from a checkpoint.
 
-`jaxmcv.render` is one jitted call. Long renders are cut into passes of `pass_spp` samples per
-pixel with keys fold_in(key, pass index); pass k's image is independent of every other pass, so
-the running mean of the pass images is unbiased and its variance is the mean of the pass
-variances divided by the number of passes. Compilation is timed apart from rendering.
+A render in passes is the estimator protocol (`jaxmcv.estimators.Estimator`) over the whole
+image: `init` once (MCV's clusters are computed here, once per image), then one `accumulate` per
+pass with the next samples of every pixel's stream (pass k adds samples [k s, (k + 1) s)), then
+`finalize`. The state, the per-pixel sufficient statistics of every sample so far, stays on the
+device between passes, so every CV is fitted on all the samples of the render, and N samples in
+passes give the image of one N-sample `jaxmcv.render` call up to float rounding. A pass has a
+fixed shape, so any sample count is rendered with one compiled pass program: the samples of the
+last pass past the count are masked out.
+
+Checkpoints: with ``checkpoint=PATH``, the state, the samples done and the rendering time are
+written atomically to PATH (an .npz) after a pass, at most every ``checkpoint_every`` seconds; a
+run with the same ``config`` resumes from it and gives the bit-identical result of an
+uninterrupted run (with ``spp``; a time budget resumes with the time already spent). A checkpoint
+of another configuration, or one that cannot be read, is refused with its path. The caller
+deletes it once the outputs are written.
 """
 
 from __future__ import annotations
@@ -11,43 +22,28 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import os
 import time
+import zipfile
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .errors import RenderError
-from .render import Estimate, check_render_args, compile_render
+from .render import _for_jit, check_render_args, default_tile, draw, tile_pixels, untile
+from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).
 PROGRESS_AFTER = 2.0
-
-
-@dataclasses.dataclass
-class Accumulator:
-    """Running sums over passes of equal spp: mean of the pass means, variance of that mean."""
-
-    total: np.ndarray
-    total_var: np.ndarray
-    passes: int = 0
-    stats: dict = dataclasses.field(default_factory=dict)
-
-    @classmethod
-    def empty(cls, shape):
-        return cls(np.zeros(shape), np.zeros(shape))
-
-    def add(self, est: Estimate) -> None:
-        self.total += np.asarray(est.rgb, np.float64)
-        self.total_var += np.asarray(est.variance, np.float64)
-        for k, v in est.stats.items():
-            self.stats[k] = self.stats.get(k, 0.0) + np.asarray(v, np.float64)
-        self.passes += 1
-
-    def estimate(self) -> tuple[np.ndarray, np.ndarray, dict]:
-        k = max(self.passes, 1)
-        return ((self.total / k).astype(np.float32), (self.total_var / k**2).astype(np.float32),
-                {n: (v / k).astype(np.float32) for n, v in self.stats.items()})
+# Samples per pixel of one pass when not given.
+DEFAULT_PASS_SPP = 32
+# The render state may take at most this share of the machine's memory.
+MEMORY_SHARE = 0.5
+# Warn before a render expected to take longer than this (seconds).
+LONG_RENDER = 3600.0
 
 
 @dataclasses.dataclass
@@ -57,13 +53,100 @@ class RenderReport:
     stats: dict
     spp: int
     passes: int
-    seconds: float  # rendering time, compilation excluded
+    seconds: float  # rendering time, compilation excluded (over every resumed run)
     compile_seconds: float
+    state_bytes: int = 0
 
 
-def pass_size(spp: int, target: int) -> int:
-    """The largest divisor of spp that is at most `target` (so every pass has the same shape)."""
-    return max(d for d in range(1, min(spp, target) + 1) if spp % d == 0)
+def pass_schedule(spp: int, target: int, block: int = 1) -> tuple[int, int]:
+    """(samples per pass, passes) for `spp` samples in passes of at most about `target`: passes
+    as equal as a fixed shape allows (the last one masked), a multiple of `block`."""
+    passes = max(1, -(-spp // max(target, 1)))
+    size = -(-spp // passes)
+    size = block * -(-size // block)
+    return size, -(-spp // size)
+
+
+def machine_memory() -> int:
+    """Physical memory of this machine in bytes (0 where unknown)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def _nbytes(tree) -> int:
+    return int(sum(math.prod(a.shape) * np.dtype(a.dtype).itemsize for a in jax.tree_util.tree_leaves(tree)))
+
+
+def _gb(b: float) -> str:
+    return f"{b / 1e9:.3g} GB"
+
+
+def _init_image(scene, estimator, tile: int):
+    num = scene.resolution[0] * scene.resolution[1]
+    return jax.lax.map(lambda pix: estimator.init(scene, pix), tile_pixels(num, tile))
+
+
+def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int):
+    num = scene.resolution[0] * scene.resolution[1]
+    index = start + jnp.arange(spp, dtype=jnp.int32)
+    valid = index < total
+
+    def one_tile(x):
+        pix, st = x
+        return estimator.accumulate(scene, st, pix, draw(seed, pix, index, valid, estimator.sampler))
+
+    return jax.lax.map(one_tile, (tile_pixels(num, tile), state))
+
+
+def _finalize_image(scene, estimator, state, tile: int):
+    num = scene.resolution[0] * scene.resolution[1]
+    rgb, var, stats = jax.lax.map(lambda x: estimator.finalize(scene, x[1], x[0]), (tile_pixels(num, tile), state))
+    img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
+    return img(rgb), img(var), {k: img(v) for k, v in stats.items()}
+
+
+class Passes:
+    """The compiled programs of a render in passes of `pass_spp` (init, one pass, finalize).
+
+    `state_bytes` is the size of the image's state, checked against the machine's memory before
+    anything is compiled."""
+
+    def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None):
+        check_render_args(scene, pass_spp, tile, estimator)
+        W, H = scene.resolution
+        tile = min(int(tile or default_tile(W * H, pass_spp)), W * H)
+        self.scene, self.estimator, self.pass_spp, self.tile = _for_jit(scene), estimator, int(pass_spp), tile
+        shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile), self.scene, estimator)
+        self.state_bytes = _nbytes(shape)
+        limit = MEMORY_SHARE * machine_memory()
+        if limit and self.state_bytes > limit:
+            raise RenderError(
+                f"the render state of {type(estimator).__name__} at {W}x{H} needs {_gb(self.state_bytes)} "
+                f"({self.state_bytes // (W * H)} B per pixel), more than {MEMORY_SHARE:.0%} of this machine's "
+                f"{_gb(machine_memory())}: lower the resolution (or for MCV max_clusters or the order)")
+        t0 = time.perf_counter()
+        self._init = jax.jit(_init_image, static_argnames=("tile",)).lower(self.scene, estimator, tile).compile()
+        seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
+        i32 = jax.ShapeDtypeStruct((), jnp.int32)
+        self._pass = jax.jit(_pass_image, static_argnames=("spp", "tile"), donate_argnums=(2,)).lower(
+            self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile).compile()
+        self._final = jax.jit(_finalize_image, static_argnames=("tile",)).lower(
+            self.scene, estimator, shape, tile).compile()
+        self.compile_seconds = time.perf_counter() - t0
+        self.shape = shape
+
+    def init(self):
+        return self._init(self.scene, self.estimator)
+
+    def step(self, state, seed, start: int, total: int):
+        """The state with samples [start, start + pass_spp) ∩ [0, total) of every pixel added."""
+        return self._pass(self.scene, self.estimator, state, seed, jnp.int32(start), jnp.int32(total))
+
+    def finalize(self, state):
+        rgb, var, stats = self._final(self.scene, self.estimator, state)
+        return (np.asarray(rgb), np.asarray(var), {k: np.asarray(v) for k, v in stats.items()})
 
 
 def _progress(total, unit, enabled):
@@ -72,78 +155,130 @@ def _progress(total, unit, enabled):
     return tqdm(total=total, unit=unit, disable=not enabled, leave=False, dynamic_ncols=True)
 
 
-def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: float | None = None,
-                  pass_spp: int = 16, progress: bool = True) -> RenderReport:
-    """Render `spp` samples per pixel, or as many passes as fit in `seconds`.
+def fingerprint(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
-    Exactly one of spp and seconds. With `seconds`, at least one pass is rendered, and the budget
-    counts rendering only: compilation is done ahead of time and reported separately.
+
+def save_checkpoint(path: Path, state, meta: dict) -> None:
+    """The state's leaves and `meta` (JSON) in one .npz, written atomically."""
+    from . import io
+
+    leaves = {f"leaf{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(state))}
+    with io.atomic_path(path, ".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.asarray(json.dumps(meta)), **leaves)
+
+
+def load_checkpoint(path: Path, like, fp: str) -> tuple[object, dict]:
+    """(state, meta) from `path`, checked against the expected state structure `like` and the
+    configuration's fingerprint `fp`; a RenderError naming the file otherwise."""
+    what = f"{path}: "
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            leaves = [z[f"leaf{i}"] for i in range(len(jax.tree_util.tree_leaves(like)))]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+        raise RenderError(what + f"the checkpoint cannot be read ({type(e).__name__}: {e}); it is truncated or "
+                          "corrupt: delete it to start the render over") from None
+    if meta.get("fingerprint") != fp:
+        raise RenderError(what + "this checkpoint belongs to another render (scene, resolution, estimator, seed, "
+                          "sample count or pass size differ): delete it, or use another --out, to start over")
+    for a, b in zip(leaves, jax.tree_util.tree_leaves(like)):
+        if a.shape != tuple(b.shape) or a.dtype != b.dtype:
+            raise RenderError(what + f"the checkpoint's arrays do not match this render ({a.shape} {a.dtype} against "
+                              f"{tuple(b.shape)} {b.dtype}): delete it to start over")
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [jnp.asarray(a) for a in leaves]), meta
+
+
+def _key_words(key) -> list:
+    try:
+        return np.asarray(jax.random.key_data(key)).tolist()
+    except (TypeError, ValueError):
+        return np.asarray(key).tolist()
+
+
+def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: float | None = None,
+                  pass_spp: int = DEFAULT_PASS_SPP, progress: bool = True, checkpoint: str | Path | None = None,
+                  config: dict | None = None, checkpoint_every: float = 10.0, tile: int | None = None,
+                  log=None) -> RenderReport:
+    """Render `spp` samples per pixel, or as many passes as fit in `seconds` (module doc).
+
+    Exactly one of spp and seconds. With `seconds`, passes are rendered while the time spent plus
+    half a pass is within the budget (at least one pass), so the time spent is the budget ± half
+    a pass; the budget counts rendering only (the programs are compiled ahead of time).
+    checkpoint: a path for the resumable state (module doc); config: what identifies the render
+    in it (scene, resolution, seed, ...), with the estimator, key and budget added here.
+    log: a function for one-line notices (a long render's expected time); default print.
     """
     if (spp is None) == (seconds is None):
         raise RenderError("give exactly one of spp (samples per pixel) and seconds (a time budget)")
-    if seconds is not None and not seconds > 0:
-        raise RenderError(f"the time budget must be positive, got {seconds!r} seconds")
+    if seconds is not None and not (isinstance(seconds, (int, float)) and 0 < seconds < math.inf):
+        raise RenderError(f"the time budget must be a positive, finite number of seconds, got {seconds!r}")
     if spp is not None:
-        check_render_args(scene, spp, None)
-        pass_spp = pass_size(spp, pass_spp)
-    run, compile_seconds = compile_render(scene, estimator, spp=pass_spp)
-    W, H = scene.resolution
-    acc = Accumulator.empty((H, W, 3))
-    n_passes = None if spp is None else spp // pass_spp
-    elapsed, bar = 0.0, None
-    while (acc.passes < n_passes) if spp is not None else (acc.passes == 0 or elapsed < seconds):
+        check_render_args(scene, spp, None, estimator)
+        spp = int(spp)
+    block = estimator.stream_block
+    if spp is not None:
+        pass_spp, n_passes = pass_schedule(spp, pass_spp, block)
+    else:
+        pass_spp, n_passes = block * -(-pass_spp // block), None
+    if not estimator.passes_ok and (n_passes is None or n_passes > 1):
+        raise RenderError(f"{estimator!r} fits on all samples at once (several epochs): render it in one call, "
+                          "jaxmcv.render(...), not in passes")
+    log = log or print
+    prog = Passes(scene, estimator, pass_spp=pass_spp, tile=tile)
+    seed = stream_seed(key)
+    ckpt = None if checkpoint is None else Path(checkpoint)
+    fp = fingerprint({**(config or {}), "estimator": repr(estimator), "key": _key_words(key),
+                      "spp": spp, "seconds": seconds, "pass_spp": pass_spp, "x64": jax.config.jax_enable_x64})
+    done, elapsed = 0, 0.0
+    if ckpt is not None and ckpt.exists():
+        state, meta = load_checkpoint(ckpt, prog.shape, fp)
+        done, elapsed = int(meta["samples"]), float(meta["seconds"])
+    else:
         t = time.perf_counter()
-        est = run(jax.random.fold_in(key, acc.passes))
-        jax.block_until_ready(est.rgb)
+        state = prog.init()
+        jax.block_until_ready(state)
+        elapsed = time.perf_counter() - t
+    total = spp if spp is not None else np.iinfo(np.int32).max
+    bar, last_write, dt = None, time.perf_counter(), 0.0
+
+    def more():
+        if spp is not None:
+            return done < spp
+        return done == 0 or elapsed + 0.5 * dt < seconds
+
+    while more():
+        t = time.perf_counter()
+        state = prog.step(state, seed, done, total)
+        jax.block_until_ready(state)
         dt = time.perf_counter() - t
         elapsed += dt
-        acc.add(est)
+        done = min(done + pass_spp, total)
         if bar is None:  # after one pass we know whether the render is long enough for a bar
-            expected = dt * n_passes if spp is not None else seconds
-            bar = _progress(n_passes, "pass", progress and expected > PROGRESS_AFTER)
-        bar.update(1)
-        bar.set_postfix(spp=acc.passes * pass_spp)
-    bar.close()
-    rgb, var, stats = acc.estimate()
-    return RenderReport(rgb, var, stats, acc.passes * pass_spp, acc.passes, elapsed, compile_seconds)
-
-
-def _fingerprint(config: dict) -> str:
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+            expected = dt * (-(-(spp - done) // pass_spp)) if spp is not None else seconds - elapsed
+            if expected > LONG_RENDER:
+                log(f"jaxmcv: this render is expected to take {expected / 3600:.1f} hours "
+                    f"({dt:.3g} s per pass of {pass_spp} spp); Ctrl-C stops it"
+                    + (f", and re-running the same command resumes it from {ckpt}" if ckpt else ""))
+            units = n_passes if spp is not None else None
+            bar = _progress(units, "pass", progress and expected > PROGRESS_AFTER)
+            bar.update(done // pass_spp)
+        else:
+            bar.update(1)
+        bar.set_postfix(spp=done)
+        if ckpt is not None and more() and time.perf_counter() - last_write >= checkpoint_every:
+            save_checkpoint(ckpt, state, {"fingerprint": fp, "samples": done, "seconds": elapsed})
+            last_write = time.perf_counter()
+    if bar is not None:
+        bar.close()
+    rgb, var, stats = prog.finalize(state)
+    return RenderReport(rgb, var, stats, done, -(-done // pass_spp), elapsed, prog.compile_seconds, prog.state_bytes)
 
 
 def render_reference(scene, estimator, *, key, spp: int, out: Path, config: dict, pass_spp: int = 64,
                      progress: bool = True) -> RenderReport:
-    """A high-spp render in passes, resumable: after each pass the sums go to `out`.partial.npz.
-
-    Re-running with the same `config` (scene spec, estimator, seed, resolution, spp) resumes from
-    the checkpoint; a different config starts over. The caller removes the checkpoint once it has
-    written the result (so a failed write can still resume).
-    """
-    from . import io
-
-    check_render_args(scene, spp, None)
-    pass_spp = pass_size(spp, pass_spp)
-    n_passes = spp // pass_spp
-    W, H = scene.resolution
-    ckpt = Path(str(out) + ".partial.npz")
-    fp = _fingerprint({**config, "pass_spp": pass_spp})
-    acc = Accumulator.empty((H, W, 3))
-    if ckpt.exists():
-        with np.load(ckpt) as z:
-            if str(z["fingerprint"]) == fp:
-                acc = Accumulator(z["total"], z["total_var"], int(z["passes"]))
-    run, compile_seconds = compile_render(scene, estimator, spp=pass_spp)
-    t0 = time.perf_counter()
-    bar = _progress(n_passes, "pass", progress)
-    bar.update(acc.passes)
-    while acc.passes < n_passes:
-        est = run(jax.random.fold_in(key, acc.passes))
-        acc.add(est)
-        with io.atomic_path(ckpt, ".npz") as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, total=acc.total, total_var=acc.total_var, passes=acc.passes, fingerprint=fp)
-        bar.update(1)
-    bar.close()
-    rgb, var, stats = acc.estimate()
-    return RenderReport(rgb, var, stats, spp, n_passes, time.perf_counter() - t0, compile_seconds)
+    """A high-spp render in passes, resumable from `out`.partial.npz (written after every pass).
+    The caller removes the checkpoint once it has written the result."""
+    return render_passes(scene, estimator, key=key, spp=spp, pass_spp=pass_spp, progress=progress,
+                         checkpoint=Path(str(out) + ".partial.npz"), config=config, checkpoint_every=0.0)

@@ -1,26 +1,28 @@
 """`render(scene, estimator, *, spp, key, tile=None) -> Estimate`: tiles, keys, the image.
 
-The image is cut into tiles of `tile` pixels (the last one padded); each tile is one wavefront of
-tile × spp samples, mapped with `lax.map`, so memory is bounded by the tile, not by the image × spp.
-A pixel's samples come from `fold_in(key, pixel)` only (jaxmcv.sampling), so the image does not
-depend on the tile size.
-
-An estimator is an `eqx.Module` with static configuration and one method,
-`estimate(scene, pixels (P,), u (P, spp, DIM)) -> (rgb (P, 3), variance (P, 3), stats {name: (P,)})`,
-where `variance` estimates the variance of the pixel's estimate (not of one sample).
+The image is cut into tiles of `tile` pixels (the last one padded); each tile runs the estimator
+protocol (`jaxmcv.estimators.Estimator`: init, accumulate the tile × spp samples, finalize) as one
+wavefront, mapped with `lax.map`, so memory is bounded by the tile, not by the image × spp. A
+pixel's samples are the first spp of its one stream (`jaxmcv.sampling`, keyed by the render key,
+the pixel and the global sample index), so the image depends neither on the tile size nor on how
+`jaxmcv.progressive` splits the samples into passes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import time
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Key
+import numpy as np
+from jaxtyping import Array, Float, Int, Key, UInt32
 
 from .errors import RenderError
-from .sampling import pixel_samples
+from .estimators._base import Batch, Estimator
+from .sampling import allocation_uniforms, pixel_samples, stream_seed
 from .scene._model import Scene, SceneInfo
 
 # Samples per tile when `tile` is not given: large enough to amortise dispatch, small enough that
@@ -40,41 +42,65 @@ def default_tile(num_pixels: int, spp: int) -> int:
     return int(max(1, min(num_pixels, SAMPLES_PER_TILE // max(spp, 1))))
 
 
-def check_render_args(scene: Scene, spp, tile) -> None:
+def _is_count(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def check_render_args(scene: Scene, spp, tile, estimator=None) -> None:
     """Host-side validation, before anything is traced."""
     if not isinstance(scene, Scene):
         raise RenderError(f"scene must be a jaxmcv.Scene (from jaxmcv.load_scene), got {type(scene).__name__}")
-    if isinstance(spp, bool) or not isinstance(spp, int) or spp <= 0:
+    if estimator is not None and not isinstance(estimator, Estimator):
+        raise RenderError(f"estimator must be a jaxmcv estimator such as jaxmcv.MC(), jaxmcv.RMC() or "
+                          f"jaxmcv.MCV(), got {estimator!r}")
+    if not _is_count(spp) or spp <= 0:
         raise RenderError(f"spp must be a positive integer, got {spp!r}")
-    if tile is not None and (isinstance(tile, bool) or not isinstance(tile, int) or tile <= 0):
+    if tile is not None and (not _is_count(tile) or tile <= 0):
         raise RenderError(f"tile must be a positive integer number of pixels, got {tile!r}")
     if scene.num_lights == 0:
         raise RenderError(f"{scene.info.source}: the scene has no lights, so there is nothing to render "
                           "(direct illumination only)")
 
 
+def tile_pixels(num: int, tile: int) -> Int[Array, "T tile"]:
+    """Pixel ids in tiles of `tile` (T, tile); the last tile is padded by repeating the last pixel."""
+    T = -(-num // tile)
+    return jnp.minimum(jnp.arange(T * tile, dtype=jnp.int32), num - 1).reshape(T, tile)
+
+
+def untile(a, num: int, resolution):
+    """A per-pixel array in tiles (T, tile, ...) as an image (H, W, ...)."""
+    W, H = resolution
+    return a.reshape((-1,) + a.shape[2:])[:num].reshape((H, W) + a.shape[2:])
+
+
+def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, " S"], valid, sampler: str) -> Batch:
+    """The samples with global indices `index` of each pixel's stream, as a `Batch`."""
+    u = jax.vmap(lambda p: pixel_samples(seed, p, index, sampler))(pixels)
+    t = jax.vmap(lambda p: allocation_uniforms(seed, p, index))(pixels)
+    return Batch(u=u, t=t.astype(u.dtype), index=index, valid=valid)
+
+
 @functools.partial(jax.jit, static_argnames=("spp", "tile"))
 def _render(scene: Scene, estimator, key, spp: int, tile: int) -> Estimate:
-    W, H = scene.resolution
-    num = W * H
-    num_tiles = -(-num // tile)
-    pixels = jnp.arange(num_tiles * tile, dtype=jnp.int32).reshape(num_tiles, tile)
-    sampler = getattr(estimator, "sampler", "independent")
+    num = scene.resolution[0] * scene.resolution[1]
+    seed = stream_seed(key)
+    index = jnp.arange(spp, dtype=jnp.int32)
+    valid = jnp.ones((spp,), bool)
 
     def one_tile(pix):
-        u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), spp, sampler))(pix)
-        return estimator.estimate(scene, jnp.minimum(pix, num - 1), u)
+        state = estimator.init(scene, pix)
+        state = estimator.accumulate(scene, state, pix, draw(seed, pix, index, valid, estimator.sampler))
+        return estimator.finalize(scene, state, pix)
 
-    rgb, var, stats = jax.lax.map(one_tile, pixels)
-    img = lambda a: a.reshape((num_tiles * tile,) + a.shape[2:])[:num].reshape((H, W) + a.shape[2:])  # noqa: E731
+    rgb, var, stats = jax.lax.map(one_tile, tile_pixels(num, tile))
+    img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
     return Estimate(rgb=img(rgb), variance=img(var), stats={k: img(v) for k, v in stats.items()})
 
 
 def _for_jit(scene: Scene) -> Scene:
     """The scene with its static metadata reduced to what tracing needs (the tracer handle), so
     scenes of equal sizes share one compilation."""
-    import dataclasses
-
     info = scene.info
     if info is None or (not info.name and not info.source and not info.warnings):
         return scene
@@ -83,7 +109,7 @@ def _for_jit(scene: Scene) -> Scene:
 
 
 def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int | None = None) -> Estimate:
-    """Render `scene` with `estimator` at `spp` samples per pixel.
+    """Render `scene` with `estimator` at `spp` samples per pixel, every CV fitted on all of them.
 
     Args:
       scene: from `jaxmcv.load_scene`.
@@ -95,10 +121,10 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
 
     Returns an `Estimate` with rgb (H, W, 3), variance (H, W, 3) (of the pixel estimate) and stats.
     """
-    check_render_args(scene, spp, tile)
+    check_render_args(scene, spp, tile, estimator)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
-    return _render(_for_jit(scene), estimator, key, spp, min(tile, W * H))
+    return _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H))
 
 
 def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None):
@@ -106,13 +132,11 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
 
     The returned function runs the compiled executable only, so timing it measures rendering alone.
     """
-    import time
-
-    check_render_args(scene, spp, tile)
+    check_render_args(scene, spp, tile, estimator)
     W, H = scene.resolution
-    tile = min(tile or default_tile(W * H, spp), W * H)
+    tile = min(int(tile or default_tile(W * H, spp)), W * H)
     t0 = time.perf_counter()
     scene = _for_jit(scene)
-    compiled = _render.lower(scene, estimator, jax.random.key(0), spp, tile).compile()
+    compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile).compile()
     seconds = time.perf_counter() - t0
     return (lambda key: compiled(scene, estimator, key)), seconds

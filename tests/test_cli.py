@@ -81,32 +81,6 @@ def test_render_writes_exr_png_json(capsys, tmp_path):
     assert out.with_suffix(".png").exists()
 
 
-def test_reference_resumes_from_its_checkpoint(capsys, tmp_path, monkeypatch):
-    out = tmp_path / "ref.exr"
-    argv = ["reference", "cornell-box", "--resolution", "6x6", "--spp", "256", "--out", str(out), "--quiet"]
-    import jaxmcv.progressive as prog
-
-    calls = {"n": 0}
-    original = prog.Accumulator.add
-
-    def interrupt_in_third(self, est):
-        original(self, est)
-        calls["n"] += 1
-        if calls["n"] == 3:  # the third pass is lost: its checkpoint was never written
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(prog.Accumulator, "add", interrupt_in_third)
-    with pytest.raises(KeyboardInterrupt):
-        main(argv)
-    assert not out.exists() and (tmp_path / "ref.exr.partial.npz").exists()
-    monkeypatch.setattr(prog.Accumulator, "add", original)
-    resumed = []
-    monkeypatch.setattr(prog.Accumulator, "add", lambda self, est: (resumed.append(1), original(self, est)))
-    assert main(argv) == 0
-    assert len(resumed) == 2  # 256 spp in passes of 64: two were done before the interruption
-    assert out.exists() and not (tmp_path / "ref.exr.partial.npz").exists()
-
-
 def test_stats_prints_table1_and_writes_the_cv_map(capsys, tmp_path):
     out = tmp_path / "cvs.exr"
     code, stdout, err = run(capsys, "stats", "cornell-box:lights=40", "--resolution", "6x6", "--json",

@@ -29,11 +29,12 @@ import pytest
 import jaxmcv
 from conftest import glossy_scene
 from jaxmcv.estimators._basis import features
-from jaxmcv.estimators._mcv import MCV, allocate
+from jaxmcv.estimators._regression import sgd_fit, sgd_fit_centred
+from jaxmcv.estimators._mcv import MCV, allocate, selection_cdf
 from jaxmcv.estimators._rmc import RMC, luminance
 from jaxmcv.integrand import light_contribution, primary, raster_positions
 from jaxmcv.render import render
-from jaxmcv.sampling import CLUSTER, DIM, pixel_samples
+from jaxmcv.sampling import CLUSTER, DIM, allocation_uniforms, pixel_samples, stream_seed
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
 
 SPP, KEYS = 32, 128
@@ -49,18 +50,18 @@ import json, jax
 jax.config.update("jax_enable_x64", True)
 import equinox as eqx, jax.numpy as jnp
 from jaxmcv.estimators._basis import features
-from jaxmcv.estimators._mcv import MCV, allocate
-from jaxmcv.sampling import CLUSTER, DIM
+from jaxmcv.estimators._mcv import MCV, allocate, selection_cdf
+from jaxmcv.sampling import DIM, allocation_uniforms, stream_seed
 out = {}
 m = MCV(solver="sgd", lr=0.05, min_samples_factor=1)
 keys = jax.random.split(jax.random.key(0), 8)
 def one(mm, V, key):
     u = jax.random.uniform(key, (32, DIM))
-    c, Ve = allocate(V, u[:, CLUSTER], "stratified")
+    cdf, _ = selection_cdf(V)
+    c = allocate(cdf, allocation_uniforms(stream_seed(jax.random.fold_in(key, 1)), 0, jnp.arange(32)))
     y = (1 + jnp.arange(4.0))[c] * 3 * u[:, 2] ** 2 * (1 + u[:, 3])
     phi = jax.vmap(features, in_axes=(None, 0))(mm.basis, u[:, jnp.array([2, 3, 4])])
-    z = jnp.zeros((32, 3))                                     # no emission, no emission CV
-    o, v, _ = mm.pixel(Ve, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi, z, z, z[0])
+    o, v, _ = mm.pixel(V, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi)   # no emission
     return jnp.sum(o) + jnp.sum(v)
 def loss(lr, V):
     return jnp.sum(jax.vmap(lambda k: one(eqx.tree_at(lambda e: e.lr, m, lr), V, k))(keys))
@@ -138,7 +139,7 @@ def exhaustive_values(scene, spp, key):
     this key and spp): (P, S, N, 3), and each sample's Le (P, S, 3). Adapted from test_render_mc."""
     W, H = scene.resolution
     pix = jnp.arange(W * H)
-    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), spp))(pix).reshape(-1, DIM)
+    u = jax.vmap(lambda p: pixel_samples(stream_seed(key), p, jnp.arange(spp)))(pix).reshape(-1, DIM)
     surf = primary(scene, raster_positions(jnp.repeat(pix, spp), u, W))
 
     def per_light(_, l):
@@ -224,6 +225,21 @@ def test_unbiased_crossfit_stratified(cornell, crossfit_runs, reference):
 
 
 @pytest.mark.slow
+def test_unbiased_crossfit_over_four_passes(cornell, reference):
+    """Cross-fitted LS rendered as the CLI renders, in passes (`render_passes`, 4 passes of SPP/4
+    spp, the fits over all SPP samples): the mean over 64 keys matches the exhaustive sum (3 SE
+    aggregate, 5 SE worst pixel-channel, `check_unbiased`)."""
+    from jaxmcv.progressive import render_passes
+
+    est = MCV(solver="ls", cross_fit=True, **STAT).prepare(cornell)
+    reps = [render_passes(cornell, est, key=jax.random.key(3000 + k), spp=SPP, pass_spp=SPP // 4, progress=False)
+            for k in range(64)]
+    assert all(r.passes == 4 and r.spp == SPP for r in reps)
+    assert sum(float(r.stats["fitted_clusters"].sum()) for r in reps) > 0
+    check_unbiased(np.stack([r.rgb.astype(np.float64) for r in reps]), reference, "cross-fit LS, 4 passes")
+
+
+@pytest.mark.slow
 def test_same_sample_bias_is_measured(cornell, reference, crossfit_runs):
     """The paper's same-sample fit (the default: one SGD pass at lr 0.01, stratified allocation):
     its bias is measured on the same keys as the (unbiased) cross-fit runs, so the paired difference
@@ -253,12 +269,13 @@ def _synthetic(m: MCV, V, F, S, key):
     """One synthetic pixel: clusters with known sums F_c, y = F_c · 3 u² (E = F_c) drawn by
     `allocate`; returns the luminance estimate."""
     u = jax.random.uniform(key, (S, DIM))
-    c, V_eff = allocate(V, u[:, CLUSTER], m.allocation)
+    cdf, _ = selection_cdf(V)
+    t = allocation_uniforms(stream_seed(jax.random.fold_in(key, 1)), 0, jnp.arange(S))
+    c = allocate(cdf, t if m.allocation == "stratified" else u[:, CLUSTER])
     y = F[c] * 3 * u[:, 2] ** 2
     phi = jax.vmap(features, in_axes=(None, 0))(m.basis, u[:, jnp.array([2, 3, 4])])
     rgb = y[:, None] * jnp.array([1.0, 1.0, 1.0])
-    z = jnp.zeros((S, 3))
-    out, var, _ = m.pixel(V_eff, c, y, rgb, phi, z, z, z[0])
+    out, var, _ = m.pixel(V, c, y, rgb, phi)
     return luminance(out), jnp.all(jnp.isfinite(var))
 
 
@@ -280,6 +297,7 @@ def test_emission_cv_unbiased_and_reduces_variance():
     rep points miss the disc)."""
     from jaxmcv.estimators._clusters import rep_offsets
     from jaxmcv.estimators._mcv import emission_cv, emission_estimate
+    from jaxmcv.estimators._moments import moments_init, moments_update
 
     exact = (2 * 0.47 + 5 * math.pi / 400) * np.array([1.0, 0.5, 0.25])
     Le_rep = _footprint_Le(jnp.asarray(rep_offsets(16), jnp.float32))
@@ -291,7 +309,10 @@ def test_emission_cv_unbiased_and_reduces_variance():
         g, G = emission_cv(Le_rep, u)
         if not use_cv:
             g, G = jnp.zeros_like(g), jnp.zeros_like(G)
-        return emission_estimate(Le, g, G, cross_fit)
+        even = jnp.arange(S) % 2 == 0
+        halves = jnp.stack([even, ~even]) if cross_fit else jnp.ones((1, S), bool)   # as MCV splits them
+        em = jax.vmap(lambda m: moments_update(moments_init(6), jnp.concatenate([Le, g], -1), m))(halves)
+        return emission_estimate(em, G)
 
     keys = jax.random.split(jax.random.key(17), R)
     out = {}
@@ -322,7 +343,7 @@ def test_kernel_unbiased_for_both_allocations():
     F = jnp.array([1.0, 1.0, 2.0, 3.0, 5.0, 8.0])
     truth = float(F.sum())
     keys = jax.random.split(jax.random.key(5), 4096)
-    # (At S = 1 both allocations coincide: t = ξ = u_0, and P(n_c >= 1) = V_c = π_c.)
+    # (At S = 1 every stratified cluster is in the Horvitz–Thompson form, and P(n_c >= 1) = V_c = π_c.)
     configs = (("stratified", True, 16), ("random", True, 16), ("stratified", True, 1), ("stratified", False, 16))
     models = [MCV(solver="ls", allocation=a, cross_fit=x, min_samples_factor=1) for a, x, _ in configs]
 
@@ -356,8 +377,9 @@ def test_sgd_started_at_the_mean_keeps_a_constant_exact():
     y = jnp.full((24,), 2.0)
     c = jnp.zeros((24,), jnp.int32)
     mask = jnp.ones((24,), bool)
-    mean_fit = MCV(min_samples_factor=1).fit(phi, y, c, 1, mask)
-    zero_fit = MCV(min_samples_factor=1, sgd_init="zero").fit(phi, y, c, 1, mask)
+    z = jnp.zeros((1,))
+    mean_fit, _, _ = sgd_fit_centred(phi, y, c, 1, 0.01, mask, jnp.zeros((1, 4)), z, z)   # sgd_init="mean"
+    zero_fit = sgd_fit(phi, y, c, 1, lr=0.01, mask=mask)                                  # sgd_init="zero"
     np.testing.assert_array_equal(np.asarray(mean_fit), [[2.0, 0.0, 0.0, 0.0]])
     assert float(jnp.abs(y - phi @ mean_fit[0]).max()) == 0.0
     assert 0.2 < float(zero_fit[0, 0]) < 1.2 and float(jnp.abs(zero_fit[0, 1:]).max()) > 1e-3
@@ -372,14 +394,12 @@ def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
     on the same samples (lit-plane: no emitter in view, so Le = 0)."""
     scene = jaxmcv.load_scene("lit-plane:lights=10000,seed=1", resolution=(4, 4))
     P, S = 16, 16
-    pixels = jnp.arange(P, dtype=jnp.int32)
-    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(jax.random.key(3), p), S))(pixels)
-    f = jax.jit(lambda sc, e, pix, uu: e.estimate(sc, pix, uu))
+    key = jax.random.key(3)
     # sgd_init="zero": RMC's SGD starts at 0 (Salaün's), MCV's default starts at the mean
     mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light", sgd_init="zero")
     rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree")
-    a, va, stats = f(scene, mcv, pixels, u)
-    b, vb, _ = f(scene, rmc, pixels, u)
+    ra, rb = render(scene, mcv, spp=S, key=key), render(scene, rmc, spp=S, key=key)   # the same samples
+    (a, va, stats), (b, vb) = (ra.rgb, ra.variance, ra.stats), (rb.rgb, rb.variance)
     assert np.all(np.asarray(stats["num_clusters"]) == 1) and np.asarray(stats["merged"]).all()
     assert np.asarray(stats["fitted_clusters"]).sum() == P
     assert np.all(np.isfinite(np.asarray(a))) and np.asarray(a).sum() > 0
@@ -396,10 +416,14 @@ def test_per_light_order0_is_stratified_mc(cornell, reference):
     est = render(cornell, MCV(order=0, per_light_max=64, emission_cv=False), spp=REF_SPP, key=key)
     F, Le = reference[3], reference[4]
     P, S, N, _ = F.shape
-    u = np.asarray(jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), S))(jnp.arange(P)))
+    t = np.asarray(jax.vmap(lambda p: allocation_uniforms(stream_seed(key), p, jnp.arange(S)))(jnp.arange(P)))
     hand = Le.mean(axis=1)
+    # S = 1024 = 2^10 samples stratify [0, 1) into 1024 intervals with one point each, so a light
+    # (width 1/N >= 2/S) always gets floor or ceil of S/N samples: its mean is the stratum's estimate.
+    assert S >= 2 * N
+    cdf = np.asarray(selection_cdf(jnp.full((N,), 1.0 / N))[0])   # the CDF the render inverts
     for p in range(P):
-        c = np.floor((np.arange(S) + u[p, 0, CLUSTER]) / S * N).astype(int)
+        c = np.minimum(np.searchsorted(cdf, t[p], side="right"), N - 1)
         for light in range(N):
             hand[p] += F[p, c == light, light].mean(axis=0)
     np.testing.assert_allclose(np.asarray(est.rgb).reshape(P, 3), hand, rtol=1e-4, atol=1e-6)

@@ -21,7 +21,7 @@ from jaxmcv.errors import RenderError
 from jaxmcv.estimators._mc import MC, mis_weight
 from jaxmcv.integrand import light_contribution, primary, raster_positions
 from jaxmcv.render import render
-from jaxmcv.sampling import DIM, pixel_samples
+from jaxmcv.sampling import DIM, pixel_samples, stream_seed
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
 
 RHO = 0.8
@@ -90,7 +90,7 @@ def exhaustive_reference(scene, spp, key):
     """Unbiased reference by summing F̂(x, l, y) over every light at every primary sample."""
     W, H = scene.resolution
     pix = jnp.arange(W * H)
-    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(key, p), spp))(pix).reshape(-1, DIM)
+    u = jax.vmap(lambda p: pixel_samples(stream_seed(key), p, jnp.arange(spp)))(pix).reshape(-1, DIM)
     surf = primary(scene, raster_positions(jnp.repeat(pix, spp), u, W))
     N = scene.num_lights
 

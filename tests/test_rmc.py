@@ -13,10 +13,8 @@ import pytest
 
 import jaxmcv
 from jaxmcv import MC, RMC
-from jaxmcv.estimators._mc import pixel_mean_and_variance
-from jaxmcv.sampling import pixel_samples
-
-P = 36
+P, SPP = 36, 64
+KEY = jax.random.key(0)
 
 
 @pytest.fixture(scope="module")
@@ -25,50 +23,46 @@ def scene():
 
 
 @pytest.fixture(scope="module")
-def data(scene):
-    """u (P, 64, DIM) and the MC sample values (P, 64, 3) of the same samples."""
-    u = jax.vmap(lambda p: pixel_samples(jax.random.fold_in(jax.random.key(0), p), 64))(jnp.arange(P))
-    values = jax.jit(lambda u: MC().sample_values(scene, jnp.arange(P), u))(u)
-    return u, values.reshape(P, 64, 3)
+def mc(scene):
+    """MC with the same light selection on the same samples (the same key and spp): (rgb, variance)."""
+    r = jaxmcv.render(scene, MC(), spp=SPP, key=KEY)
+    return np.asarray(r.rgb), np.asarray(r.variance)
 
 
-def rmc(est, u, values):
-    return jax.jit(jax.vmap(est.pixel))(u, values)
+def rmc(scene, est, spp=SPP):
+    r = jaxmcv.render(scene, est, spp=spp, key=KEY)
+    return np.asarray(r.rgb), np.asarray(r.variance)
 
 
-def test_order_0_is_mc(data):
-    u, values = data
-    mc, _ = pixel_mean_and_variance(values.reshape(-1, 3), P, 64)
+def test_order_0_is_mc(scene, mc):
     for solver in ("ls", "sgd"):
-        rgb, _ = rmc(RMC(order=0, solver=solver, passes=50, lr=0.5), u, values)
-        np.testing.assert_allclose(rgb, mc, rtol=2e-3, atol=1e-6)
+        rgb, _ = rmc(scene, RMC(order=0, solver=solver, passes=50, lr=0.5))
+        np.testing.assert_allclose(rgb, mc[0], rtol=2e-3, atol=1e-6)
 
 
-def test_orders_and_solvers_are_finite_and_close_to_mc(data):
-    u, values = data
-    mc, var = pixel_mean_and_variance(values.reshape(-1, 3), P, 64)
+def test_orders_and_solvers_are_finite_and_close_to_mc(scene, mc):
+    mc, var = mc
     for est in (RMC(order=1), RMC(order=3), RMC(order=1, solver="sgd"), RMC(order=1, alpha="optimal"),
-                RMC(order=2, basis_dims="full")):
-        rgb, v = rmc(est, u, values)
-        assert np.isfinite(rgb).all() and np.isfinite(v).all() and (np.asarray(v) >= 0).all()
-        # Same samples: the CV moves the image by at most a few of MC's standard errors.
-        assert np.abs(np.asarray(rgb) - np.asarray(mc)).sum() < 5 * np.sqrt(np.asarray(var)).sum()
+                RMC(order=2, basis_dims="full"), RMC(order=1, mis="power")):
+        rgb, v = rmc(scene, est)
+        assert np.isfinite(rgb).all() and np.isfinite(v).all() and (v >= 0).all()
+        # Same samples: the CV moves the image by at most a few of MC's standard errors (with MIS
+        # the sample values differ from MC's by the BSDF samples, still unbiased for the same image).
+        assert np.abs(rgb - mc).sum() < 5 * np.sqrt(var).sum()
 
 
-def test_one_sample_per_pixel_is_finite(data):
-    u, values = data
-    rgb, v = rmc(RMC(order=3), u[:, :1], values[:, :1])
+def test_one_sample_per_pixel_is_finite(scene):
+    rgb, v = rmc(scene, RMC(order=3), spp=1)
     assert np.isfinite(rgb).all() and np.isfinite(v).all()
 
 
-def test_gradients_match_finite_differences(data):
+def test_gradients_match_finite_differences(scene):
     """d(image mean)/d(alpha) and d/d(lr): the estimate is linear in alpha (Eq. 4), so a central
     difference with h = 0.05 is exact up to float32 rounding; in lr it is smooth, h = 1e-3."""
-    u, values = data
 
     @jax.jit
     def loss(alpha, lr):
-        return jax.vmap(RMC(order=1, solver="sgd", lr=lr, alpha=alpha).pixel)(u, values)[0].mean()
+        return jaxmcv.render(scene, RMC(order=1, solver="sgd", lr=lr, alpha=alpha), spp=SPP, key=KEY).rgb.mean()
 
     g_alpha, g_lr = jax.jit(jax.grad(loss, argnums=(0, 1)))(0.7, 0.05)
     fd_alpha = (loss(0.75, 0.05) - loss(0.65, 0.05)) / 0.1

@@ -17,6 +17,8 @@ from .. import bsdf as _bsdf
 from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
 from ..lights._select import SELECTORS, select, selection_pmf
 from ..sampling import LIGHT_CHOICE, SAMPLERS
+from ._base import Estimator
+from ._moments import moments_init, moments_update
 
 MIS_MODES = ("none", "balance", "power")
 
@@ -48,15 +50,18 @@ def light_pdf_at_hit(scene, bs, pmf_hit):
     return jnp.where(bs.light >= 0, p, 0.0)
 
 
-def pixel_mean_and_variance(values, P: int, S: int):
-    """values (P*S, 3) -> the per-pixel mean (P, 3) and the variance of that mean (P, 3)."""
-    v = values.reshape(P, S, 3)
-    mean = v.mean(axis=1)
-    var = jnp.sum((v - mean[:, None]) ** 2, axis=1) / max(S - 1, 1) / S
-    return mean, var
+def pixel_moments_init(P: int, D: int = 3, dtype=None):
+    """Empty `Moments` of D-vectors for P pixels (leading axis P)."""
+    return jax.vmap(lambda _: moments_init(D, dtype))(jnp.arange(P))
 
 
-class MC(eqx.Module):
+def pixel_moments_update(m, values, valid):
+    """m (P,) with values (P*S, D) added, valid (S,) marking the samples that count."""
+    P, S = m.n.shape[0], valid.shape[0]
+    return jax.vmap(moments_update, in_axes=(0, 0, None))(m, values.reshape(P, S, -1), valid)
+
+
+class MC(Estimator):
     """Plain MC with light selection `light_sampler` ("uniform", "power" or "tree").
 
     sampler: "independent" (default) or "stratified" (jaxmcv.sampling). mis: "none" (light
@@ -95,7 +100,12 @@ class MC(eqx.Module):
         w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, pmf_hit), self.mis)
         return surf.Le + ls.F * (inv_pmf * w_light)[:, None] + bs.F * w_bsdf[:, None]
 
-    def estimate(self, scene, pixels, u):
-        P, S, _ = u.shape
-        mean, var = pixel_mean_and_variance(self.sample_values(scene, pixels, u), P, S)
-        return mean, var, {}
+    def init(self, scene, pixels):
+        """State: the `Moments` of each pixel's sample values (P,)."""
+        return pixel_moments_init(pixels.shape[0])
+
+    def accumulate(self, scene, state, pixels, batch):
+        return pixel_moments_update(state, self.sample_values(scene, pixels, batch.u), batch.valid)
+
+    def finalize(self, scene, state, pixels):
+        return state.mean, jax.vmap(type(state).variance_of_mean)(state), {}

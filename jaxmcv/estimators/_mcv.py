@@ -112,12 +112,15 @@ from ..integrand import bsdf_contribution, light_contribution, primary, raster_p
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
+from ._base import Estimator
 from ._basis import Basis, features
-from ._mc import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, pixel_mean_and_variance
 from ._clusters import (max_clusters_bound, max_open, mixture_pmf, partition_from_opened, pixel_clusters,
                         rep_offsets)
-from ._regression import (DEFAULT_RIDGE, _per_cluster, _safe_div, _valid, crossfit_masks, cv_estimate, fit_ls,
-                          sgd_fit)
+from ._mc import (MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, pixel_moments_init,
+                  pixel_moments_update)
+from ._moments import Moments, moments_init, moments_merge, moments_update
+from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, solve_ls, stats_cv_estimate,
+                          stats_init, stats_residual_m2, stats_update)
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
 ALLOCATIONS = ("stratified", "random")
@@ -141,22 +144,19 @@ def _traced(v):
     return jnp.asarray(v, jnp.result_type(float))
 
 
-def allocate(V: Float[Array, " C"], u: Float[Array, " S"], allocation: str
-             ) -> tuple[Int[Array, " S"], Float[Array, " C"]]:
-    """One pixel's cluster per sample, and the selection probabilities actually used.
-
-    Returns (c (S,), V_eff (C,)), V_eff the widths of the float CDF (Σ = 1 exactly at its end).
-    """
-    S, C = u.shape[0], V.shape[0]
+def selection_cdf(V: Float[Array, " C"]) -> tuple[Float[Array, " C"], Float[Array, " C"]]:
+    """The CDF that allocation inverts (C,) and its widths V_eff (C,), the selection probabilities
+    actually used (Σ = 1 exactly at the CDF's end; trailing padding has width 0)."""
     cs = jnp.cumsum(V)
-    cdf = cs / jnp.where(cs[-1] > 0, cs[-1], 1.0)          # trailing padding: exactly 1
-    V_eff = jnp.diff(jnp.concatenate([jnp.zeros((1,), cdf.dtype), cdf]))
-    if allocation == "random":
-        t = u
-    else:
-        t = (jnp.arange(S, dtype=u.dtype) + u[0]) / S    # systematic: one ξ per pixel
-    c = jnp.clip(jnp.searchsorted(jax.lax.stop_gradient(cdf), t, side="right"), 0, C - 1)
-    return c.astype(jnp.int32), V_eff
+    total = jnp.where(cs[-1] > 0, cs[-1], 1.0)
+    cdf = jnp.where(cs >= total, 1.0, cs / total)   # exactly 1 from the last positive weight on,
+    return cdf, jnp.diff(jnp.concatenate([jnp.zeros((1,), cdf.dtype), cdf]))   # however XLA divides
+
+
+def allocate(cdf: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
+    """Each sample's cluster: the inverse CDF at its allocation uniform t (module doc, 3)."""
+    c = jnp.searchsorted(jax.lax.stop_gradient(cdf), t, side="right")
+    return jnp.clip(c, 0, cdf.shape[0] - 1).astype(jnp.int32)
 
 
 def _prob_any(V, S: int):
@@ -176,34 +176,27 @@ def emission_cv(Le_rep: Float[Array, "M 3"], jitter: Float[Array, "S 2"]
     return Le_rep[ij[:, 1] * k + ij[:, 0]], jnp.mean(Le_rep, axis=0)   # `rep_offsets` order
 
 
-def _emission_alpha(Le, Le_g, w):
-    """α = Cov(Le, g) / Var(g) over the samples weighted by w (S,) (all channels pooled), in [0, 1];
-    0 where g does not vary."""
-    n = jnp.maximum(jnp.sum(w), 1.0)
-    dg = Le_g - jnp.sum(w[:, None] * Le_g, axis=0) / n
-    dl = Le - jnp.sum(w[:, None] * Le, axis=0) / n
-    return jnp.clip(_safe_div(jnp.sum(w[:, None] * dl * dg), jnp.sum(w[:, None] * dg * dg)), 0.0, 1.0)
+def emission_estimate(em: Moments, Le_G: Float[Array, " 3"]) -> tuple[Float[Array, " 3"], Float[Array, " 3"]]:
+    """(α G + mean(Le − α g), its variance estimate: the residual's sample variance / N) from the
+    moments (H,) of x = [Le (3), g (3)] of H = 1 or 2 halves of the samples.
 
-
-def emission_estimate(Le: Float[Array, "S 3"], Le_g: Float[Array, "S 3"], Le_G: Float[Array, " 3"],
-                      cross_fit: bool = False) -> tuple[Float[Array, " 3"], Float[Array, " 3"]]:
-    """(α G + mean(Le − α g), its variance estimate: the residual's sample variance / S).
-
-    α (`_emission_alpha`, Eq. 5's Cov/Var, clipped to [0, 1]) matters: where emitters are smaller
-    than a sub-pixel cell, the cell centres' emission is a poor predictor and α = 1 added noise
-    (measured on cornell-box:lights=1494). Same-sample α (``cross_fit=False``) is biased by O(1/S);
-    with ``cross_fit`` the even samples use the α of the odd ones and vice versa, which is
-    unbiased for independent samples. Le_g = 0 gives the plain mean."""
-    S = Le.shape[0]
-    if cross_fit:
-        even = (jnp.arange(S) % 2 == 0).astype(Le.dtype)
-        a_even, a_odd = _emission_alpha(Le, Le_g, 1 - even), _emission_alpha(Le, Le_g, even)
-        alpha = jnp.where(even > 0, a_even, a_odd)                           # (S,)
-    else:
-        alpha = jnp.broadcast_to(_emission_alpha(Le, Le_g, jnp.ones((S,), Le.dtype)), (S,))
-    r = Le - alpha[:, None] * Le_g
-    mean = jnp.mean(r, axis=0)
-    return jnp.mean(alpha) * Le_G + mean, jnp.sum((r - mean) ** 2, axis=0) / max(S - 1, 1) / S
+    α = Cov(Le, g) / Var(g) (Eq. 5, all channels pooled), clipped to [0, 1], 0 where g does not
+    vary. It matters: where emitters are smaller than a sub-pixel cell, the cell centres' emission
+    is a poor predictor and α = 1 added noise (measured on cornell-box:lights=1494). With one half
+    α is the same-sample estimate (biased by O(1/N)); with two (cross_fit) each half is evaluated
+    with the other half's α, which is unbiased for independent samples. g = 0 gives the plain mean."""
+    M2 = em.M2
+    ch = jnp.arange(3)
+    cov, var_g, var_l = M2[:, ch, ch + 3], M2[:, ch + 3, ch + 3], M2[:, ch, ch]          # (H, 3)
+    alpha = jnp.clip(_safe_div(jnp.sum(cov, -1), jnp.sum(var_g, -1)), 0.0, 1.0)          # (H,)
+    a = alpha[::-1]                                               # half h uses the other half's α
+    r_h = em.mean[:, :3] - a[:, None] * em.mean[:, 3:]                                   # (H, 3)
+    m2_h = var_l - 2 * a[:, None] * cov + a[:, None] ** 2 * var_g
+    N = jnp.sum(em.n)
+    w = _safe_div(em.n, N)
+    mean_r = jnp.sum(w[:, None] * r_h, 0)
+    m2 = jnp.maximum(jnp.sum(m2_h, 0) + jnp.sum(em.n[:, None] * (r_h - mean_r) ** 2, 0), 0)
+    return jnp.sum(w * a) * Le_G + mean_r, _safe_div(m2, N * (N - 1))
 
 
 def _mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> Float[Array, " P"]:
@@ -212,7 +205,7 @@ def _mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> F
     return _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(dtype), nh)
 
 
-class MCV(eqx.Module):
+class MCV(Estimator):
     """Adaptive multiple control variates (module docstring).
 
     order: total degree of each cluster's polynomial (static, 0..6). solver: "sgd" (one pass,
@@ -374,60 +367,199 @@ class MCV(eqx.Module):
                             self.importance_power, self.floor, opened=opened)
         return cl, _mean_cut_size(hit, size, p.dtype)
 
-    def fit(self, phi, y, cluster, num_clusters: int, mask):
-        if self.solver == "ls":
-            return fit_ls(phi, y, cluster, num_clusters, mask, ridge=self.ridge, min_samples=self.min_samples)
-        c0 = None
-        if self.sgd_init == "mean":  # start at the cluster's mean: the constant, the rest 0
-            valid, cl = _valid(y.shape[0], num_clusters, cluster, mask)
-            _, (mean,) = _per_cluster(num_clusters, cl, valid, y)
-            c0 = jnp.zeros((num_clusters, phi.shape[1]), y.dtype).at[:, 0].set(mean)
-        return sgd_fit(phi, y, cluster, num_clusters, lr=self.lr, mask=mask, min_samples=self.min_samples,
-                       coeffs0=c0)
+    # -------------------------------------------------------------------------------- protocol
+    def num_halves(self) -> int:
+        return 2 if self.cross_fit else 1
 
-    def pixel(self, V_eff, c, y, rgb, phi, Le, Le_g, Le_G):
-        """One pixel: (rgb (3,), variance (3,), [fitted, empty] cluster counts (2,)) from its S
-        samples (module doc); Le_g (S, 3), Le_G (3,): the emission CV and its integral (0: none)."""
-        S, C = y.shape[0], V_eff.shape[0]
-        dt = y.dtype
-        seg = lambda x: jax.ops.segment_sum(x, c, num_segments=C)  # noqa: E731
-        n = seg(jnp.ones((S,), dt))
-        alpha, basis = self.alpha.astype(dt), self.basis
+    def init(self, scene, pixels):
+        """Per pixel: the clusters (key-independent: rep-point cuts, merge, weights, once per
+        render), their selection CDF, the rep points' emission, and empty statistics (module doc)."""
+        P, C = pixels.shape[0], self.num_slots(scene)
+        dtype = jnp.result_type(float)
+        rep = self.rep_raster(scene, pixels).astype(dtype)
+        state = {}
+        if self.per_light(scene):   # paper §5.2 case 1: V_i = 1/N, the light is the cluster
+            V = jnp.full((P, C), 1.0 / C, dtype)
+            state.update(num_clusters=jnp.full((P,), C, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
+                         mean_cut_size=jnp.zeros((P,), dtype))
+            if self.emission_cv:    # the rep points only for the emission CV
+                state["Le_rep"] = primary(scene, rep).Le.reshape(P, self.rep_points, 3)
+        else:
+            rs = primary(scene, rep)
+            cl, cut_size = self.clusters(scene, rs)
+            V = jnp.where(cl.nodes >= 0, cl.V, 0)   # padding exactly 0 (its rounding residue is not)
+            state.update(nodes=cl.nodes, num_clusters=cl.count, merged=cl.merged.astype(jnp.int32),
+                         mean_cut_size=cut_size)
+            if self.emission_cv:
+                state["Le_rep"] = rs.Le.reshape(P, self.rep_points, 3)
+        state.update(jax.vmap(self._empty_pixel)(V))
+        if self.mis != "none":
+            state["bsdf"] = pixel_moments_init(P)
+        return state
+
+    def _empty_pixel(self, V: Float[Array, " C"]) -> dict:
+        """One pixel's empty statistics for clusters of weights V (C,), and their selection CDF."""
+        C, K, H = V.shape[0], self.basis.num_coeffs, self.num_halves()
+        dtype = V.dtype
+        halves = lambda f: jax.vmap(lambda _: f())(jnp.arange(H))  # noqa: E731
+        cdf, V_eff = selection_cdf(V)
+        st = dict(cdf=cdf, V_eff=V_eff, stats=halves(lambda: stats_init(C, K, dtype)),
+                  rgb_sum=jnp.zeros((C, 3), dtype),
+                  emission=halves(lambda: moments_init(6 if self.emission_cv else 3, dtype)))
+        if self.solver == "sgd":
+            st.update(coeffs=jnp.zeros((H, C, K), dtype), sgd_n=jnp.zeros((H, C), dtype),
+                      sgd_sum=jnp.zeros((H, C), dtype))
+        return st
+
+    def pixel(self, V, c, y, rgb, phi, Le=None, index=None):
+        """One pixel's estimate from given samples, through the same kernels as a render (for
+        synthetic tests): V (C,) cluster weights, c (S,) each sample's cluster, y (S,) luminance,
+        rgb (S, 3), phi (S, K) features, Le (S, 3) camera-seen emission (default 0; its plain mean,
+        no emission CV), index (S,) the samples' global indices (default 0..S−1). Returns
+        (rgb (3,), variance (3,), [fitted, empty] (2,))."""
+        S = y.shape[0]
+        Le = jnp.zeros((S, 3), y.dtype) if Le is None else Le
+        index = jnp.arange(S, dtype=jnp.int32) if index is None else index
+        st = self._empty_pixel(jnp.asarray(V, y.dtype))
+        em = Le
+        if self.emission_cv:   # g = 0: α = 0, the plain mean
+            em = jnp.concatenate([Le, jnp.zeros_like(Le)], axis=-1)
+            st["Le_rep"] = jnp.zeros((self.rep_points, 3), y.dtype)
+        keys = ("stats", "rgb_sum", "emission") + (("coeffs", "sgd_n", "sgd_sum") if self.solver == "sgd" else ())
+        st.update(self._accumulate_pixel({k: st[k] for k in keys}, c, y, rgb, phi, em, index, jnp.ones((S,), bool)))
+        return self._finalize_pixel(st)
+
+    def accumulate(self, scene, state, pixels, batch):
+        """Add a batch: its samples' clusters, lights, values and features, then each pixel's
+        statistics (`_accumulate_pixel`)."""
+        u = batch.u
+        P, S, D = u.shape
+        uf = u.reshape(P * S, D)
+        surf = primary(scene, raster_positions(jnp.repeat(pixels, S), uf, scene.resolution[0]))
+        t = batch.t if self.allocation == "stratified" else u[:, :, CLUSTER]
+        c = jax.vmap(allocate)(state["cdf"], t)                                   # (P, S)
+        V_eff = state["V_eff"]
+        if self.per_light(scene):
+            light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
+        else:
+            node = jnp.take_along_axis(state["nodes"], c, axis=1).reshape(-1)
+            light, pmf = jax.vmap(lambda p, n, ul, k: tree_sample(scene.light_tree, p, n, ul, k))(
+                surf.p, surf.ns, uf[:, LIGHT_CHOICE], jnp.maximum(node, 0))
+        ls = light_contribution(scene, surf, light, uf)
+        inv = _safe_div(jnp.ones_like(pmf), pmf)
+        state = dict(state)
+        if self.mis != "none":   # module doc, 9
+            V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
+            inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
+            bs = bsdf_contribution(scene, surf, uf)
+            lb, pix = jnp.maximum(bs.light, 0), jnp.repeat(jnp.arange(P), S)
+            if self.per_light(scene):
+                p_hit = V_eff[pix, lb]
+            else:
+                p_hit = jax.vmap(functools.partial(mixture_pmf, scene.light_tree))(
+                    state["nodes"][pix], V_eff[pix], surf.p, surf.ns, lb)
+            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), self.mis)
+            state["bsdf"] = pixel_moments_update(state["bsdf"], bs.F * w_bsdf[:, None], batch.valid)
+        rgb = ls.F * inv[:, None]
+        y = luminance(rgb)
+        x = uf[:, jnp.asarray(BASIS_DIMS[self.basis_dims])]
+        phi = jax.vmap(features, in_axes=(None, 0))(self.basis, x)
+        shp = lambda a: a.reshape((P, S) + a.shape[1:])  # noqa: E731
+        if self.emission_cv:
+            Le_g, _ = jax.vmap(emission_cv)(state["Le_rep"], u[:, :, JITTER])
+            em = jnp.concatenate([shp(surf.Le), Le_g], axis=-1)                   # (P, S, 6)
+        else:
+            em = shp(surf.Le)
+        keys = ("stats", "rgb_sum", "emission") + (("coeffs", "sgd_n", "sgd_sum") if self.solver == "sgd" else ())
+        sub = {k: state[k] for k in keys}
+        sub = jax.vmap(self._accumulate_pixel, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+            sub, c, shp(y), shp(rgb), shp(phi), em, batch.index, batch.valid)
+        state.update(sub)
+        return state
+
+    def _accumulate_pixel(self, st, c, y, rgb, phi, em, index, valid):
+        """One pixel's statistics with its S samples added. Cross-fit halves: a sample's rank
+        among its cluster's samples over the whole stream, by parity (clusters' fits); its global
+        index, by parity (the emission CV)."""
+        C, H = st["rgb_sum"].shape[0], self.num_halves()
+        if H == 2:
+            n_before = jnp.sum(st["stats"].n, axis=0)                                    # (C,)
+            onehot = (c[:, None] == jnp.arange(C)) & valid[:, None]
+            rank = jnp.take_along_axis(jnp.cumsum(onehot, axis=0), c[:, None], axis=1)[:, 0] - 1
+            half = (n_before.astype(jnp.int32)[c] + rank) % 2
+            masks = jnp.stack([valid & (half == 0), valid & (half == 1)])
+            em_masks = jnp.stack([valid & (index % 2 == 0), valid & (index % 2 == 1)])
+        else:
+            masks = em_masks = valid[None]
+        out = dict(st)
+        out["stats"] = jax.vmap(lambda s, m: stats_update(s, phi, y, c, None, m))(st["stats"], masks)
+        out["rgb_sum"] = st["rgb_sum"] + jax.ops.segment_sum(jnp.where(valid[:, None], rgb, 0), c, num_segments=C)
+        out["emission"] = jax.vmap(lambda m, mk: moments_update(m, em, mk))(st["emission"], em_masks)
+        if self.solver == "sgd":
+            if self.sgd_init == "mean":
+                fit = lambda c0, n0, s0, m: sgd_fit_centred(phi, y, c, C, self.lr, m, c0, n0, s0)  # noqa: E731
+            else:   # the paper: plain SGD from zero, carried
+                fit = lambda c0, n0, s0, m: (sgd_fit(phi, y, c, C, lr=self.lr, mask=m, coeffs0=c0), n0, s0)  # noqa: E731
+            out["coeffs"], out["sgd_n"], out["sgd_sum"] = jax.vmap(fit)(st["coeffs"], st["sgd_n"], st["sgd_sum"], masks)
+        return out
+
+    def finalize(self, scene, state, pixels):
+        keys = ("stats", "rgb_sum", "emission", "V_eff") + (("coeffs",) if self.solver == "sgd" else ()) \
+            + (("Le_rep",) if self.emission_cv else ())
+        out, var, counts = jax.vmap(self._finalize_pixel)({k: state[k] for k in keys})
+        if self.mis != "none":   # the MIS-weighted BSDF samples: a plain mean
+            out = out + state["bsdf"].mean
+            var = var + jax.vmap(type(state["bsdf"]).variance_of_mean)(state["bsdf"])
+        stats = dict(num_clusters=state["num_clusters"], merged=state["merged"],
+                     mean_cut_size=state["mean_cut_size"], fitted_clusters=counts[:, 0],
+                     empty_clusters=counts[:, 1])
+        return out, var, stats
+
+    def _coefficients(self, stats, st):
+        """The fitted coefficients (H, C, K): LS from each half's statistics, or SGD's carried ones;
+        0 (the plain mean) where the half has fewer than ``min_samples`` samples."""
+        c = jax.vmap(lambda s: solve_ls(s, self.ridge))(stats) if self.solver == "ls" else st["coeffs"]
+        return jnp.where((stats.n >= self.min_samples)[..., None], c, 0)
+
+    def _finalize_pixel(self, st):
+        """One pixel: (rgb (3,), variance (3,), [fitted, empty] cluster counts (2,)) (module doc)."""
+        stats, V_eff = st["stats"], st["V_eff"]
+        dt = V_eff.dtype
+        em_all = st["emission"]
+        N = jnp.sum(em_all.n)                                             # the pixel's samples
+        n_h = stats.n                                                     # (H, C)
+        n = jnp.sum(n_h, axis=0)
+        alpha, coeffs = self.alpha.astype(dt), self._coefficients(stats, st)
         if self.allocation == "stratified":
-            cv_form = V_eff * S >= 1 + 8 * jnp.finfo(dt).eps * S
+            Q = jnp.exp2(jnp.floor(jnp.log2(jnp.maximum(N, 1))))          # 2^⌊log2 N⌋: a full net
+            cv_form = V_eff * Q >= 2 + 8 * jnp.finfo(dt).eps * Q
         else:
             cv_form = V_eff > 0
-        m = cv_form[c]
-        if self.cross_fit:
-            even, odd = crossfit_masks(c, C, S, m)
-            fit_m, eval_m = jnp.stack([even, odd]), jnp.stack([odd, even])   # the two halves, vmapped
-            coeffs = jax.vmap(lambda fm: self.fit(phi, y, c, C, fm))(fit_m)            # (2, C, K)
-            n_eval = jax.vmap(lambda em: seg(em.astype(dt)))(eval_m)                  # (2, C)
-            n_fit = n_eval[::-1]
-            est_h = jax.vmap(lambda cf, em: cv_estimate(cf, basis, phi, y, alpha, c, em))(coeffs, eval_m)
-            est = _safe_div(jnp.sum(n_eval * est_h, axis=0), n)   # weighted by the halves' counts
-            g_h = jnp.sum(coeffs[:, c] * phi[None], -1)                                # (2, S)
-            g = jnp.where(eval_m[0], g_h[0], jnp.where(eval_m[1], g_h[1], 0.0))
-            fitted = cv_form & jnp.any((n_fit >= max(self.min_samples, 1)) & (n_eval > 0), axis=0)
+        if self.cross_fit:   # half h evaluated with the other half's fit
+            other = coeffs[::-1]
+            est_h = jax.vmap(lambda s, cf: stats_cv_estimate(s, cf, alpha))(stats, other)         # (H, C)
+            est = _safe_div(jnp.sum(n_h * est_h, axis=0), n)
+            m2_h = jax.vmap(lambda s, cf: stats_residual_m2(s, cf, alpha))(stats, other)
+            r_h = stats.mean_y - alpha * jnp.sum(other * stats.mean_phi, -1)                      # (H, C)
+            m2 = jnp.sum(m2_h, 0) + _safe_div(n_h[0] * n_h[1], n) * (r_h[1] - r_h[0]) ** 2
+            fitted = cv_form & jnp.any((n_h[::-1] >= max(self.min_samples, 1)) & (n_h > 0), axis=0)
         else:
-            coeffs = self.fit(phi, y, c, C, m)
-            est = cv_estimate(coeffs, basis, phi, y, alpha, c, m)
-            g = jnp.sum(coeffs[c] * phi, -1)
+            s0 = jax.tree_util.tree_map(lambda a: a[0], stats)
+            est = stats_cv_estimate(s0, coeffs[0], alpha)
+            m2 = stats_residual_m2(s0, coeffs[0], alpha)
             fitted = cv_form & (n >= max(self.min_samples, 1))
-        # residual variance per cluster (ddof 1)
-        r = y - alpha * g
-        r_mean = _safe_div(seg(r), n)
-        s2 = _safe_div(seg((r - r_mean[c]) ** 2), n - 1)
-        sum_y, sum_rgb = seg(y), seg(rgb)
+        s2 = _safe_div(m2, n - 1)                                          # residual variance, ddof 1
+        sum_y, sum_y2 = jnp.sum(stats.sum_y, 0), jnp.sum(stats.sum_y2, 0)
+        sum_rgb = st["rgb_sum"]
         mean_rgb = _safe_div(sum_rgb, n[:, None])
         if self.allocation == "stratified":
-            pi = V_eff * S
+            pi = V_eff * N
             F = jnp.where(cv_form, est, _safe_div(sum_y, pi))
             plain = jnp.where(cv_form[:, None], mean_rgb, _safe_div(sum_rgb, pi[:, None]))
-            var = jnp.where(cv_form, _safe_div(s2, pi),                           # Eq. 10, n_c = S V_c
-                            _safe_div(seg(y * y) * jnp.maximum(1 - pi, 0.0), pi * pi))
+            var = jnp.where(cv_form, _safe_div(s2, pi),                           # Eq. 10, n_c = N V_c
+                            _safe_div(sum_y2 * jnp.maximum(1 - pi, 0.0), pi * pi))
         else:
-            P = _prob_any(V_eff, S)
+            P = _prob_any(V_eff, N)
             got = n >= 1
             F = jnp.where(got, _safe_div(est, P), 0.0)
             plain = jnp.where(got[:, None], _safe_div(mean_rgb, P[:, None]), 0.0)
@@ -438,69 +570,14 @@ class MCV(eqx.Module):
         ok = Yp > jnp.finfo(dt).tiny
         ratio = jnp.where(ok, plain / jnp.where(ok, Yp, 1.0), 0.0)
         light = jnp.where(ok, ratio * Y_est, plain)
-        Le_mean, var_Le = emission_estimate(Le, Le_g, Le_G, self.cross_fit)
+        if self.emission_cv:
+            Le_mean, var_Le = emission_estimate(em_all, jnp.mean(st["Le_rep"], axis=0))
+        else:
+            m = moments_merge(*[jax.tree_util.tree_map(lambda a: a[h], em_all) for h in range(self.num_halves())]) \
+                if self.cross_fit else jax.tree_util.tree_map(lambda a: a[0], em_all)
+            Le_mean, var_Le = m.mean, m.variance_of_mean()
         counts = jnp.stack([jnp.sum(fitted), jnp.sum((V_eff > 0) & (n == 0))]).astype(jnp.int32)
         return light + Le_mean, var_Y * ratio ** 2 + var_Le, counts
-
-    def estimate(self, scene, pixels, u):
-        """The estimator protocol (jaxmcv.render): (rgb (P, 3), variance (P, 3), stats {name: (P,)})."""
-        P, S, D = u.shape
-        N = scene.num_lights
-        uf = u.reshape(P * S, D)
-        raster = raster_positions(jnp.repeat(pixels, S), uf, scene.resolution[0])
-        M = self.rep_points
-        rep = self.rep_raster(scene, pixels).astype(raster.dtype)
-        if self.per_light(scene):   # paper §5.2 case 1: V_i = 1/N, the light is the cluster
-            if self.emission_cv:    # the rep points only for the emission CV
-                both = primary(scene, jnp.concatenate([raster, rep]))
-                surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
-                Le_rep = both.Le[P * S:]
-            else:
-                surf = primary(scene, raster)
-            V = jnp.full((P, N), 1.0 / N, uf.dtype)
-            c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(V, u[:, :, CLUSTER])
-            light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
-            stats = dict(num_clusters=jnp.full((P,), N, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
-                         mean_cut_size=jnp.zeros((P,), uf.dtype))
-        else:  # one wavefront for the samples and the rep points (one tracer in the program)
-            both = primary(scene, jnp.concatenate([raster, rep]))
-            surf = jax.tree_util.tree_map(lambda a: a[:P * S], both)
-            rs = jax.tree_util.tree_map(lambda a: a[P * S:], both)
-            Le_rep = rs.Le
-            cl, cut_size = self.clusters(scene, rs)
-            c, V_eff = jax.vmap(lambda v, uc: allocate(v, uc, self.allocation))(cl.V, u[:, :, CLUSTER])
-            node = jnp.take_along_axis(cl.nodes, c, axis=1).reshape(-1)
-            light, pmf = jax.vmap(lambda p, n, ul, k: tree_sample(scene.light_tree, p, n, ul, k))(
-                surf.p, surf.ns, uf[:, LIGHT_CHOICE], jnp.maximum(node, 0))
-            stats = dict(num_clusters=cl.count, merged=cl.merged.astype(jnp.int32), mean_cut_size=cut_size)
-        ls = light_contribution(scene, surf, light, uf)
-        inv = _safe_div(jnp.ones_like(pmf), pmf)
-        if self.mis != "none":   # module doc, 9
-            V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
-            inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
-            bs = bsdf_contribution(scene, surf, uf)
-            lb, pix = jnp.maximum(bs.light, 0), jnp.repeat(jnp.arange(P), S)
-            if self.per_light(scene):
-                p_hit = V_eff[pix, lb]
-            else:
-                p_hit = jax.vmap(functools.partial(mixture_pmf, scene.light_tree))(
-                    cl.nodes[pix], V_eff[pix], surf.p, surf.ns, lb)
-            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), self.mis)
-            bsdf_mean, bsdf_var = pixel_mean_and_variance(bs.F * w_bsdf[:, None], P, S)
-        rgb = ls.F * inv[:, None]
-        y = luminance(rgb)
-        x = uf[:, jnp.asarray(BASIS_DIMS[self.basis_dims])]
-        phi = jax.vmap(features, in_axes=(None, 0))(self.basis, x)
-        shp = lambda a: a.reshape((P, S) + a.shape[1:])  # noqa: E731
-        if self.emission_cv:
-            Le_g, Le_G = jax.vmap(emission_cv)(Le_rep.reshape(P, M, 3), u[:, :, JITTER])
-        else:
-            Le_g, Le_G = jnp.zeros((P, S, 3), y.dtype), jnp.zeros((P, 3), y.dtype)
-        out, var, counts = jax.vmap(self.pixel)(V_eff, c, shp(y), shp(rgb), shp(phi), shp(surf.Le), Le_g, Le_G)
-        stats["fitted_clusters"], stats["empty_clusters"] = counts[:, 0], counts[:, 1]
-        if self.mis != "none":
-            out, var = out + bsdf_mean, var + bsdf_var
-        return out, var, stats
 
 
 @functools.partial(jax.jit, static_argnames=("tile",))

@@ -43,7 +43,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._basis import Basis, integral
 
 __all__ = ["Stats", "stats_init", "stats_update", "stats_merge", "solve_ls", "fit_mask", "fit_ls",
-           "sgd_fit", "cv_estimate", "optimal_alpha", "stats_mean", "stats_cv_estimate",
+           "sgd_fit", "sgd_fit_centred", "stats_residual_m2", "cv_estimate", "optimal_alpha", "stats_mean", "stats_cv_estimate",
            "stats_optimal_alpha", "crossfit_masks", "crossfit_estimate", "DEFAULT_RIDGE"]
 
 DEFAULT_RIDGE = 1e-4
@@ -289,6 +289,51 @@ def _sgd_per_sample(opt, phi, y, cl, valid, c0, passes):
     return jax.lax.scan(one_pass, c0, None, length=passes)[0]
 
 
+@functools.partial(jax.jit, static_argnames=("num_clusters",))
+def sgd_fit_centred(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array, " n"],
+                    num_clusters: int, lr: float | Float[ArrayLike, ""], mask: Bool[Array, " n"],
+                    coeffs0: Float[Array, "C K"], n0: Float[Array, " C"], sum0: Float[Array, " C"]
+                    ) -> tuple[Float[Array, "C K"], Float[Array, " C"], Float[Array, " C"]]:
+    """One SGD pass, batch 1, in stream order, with the intercept held at the running mean.
+
+    For the k-th sample of a cluster (k counted over the whole stream: n0 samples came before),
+    c_0 = ȳ_k, the mean of the cluster's first k samples, and the other coefficients take one
+    optax.sgd step on ½(c·φ_k − y_k)². ȳ_k is the SGD step on c_0 with step size 1/k, the
+    best-conditioned start a one-pass fit can have and a function of the stream alone, so a stream
+    continued batch by batch (coeffs0, n0, sum0 carried) gives the same coefficients as one pass.
+    Returns (coefficients (C, K), count (C,), running sum of y (C,)).
+    """
+    n, K = phi.shape
+    C = num_clusters
+    dtype = jnp.result_type(phi, y)
+    valid, cl = _valid(n, C, cluster, mask)
+    opt = optax.sgd(lr)
+    order = jnp.argsort(cl, stable=True)
+    phi_s, y_s, cl_s, v_s = phi[order].astype(dtype), y[order].astype(dtype), cl[order], valid[order]
+    first = jnp.concatenate([jnp.ones((1,), bool), cl_s[1:] != cl_s[:-1]])
+    last = jax.ops.segment_max(jnp.arange(n), cl_s, num_segments=C)
+    loss = lambda w, phi_i, y_i: 0.5 * (w @ phi_i - y_i) ** 2  # noqa: E731
+
+    def step(carry, x):
+        w, k, s = carry
+        phi_i, y_i, first_i, v_i, w0, k0, s0 = x
+        w, k, s = (jnp.where(first_i, w0, w), jnp.where(first_i, k0, k), jnp.where(first_i, s0, s))
+        k1, s1 = k + 1, s + y_i
+        w1 = w.at[0].set(s1 / k1)                                 # c_0 = ȳ_k
+        g = jax.grad(loss)(w1, phi_i, y_i).at[0].set(0)          # the slopes only
+        updates, _ = opt.update(g, opt.init(w1), w1)
+        w1 = optax.apply_updates(w1, updates)
+        w, k, s = jnp.where(v_i, w1, w), jnp.where(v_i, k1, k), jnp.where(v_i, s1, s)
+        return (w, k, s), (w, k, s)
+
+    x = (phi_s, y_s, first, v_s, coeffs0.astype(dtype)[cl_s], n0.astype(dtype)[cl_s], sum0.astype(dtype)[cl_s])
+    z = jnp.zeros((), dtype)
+    _, (ws, ks, ss) = jax.lax.scan(step, (jnp.zeros((K,), dtype), z, z), x)
+    has = (last >= 0)
+    j = jnp.maximum(last, 0)
+    return (jnp.where(has[:, None], ws[j], coeffs0), jnp.where(has, ks[j], n0), jnp.where(has, ss[j], sum0))
+
+
 def _sgd_batched(opt, phi, y, cl, valid, c0, passes, B):
     """Batches of B consecutive samples (tail padded and masked); each step averages each cluster's
     loss over its own samples in the batch."""
@@ -392,6 +437,17 @@ def stats_optimal_alpha(stats: Stats, coeffs: Float[Array, "C K"]) -> Float[Arra
     var = _safe_div(jnp.einsum("ck,ckl,cl->c", c, stats.M_phiphi[:, 1:, 1:], c), W)
     cov = _safe_div(jnp.sum(c * stats.M_phiy[:, 1:], -1), W)
     return _alpha(cov, var, jnp.sum(c * stats.mean_phi[:, 1:], -1) ** 2)
+
+
+@jax.jit
+def stats_residual_m2(stats: Stats, coeffs: Float[Array, "C K"], alpha: Float[ArrayLike, "*C"] = 1.0
+                      ) -> Float[Array, " C"]:
+    """Σ (r − r̄)² over each cluster's samples, r = y − α c·φ, from the centred moments:
+    M_yy − 2α c·M_φy + α² cᵀ M_φφ c (clipped at 0 against rounding)."""
+    alpha = jnp.broadcast_to(jnp.asarray(alpha, coeffs.dtype), coeffs.shape[:1])
+    quad = jnp.einsum("ck,ckl,cl->c", coeffs, stats.M_phiphi, coeffs)
+    m2 = stats.M_yy - 2 * alpha * jnp.sum(coeffs * stats.M_phiy, -1) + alpha ** 2 * quad
+    return jnp.maximum(m2, 0)
 
 
 @functools.partial(jax.jit, static_argnames=("num_clusters", "n"))

@@ -19,9 +19,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
+from ._base import Estimator
 from ._basis import Basis, features
 from ._mc import MC
-from ._regression import DEFAULT_RIDGE, cv_estimate, fit_ls, optimal_alpha, sgd_fit
+from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, solve_ls, stats_cv_estimate, stats_init,
+                          stats_optimal_alpha, stats_residual_m2, stats_update)
 
 # Named groups of primary-sample dimensions a basis may span.
 BASIS_DIMS = {
@@ -45,15 +47,17 @@ def rgb_from_luminance(mean_rgb, Y_est):
     return jnp.where(ok[..., None], mean_rgb * (Y_est / jnp.where(ok, Y, 1.0))[..., None], mean_rgb)
 
 
-class RMC(eqx.Module):
-    """One polynomial CV per pixel (Salaün et al. 2022).
+class RMC(Estimator):
+    """One polynomial CV per pixel (Salaün et al. 2022), fitted on all of the pixel's samples.
 
     order: polynomial total degree (static). basis_dims: "salaun" (2-D, default), "light" (3-D)
-    or "full" (5-D, with the sub-pixel jitter). solver: "ls" (direct, ridge `ridge`) or "sgd"
-    (optax SGD, learning rate `lr`, `passes` over the samples in batches of `batch_size`; the paper
-    uses one pass at lr 0.01 from zero coefficients). alpha: a number (Salaün's default 1; traced,
-    differentiable) or "optimal" (Cov/Var from the same samples). light_sampler and sampler as
-    for `MC`.
+    or "full" (5-D, with the sub-pixel jitter). solver: "ls" (direct, ridge `ridge`, from the
+    streamed statistics of every sample) or "sgd" (optax SGD in stream order, learning rate `lr`,
+    batches of `batch_size`, from zero coefficients as in the paper, carried from pass to pass;
+    `passes` > 1 repeats the epoch over the samples of one `accumulate`, so it needs the render in
+    one call). alpha: a number (Salaün's default 1; traced, differentiable) or "optimal" (Cov/Var
+    from the same samples). light_sampler, sampler and mis as for `MC` (with MIS the CV is fitted
+    to the MIS-combined sample value).
     """
 
     lr: Float[Array, ""]
@@ -67,10 +71,11 @@ class RMC(eqx.Module):
     ridge: float = eqx.field(static=True)
     light_sampler: str = eqx.field(static=True)
     sampler: str = eqx.field(static=True)
+    mis: str = eqx.field(static=True)
 
     def __init__(self, order: int = 1, basis_dims: str = "salaun", solver: str = "ls", lr=0.01, passes: int = 1,
                  batch_size: int = 1, alpha=1.0, ridge: float = DEFAULT_RIDGE, light_sampler: str = "power",
-                 sampler: str = "independent"):
+                 sampler: str = "independent", mis: str = "none"):
         if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 6:
             raise ValueError(f"order={order!r}; expected an integer 0..6")
         if basis_dims not in BASIS_DIMS:
@@ -82,44 +87,62 @@ class RMC(eqx.Module):
                 raise ValueError(f"{name}={v!r}; expected a positive integer")
         if isinstance(alpha, str) and alpha != "optimal":
             raise ValueError(f"alpha={alpha!r}; expected a number or 'optimal'")
-        MC(light_sampler=light_sampler, sampler=sampler)  # validates both names
+        MC(light_sampler=light_sampler, sampler=sampler, mis=mis)  # validates the three names
         self.order, self.basis_dims, self.solver = order, basis_dims, solver
         self.passes, self.batch_size, self.ridge = passes, batch_size, float(ridge)
         self.alpha_mode = "optimal" if isinstance(alpha, str) else "fixed"
         self.alpha = jnp.asarray(1.0 if isinstance(alpha, str) else alpha, jnp.float32)
         self.lr = jnp.asarray(lr, jnp.float32)
-        self.light_sampler, self.sampler = light_sampler, sampler
+        self.light_sampler, self.sampler, self.mis = light_sampler, sampler, mis
 
     @property
     def basis(self) -> Basis:
         return Basis(len(BASIS_DIMS[self.basis_dims]), self.order)
 
-    def fit(self, phi, Y):
-        """Coefficients (1, K) for one pixel's features (S, K) and luminances (S,)."""
-        cluster = jnp.zeros(Y.shape, jnp.int32)
-        if self.solver == "ls":
-            return fit_ls(phi, Y, cluster, 1, ridge=self.ridge)
-        return sgd_fit(phi, Y, cluster, 1, lr=self.lr, passes=self.passes, batch_size=self.batch_size)
+    @property
+    def stream_block(self) -> int:
+        return self.batch_size if self.solver == "sgd" else 1
 
-    def pixel(self, u, values):
-        """One pixel: u (S, DIM), MC values (S, 3) -> (rgb (3,), variance (3,))."""
-        basis = self.basis
-        x = u[:, jnp.array(BASIS_DIMS[self.basis_dims])]
-        phi = jax.vmap(features, in_axes=(None, 0))(basis, x)
+    @property
+    def passes_ok(self) -> bool:
+        return self.solver == "ls" or self.passes == 1
+
+    def init(self, scene, pixels):
+        """State per pixel: `Stats` of (φ, Y) (one cluster), Σ rgb, and the SGD coefficients."""
+        P, K = pixels.shape[0], self.basis.num_coeffs
+        dtype = jnp.result_type(float)
+        stats = jax.vmap(lambda _: stats_init(1, K, dtype))(jnp.arange(P))
+        return dict(stats=stats, rgb_sum=jnp.zeros((P, 3), dtype), coeffs=jnp.zeros((P, 1, K), dtype))
+
+    def accumulate(self, scene, state, pixels, batch):
+        P, S, _ = batch.u.shape
+        values = MC(light_sampler=self.light_sampler, sampler=self.sampler, mis=self.mis).sample_values(
+            scene, pixels, batch.u).reshape(P, S, 3)
+        x = batch.u[:, :, jnp.array(BASIS_DIMS[self.basis_dims])]
+        phi = jax.vmap(jax.vmap(features, in_axes=(None, 0)), in_axes=(None, 0))(self.basis, x)
         Y = luminance(values)
-        c = self.fit(phi, Y)
-        alpha = optimal_alpha(c, phi, Y) if self.alpha_mode == "optimal" else self.alpha
-        est = cv_estimate(c, basis, phi, Y, alpha)[0]
-        resid = Y - jnp.reshape(alpha, ()) * (phi @ c[0])
-        S = Y.shape[0]
-        var_Y = jnp.var(resid) * S / max(S - 1, 1) / S
-        mean_rgb = values.mean(axis=0)
+        valid = jnp.broadcast_to(batch.valid, (P, S))
+        stats = jax.vmap(lambda st, f, y, m: stats_update(st, f, y, None, None, m))(state["stats"], phi, Y, valid)
+        rgb_sum = state["rgb_sum"] + jnp.sum(jnp.where(valid[..., None], values, 0), axis=1)
+        coeffs = state["coeffs"]
+        if self.solver == "sgd":
+            coeffs = jax.vmap(lambda f, y, m, c0: sgd_fit(f, y, None, 1, lr=self.lr, passes=self.passes,
+                                                          batch_size=self.batch_size, mask=m, coeffs0=c0))(
+                phi, Y, valid, coeffs)
+        return dict(stats=stats, rgb_sum=rgb_sum, coeffs=coeffs)
+
+    def finalize(self, scene, state, pixels):
+        rgb, var = jax.vmap(self._pixel)(state["stats"], state["rgb_sum"], state["coeffs"])
+        return rgb, var, {}
+
+    def _pixel(self, stats, rgb_sum, coeffs):
+        """One pixel: (rgb (3,), variance (3,)) from its statistics (Eq. 4, paper §6)."""
+        c = solve_ls(stats, self.ridge) if self.solver == "ls" else coeffs
+        alpha = stats_optimal_alpha(stats, c) if self.alpha_mode == "optimal" else self.alpha
+        est = stats_cv_estimate(stats, c, alpha)[0]
+        n = stats.n[0]
+        var_Y = _safe_div(stats_residual_m2(stats, c, alpha)[0], n * (n - 1))
+        mean_rgb = _safe_div(rgb_sum, n)
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
         ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), Y_EPSILON)
         return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2
-
-    def estimate(self, scene, pixels, u):
-        P, S, _ = u.shape
-        values = MC(light_sampler=self.light_sampler, sampler=self.sampler).sample_values(scene, pixels, u)
-        rgb, var = jax.vmap(self.pixel)(u, values.reshape(P, S, 3))
-        return rgb, var, {}

@@ -1,0 +1,73 @@
+"""The estimator protocol: `init` / `accumulate` / `finalize` over one stream of samples.
+
+A render of N samples per pixel is, per tile of P pixels,
+
+    state = est.init(scene, pixels)                      # key-independent work (MCV: its clusters)
+    state = est.accumulate(scene, state, pixels, batch)  # any number of times, batches in any split
+    rgb, variance, stats = est.finalize(scene, state, pixels)
+
+`state` is a pytree of arrays with a leading P axis (the per-pixel sufficient statistics of
+every sample so far; `jaxmcv.rendering` keeps it per image between passes and in checkpoints).
+A batch holds samples [i0, i0 + S) of each pixel's one stream (`jaxmcv.sampling`), so P passes of
+N/P samples and one call of N give the same state up to float rounding, and the fits in
+`finalize` see all N samples whatever the passes. Every method is a pure function of its
+arguments, traced under `jit` (`render` runs all three in one program; `render_passes` compiles
+`accumulate` once and calls it per pass).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+from jaxtyping import Array, Bool, Float, Int, PyTree
+
+
+class Batch(eqx.Module):
+    """Samples [i0, i0 + S) of P pixels' streams.
+
+    u (P, S, DIM): the primary samples (`jaxmcv.sampling`); t (P, S): the progressive stratified
+    1-D stream for cluster allocation (`sampling.allocation_uniforms`); index (S,): the global
+    sample indices; valid (S,): False for padding past the requested sample count."""
+
+    u: Float[Array, "P S DIM"]
+    t: Float[Array, "P S"]
+    index: Int[Array, " S"]
+    valid: Bool[Array, " S"]
+
+
+class Estimator(eqx.Module):
+    """An estimator of the pixel radiance (module doc for the protocol).
+
+    Subclasses declare ``sampler`` ("independent" or "stratified"; a static field) and implement
+    `init`, `accumulate` and `finalize`. `prepare(scene)` returns the estimator resolved for a
+    scene (default: itself)."""
+
+    sampler: eqx.AbstractVar[str]
+
+    def prepare(self, scene) -> "Estimator":
+        return self
+
+    @property
+    def stream_block(self) -> int:
+        """Passes must hold a multiple of this many samples (e.g. an SGD's batch size)."""
+        return 1
+
+    @property
+    def passes_ok(self) -> bool:
+        """Whether the estimate can be accumulated over several passes (False for a fit that
+        needs all samples at once)."""
+        return True
+
+    @abc.abstractmethod
+    def init(self, scene, pixels: Int[Array, " P"]) -> PyTree:
+        """The empty state of P pixels (and any key-independent per-pixel work)."""
+
+    @abc.abstractmethod
+    def accumulate(self, scene, state: PyTree, pixels: Int[Array, " P"], batch: Batch) -> PyTree:
+        """The state with the valid samples of `batch` added."""
+
+    @abc.abstractmethod
+    def finalize(self, scene, state: PyTree, pixels: Int[Array, " P"]
+                 ) -> tuple[Float[Array, "P 3"], Float[Array, "P 3"], dict]:
+        """(rgb (P, 3), variance of the estimate (P, 3), stats {name: (P,)})."""

@@ -1,0 +1,192 @@
+"""Renders in passes (jaxmcv.progressive): the fits see every sample whatever the passes, any
+sample count works, and a killed render resumes to the bit-identical image.
+
+Oracles: one `jaxmcv.render` call of N samples (the same stream of samples, the state
+accumulated in one go) for P passes of N/P; an uninterrupted CLI run for a killed and resumed
+one (subprocesses, SIGKILL)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import jaxmcv
+from jaxmcv import io
+from jaxmcv.cli import main
+from jaxmcv.errors import RenderError
+from jaxmcv.progressive import Passes, pass_schedule, render_passes
+
+N = 48  # samples per pixel: 3 passes of 16; with 20 per pass the last pass is masked (8 of 20 valid)
+
+
+@pytest.fixture(scope="module")
+def many():
+    return jaxmcv.load_scene("cornell-box:lights=40,seed=5", resolution=(4, 4))
+
+
+@pytest.fixture(scope="module")
+def few():
+    return jaxmcv.load_scene("cornell-box:lights=4,seed=1", resolution=(4, 4))
+
+
+CONFIGS = {
+    "mc tree": (lambda: jaxmcv.MC(light_sampler="tree"), "many"),
+    "rmc ls": (lambda: jaxmcv.RMC(order=1), "few"),
+    "rmc sgd mis": (lambda: jaxmcv.RMC(order=1, solver="sgd", lr=0.05, mis="balance"), "few"),
+    "mcv sgd": (lambda: jaxmcv.MCV(min_samples_factor=1), "many"),
+    "mcv ls cross-fit random strat.": (lambda: jaxmcv.MCV(solver="ls", cross_fit=True, allocation="random",
+                                                          sampler="stratified", min_samples_factor=1), "many"),
+    "mcv per-light sgd cross-fit mis": (lambda: jaxmcv.MCV(cross_fit=True, mis="power", lr=0.05,
+                                                           min_samples_factor=1), "few"),
+    "mcv sgd zero, no emission cv": (lambda: jaxmcv.MCV(sgd_init="zero", emission_cv=False, lr=0.05,
+                                                        min_samples_factor=1), "many"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_passes_give_the_one_call_image(name, many, few):
+    """P passes of N/P samples give the image, variance and stats of one N-sample call (3 passes
+    of 16, and passes of 20 with the last one masked). Tolerance: float32 rounding of the
+    statistics merged in another grouping (Chan's pairwise update), 2e-5 relative to the image's
+    largest value, 1e-4 for the variance; SGD and the counts are the same operations in the same
+    order. At least one CV is fitted, so the test covers the fits."""
+    make, which = CONFIGS[name]
+    scene = {"many": many, "few": few}[which]
+    est = make().prepare(scene)
+    key = jax.random.key(7)
+    one = jaxmcv.render(scene, est, spp=N, key=key)
+    rgb, var = np.asarray(one.rgb), np.asarray(one.variance)
+    assert np.isfinite(rgb).all() and rgb.max() > 0
+    if "fitted_clusters" in one.stats:
+        assert np.asarray(one.stats["fitted_clusters"]).sum() > 0
+    for pass_spp in (16, 20):
+        rep = render_passes(scene, est, key=key, spp=N, pass_spp=pass_spp, progress=False)
+        assert rep.spp == N and rep.passes == -(-N // pass_spp)
+        np.testing.assert_allclose(rep.rgb, rgb, rtol=0, atol=2e-5 * rgb.max(), err_msg=name)
+        np.testing.assert_allclose(rep.variance, var, rtol=0, atol=1e-4 * var.max(), err_msg=name)
+        for k, v in one.stats.items():
+            np.testing.assert_allclose(rep.stats[k], np.asarray(v), rtol=1e-6, err_msg=f"{name}: {k}")
+
+
+def test_pass_schedule():
+    assert pass_schedule(4099, 32) == (32, 129)          # a prime: full passes, the last one masked
+    assert pass_schedule(100, 64) == (50, 2)
+    assert pass_schedule(16, 64) == (16, 1)
+    assert pass_schedule(10, 4, block=4) == (4, 3)       # a multiple of the SGD batch
+
+
+def test_time_budget_spends_the_budget_and_refuses_infinity(few):
+    est = jaxmcv.MC()
+    rep = render_passes(few, est, key=jax.random.key(0), seconds=0.3, pass_spp=8, progress=False)
+    assert rep.passes >= 1 and rep.spp == 8 * rep.passes and np.isfinite(rep.rgb).all()
+    for bad in (float("inf"), float("nan"), 0.0, -1.0):
+        with pytest.raises(RenderError, match="finite"):
+            render_passes(few, est, key=jax.random.key(0), seconds=bad, progress=False)
+
+
+def test_multi_epoch_sgd_is_refused_in_passes(few):
+    with pytest.raises(RenderError, match="one call"):
+        render_passes(few, jaxmcv.RMC(solver="sgd", passes=3), key=jax.random.key(0), spp=32, pass_spp=16,
+                      progress=False)
+
+
+def test_memory_is_checked_before_compiling(few, monkeypatch):
+    import jaxmcv.progressive as prog
+
+    monkeypatch.setattr(prog, "machine_memory", lambda: 1000)
+    with pytest.raises(RenderError, match=r"needs .* GB .* B per pixel"):
+        Passes(few, jaxmcv.MCV(), pass_spp=8)
+
+
+def test_checkpoint_refusals(few, tmp_path):
+    """A checkpoint from another render is refused, and a corrupt or truncated one gets one line
+    naming the file and saying to delete it; nothing is mixed in."""
+    est = jaxmcv.MC()
+    ckpt = tmp_path / "x.partial.npz"
+    kw = dict(key=jax.random.key(0), pass_spp=8, progress=False, checkpoint=ckpt, checkpoint_every=0.0)
+    render_passes(few, est, spp=32, config={"scene": "few"}, **kw)
+    assert ckpt.exists()                       # written after every pass but the last
+    for other in (dict(spp=64, config={"scene": "few"}), dict(spp=32, config={"scene": "other"})):
+        with pytest.raises(RenderError, match="another render"):
+            render_passes(few, est, **{**kw, **other})
+    data = ckpt.read_bytes()
+    for broken in (data[: len(data) // 2], b"garbage" * 10):
+        ckpt.write_bytes(broken)
+        with pytest.raises(RenderError, match=f"{ckpt}.*delete it"):
+            render_passes(few, est, spp=32, config={"scene": "few"}, **kw)
+
+
+def _cli(*argv, env):
+    return subprocess.Popen([sys.executable, "-m", "jaxmcv.cli", *argv], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _layers(path):
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return {k: np.array(v.pixels) for k, v in f.parts[0].channels.items()}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command, spp, extra", [
+    ("render", 8192, ["--estimator", "mcv", "--pass-spp", "16", "--checkpoint-every", "0"]),
+    ("reference", 16384, ["--estimator", "mc", "--light-sampler", "tree"]),
+])
+def test_sigkill_and_resume_is_bit_identical(tmp_path, command, spp, extra):
+    """Kill the CLI with SIGKILL once its checkpoint exists, re-run the same command: every EXR
+    layer (RGB, variance, stats.*) equals an uninterrupted run's bit for bit, and the JSON counts
+    the rendering time of both runs. The three processes share a compilation cache."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
+    common = ["cornell-box:lights=40,seed=5", "--resolution", "6x6", "--spp", str(spp), "--quiet", *extra]
+    killed, clean = tmp_path / "killed.exr", tmp_path / "clean.exr"
+    ckpt = tmp_path / "killed.exr.partial.npz"
+    proc = _cli(command, *common, "--out", str(killed), env=env)
+    t0 = time.time()
+    while not ckpt.exists() and proc.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.05)
+    time.sleep(0.3)                                    # a few passes further, mid-render
+    assert proc.poll() is None, f"the render ended before it could be killed: {proc.communicate()[1][-2000:]}"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists() and not killed.exists()
+    done_before = json.loads(str(np.load(ckpt)["meta"]))["samples"]
+    assert 0 < done_before < spp
+    for out in (killed, clean):
+        p = _cli(command, *common, "--out", str(out), env=env)
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+    assert not ckpt.exists()
+    a, b = _layers(killed), _layers(clean)
+    assert set(a) == set(b) and len(a) >= 5
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    ma, mb = (json.loads(p.with_suffix(".json").read_text()) for p in (killed, clean))
+    assert ma["stats"] == mb["stats"] and ma["spp"] == mb["spp"] == spp
+    assert ma["render_seconds"] > 0
+
+
+def test_cli_spp_not_a_multiple_and_interrupt_is_one_line(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "p.exr"
+    assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "37", "--pass-spp", "16",
+                 "--out", str(out), "--quiet"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["spp"] == 37 and io.read_exr(out).shape == (4, 4, 3)
+    import jaxmcv.progressive as prog
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(prog, "render_passes", interrupt)
+    capsys.readouterr()
+    assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "4", "--out", str(out), "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "resume" in err and "Traceback" not in err
