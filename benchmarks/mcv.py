@@ -15,14 +15,10 @@ selection, as in benchmarks/rmc.py. References: as in benchmarks/_common.py (MC 
 with MIS on staircase2 and veach-mis), cached.
 
 Equal spp: `_common.compare` (compiled ahead of time, warmed up, checked finite, renders
-interleaved in rotating order; relMSE mean ± s.e. and median; median time). Equal time: each
-estimator's spp is set so that one render takes about the budget, from two timings (its equal-spp
-time, and one render at the spp that time alone predicts) fitted by t = a + b · spp, rounded down to a
-multiple of 16 (at least 16; with the stratified sampler a square (4k)², so that every 2-D pair
-gets its full grid); it is compiled
-at that spp and rendered `time_reps` times, interleaved, as ONE render (regression estimators fit
-on all their samples, as the paper's equal-time figures do), and the table shows the spp and the
-seconds actually spent.
+interleaved in rotating order; relMSE mean ± s.e. and median; median time). Equal time: the path
+`jaxmcv render --time` takes, `render_passes(seconds=)` in passes of 32 spp (the CLI's default),
+every CV fitted on all the samples of the render; `time_reps` renders per estimator, interleaved;
+the table shows the spp reached and the seconds spent.
 
     python benchmarks/mcv.py            # the run in RESULTS.md
     python benchmarks/mcv.py --quick    # smoke run: 16x16, small references, nothing written
@@ -76,66 +72,13 @@ ESTIMATORS = {
     # MIS with one BSDF sample per sample (power heuristic), only on the glossy scenes (MIS_ONLY)
     "MC tree MIS": lambda: jaxmcv.MC(light_sampler="tree", mis="power"),
     "MCV MIS": lambda: jaxmcv.MCV(order=1, mis="power"),
+    "MC power MIS": lambda: jaxmcv.MC(light_sampler="power", mis="power"),
+    "RMC O1 MIS": lambda: jaxmcv.RMC(order=1, solver="ls", mis="power"),
 }
-MIS_ONLY = ("MC tree MIS", "MCV MIS")   # rendered only on the scenes in _common.MIS_REFERENCE
+# Equal time runs the CLI's path: `render_passes(seconds=)` in passes of the CLI's default size.
+PASS_SPP = 32
+MIS_ONLY = ("MC tree MIS", "MCV MIS", "MC power MIS", "RMC O1 MIS")   # rendered only on the scenes in _common.MIS_REFERENCE
 BASELINES = ("MC uniform", "MC tree strat.")
-
-
-def _round_spp(x: float, square: bool) -> int:
-    """A multiple of 16 at most x (at least 16); with the stratified sampler a square (4k)², so
-    that every 2-D pair gets its full jittered grid (a non-square count falls back to Latin
-    hypercubes, which stratify the pixel footprint far less: the run at 55b0f24 compared MCV
-    strat. at 768 spp with MC tree strat. at 784 = 28² and lost on the emitter pixels)."""
-    if square:
-        return 16 * max(1, math.isqrt(int(max(x, 16))) // 4) ** 2
-    return max(16, 16 * int(x / 16))
-
-
-def equal_time(label, scene, ests, ref, spp_rows, *, seconds, reps, level, seed, free):
-    """One render per estimator at the spp that fits `seconds`, from a two-point timing: the
-    equal-spp time t0 at `level` and one timed render t1 at the spp that t0 alone predicts, fitted by
-    t = a + b · spp (a: the per-pixel work that does not grow with spp, e.g. MCV's cluster pass),
-    kept within [½, 2] × the one-timing spp."""
-    key = jax.random.fold_in(jax.random.key(seed + 1), 10**6)
-    C.release()
-    runs = {}
-    for name, est in ests.items():
-        t0 = next(r for r in spp_rows if r["name"] == name)["s"].time
-        square = getattr(est, "sampler", "independent") == "stratified"
-        spp1 = _round_spp(seconds / t0 * level, square)
-        run, _ = compile_render(scene, est, spp=spp1)
-        run(jax.random.fold_in(key, 999)).rgb.block_until_ready()  # warm-up
-        tic = time.perf_counter()
-        run(jax.random.fold_in(key, 998)).rgb.block_until_ready()
-        t1 = time.perf_counter() - tic
-        b = (t1 - t0) / (spp1 - level) if spp1 != level else t0 / level
-        a = t0 - b * level
-        line = (seconds - a) / b if b > 0 else 2.0 * spp1
-        line = min(max(line, 0.5 * spp1), 2.0 * spp1)    # one noisy timing must not extrapolate far
-        spp = _round_spp(line, square)
-        if abs(spp - spp1) > 0.05 * spp1:   # refit only when the line moves the spp by > 5%
-            run, _ = compile_render(scene, est, spp=spp)
-            run(jax.random.fold_in(key, 999)).rgb.block_until_ready()
-        else:
-            spp = spp1
-        print(f"  calibrate {name:14s} {level} spp {t0:.2f} s, {spp1} spp {t1:.2f} s -> {spp} spp", flush=True)
-        runs[name] = (run, spp, C.Summary())
-    for r, order in C.rotations(list(runs), reps):
-        for name in order:
-            run, spp, summ = runs[name]
-            t0 = time.perf_counter()
-            img = np.asarray(run(jax.random.fold_in(key, r)).rgb)
-            summ.times.append(time.perf_counter() - t0)
-            summ.spps.append(spp)
-            summ.errors.append(C.error(img, ref))
-            if free is not None and free.any() and not free.all():
-                summ.errors_free.append(C.error(img, ref, free))
-    rows = []
-    for name, (_, spp, s) in runs.items():
-        rows.append(dict(scene=label, mode="time", level=seconds, name=name, s=s, compile=None))
-        print(f"  {seconds:g} s  {name:14s} relMSE {C.pm(s.mean, s.se)} (median {C.e3(s.median)})  "
-              f"{spp} spp in {s.time:.2f} s", flush=True)
-    return rows
 
 
 def mcv_stats(scene, est, spp: int, seed: int) -> dict:
@@ -194,12 +137,8 @@ def main(argv=None):
                 continue
             est = ESTIMATORS[n]()
             ests[n] = est.prepare(scene) if hasattr(est, "prepare") else est
-        got = C.compare(label, scene, ests, ref, spps=[spp], reps=reps, seconds=0, time_reps=0, seed=args.seed,
-                        free=free)
-        rows += got
-        if seconds > 0:
-            rows += equal_time(label, scene, ests, ref, got, seconds=seconds, reps=time_reps, level=spp,
-                               seed=args.seed, free=free)
+        rows += C.compare(label, scene, ests, ref, spps=[spp], reps=reps, seconds=seconds, time_reps=time_reps,
+                          seed=args.seed, free=free, pass_spp=PASS_SPP)
         mcv_name = next((n for n in names if n == "MCV"), next((n for n in names if n.startswith("MCV")), None))
         C.release()
         if mcv_name:
@@ -238,7 +177,7 @@ def main(argv=None):
                           gain(scene, mode, "MCV", "MCV cross-fit"), gain(scene, mode, "MCV", "MCV ls"),
                           gain(scene, mode, "MC tree strat.", "MCV strat."), gain(scene, mode, "MC uniform", "MCV strat."),
                           gain(scene, mode, "MCV", "MCV M=4"), gain(scene, mode, "MC tree MIS", "MCV MIS"),
-                          gain(scene, mode, "MCV", "MCV MIS")])
+                          gain(scene, mode, "MCV", "MCV MIS"), gain(scene, mode, "MC power MIS", "RMC O1 MIS")])
     out = ["### Error at equal spp and equal time", ""] + refs + [
         "",
         "Estimators: MC with uniform, power, tree selection, and tree with the stratified sampler "
@@ -254,10 +193,9 @@ def main(argv=None):
         "Every MCV has max_clusters resolved by `prepare` (no pixel merges).",
         "",
         f"Equal spp: {reps} renders per estimator, interleaved (relMSE: mean ± s.e. over the renders, and the median; "
-        "time: median, compilation apart). Equal time: one render per estimator at the spp that fits "
-        f"{seconds:g} s by a two-point timing (t = a + b spp; a multiple of 16, with the stratified sampler a square (4k)²), "
-        f"{time_reps} renders each, interleaved; the spp and "
-        "seconds are what was reached and spent. relMSE = mean over pixels and channels of (test − ref)² / "
+        f"time: median, compilation apart). Equal time: `render_passes(seconds={seconds:g}, pass_spp={PASS_SPP})`, the "
+        f"CLI's `--time` path (every CV fitted on all the render's samples), {time_reps} renders each, interleaved; the "
+        "spp and seconds are what was reached and spent. relMSE = mean over pixels and channels of (test − ref)² / "
         "(ref² + 1e-2), including the reference's noise floor (its share is a column); gain vs X = "
         "(relMSE_X − floor) / (relMSE − floor), > 1: better than X.",
         "", "Equal spp:", ""] + spp_tab + ["", "Equal time:", ""] + time_tab + [
@@ -270,12 +208,13 @@ def main(argv=None):
         "MCV zero (stratified); SGD start: MCV zero → MCV no em. CV; fit: MCV "
         "(same-sample) → MCV cross-fit; solver: MCV (one SGD pass) → MCV ls (direct solve); with the stratified sampler: "
         "MC tree strat. → MCV strat., MC uniform → MCV strat.; rep points: MCV (16) → MCV M=4; with MIS (glossy "
-        "scenes only): MC tree MIS → MCV MIS, and what MIS adds to MCV: MCV → MCV MIS.",
+        "scenes only): MC tree MIS → MCV MIS, what MIS adds to MCV: MCV → MCV MIS, and RMC with MIS against MC with the "
+        "same (power) selection and MIS: MC power MIS → RMC O1 MIS.",
         ""] + C.markdown_table(["scene", "budget", "uniform → MCV", "RMC O1 → MCV", "tree strat. → MCV",
                                 "tree → MCV O0", "MCV O0 → no em. CV", "emission CV", "random → stratified alloc.",
                                 "SGD from 0 → from the mean", "same-sample → cross-fit", "sgd → ls",
                                 "tree strat. → MCV strat.", "uniform → MCV strat.", "16 → 4 rep points",
-                                "MC tree MIS → MCV MIS", "MCV → MCV MIS"], split) + [
+                                "MC tree MIS → MCV MIS", "MCV → MCV MIS", "MC power MIS → RMC O1 MIS"], split) + [
         "", "### Clusters (Table 1 analogue)", "",
         "`jaxmcv stats` on each scene at the benchmark's resolution (the MCV defaults: 16 rep points, max_cut 16, "
         "threshold 0.02); cut size over the rep points with a hit, mean (range of the per-pixel means); CVs per "

@@ -96,7 +96,15 @@ def cut_stats(scene, mcv) -> dict:
     K = mcv.basis.num_coeffs
     slots = int(np.max(maps["num_clusters"]))
     bound = N if mcv.per_light(scene) else max_clusters_bound(N, mcv.rep_points, mcv.max_cut)
+    import jax
+    import jax.numpy as jnp
+
+    from .progressive import _nbytes
+
+    resolved = mcv if mcv.per_light(scene) else mcv.with_max_clusters(slots)
+    state = _nbytes(jax.eval_shape(lambda: resolved.init(scene, jnp.zeros((1,), jnp.int32))))
     return {
+        "render_state_bytes_per_pixel": state, "render_state_bytes": state * int(seen.size),
         "lights": N, "regime": "per-light" if mcv.per_light(scene) else "light tree",
         "pixels": int(seen.size), "pixels_with_a_hit": int(seen.sum()),
         "mean_cut_size": float(np.mean(cut)), "cut_size_range": [float(np.min(cut)), float(np.max(cut))],
@@ -133,6 +141,8 @@ def _cmd_stats(args) -> int:
     print(f"  max_clusters resolves to {st['max_clusters']} (worst case {st['max_clusters_bound']}): "
           f"{st['coefficient_bytes_per_pixel']} B of float32 coefficients (order {mcv.order}) per pixel instead of "
           f"{st['worst_case_bytes_per_pixel']} B")
+    print(f"  render state (statistics of every sample, MCV {mcv.solver}, order {mcv.order}): "
+          f"{st['render_state_bytes_per_pixel']} B per pixel, {st['render_state_bytes'] / 1e6:.3g} MB for the image")
     if args.out:
         print(f"  wrote {st['outputs'][0]} (layers num_clusters, mean_cut_size, rep_hits) and {st['outputs'][1]}")
     return 0
@@ -290,6 +300,7 @@ def _sidecar(args, scene, estimator, report) -> dict:
         "scene": args.scene, "resolution": list(scene.resolution), "estimator": type(estimator).__name__,
         "estimator_config": config, "spp": report.spp, "passes": report.passes, "seed": args.seed,
         "render_seconds": report.seconds, "compile_seconds": report.compile_seconds,
+        "render_state_bytes": report.state_bytes,
         "jax_version": jax.__version__, "device": str(jax.devices()[0]), "tracer": scene.tracer,
         "samples_per_second": report.spp * scene.resolution[0] * scene.resolution[1] / max(report.seconds, 1e-9),
         "mean_rgb": [float(x) for x in report.rgb.reshape(-1, 3).mean(0)],

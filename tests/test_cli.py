@@ -121,8 +121,7 @@ def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
     assert make_estimator(args).mis == "balance"
     args = build_parser().parse_args(["render", "cornell-box", "--spp", "1", "--out", "x.exr", "--estimator", "rmc",
                                       "--mis", "power"])
-    with pytest.raises(SceneError, match="--mis.*not rmc"):
-        make_estimator(args)
+    assert make_estimator(args).mis == "power"   # RMC fits its CV to the MIS-combined samples
     n = meta["stats"]["num_clusters"]
     # The CLI resolves max_clusters by the pre-pass, so no pixel merges and the map's maximum is
     # the resolved cap itself.

@@ -41,7 +41,10 @@ def test_demo_prints_one_row_per_estimator(demo_run):
     for label, spp, seconds, relmse, eff, speedup in rows:
         spp, seconds, relmse, eff = int(spp), float(seconds), float(relmse), float(eff)
         assert spp >= DEFAULT_PASS_SPP and spp % DEFAULT_PASS_SPP == 0, (label, spp)  # whole passes, >= 1
-        assert 0.2 <= seconds < 10, (label, seconds)  # the budget is met, overrun by at most a pass
+        # the budget is met to within half a pass (render_passes stops once time + half a pass is
+        # over it); a pass takes about seconds / passes; 0.01: the printed rounding
+        half_pass = 0.5 * seconds / (spp // DEFAULT_PASS_SPP)
+        assert 0.2 - half_pass - 0.01 <= seconds < 10, (label, seconds)
         assert 0 < relmse < 10 and eff > 0, (label, relmse, eff)
         # seconds are printed to 0.01 s, so at 0.2 s up to 2.5% off; results.json is checked exactly below
         assert eff == pytest.approx(1 / (relmse * seconds), rel=3e-2)
@@ -63,7 +66,8 @@ def test_demo_writes_images_and_results(demo_run):
         img = io.read_exr(out / f"{r['name']}.exr")
         assert img.shape == (8, 8, 3) and np.all(np.isfinite(img))
         assert (out / f"{r['name']}.png").stat().st_size > 0
-        assert r["relmse"] > 0 and r["seconds"] >= 0.2 and r["compile_seconds"] >= 0
+        assert r["relmse"] > 0 and r["compile_seconds"] >= 0
+        assert r["seconds"] >= 0.2 - 0.5 * r["seconds"] / r["passes"]   # within half a pass of the budget
         assert r["efficiency"] == pytest.approx(1 / (r["relmse"] * r["seconds"]), rel=1e-5)
     assert (out / "reference.png").is_file()
     assert not list(out.rglob("*.partial.npz")), "the reference checkpoint is left behind"

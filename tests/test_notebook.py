@@ -35,5 +35,6 @@ def test_quickstart_runs(monkeypatch):
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     err = {m[0]: float(m[1]) for m in re.findall(r"MC (\w+)\s+relMSE ([0-9.eE+-]+)", text)}
     assert set(err) == {"uniform", "tree"}, text
-    # Fixed keys; measured 0.22 vs 0.057, so the light tree must win by a wide margin.
+    # Fixed keys; measured 0.138 vs 0.061 (a 1024-spp reference; over 8 keys against 4096 spp the
+    # means were 0.141 vs 0.049), so the light tree must win by a wide margin.
     assert 0 < err["tree"] < 0.5 * err["uniform"], err

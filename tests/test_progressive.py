@@ -167,7 +167,7 @@ def test_sigkill_and_resume_is_bit_identical(tmp_path, command, spp, extra):
         assert p.returncode == 0, err[-3000:]
     assert not ckpt.exists()
     a, b = _layers(killed), _layers(clean)
-    assert set(a) == set(b) and len(a) >= 5
+    assert set(a) == set(b) and len(a) >= (7 if command == "render" else 2)   # MCV: + 5 stats layers
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     ma, mb = (json.loads(p.with_suffix(".json").read_text()) for p in (killed, clean))

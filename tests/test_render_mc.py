@@ -163,24 +163,30 @@ def test_mis_weights_sum_to_one():
 
 @pytest.mark.slow
 def test_mis_changes_variance_not_mean():
-    """Independent renders (different keys), so their variances add.
+    """MIS (both heuristics) against light sampling alone on a glossy floor: 16 renders of 1024 spp
+    each, independent keys; the image sums' means agree within 3 standard errors taken from the
+    spread over the keys, and MIS's spread is below light sampling's.
 
-    Not paired samples: with the same u, the per-sample difference is mostly ~0 with rare large
-    BSDF-hit terms, too skewed for a CLT at hundreds of samples (seen: a pixel at -11 "SE" whose
-    two estimators agree to 1e-4 relative at 10^6 samples).
+    Not the renders' own variance estimates: light sampling alone is heavy-tailed on the glossy
+    floor, so one render's sample variance misses its rare large samples (one render against
+    another, z up to 3.3 was seen with that SE, at 16384 spp and with either RNG). Not paired
+    samples either: with the same u, the per-sample difference is mostly ~0 with rare large
+    BSDF-hit terms, too skewed for a CLT at hundreds of samples.
     """
     scene = glossy_scene()
-    plain = render(scene, MC(), spp=1024, key=jax.random.key(11))
+    R = 16
+
+    def sums(est, base):
+        return np.array([float(np.asarray(render(scene, est, spp=1024, key=jax.random.key(base + r)).rgb,
+                                          float).sum()) for r in range(R)])
+
+    plain = sums(MC(), 1000)
     for mode in ("balance", "power"):
-        mis = render(scene, MC(mis=mode), spp=1024, key=jax.random.key(12))
-        diff = np.asarray(mis.rgb, float) - np.asarray(plain.rgb, float)
-        var = np.asarray(mis.variance, float) + np.asarray(plain.variance, float)
-        agg = diff.sum() / math.sqrt(var.sum())
-        assert abs(agg) < 3, f"{mode}: means differ by {agg:.2f} SE"
-        z = diff / np.sqrt(np.maximum(var, 1e-30))
-        assert np.abs(z).max() < 5, f"{mode}: worst pixel {np.abs(z).max():.2f} SE"
-        # On a glossy floor BSDF sampling must lower the total variance.
-        assert np.sum(mis.variance) < np.sum(plain.variance)
+        mis = sums(MC(mis=mode), 2000)
+        z = (mis.mean() - plain.mean()) / math.sqrt(mis.var(ddof=1) / R + plain.var(ddof=1) / R)
+        assert abs(z) < 3, f"{mode}: means differ by {z:.2f} SE"
+        # On a glossy floor BSDF sampling must lower the variance (measured 0.13-0.2x).
+        assert mis.var(ddof=1) < plain.var(ddof=1)
 
 
 def test_bad_render_arguments(many_light_scene):

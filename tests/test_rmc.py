@@ -7,7 +7,6 @@ configuration only runs its per-pixel regression (`RMC.pixel`) on them, as `RMC.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -1,8 +1,13 @@
 """Adaptive multiple control variates (Xu & Wang 2025, §4–5; DESIGN §2): one polynomial CV per
-light cluster of each pixel.
+light cluster of each pixel, fitted on all of the pixel's samples.
 
-Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixel kernels
-`allocate` and `MCV.pixel` are vmapped):
+The estimator protocol (`_base`): `init` does the key-independent work once per render (items 1,
+2: the clusters, their weights, the rep points' emission); `accumulate` draws each sample's
+cluster, light and value and adds them to per-cluster sufficient statistics (`Stats`: Σφφᵀ, Σφy,
+Σy², n in centred form; Σ rgb; the emission moments) and, for SGD, carries the coefficients in
+sample order; `finalize` solves and combines (items 5–7). Passes of any size therefore give the
+estimate of one pass over all samples (the wavefront stages run on all pixels' samples at once;
+the per-pixel kernels are vmapped):
 
 1. Regime (static, from the scene's light count N): N ≤ ``per_light_max``: one cluster per light
    with V_i = 1/N (paper §5.2 case 1; the light is the cluster, p(l | c) = 1). Otherwise the
@@ -13,30 +18,36 @@ Per pixel (the wavefront stages run on all pixels' samples at once; the per-pixe
    V ← (1 − floor) V + floor / C. A pixel whose rep points all miss (or see no importance) gets
    the root as its one cluster, i.e. plain light-tree MC for any of its samples that do hit, so
    it stays unbiased even where a sub-pixel object slips between the rep points.
-3. Allocation (u[CLUSTER]): "random": c_s = inverse CDF of V at u_s[CLUSTER] (the paper);
-   "stratified": systematic sampling, c_s = inverse CDF at (s + ξ)/S with ξ = u_0[CLUSTER], so
-   cluster c gets ⌊V_c S⌋ or ⌈V_c S⌉ samples. V is used as the widths of the float CDF that is
-   actually inverted (these are the exact selection probabilities, up to the uniforms' rounding).
+3. Allocation: "random": c_s = inverse CDF of V at u_s[CLUSTER] (the paper); "stratified": at
+   t_s, an Owen-scrambled base-2 radical inverse of the sample's global index
+   (`sampling.allocation_uniforms`), so the first 2^m samples of the stream put exactly one t in
+   each interval [j/2^m, (j+1)/2^m) and cluster c gets about V_c n samples at every n, in passes
+   of any size (each t_s is exactly uniform, so P(c_s = c) = V_c). V is used as the widths of the
+   float CDF that is actually inverted (`selection_cdf`: exact selection probabilities).
 4. Light: l_s = tree `sample` from the cluster's node with u[LIGHT_CHOICE] at the sample's own
    shading point, pmf p(l | c); F̂ from `light_contribution`; y_s = Y(F̂_s) / p(l_s | c_s) estimates
    F_c (Eq. 22). Primary misses give y = 0 and keep their place in the cluster counts; direct
    emission Le is estimated over all S samples separately (item 8).
-5. Per-cluster CV (Eqs. 13–14, G = ∫g = c[0]) over ``basis_dims`` with `sgd_fit` (one pass at
-   ``lr``, the paper) or `fit_ls`, only for clusters with at least ``min_samples_factor`` · K samples
-   in the fit (DESIGN §2; with cross_fit each half needs that many), else the cluster's plain mean.
-   cross_fit: fit on one half (rank parity), evaluate the residual on the other, swap.
-   SGD start (``sgd_init``, beyond the paper): "mean" (default) starts each cluster's coefficients
-   at its fit samples' mean in the constant term and 0 elsewhere; "zero" is the paper's start. From
-   zero, one pass at lr 0.01 over tens of samples leaves the constant far from converged (64 steps:
-   1 − 0.99^64 ≈ 47%), so the slope terms absorb the mean through the random sums Σ y φ_k and add
-   noise of the size of the mean, not of the residual. Measured (lit-plane:lights=1, 8x8, 128 spp,
-   32 keys, relative variance): order 0 1.56e-5, SGD from zero 5.79e-5 (and −0.85% bias), from the
-   mean 1.29e-5 (no visible bias), direct solve 1.28e-5.
+5. Per-cluster CV (Eqs. 13–14, G = ∫g = c[0]) over ``basis_dims``, by SGD (below; the paper) or
+   by `solve_ls` on the statistics of all samples, used only for clusters with at least
+   ``min_samples_factor`` · K samples in the fit (DESIGN §2; with cross_fit each half needs that
+   many), else the cluster's plain mean. The estimate and residual variance follow from the same
+   statistics (`stats_cv_estimate`, `stats_residual_m2`), so no sample is kept.
+   cross_fit: fit on one half, evaluate the residual on the other, swap; a sample's half is the
+   parity of its rank among its cluster's samples over the whole stream.
+   SGD (one pass, batch 1, in stream order, continued from pass to pass) with ``sgd_init``
+   (beyond the paper): "mean" (default) holds each cluster's constant term at the running mean of
+   its samples so far (`sgd_fit_centred`: the SGD step on c_0 with step 1/k) and steps the
+   others; "zero" is the paper's plain SGD from zero. From zero, one pass at lr 0.01 over tens of
+   samples leaves the constant far from converged (64 steps: 1 − 0.99^64 ≈ 47%), so the slope
+   terms absorb the mean through the random sums Σ y φ_k and add noise of the size of the mean,
+   not of the residual.
    Unbiased combination, L̂ = Σ_c ⟨F_c⟩ (Eq. 16 with v_c = V_c, since y divides by p(l | c) only):
    - random: ⟨F_c⟩ = CV_c / P(n_c ≥ 1), P(n_c ≥ 1) = 1 − (1 − V_c)^S, and 0 when n_c = 0;
-   - stratified: clusters with V_c S ≥ 1 + 8 ε S (they always get ≥ 1 sample; the margin covers the
-     CDF's float rounding) use CV_c; the others (0 or 1 samples, or 1–2 within the margin) use the
-     Horvitz–Thompson form (1/(S V_c)) Σ_{s∈c} y_s, which is unbiased for any V_c.
+   - stratified: clusters with V_c Q ≥ 2 + 8 ε Q, Q = 2^⌊log2 S⌋ (such a cluster holds a whole
+     interval of the first Q samples' net, so it always gets a sample; the margin covers the CDF's
+     float rounding) use CV_c; the others (0, 1 or a few samples) use the Horvitz–Thompson form
+     (1/(S V_c)) Σ_{s∈c} y_s, which is unbiased for any V_c.
    Each CV_c is unbiased given n_c with cross_fit (exactly) and nearly so without (the paper's
    same-sample fit; its bias is measured in tests/test_mcv.py). "Exactly" needs the two halves
    to be independent, i.e. ``sampler="independent"`` (the default): the stratified sampler

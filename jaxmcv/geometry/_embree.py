@@ -27,7 +27,10 @@ Numerics. Embree's ray interval is [tnear=0, tfar] (embreex fixes tnear = 0), so
   axis-aligned walls) is re-cast from an origin nudged along the ray by a few ulps of the scene's
   extent, and that distance is added back: hits are t > 0 like the JAX tracer's.
 - any_hit: rays start nudged by s = 2^-22 · extent / |d|_inf along d (about 2 ulps of the largest
-  coordinate), so a hit counts when t is in (s, tmax); t = tmax itself does not count.
+  coordinate), so a hit counts when t is in (s, tmax (1 − 2^-20)). Embree's t carries a few ulps
+  of rounding that differ by CPU (a hit at exactly t = tmax came out at tmax − 1 ulp on an AMD
+  EPYC, and counted), so hits within a relative 1e-6 of tmax do not count: t = tmax itself, the
+  light's own surface at the end of a shadow ray, never does.
   Rays with tmax <= 0 or NaN are not occluded.
 Rays with a non-finite or zero direction, or a non-finite origin, miss.
 
@@ -315,6 +318,9 @@ def _closest_np(entry: _Entry, O: np.ndarray, D: np.ndarray):
     return t, prim, b1, b2
 
 
+_TMAX_MARGIN = 2.0 ** -20   # relative; see the module doc (any_hit)
+
+
 def _any_hit_np(entry: _Entry, O: np.ndarray, D: np.ndarray, tmax: np.ndarray) -> np.ndarray:
     n = O.shape[0]
     occ = np.zeros(n, bool)
@@ -324,7 +330,7 @@ def _any_hit_np(entry: _Entry, O: np.ndarray, D: np.ndarray, tmax: np.ndarray) -
     if ok is not None:
         O, D, tmax = O[ok], D[ok], tmax[ok]
     s = _nudge(entry, D)
-    tf = np.nextafter(tmax.astype(np.float32), np.float32(-np.inf)) - s  # t' = t - s in (0, tmax - s)
+    tf = tmax.astype(np.float32) * np.float32(1 - _TMAX_MARGIN) - s  # t' = t - s in (0, tmax (1 - m) - s)
     live = tf > 0  # NaN compares False; a tfar < 0 would read as occluded in embreex
     if not live.all():
         keep = np.flatnonzero(live)
