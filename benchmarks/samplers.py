@@ -150,10 +150,10 @@ def run_scene(spec, res, spps, reps, tracer, ref, ref_floor, seed, mis="none"):
 
 def sampler_cost(num_pixels: int, spp: int, sampler: str, runs: int = 5) -> float:
     """Median seconds to draw the primary samples of one image alone (jaxmcv.sampling.pixel_samples)."""
-    from jaxmcv.sampling import pixel_samples
+    from jaxmcv.sampling import pixel_samples, stream_seed
 
-    pix = jax.numpy.arange(num_pixels)
-    f = jax.jit(lambda k: jax.vmap(lambda q: pixel_samples(jax.random.fold_in(k, q), spp, sampler))(pix))
+    pix, index = jax.numpy.arange(num_pixels), jax.numpy.arange(spp)
+    f = jax.jit(lambda k: jax.vmap(lambda q: pixel_samples(stream_seed(k), q, index, sampler))(pix))
     jax.block_until_ready(f(jax.random.key(0)))
     ts = []
     for r in range(runs):

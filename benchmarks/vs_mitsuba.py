@@ -357,7 +357,7 @@ def stage_profile(scene, spp: int, n_pixels: int, runs: int = 5):
     from jaxmcv.integrand import light_contribution, primary, raster_positions
     from jaxmcv.lights._select import select
     from jaxmcv.render import _for_jit
-    from jaxmcv.sampling import LIGHT_CHOICE, pixel_samples
+    from jaxmcv.sampling import LIGHT_CHOICE, pixel_samples, stream_seed
 
     sc = _for_jit(scene)
     W = scene.resolution[0]
@@ -375,7 +375,8 @@ def stage_profile(scene, spp: int, n_pixels: int, runs: int = 5):
             ts.append(time.perf_counter() - t0)
         return N / statistics.median(ts)
 
-    f_u = jax.jit(lambda k: jax.vmap(lambda q: pixel_samples(jax.random.fold_in(k, q), spp))(pix).reshape(N, -1))
+    index = jnp.arange(spp)
+    f_u = jax.jit(lambda k: jax.vmap(lambda q: pixel_samples(stream_seed(k), q, index))(pix).reshape(N, -1))
     u = f_u(jax.random.key(0))
     f_p = jax.jit(lambda s, u: primary(s, raster_positions(pp, u, W)))
     surf = f_p(sc, u)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import RenderError
-from .render import _for_jit, check_render_args, default_tile, draw, tile_pixels, untile
+from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile
 from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).
@@ -214,6 +214,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         raise RenderError("give exactly one of spp (samples per pixel) and seconds (a time budget)")
     if seconds is not None and not (isinstance(seconds, (int, float)) and 0 < seconds < math.inf):
         raise RenderError(f"the time budget must be a positive, finite number of seconds, got {seconds!r}")
+    check_key(key)
     if spp is not None:
         check_render_args(scene, spp, None, estimator)
         spp = int(spp)

@@ -62,6 +62,14 @@ def check_render_args(scene: Scene, spp, tile, estimator=None) -> None:
                           "(direct illumination only)")
 
 
+def check_key(key) -> None:
+    """A jax.random key: typed (jax.random.key) or legacy uint32 (2,) (jax.random.PRNGKey)."""
+    ok = isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ()
+                                         or key.dtype == jnp.uint32 and key.shape == (2,))
+    if not ok:
+        raise RenderError(f"key must be a jax.random key such as jax.random.key(0), got {key!r}")
+
+
 def tile_pixels(num: int, tile: int) -> Int[Array, "T tile"]:
     """Pixel ids in tiles of `tile` (T, tile); the last tile is padded by repeating the last pixel."""
     T = -(-num // tile)
@@ -122,6 +130,7 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     Returns an `Estimate` with rgb (H, W, 3), variance (H, W, 3) (of the pixel estimate) and stats.
     """
     check_render_args(scene, spp, tile, estimator)
+    check_key(key)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
     return _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H))

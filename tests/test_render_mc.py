@@ -204,6 +204,13 @@ def test_bad_render_arguments(many_light_scene):
         MC(mis="maybe")
     with pytest.raises(RenderError, match="jaxmcv.Scene"):
         render("cornell-box", MC(), spp=1, key=jax.random.key(0))
+    for key in (None, 0, "abc", jnp.zeros((3,), jnp.uint32)):
+        with pytest.raises(RenderError, match="key must be a jax.random key"):
+            render(scene, MC(), spp=1, key=key)
+    for est in (None, "mc"):
+        with pytest.raises(RenderError, match="estimator must be"):
+            render(scene, est, spp=1, key=jax.random.key(0))
+    assert render(scene, MC(), spp=np.int64(2), key=jax.random.key(0)).rgb.shape[-1] == 3   # numpy integers
 
 
 def test_scene_without_lights_cannot_be_rendered():
