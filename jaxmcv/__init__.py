@@ -1,11 +1,12 @@
 """jaxmcv: Monte Carlo estimators for many-light direct illumination in JAX.
 
-Public names: load_scene, render, Estimate, trace, occluded, Hit, the estimators MC, RMC and MCV, the
-metrics module, and the errors SceneError and RenderError.
+Public names: load_scene, render, Estimate, trace, occluded, Hit, the estimators MC, RMC and MCV and
+their protocol Estimator, the metrics module, and the errors SceneError and RenderError.
 """
 
 from . import metrics
 from .errors import RenderError, SceneError
+from .estimators._base import Estimator
 from .estimators._mc import MC
 from .estimators._mcv import MCV
 from .estimators._rmc import RMC
@@ -15,5 +16,5 @@ from .scene import Scene, load_scene
 
 __version__ = "0.1.0"
 
-__all__ = ["MC", "MCV", "RMC", "Estimate", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
+__all__ = ["MC", "MCV", "RMC", "Estimate", "Estimator", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
            "occluded", "render", "trace"]

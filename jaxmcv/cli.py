@@ -184,6 +184,25 @@ def _finite_positive(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"expected an integer 0 .. 2^32 - 1, got {text!r}")
+    return value
+
+
+def _alpha(text: str):
+    if text == "optimal":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'optimal', got {text!r}") from None
+
+
 def _order(text: str):
     if text == "auto":
         return text
@@ -208,7 +227,7 @@ def make_estimator(args):
         if args.order == "auto":
             raise SceneError("--order", "'auto' is only available with --estimator mcv")
         return RMC(order=args.order, solver=args.solver or "ls", lr=args.lr, passes=args.passes,
-                   alpha="optimal" if args.alpha == "optimal" else float(args.alpha),
+                   alpha=args.alpha,
                    light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
     if args.estimator == "mcv":
         if args.alpha == "optimal":
@@ -398,7 +417,7 @@ def _add_estimator_args(p):
                    help="rmc, mcv: direct least squares or one SGD pass (default: ls for rmc, sgd for mcv)")
     p.add_argument("--lr", type=_positive(float), default=0.01, help="--solver sgd: learning rate (default 0.01)")
     p.add_argument("--passes", type=_positive(int), default=1, help="rmc --solver sgd: passes over the samples")
-    p.add_argument("--alpha", default="1", help="rmc: control-variate weight, a number or 'optimal'; mcv: a number")
+    p.add_argument("--alpha", type=_alpha, default=1.0, help="rmc: control-variate weight, a number or 'optimal'; mcv: a number")
     _add_cluster_args(p)
     p.add_argument("--max-clusters", type=_positive(int), default=None,
                    help="mcv: cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
@@ -415,7 +434,7 @@ def _add_estimator_args(p):
     p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
     p.add_argument("--mis", choices=("none", "balance", "power"), default="none",
                    help="mc, mcv: combine light sampling with BSDF sampling (one BSDF ray per sample)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="the render's key is jax.random.key(SEED) (0 .. 2^32 - 1)")
     p.add_argument("--out", required=True, help="output PATH.exr; PATH.png and PATH.json are written beside it")
     p.add_argument("--checkpoint", metavar="PATH.npz",
                    help="the resumable state (default PATH.exr.partial.npz): a killed render re-run with the same "

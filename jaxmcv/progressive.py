@@ -200,7 +200,7 @@ def _key_words(key) -> list:
 def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: float | None = None,
                   pass_spp: int = DEFAULT_PASS_SPP, progress: bool = True, checkpoint: str | Path | None = None,
                   config: dict | None = None, checkpoint_every: float = 10.0, tile: int | None = None,
-                  log=None) -> RenderReport:
+                  log=None, programs: Passes | None = None) -> RenderReport:
     """Render `spp` samples per pixel, or as many passes as fit in `seconds` (module doc).
 
     Exactly one of spp and seconds. With `seconds`, passes are rendered while the time spent plus
@@ -209,6 +209,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     checkpoint: a path for the resumable state (module doc); config: what identifies the render
     in it (scene, resolution, seed, ...), with the estimator, key and budget added here.
     log: a function for one-line notices (a long render's expected time); default print.
+    programs: the compiled `Passes` of an earlier call with the same scene, estimator and pass
+    size, to skip tracing them again (renders over many keys).
     """
     if (spp is None) == (seconds is None):
         raise RenderError("give exactly one of spp (samples per pixel) and seconds (a time budget)")
@@ -227,7 +229,9 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         raise RenderError(f"{estimator!r} fits on all samples at once (several epochs): render it in one call, "
                           "jaxmcv.render(...), not in passes")
     log = log or print
-    prog = Passes(scene, estimator, pass_spp=pass_spp, tile=tile)
+    if programs is not None and (programs.estimator is not estimator or programs.pass_spp != pass_spp):
+        raise RenderError("programs: compiled for another estimator or pass size")
+    prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile)
     seed = stream_seed(key)
     ckpt = None if checkpoint is None else Path(checkpoint)
     fp = fingerprint({**(config or {}), "estimator": repr(estimator), "key": _key_words(key),

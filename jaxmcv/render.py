@@ -46,11 +46,14 @@ def _is_count(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
 
 
-def check_render_args(scene: Scene, spp, tile, estimator=None) -> None:
+_UNCHECKED = object()
+
+
+def check_render_args(scene: Scene, spp, tile, estimator=_UNCHECKED) -> None:
     """Host-side validation, before anything is traced."""
     if not isinstance(scene, Scene):
         raise RenderError(f"scene must be a jaxmcv.Scene (from jaxmcv.load_scene), got {type(scene).__name__}")
-    if estimator is not None and not isinstance(estimator, Estimator):
+    if estimator is not _UNCHECKED and not isinstance(estimator, Estimator):
         raise RenderError(f"estimator must be a jaxmcv estimator such as jaxmcv.MC(), jaxmcv.RMC() or "
                           f"jaxmcv.MCV(), got {estimator!r}")
     if not _is_count(spp) or spp <= 0:

@@ -48,6 +48,7 @@ def test_info_scene_without_lights_says_so(capsys, tmp_path):
     (["info", "cornell-box:lights=0"], "lights"),
     (["render", "cornell-box", "--spp", "1", "--out", "x.png"], "expected a path ending in .exr"),
     (["render", "cornell-box", "--spp", "1", "--out", "/nonexistent/dir/x.exr"], "does not exist"),
+    (["render", "cornell-box", "--spp", "1", "--out", "/tmp"], "expected a path ending in .exr"),
 ])
 def test_errors_are_one_clear_line(capsys, argv, message):
     code, _, err = run(capsys, *argv)
@@ -60,12 +61,29 @@ def test_errors_are_one_clear_line(capsys, argv, message):
     ["render", "cornell-box", "--resolution", "0x4", "--spp", "1", "--out", "a.exr"],
     ["render", "cornell-box", "--light-sampler", "magic", "--spp", "1", "--out", "a.exr"],
     ["render", "cornell-box", "--look-at", "1,2,3", "--spp", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--seed", "99999999999999999999", "--spp", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--seed", "-1", "--spp", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--estimator", "rmc", "--alpha", "abc", "--spp", "1", "--out", "a.exr"],
+    ["render", "cornell-box", "--time", "inf", "--out", "a.exr"],
+    ["render", "cornell-box", "--time", "nan", "--out", "a.exr"],
 ])
 def test_bad_arguments_are_usage_errors(capsys, argv):
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_outputs_are_checked_before_rendering(capsys, tmp_path, monkeypatch):
+    """A folder at an output path fails at once, naming it, before anything is loaded or compiled."""
+    import jaxmcv.cli as cli
+
+    (tmp_path / "x.exr").mkdir()
+    (tmp_path / "y.png").mkdir()
+    monkeypatch.setattr(cli, "_load", lambda args: pytest.fail("loaded the scene before checking the outputs"))
+    for out, folder in ((tmp_path / "x.exr", "x.exr"), (tmp_path / "y.exr", "y.png")):
+        code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", "--out", str(out))
+        assert code == 2 and f"{folder} is a folder" in err and "Traceback" not in err
 
 
 def test_render_writes_exr_png_json(capsys, tmp_path):

@@ -229,11 +229,12 @@ def test_unbiased_crossfit_over_four_passes(cornell, reference):
     """Cross-fitted LS rendered as the CLI renders, in passes (`render_passes`, 4 passes of SPP/4
     spp, the fits over all SPP samples): the mean over 64 keys matches the exhaustive sum (3 SE
     aggregate, 5 SE worst pixel-channel, `check_unbiased`)."""
-    from jaxmcv.progressive import render_passes
+    from jaxmcv.progressive import Passes, render_passes
 
     est = MCV(solver="ls", cross_fit=True, **STAT).prepare(cornell)
-    reps = [render_passes(cornell, est, key=jax.random.key(3000 + k), spp=SPP, pass_spp=SPP // 4, progress=False)
-            for k in range(64)]
+    programs = Passes(cornell, est, pass_spp=SPP // 4)
+    reps = [render_passes(cornell, est, key=jax.random.key(3000 + k), spp=SPP, pass_spp=SPP // 4, progress=False,
+                          programs=programs) for k in range(64)]
     assert all(r.passes == 4 and r.spp == SPP for r in reps)
     assert sum(float(r.stats["fitted_clusters"].sum()) for r in reps) > 0
     check_unbiased(np.stack([r.rgb.astype(np.float64) for r in reps]), reference, "cross-fit LS, 4 passes")

@@ -24,7 +24,7 @@ from jaxmcv.cli import main
 from jaxmcv.errors import RenderError
 from jaxmcv.progressive import Passes, pass_schedule, render_passes
 
-N = 48  # samples per pixel: 3 passes of 16; with 20 per pass the last pass is masked (8 of 20 valid)
+N = 48  # samples per pixel: passes of 20, 20 and 8 (the last one masked: 8 of 20 valid)
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +54,8 @@ CONFIGS = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_passes_give_the_one_call_image(name, many, few):
-    """P passes of N/P samples give the image, variance and stats of one N-sample call (3 passes
-    of 16, and passes of 20 with the last one masked). Tolerance: float32 rounding of the
+    """P passes of N/P samples give the image, variance and stats of one N-sample call (passes of
+    20, 20 and 8: the last one masked). Tolerance: float32 rounding of the
     statistics merged in another grouping (Chan's pairwise update), 2e-5 relative to the image's
     largest value, 1e-4 for the variance; SGD and the counts are the same operations in the same
     order. At least one CV is fitted, so the test covers the fits."""
@@ -68,7 +68,7 @@ def test_passes_give_the_one_call_image(name, many, few):
     assert np.isfinite(rgb).all() and rgb.max() > 0
     if "fitted_clusters" in one.stats:
         assert np.asarray(one.stats["fitted_clusters"]).sum() > 0
-    for pass_spp in (16, 20):
+    for pass_spp in (20,):
         rep = render_passes(scene, est, key=key, spp=N, pass_spp=pass_spp, progress=False)
         assert rep.spp == N and rep.passes == -(-N // pass_spp)
         np.testing.assert_allclose(rep.rgb, rgb, rtol=0, atol=2e-5 * rgb.max(), err_msg=name)

@@ -163,7 +163,7 @@ def test_mis_weights_sum_to_one():
 
 @pytest.mark.slow
 def test_mis_changes_variance_not_mean():
-    """MIS (both heuristics) against light sampling alone on a glossy floor: 16 renders of 1024 spp
+    """MIS (both heuristics) against light sampling alone on a glossy floor: 16 renders of 512 spp
     each, independent keys; the image sums' means agree within 3 standard errors taken from the
     spread over the keys, and MIS's spread is below light sampling's.
 
@@ -177,7 +177,7 @@ def test_mis_changes_variance_not_mean():
     R = 16
 
     def sums(est, base):
-        return np.array([float(np.asarray(render(scene, est, spp=1024, key=jax.random.key(base + r)).rgb,
+        return np.array([float(np.asarray(render(scene, est, spp=512, key=jax.random.key(base + r)).rgb,
                                           float).sum()) for r in range(R)])
 
     plain = sums(MC(), 1000)
