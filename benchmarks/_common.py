@@ -10,9 +10,11 @@ estimators, the CLI and the demo); a reference made by different code is rendere
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import hashlib
+import json
 import math
 import os
 import platform
@@ -225,6 +227,31 @@ def reference(spec, scene, spp: int, seed: int, *, pass_spp: int = 256, reuse_st
 
 # --------------------------------------------------------------------------------------------
 # measuring
+
+
+def json_subprocess(script: str, *args) -> dict:
+    """Run `script` (Python source) in a fresh interpreter with `args`; its last stdout line is JSON."""
+    import subprocess
+
+    p = subprocess.run([sys.executable, "-c", script, *map(str, args)], capture_output=True, text=True, check=True)
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+@contextlib.contextmanager
+def worktree(rev: str):
+    """A temporary git worktree of this repository at `rev` (removed on exit): older code to time
+    side by side with the working tree."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        wt = Path(tmp) / "old"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(wt), rev], check=True,
+                       capture_output=True)
+        try:
+            yield wt
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(wt)], check=True)
 
 
 def release() -> None:

@@ -21,10 +21,7 @@ Now the passes accumulate per-pixel statistics. Measured here, side by side in o
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -88,12 +85,6 @@ def fits_over_passes(spec, res, spp, keys, tracer, seed):
     return rows
 
 
-def time_passes(root: Path, spp: int, reps: int, res: int, tracer: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", _TIMER, str(root), str(spp), str(reps), str(res), tracer],
-                         capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 keys, small images; nothing written")
@@ -112,15 +103,9 @@ def main(argv=None):
             res, spp = (8, 8), 64
         fit_rows += fits_over_passes(spec, res, spp, 2 if args.quick else args.keys, args.tracer, args.seed)
     res, spp = (16, 64) if args.quick else (48, 256)
-    new = time_passes(C.REPO, spp, args.reps, res, args.tracer)
-    with tempfile.TemporaryDirectory() as tmp:
-        wt = Path(tmp) / "old"
-        subprocess.run(["git", "-C", str(C.REPO), "worktree", "add", "--detach", str(wt), args.old], check=True,
-                       capture_output=True)
-        try:
-            old = time_passes(wt, spp, args.reps, res, args.tracer)
-        finally:
-            subprocess.run(["git", "-C", str(C.REPO), "worktree", "remove", "--force", str(wt)], check=True)
+    new = C.json_subprocess(_TIMER, C.REPO, spp, args.reps, res, args.tracer)
+    with C.worktree(args.old) as wt:
+        old = C.json_subprocess(_TIMER, wt, spp, args.reps, res, args.tracer)
     cost_rows = [[name, f"{old[name]:.2f}", f"{new[name]:.2f}", f"{old[name] / new[name]:.2f}×",
                   f"{old[name] / old['MC tree']:.2f}", f"{new[name] / new['MC tree']:.2f}"] for name in new]
     out = ["### Fits over all samples on the CLI's path", "",

@@ -99,10 +99,10 @@ def cut_stats(scene, mcv) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from .progressive import _nbytes
+    from .progressive import tree_nbytes
 
     resolved = mcv if mcv.per_light(scene) else mcv.with_max_clusters(slots)
-    state = _nbytes(jax.eval_shape(lambda: resolved.init(scene, jnp.zeros((1,), jnp.int32))))
+    state = tree_nbytes(jax.eval_shape(lambda: resolved.init(scene, jnp.zeros((1,), jnp.int32))))
     return {
         "render_state_bytes_per_pixel": state, "render_state_bytes": state * int(seen.size),
         "lights": N, "regime": "per-light" if mcv.per_light(scene) else "light tree",

@@ -75,7 +75,7 @@ def machine_memory() -> int:
         return 0
 
 
-def _nbytes(tree) -> int:
+def tree_nbytes(tree) -> int:
     return int(sum(math.prod(a.shape) * np.dtype(a.dtype).itemsize for a in jax.tree_util.tree_leaves(tree)))
 
 
@@ -119,7 +119,7 @@ class Passes:
         tile = min(int(tile or default_tile(W * H, pass_spp)), W * H)
         self.scene, self.estimator, self.pass_spp, self.tile = _for_jit(scene), estimator, int(pass_spp), tile
         shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile), self.scene, estimator)
-        self.state_bytes = _nbytes(shape)
+        self.state_bytes = tree_nbytes(shape)
         limit = MEMORY_SHARE * machine_memory()
         if limit and self.state_bytes > limit:
             raise RenderError(
