@@ -10,7 +10,6 @@ import pytest
 from conftest import shared_scene
 from jaxmcv import io
 from jaxmcv.cli import main
-from jaxmcv.errors import SceneError
 
 
 def run(capsys, *argv):
