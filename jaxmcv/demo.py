@@ -142,10 +142,11 @@ def _prepare(scene, estimator, pass_spp: int, seed: int) -> float:
     import jax
 
     from .progressive import Passes
+    from .sampling import stream_seed
 
     t0 = time.perf_counter()
     prog = Passes(scene, estimator, pass_spp=pass_spp)
-    state = prog.step(prog.init(), jax.random.bits(jax.random.key(seed ^ WARMUP_STREAM), (2,), "uint32"), 0, pass_spp)
+    state = prog.step(prog.init(), stream_seed(jax.random.fold_in(jax.random.key(seed), WARMUP_STREAM)), 0, pass_spp)
     prog.finalize(state)
     return time.perf_counter() - t0
 

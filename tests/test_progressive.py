@@ -71,9 +71,11 @@ def test_passes_give_the_one_call_image(name, many, few):
     for pass_spp in (20,):
         rep = render_passes(scene, est, key=key, spp=N, pass_spp=pass_spp, progress=False)
         assert rep.spp == N and rep.passes == -(-N // pass_spp)
+        # float32 sums merged in another grouping (docstring): absolute, scaled by the image's maximum
         np.testing.assert_allclose(rep.rgb, rgb, rtol=0, atol=2e-5 * rgb.max(), err_msg=name)
         np.testing.assert_allclose(rep.variance, var, rtol=0, atol=1e-4 * var.max(), err_msg=name)
         for k, v in one.stats.items():
+            # counts are exact; mean_cut_size is the same float32 mean computed in another program
             np.testing.assert_allclose(rep.stats[k], np.asarray(v), rtol=1e-6, err_msg=f"{name}: {k}")
 
 

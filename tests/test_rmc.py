@@ -36,6 +36,8 @@ def rmc(scene, est, spp=SPP):
 def test_order_0_is_mc(scene, mc):
     for solver in ("ls", "sgd"):
         rgb, _ = rmc(scene, RMC(order=0, solver=solver, passes=50, lr=0.5))
+        # order 0: the CV estimate is the mean exactly in theory; 2e-3 covers the colour ratio's
+        # float32 rounding of Y(mean rgb) (unchanged from before the protocol)
         np.testing.assert_allclose(rgb, mc[0], rtol=2e-3, atol=1e-6)
 
 

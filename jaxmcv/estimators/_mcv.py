@@ -436,8 +436,7 @@ class MCV(Estimator):
         if self.emission_cv:   # g = 0: α = 0, the plain mean
             em = jnp.concatenate([Le, jnp.zeros_like(Le)], axis=-1)
             st["Le_rep"] = jnp.zeros((self.rep_points, 3), y.dtype)
-        keys = ("stats", "rgb_sum", "emission") + (("coeffs", "sgd_n", "sgd_sum") if self.solver == "sgd" else ())
-        st.update(self._accumulate_pixel({k: st[k] for k in keys}, c, y, rgb, phi, em, index, jnp.ones((S,), bool)))
+        st.update(self._accumulate_pixel({k: st[k] for k in self._accumulated_keys()}, c, y, rgb, phi, em, index, jnp.ones((S,), bool)))
         return self._finalize_pixel(st)
 
     def accumulate(self, scene, state, pixels, batch):
@@ -481,12 +480,15 @@ class MCV(Estimator):
             em = jnp.concatenate([shp(surf.Le), Le_g], axis=-1)                   # (P, S, 6)
         else:
             em = shp(surf.Le)
-        keys = ("stats", "rgb_sum", "emission") + (("coeffs", "sgd_n", "sgd_sum") if self.solver == "sgd" else ())
-        sub = {k: state[k] for k in keys}
+        sub = {k: state[k] for k in self._accumulated_keys()}
         sub = jax.vmap(self._accumulate_pixel, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
             sub, c, shp(y), shp(rgb), shp(phi), em, batch.index, batch.valid)
         state.update(sub)
         return state
+
+    def _accumulated_keys(self) -> tuple[str, ...]:
+        """The state entries `_accumulate_pixel` updates."""
+        return ("stats", "rgb_sum", "emission") + (("coeffs", "sgd_n", "sgd_sum") if self.solver == "sgd" else ())
 
     def _accumulate_pixel(self, st, c, y, rgb, phi, em, index, valid):
         """One pixel's statistics with its S samples added. Cross-fit halves: a sample's rank
