@@ -281,22 +281,15 @@ def _outputs(out: str):
 
 def _check_writable(out: str) -> None:
     """Fail before any rendering if the outputs cannot be written: the folder must exist and take
-    a file, and no output path may be a folder."""
-    import os
-    import tempfile
+    a file, and no output path may be a folder. Removes temporary files a killed run left."""
+    from . import io
 
     for p in _outputs(out):
         if p.is_dir():
             raise SceneError("--out", f"{p} is a folder; expected a file path")
-    folder = Path(out).parent if str(Path(out).parent) else Path(".")
-    if not folder.is_dir():
-        raise SceneError("--out", f"cannot write {out}: folder {folder} does not exist")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".jaxmcv-write-check.", dir=folder)
-        os.close(fd)
-        os.unlink(tmp)
-    except OSError as e:
-        raise SceneError("--out", f"cannot write {out}: folder {folder}: {e.strerror}") from None
+    io.check_writable(out)
+    for p in _outputs(out) + (Path(out).with_suffix(".cvs.png"),):
+        io.remove_stale_temps(p)
 
 
 def _checkpoint_path(args) -> Path:
@@ -329,21 +322,26 @@ def _sidecar(args, scene, estimator, report) -> dict:
 
 
 def _write_outputs(args, scene, estimator, report):
+    """The EXR, its PNG preview (and MCV's CV map) and the JSON sidecar, as one `io.OutputSet`."""
     from . import io
 
     exr, png, sidecar = _outputs(args.out)
     layers = {"variance": report.variance.mean(axis=-1)}
     layers.update({f"stats.{k}": v for k, v in report.stats.items()})
-    io.write_exr(exr, report.rgb, channels=layers)
-    io.write_png(png, report.rgb)
-    io.write_json(sidecar, _sidecar(args, scene, estimator, report))
-    print(f"wrote {exr}, {png}, {sidecar}: {report.spp} spp in {report.seconds:.2f} s "
+    written = [exr, png]
+    with io.OutputSet(sidecar) as out:
+        io.write_exr(out.stage(exr), report.rgb, channels=layers, atomic=False)
+        io.write_png(out.stage(png), report.rgb, atomic=False)
+        if "num_clusters" in report.stats:  # MCV: the CVs per pixel (paper Fig. 5)
+            n = report.stats["num_clusters"]
+            cv_png = exr.with_suffix(".cvs.png")
+            lo, hi = io.write_colormap_png(out.stage(cv_png), n, vmin=0.0, atomic=False)
+            written.append(cv_png)
+        out.commit(_sidecar(args, scene, estimator, report))
+    print(f"wrote {', '.join(map(str, written + [sidecar]))}: {report.spp} spp in {report.seconds:.2f} s "
           f"(+ {report.compile_seconds:.1f} s compile)")
-    if "num_clusters" in report.stats:  # MCV: the CVs per pixel (paper Fig. 5)
-        n = report.stats["num_clusters"]
-        cv_png = exr.with_suffix(".cvs.png")
-        lo, hi = io.write_colormap_png(cv_png, n, vmin=0.0)
-        print(f"wrote {cv_png}: control variates per pixel, mean {np.mean(n):.2f}, range {np.min(n):g}–{np.max(n):g} "
+    if "num_clusters" in report.stats:
+        print(f"{cv_png}: control variates per pixel, mean {np.mean(n):.2f}, range {np.min(n):g}–{np.max(n):g} "
               f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters)")
 
 

@@ -108,10 +108,8 @@ def _reference(scene, scene_spec, *, out_dir, spp, pass_spp, seed, progress):
     config = {"scene": scene_spec, "resolution": list(scene.resolution), "spp": spp, "seed": seed,
               "key_stream": REFERENCE_STREAM, "estimator": repr(estimator), "jaxmcv_version": __version__}
     if exr.is_file() and sidecar.is_file():
-        import json
-
-        try:
-            meta = json.loads(sidecar.read_text())
+        try:  # a sidecar whose hashes do not match the EXR was left by a killed writer: re-render
+            meta = io.check_outputs(sidecar)
             rgb = io.read_exr(exr)
         except (ValueError, OSError):
             meta, rgb = {}, None
@@ -124,15 +122,14 @@ def _reference(scene, scene_spec, *, out_dir, spp, pass_spp, seed, progress):
     key = jax.random.fold_in(jax.random.key(seed), REFERENCE_STREAM)
     report = render_reference(scene, estimator, key=key, spp=spp, out=exr, config=config,
                               pass_spp=min(pass_spp, spp), progress=progress)
-    io.write_exr(exr, report.rgb, channels={"variance": report.variance.mean(axis=-1)})
-    ckpt = Path(str(exr) + ".partial.npz")
-    if ckpt.exists():
-        ckpt.unlink()
     meta = {"config": config, "spp": report.spp, "render_seconds": report.seconds,
             "compile_seconds": report.compile_seconds,
             "noise_floor": noise_floor(report.rgb, report.variance),
             "mean_rgb": [float(x) for x in np.asarray(report.rgb).reshape(-1, 3).mean(0)]}
-    io.write_json(sidecar, meta)
+    with io.OutputSet(sidecar) as files:
+        io.write_exr(files.stage(exr), report.rgb, channels={"variance": report.variance.mean(axis=-1)}, atomic=False)
+        files.commit(meta)
+    Path(str(exr) + ".partial.npz").unlink(missing_ok=True)
     return report.rgb, {**meta, "path": str(exr), "reused": False}
 
 
@@ -186,6 +183,7 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
     relmse, efficiency, speedup (efficiency relative to the first row), relmse_minus_noise_floor
     (relMSE less the reference's noise floor: an estimate of the error against the true image), exr, png.
     """
+    from . import io
     from .errors import RenderError
 
     v = seconds_per_estimator
@@ -203,7 +201,13 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
     if W < 1 or H < 1:
         raise RenderError(f"resolution must be positive, got {W}x{H}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise RenderError(f"{out}: exists and is not a folder; --out names the folder the demo writes into")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RenderError(f"{out}: cannot create the output folder: {e.strerror}") from None
+    io.check_writable(out / "results.json")
 
     t_start = time.perf_counter()
     import jax
@@ -214,7 +218,7 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
 
     import numpy as np
 
-    from . import io, metrics
+    from . import metrics
     from .progressive import render_passes
     from .scene import load_scene
 
@@ -230,49 +234,51 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
     ref_rgb, ref_meta = _reference(sc, scene, out_dir=out, spp=reference_spp, pass_spp=pass_spp, seed=seed,
                                    progress=progress)
     reference_seconds = time.perf_counter() - t - prep[REFERENCE_ESTIMATOR]
-    io.write_png(out / "reference.png", ref_rgb)
+    with io.OutputSet(out / "results.json") as files:  # the images land with results.json, as a set
+        io.write_png(files.stage(out / "reference.png"), ref_rgb, atomic=False)
 
-    key = jax.random.key(seed)
-    rows = []
-    for name in names:
-        label, estimator = table[name]
-        if hasattr(estimator, "prepare"):  # MCV: its cluster slots from a pre-pass over the image
-            estimator = estimator.prepare(sc)
-        if name not in prep:
-            _log(progress, f"compiling {label}")
-            prep[name] = _prepare(sc, estimator, pass_spp, seed)
-        _log(progress, f"rendering {label} for {seconds_per_estimator:g} s")
-        report = render_passes(sc, estimator, key=key, seconds=float(seconds_per_estimator), pass_spp=pass_spp,
-                               progress=progress)
-        err = float(metrics.relmse(report.rgb, ref_rgb))
-        eff = float(metrics.efficiency(err, report.seconds)) if err > 0 else float("inf")
-        exr, png = out / f"{name}.exr", out / f"{name}.png"
-        io.write_exr(exr, report.rgb, channels={"variance": np.asarray(report.variance).mean(axis=-1)})
-        io.write_png(png, report.rgb)
-        rows.append({"name": name, "label": label, "estimator": repr(estimator), "spp": report.spp,
-                     "passes": report.passes, "seconds": report.seconds,
-                     "compile_seconds": prep[name] + report.compile_seconds, "relmse": err, "efficiency": eff,
-                     "relmse_minus_noise_floor": err - ref_meta["noise_floor"], "exr": str(exr), "png": str(png)})
-    base = rows[0]["efficiency"]
-    for r in rows:
-        r["speedup"] = r["efficiency"] / base
-    total = time.perf_counter() - t_start
+        key = jax.random.key(seed)
+        rows = []
+        for name in names:
+            label, estimator = table[name]
+            if hasattr(estimator, "prepare"):  # MCV: its cluster slots from a pre-pass over the image
+                estimator = estimator.prepare(sc)
+            if name not in prep:
+                _log(progress, f"compiling {label}")
+                prep[name] = _prepare(sc, estimator, pass_spp, seed)
+            _log(progress, f"rendering {label} for {seconds_per_estimator:g} s")
+            report = render_passes(sc, estimator, key=key, seconds=float(seconds_per_estimator), pass_spp=pass_spp,
+                                   progress=progress)
+            err = float(metrics.relmse(report.rgb, ref_rgb))
+            eff = float(metrics.efficiency(err, report.seconds)) if err > 0 else float("inf")
+            exr, png = out / f"{name}.exr", out / f"{name}.png"
+            io.write_exr(files.stage(exr), report.rgb, channels={"variance": np.asarray(report.variance).mean(axis=-1)},
+                         atomic=False)
+            io.write_png(files.stage(png), report.rgb, atomic=False)
+            rows.append({"name": name, "label": label, "estimator": repr(estimator), "spp": report.spp,
+                         "passes": report.passes, "seconds": report.seconds,
+                         "compile_seconds": prep[name] + report.compile_seconds, "relmse": err, "efficiency": eff,
+                         "relmse_minus_noise_floor": err - ref_meta["noise_floor"], "exr": str(exr), "png": str(png)})
+        base = rows[0]["efficiency"]
+        for r in rows:
+            r["speedup"] = r["efficiency"] / base
+        total = time.perf_counter() - t_start
 
-    header = (f"jaxmcv demo: {scene} at {W}x{H}, {sc.num_lights} lights, {seconds_per_estimator:g} s of rendering "
-              f"per estimator, passes of {pass_spp} spp ({jax.devices()[0].platform}, JAX {jax.__version__})")
-    ref_line = (f"reference: MC tree, {reference_spp} spp, {'reused' if ref_meta['reused'] else 'rendered'} "
-                f"({ref_meta['path']}); its own noise adds about {ref_meta['noise_floor']:.2e} to each relMSE")
-    compile_total = sum(prep.values())
-    foot = (f"speed-up: efficiency 1/(relMSE*s) relative to {rows[0]['label']}. Total {total:.1f} s: compile and "
-            f"warm-up {compile_total:.1f} s, reference {0 if ref_meta['reused'] else reference_seconds:.1f} s, "
-            f"equal-time renders {sum(r['seconds'] for r in rows):.1f} s")
-    print("\n".join([header, ref_line, "", format_table(rows), "", foot]), flush=True)
-    io.write_json(out / "results.json", {
-        "scene": scene, "resolution": [W, H], "lights": sc.num_lights,
-        "seconds_per_estimator": seconds_per_estimator, "pass_spp": pass_spp, "seed": seed,
-        "reference": dict(ref_meta), "rows": rows,
-        "timings": {"total_seconds": total, "compile_and_warmup_seconds": compile_total,
-                    "reference_seconds": 0.0 if ref_meta["reused"] else reference_seconds},
-        "jax_version": jax.__version__, "device": str(jax.devices()[0]),
-    })
+        header = (f"jaxmcv demo: {scene} at {W}x{H}, {sc.num_lights} lights, {seconds_per_estimator:g} s of rendering "
+                  f"per estimator, passes of {pass_spp} spp ({jax.devices()[0].platform}, JAX {jax.__version__})")
+        ref_line = (f"reference: MC tree, {reference_spp} spp, {'reused' if ref_meta['reused'] else 'rendered'} "
+                    f"({ref_meta['path']}); its own noise adds about {ref_meta['noise_floor']:.2e} to each relMSE")
+        compile_total = sum(prep.values())
+        foot = (f"speed-up: efficiency 1/(relMSE*s) relative to {rows[0]['label']}. Total {total:.1f} s: compile and "
+                f"warm-up {compile_total:.1f} s, reference {0 if ref_meta['reused'] else reference_seconds:.1f} s, "
+                f"equal-time renders {sum(r['seconds'] for r in rows):.1f} s")
+        print("\n".join([header, ref_line, "", format_table(rows), "", foot]), flush=True)
+        files.commit({
+            "scene": scene, "resolution": [W, H], "lights": sc.num_lights,
+            "seconds_per_estimator": seconds_per_estimator, "pass_spp": pass_spp, "seed": seed,
+            "reference": dict(ref_meta), "rows": rows,
+            "timings": {"total_seconds": total, "compile_and_warmup_seconds": compile_total,
+                        "reference_seconds": 0.0 if ref_meta["reused"] else reference_seconds},
+            "jax_version": jax.__version__, "device": str(jax.devices()[0]),
+        })
     return rows

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import io
 from .errors import RenderError
 from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile
 from .sampling import stream_seed
@@ -161,8 +162,6 @@ def fingerprint(config: dict) -> str:
 
 def save_checkpoint(path: Path, state, meta: dict) -> None:
     """The state's leaves and `meta` (JSON) in one .npz, written atomically."""
-    from . import io
-
     leaves = {f"leaf{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(state))}
     with io.atomic_path(path, ".npz") as tmp:
         with open(tmp, "wb") as f:
@@ -237,6 +236,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     fp = fingerprint({**(config or {}), "estimator": repr(estimator), "key": _key_words(key),
                       "spp": spp, "seconds": seconds, "pass_spp": pass_spp, "x64": jax.config.jax_enable_x64})
     done, elapsed = 0, 0.0
+    if ckpt is not None:
+        io.remove_stale_temps(ckpt)  # what a writer killed mid-checkpoint left
     if ckpt is not None and ckpt.exists():
         state, meta = load_checkpoint(ckpt, prog.shape, fp)
         done, elapsed = int(meta["samples"]), float(meta["seconds"])

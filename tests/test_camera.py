@@ -9,6 +9,8 @@ import pytest
 
 import jaxmcv
 from conftest import shared_scene
+from jaxmcv.errors import SceneError
+from jaxmcv.scene import look_at
 from jaxmcv.scene._camera import generate_ray, screen_extent
 
 
@@ -51,3 +53,17 @@ def test_fov_spans_the_shorter_axis():
     fwd = np.asarray(scene.camera.camera_to_world)[:3, 2]
     half = np.degrees(np.arccos(np.dot(np.asarray(d), fwd / np.linalg.norm(fwd))))
     np.testing.assert_allclose(2 * half, 2 * np.degrees(np.arctan(float(scene.camera.tan_half_fov))), rtol=1e-4)
+
+
+def test_non_finite_camera_is_its_own_error_not_coincide(tmp_path):
+    """A NaN eye used to read "eye and target coincide"."""
+    f = tmp_path / "cam.pbrt"
+    f.write_text('LookAt nan 0 5  0 0 0  0 1 0\nCamera "perspective"\nWorldBegin\n'
+                 'Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 0 1 0]\n')
+    with pytest.raises(SceneError, match=r"LookAt: eye \[nan, 0.0, 5.0\] is not finite; expected finite") as e:
+        jaxmcv.load_scene(f)
+    assert e.value.where == f"{f}:1"
+    with pytest.raises(SceneError, match=r"camera: target=\(0, inf, 0\); expected finite numbers"):
+        jaxmcv.load_scene("cornell-box", camera=dict(eye=(0, 1, 5), target=(0, np.inf, 0)))
+    with pytest.raises(ValueError, match="up .* is not finite"):
+        look_at((0, 0, 5), (0, 0, 0), (0, np.nan, 0))

@@ -64,6 +64,116 @@ def test_interrupted_write_leaves_the_old_file(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
 
 
+def _write_set(folder, value, fail_after_stage=False):
+    with io.OutputSet(folder / "a.json") as out:
+        io.write_exr(out.stage(folder / "a.exr"), np.full((2, 3, 3), value, np.float32), atomic=False)
+        io.write_png(out.stage(folder / "a.png"), np.full((2, 3, 3), value), atomic=False)
+        if fail_after_stage:
+            raise KeyboardInterrupt
+        out.commit({"value": value})
+
+
+def test_output_set_names_its_files_and_is_checked(tmp_path):
+    _write_set(tmp_path, 0.25)
+    meta = io.check_outputs(tmp_path / "a.json")
+    assert meta["value"] == 0.25 and sorted(meta["files"]) == ["a.exr", "a.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.json", "a.png"]
+    # An EXR from another render beside this JSON (what a kill between renames used to leave).
+    io.write_exr(tmp_path / "a.exr", np.full((2, 3, 3), 0.5, np.float32))
+    with pytest.raises(RenderError, match=r"a\.exr: does not match .*a\.json"):
+        io.check_outputs(tmp_path / "a.json")
+    _write_set(tmp_path, 0.25)
+    (tmp_path / "a.png").unlink()
+    with pytest.raises(RenderError, match=r"a\.png: missing"):
+        io.check_outputs(tmp_path / "a.json")
+    with pytest.raises(RenderError, match="no such sidecar"):
+        io.check_outputs(tmp_path / "b.json")
+
+
+def test_output_set_interrupted_before_commit_keeps_the_old_set(tmp_path):
+    _write_set(tmp_path, 0.25)
+    with pytest.raises(KeyboardInterrupt):
+        _write_set(tmp_path, 0.75, fail_after_stage=True)
+    assert io.check_outputs(tmp_path / "a.json")["value"] == 0.25
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.json", "a.png"]
+
+
+def test_stale_temporaries_are_removed_and_modes_follow_the_umask(tmp_path):
+    stale = tmp_path / f".a.exr{io.TMP_TAG}abc123.exr"  # what a SIGKILL mid-write leaves
+    stale.write_bytes(b"")
+    other = tmp_path / ".b.exr.unrelated"  # not ours: kept
+    other.write_bytes(b"")
+    old = os.umask(0o022)
+    try:
+        _write_set(tmp_path, 0.25)
+        io.write_json(tmp_path / "b.json", {})
+    finally:
+        os.umask(old)
+    assert not stale.exists() and other.exists()
+    for name in ("a.exr", "a.png", "a.json", "b.json"):  # mkstemp's 0600 was the old mode
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o644, name
+
+
+_WRITER = r"""
+import os, signal, sys, time, types, warnings
+import numpy as np
+warnings.filterwarnings("ignore", message="os.fork")  # the forked writers use no JAX threads
+from jaxmcv import MC, cli   # imported once here; each forked writer starts with it loaded
+out, seed = sys.argv[1], int(sys.argv[2])
+rng = np.random.default_rng(seed)
+for kill in range(20):
+    pid = os.fork()
+    if pid == 0:  # the writer: a render's write window, over and over, each set a different image
+        cli._check_writable(out)  # as a render does first: removes a killed writer's temporaries
+        scene = types.SimpleNamespace(resolution=(8, 4), tracer="jax")
+        for i in range(1_000_000):
+            rgb = np.full((4, 8, 3), float(i), np.float32)
+            report = types.SimpleNamespace(rgb=rgb, variance=rgb, stats={"num_clusters": rgb[..., 0]}, spp=i,
+                                           passes=1, seconds=1.0, compile_seconds=0.0, state_bytes=0)
+            cli._write_outputs(types.SimpleNamespace(out=out, scene="s", seed=0), scene, MC(), report)
+    time.sleep(rng.uniform(0.2, 1.0))
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    print("killed", flush=True)
+    sys.stdin.readline()  # the test has checked the files
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_in_the_write_window_never_leaves_a_mismatched_set(tmp_path):
+    """20 SIGKILLs at random moments of the CLI's output writing: after each, a JSON that exists
+    names the EXR, PNG and CV map beside it by hash, and describes the EXR's image."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "r.exr"
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(out), "12"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    complete = 0
+    try:
+        for _ in range(20):
+            while (line := proc.stdout.readline()) and line.strip() != "killed":  # skip the writer's "wrote ..."
+                pass
+            assert line, "the writer process ended early"
+            if (tmp_path / "r.json").exists():
+                meta = io.check_outputs(tmp_path / "r.json")
+                assert sorted(meta["files"]) == ["r.cvs.png", "r.exr", "r.png"]
+                assert io.read_exr(out)[0, 0, 0] == meta["spp"] == meta["mean_rgb"][0]
+                complete += 1
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+    finally:
+        proc.kill()
+        proc.wait()
+    # Between the old JSON's removal and the new one's rename no JSON exists (an incomplete set), and
+    # the first set of each writer takes a while; at least some kills must find a set, or nothing ran.
+    assert complete >= 5
+    stale = [p.name for p in tmp_path.iterdir() if io.TMP_TAG in p.name]  # often the last kill's
+    subprocess.run([sys.executable, "-c", "import sys; from jaxmcv import cli; cli._check_writable(sys.argv[1])",
+                    str(out)], check=True)
+    assert not [p.name for p in tmp_path.iterdir() if io.TMP_TAG in p.name], stale
+
+
 def test_bad_image_shape():
     with pytest.raises(RenderError, match=r"\(H, W, 3\)"):
         io._as_image(np.zeros((2, 2, 4)), "x.exr")

@@ -129,7 +129,7 @@ def test_film_camera_and_resolution_option(tmp_path):
     np.testing.assert_allclose(s.camera.camera_to_world, look_at((1, 2, 3), (1, 2, 4), (0, 1, 0)),
                                atol=1e-12)
     assert s.camera.source.endswith("scene.pbrt:4")
-    s2 = load(tmp_path, world(TRI, head), resolution=(100, 50), fov=10)
+    s2 = load(tmp_path, world(TRI, head), resolution=(100, 50))
     assert s2.camera.resolution == (100, 50) and s2.camera.fov == 30.0
     with pytest.raises(SceneError, match="resolution"):
         load(tmp_path, world(TRI, head), resolution=(100, -5))
@@ -718,3 +718,30 @@ def test_staircase2():
     assert s.camera.fov == 70 and s.camera.resolution == (1024, 1024)
     textured = [m for m in s.meshes if s.materials[m.material].reflectance_texture >= 0]
     assert textured and all(m.uvs is not None for m in textured)
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 12: bad input
+# --------------------------------------------------------------------------------------------
+
+
+def test_non_finite_or_float32_overflowing_vertex_names_the_line_and_the_files_value(tmp_path):
+    fails(tmp_path, world('Shape "trianglemesh"\n "point3 P" [0 0 0 1e39 0 0 0 1 0]'), 4,
+          '"point3 P", vertex 1 is [1e+39, 0.0, 0.0]', "float32 range")
+    # the value as written, not as transformed (Scale -1 would show -inf)
+    fails(tmp_path, world('Scale -1 1 1\nShape "trianglemesh" "point3 P" [0 0 0 inf 0 0 0 1 0]'), 4,
+          "vertex 1 is [inf, 0.0, 0.0]")
+    fails(tmp_path, world(f'Scale 1e30 1 1\n{TRI.replace("1 0 0", "1e10 0 0")}'), 4,
+          "vertex 1 [10000000000.0, 0.0, 0.0] becomes [1e+40, 0.0, 0.0] under the current transform")
+
+
+def test_unknown_option_is_refused(tmp_path):
+    with pytest.raises(SceneError, match="unknown option 'foo'; a .pbrt file accepts resolution") as e:
+        load(tmp_path, world(TRI), foo=3)
+    assert e.value.where.endswith("scene.pbrt")
+
+
+def test_empty_file_says_so(tmp_path):
+    with pytest.raises(SceneError, match="the file is empty") as e:
+        load(tmp_path, "# nothing but a comment\n")
+    assert e.value.where.endswith("scene.pbrt")

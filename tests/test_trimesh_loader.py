@@ -363,3 +363,48 @@ def test_mcguire_glossy_warns_and_stays_diffuse():
     scene = load_mesh_file(MCGUIRE.with_name("CornellBox-Glossy.obj"))
     assert n_lights(scene) == 2 and all(m.kind == "diffuse" for m in scene.materials)
     assert any("Ks" in w and "treated as diffuse" in w for w in scene.warnings)
+
+
+# ------------------------------------------------------------------------------- issue 12: bad input
+
+
+TWO_LIGHTS_OBJ = "mtllib lamps.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 0 1 1\n" \
+                 "usemtl a\nf 1 2 3\nusemtl b\nf 4 5 6\n"
+
+
+@pytest.mark.parametrize("key, values, bad", [("Ke", "nan 50 50", "nan"), ("Ke", "1e39 0 0", "1e39"),
+                                              ("Kd", "0.5 inf 0.5", "inf")])
+def test_non_finite_mtl_colour_names_the_mtl_line(tmp_path, key, values, bad):
+    """Ke nan used to drop the light silently (max() with NaN)."""
+    (tmp_path / "lamps.obj").write_text(TWO_LIGHTS_OBJ)
+    (tmp_path / "lamps.mtl").write_text(f"newmtl a\nKe 1 1 1\n\nnewmtl b\nKd 0.5 0.5 0.5\nKe 2 2 2\n{key} {values}\n")
+    with pytest.raises(SceneError, match=f"'{key}' has the value '{bad}'; expected finite numbers") as e:
+        load_mesh_file(tmp_path / "lamps.obj")
+    assert e.value.where == f"{tmp_path / 'lamps.mtl'}:7"
+
+
+@pytest.mark.parametrize("name, why", [("gone.mtl", "is not found beside the OBJ"),
+                                       ("../lamps.mtl", "lies outside the OBJ's folder")])
+def test_missing_or_outside_mtllib_is_a_warning_naming_the_obj_line(tmp_path, name, why):
+    (tmp_path / "lamps.mtl").write_text("newmtl a\nKe 1 1 1\n")  # outside scene/, the OBJ's folder
+    (tmp_path / "scene").mkdir()
+    obj = tmp_path / "scene" / "lamps.obj"
+    obj.write_text("# two lamps\n" + TWO_LIGHTS_OBJ.replace("lamps.mtl", name))
+    scene = load_mesh_file(obj)
+    assert n_lights(scene) == 0
+    assert [w for w in scene.warnings if w.startswith(f"{obj}:2: mtllib '{name}' {why}")], scene.warnings
+
+
+@pytest.mark.parametrize("ext, text, where, what", [
+    (".obj", "v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n", ":2", "'v 1e39 0 0'"),
+    (".obj", "v 0 0 0\nv 1 0 0\nv 0 -inf 0\nf 1 2 3\n", ":3", "'v 0 -inf 0'"),
+    (".ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\nproperty double z\n"
+             "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1e39 0 0\n0 1 0\n3 0 1 2\n",
+     " (", "vertex 1 is [1e+39, 0.0, 0.0]"),
+])
+def test_non_finite_or_float32_overflowing_vertex_names_the_file(tmp_path, ext, text, where, what):
+    f = tmp_path / f"big{ext}"
+    f.write_text(text)
+    with pytest.raises(SceneError, match="float32 range") as e:
+        load_mesh_file(f)
+    assert str(e.value).startswith(f"{f}{where}") and what in str(e.value), str(e.value)

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import SceneError
 from ._build import build_scene
 from ._model import Scene
 
 MESH_SUFFIXES = (".obj", ".ply", ".gltf", ".glb")
 SUFFIXES = (".pbrt",) + MESH_SUFFIXES
+MESH_OPTIONS = ("camera", "fov", "resolution")  # the keywords of `load_mesh_file`
 
 
 def _is_path(spec) -> bool:
@@ -19,12 +22,20 @@ def _is_path(spec) -> bool:
     return "/" in s or "\\" in s or s.lower().endswith(SUFFIXES)
 
 
+def _finite(value) -> bool:
+    try:
+        return bool(np.isfinite(np.asarray(value, dtype=np.float64)).all())
+    except (TypeError, ValueError):
+        return False
+
+
 def load_raw(spec, **options):
     """Parse a spec into a RawScene (no validation or device arrays yet).
 
     spec: a path to a .pbrt, .obj, .ply, .gltf or .glb file, or a built-in name with options,
     e.g. "cornell-box:lights=1494,seed=2". Keyword options go to the loader (built-in options;
-    resolution=(W, H) for every spec).
+    resolution=(W, H) for every spec; fov= and camera= for mesh files); an unknown one is a
+    SceneError that lists those accepted.
     """
     if _is_path(spec):
         path = Path(spec)
@@ -34,10 +45,16 @@ def load_raw(spec, **options):
         if suffix == ".pbrt":
             from ._pbrt import load_pbrt
 
-            return load_pbrt(path, **options)
+            raw = load_pbrt(path, **options)
+            if not (raw.meshes or raw.spheres or raw.disks):  # it could not be built
+                raise SceneError(str(path), "the scene has no shapes; expected at least one Shape after WorldBegin")
+            return raw
         if suffix in MESH_SUFFIXES:
             from ._trimesh import load_mesh_file
 
+            if unknown := sorted(set(options) - set(MESH_OPTIONS)):
+                raise SceneError(str(path), f"unknown option '{unknown[0]}'; a {suffix} file accepts "
+                                            f"{', '.join(MESH_OPTIONS)}")
             return load_mesh_file(path, **options)
         raise SceneError(str(path), f"unsupported file type {suffix!r}; expected one of {', '.join(SUFFIXES)}")
     from ._builtins import load_builtin, parse_spec
@@ -52,12 +69,18 @@ def load_scene(spec, *, camera=None, tracer: str = "jax", **options) -> Scene:
     Args:
       spec: path or built-in spec (see `load_raw`); built-ins are "cornell-box" (lights=N),
         "veach-mis" and "lit-plane" (lights=N, seed=S).
-      camera: override, a RawCamera or dict(eye=, target=, up=, fov=) (degrees, shorter axis).
+      camera: override, a RawCamera or dict(eye=, target=, up=, fov=) (degrees, shorter axis) of
+        finite numbers.
       tracer: "jax" (default) or "embree" (needs `pip install 'jaxmcv[embree]'`).
-      resolution: (W, H) override, accepted for every spec; other options go to the loader.
+      resolution: (W, H) override, accepted for every spec; other options go to the loader (an
+        unknown one is a SceneError listing those accepted).
 
     Raises SceneError (a ValueError) naming the file and line, or the option, on bad input.
     """
+    if isinstance(camera, dict):
+        bad = [k for k in ("eye", "target", "up", "fov") if k in camera and not _finite(camera[k])]
+        if bad:
+            raise SceneError("camera", f"{bad[0]}={camera[bad[0]]!r}; expected finite numbers")
     resolution = options.get("resolution")
     raw = load_raw(spec, **options)
     return build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)

@@ -99,6 +99,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         self.default_material = None
         self.objects, self.object_def = {}, None  # ObjectBegin name -> shapes in world space
         self.include_stack = []
+        self.directives = 0
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -195,6 +196,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         if handler is None or not name[:1].isupper():
             raise SceneError(where, f'unknown directive "{name}"; expected a pbrt-v4 directive '
                                     "such as Shape, Material, Texture, AttributeBegin")
+        self.directives += 1
         handler(lex, tok, where)
 
     # -- graphics state (transforms: _pbrt_shapes) -----------------------------------------
@@ -293,7 +295,10 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         ps.ignore("focaldistance", "shutteropen", "shutterclose")
         self.unused(ps)
         ctm = self.state.ctm.copy()
-        if abs(np.linalg.det(ctm)) < 1e-300 or not np.all(np.isfinite(ctm)):
+        if not np.all(np.isfinite(ctm)):
+            raise SceneError(where, "Camera: the current transform has non-finite entries; "
+                                    "expected finite numbers in the transforms before Camera")
+        if abs(np.linalg.det(ctm)) < 1e-300:
             raise SceneError(where, "Camera: the current transform is singular; expected an "
                                     "invertible world-to-camera transform")
         self.camera = (ctm, fov, where)
@@ -360,6 +365,8 @@ class _Loader(MaterialDirectives, ShapeDirectives):
                                                  "closed with ObjectEnd")
         for opener, _, where in self.stack:
             self.warn(where, f"{opener} is never closed")
+        if not self.directives:
+            raise SceneError(str(self.path), "the file is empty; expected a pbrt-v4 scene")
         res = self.film[0]
         if self.resolution_override is not None:
             r = self.resolution_override
@@ -393,10 +400,12 @@ def load_pbrt(path, **options) -> RawScene:
     """Load a pbrt-v4 scene file (the subset of DESIGN §7) into a `RawScene`.
 
     options: ``resolution=(W, H)`` replaces the Film resolution (the fov still spans the shorter
-    axis). Other options are ignored here (the caller applies camera overrides).
-    Raises `SceneError` ("file:line: ...") for anything outside the subset.
+    axis); there are no others (`load_scene` applies camera overrides).
+    Raises `SceneError` ("file:line: ...") for anything outside the subset or an unknown option.
     """
     path = Path(path)
+    if unknown := sorted(set(options) - {"resolution"}):
+        raise SceneError(str(path), f"unknown option '{unknown[0]}'; a .pbrt file accepts resolution")
     if not path.is_file():
         raise SceneError(str(path), "scene file not found")
     loader = _Loader(path, options)

@@ -19,7 +19,7 @@ import numpy as np
 from jaxmcv.errors import SceneError
 from jaxmcv.scene._pbrt_files import read_ply
 from jaxmcv.scene._pbrt_materials import INTERFACE
-from jaxmcv.scene._raw import RawDisk, RawMaterial, RawMesh, RawSphere, look_at
+from jaxmcv.scene._raw import RawDisk, RawMaterial, RawMesh, RawSphere, first_bad_vertex, look_at
 
 SHAPES = ("trianglemesh", "plymesh", "sphere", "disk")
 
@@ -80,7 +80,7 @@ class ShapeDirectives:
         try:
             world_from_camera = look_at(v[0:3], v[3:6], v[6:9])
         except ValueError as e:
-            raise SceneError(where, f"LookAt: {e}") from None
+            raise SceneError(where, f"LookAt: {str(e).removeprefix('look-at: ')}") from None
         self.apply(np.linalg.inv(world_from_camera))
 
     def d_Transform(self, lex, tok, where):
@@ -176,7 +176,8 @@ class ShapeDirectives:
             ps.ignore("S")
             self.warn(ps.at("S"), 'Shape "trianglemesh": tangents "S" are ignored')
         ps.ignore("faceIndices")
-        return self.mesh(P, idx, N, uv, where, f'Shape "trianglemesh"', *rest)
+        _check_vertices(P, ps.at("P"), 'Shape "trianglemesh": "point3 P"')
+        return self.mesh(P, idx, N, uv, where, 'Shape "trianglemesh"', *rest)
 
     def shape_plymesh(self, ps, where, *rest):
         fname = ps.one("filename", "string", None)
@@ -193,6 +194,7 @@ class ShapeDirectives:
         if full not in self.ply_cache:
             self.ply_cache[full] = read_ply(full, fwhere, self.warn)
         P, N, uv, F = self.ply_cache[full]
+        _check_vertices(P, fwhere, f'Shape "plymesh": file {shown}')
         return self.mesh(P, F, N, uv, where, f'Shape "plymesh" ({shown})', *rest)
 
     def mesh(self, P, idx, N, uv, where, owner, ctm, reverse, material, uvmap, emission,
@@ -217,8 +219,13 @@ class ShapeDirectives:
         if reverse and N is not None and emission is not None:
             self.warn(where, f"{owner}: ReverseOrientation has no effect on a mesh with normals "
                              "N (pbrt-v4 orients it by N)")
-        return _transform_mesh(RawMesh(P, idx, material, N, uv, emission, two_sided, where),
-                               ctm, reverse)
+        out = _transform_mesh(RawMesh(P, idx, material, N, uv, emission, two_sided, where), ctm,
+                              reverse)
+        if (i := first_bad_vertex(out.positions)) >= 0:
+            raise SceneError(where, f"{owner}: vertex {i} {P[i].tolist()} becomes "
+                                    f"{out.positions[i].tolist()} under the current transform; "
+                                    "expected world coordinates within float32 range (|x| <= 3.4e38)")
+        return out
 
     def shape_sphere(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured):
         r = ps.one("radius", "float", 1.0)
@@ -287,6 +294,14 @@ class ShapeDirectives:
                 self.add(_transform_sphere(s, self.state.ctm, where))
             else:
                 self.add(_transform_disk(s, self.state.ctm, where))
+
+
+def _check_vertices(P, where, what):
+    """SceneError naming the vertex unless every coordinate (as in the file) is finite and within
+    float32 range, the device's."""
+    if (i := first_bad_vertex(P)) >= 0:
+        raise SceneError(where, f"{what}, vertex {i} is {P[i].tolist()}; expected finite numbers "
+                                "within float32 range (|x| <= 3.4e38)")
 
 
 # ============================================================================================

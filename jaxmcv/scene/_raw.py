@@ -22,6 +22,14 @@ from typing import Literal
 import numpy as np
 
 MaterialKind = Literal["diffuse", "conductor", "coateddiffuse", "dielectric"]
+F32_MAX = float(np.finfo(np.float32).max)  # ≈ 3.4e38: larger coordinates overflow on the device
+
+
+def first_bad_vertex(P) -> int:
+    """Index of the first row of ``P`` (V, 3) holding a NaN, an infinity or a value beyond
+    float32 range (|x| > F32_MAX), or -1 if there is none."""
+    bad = ~(np.abs(np.asarray(P, dtype=np.float64)) <= F32_MAX).all(axis=-1)
+    return int(np.argmax(bad)) if bad.any() else -1
 
 
 @dataclasses.dataclass
@@ -135,6 +143,9 @@ def look_at(eye, target, up) -> np.ndarray:
     space is the right side of the image.
     """
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    for name, v in (("eye", eye), ("target", target), ("up", up)):
+        if not np.isfinite(v).all():
+            raise ValueError(f"look-at: {name} {v.tolist()} is not finite; expected finite numbers")
     d = target - eye
     if not np.linalg.norm(d) > 0:
         raise ValueError(f"look-at: eye {eye.tolist()} and target {target.tolist()} coincide")

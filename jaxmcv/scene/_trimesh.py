@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from jaxmcv.errors import SceneError
-from jaxmcv.scene._raw import RawCamera, RawMaterial, RawMesh, RawScene, RawTexture, look_at_rh
+from jaxmcv.scene._raw import (F32_MAX, RawCamera, RawMaterial, RawMesh, RawScene, RawTexture,
+                               first_bad_vertex, look_at_rh)
 
 SUPPORTED_EXTENSIONS = (".obj", ".ply", ".gltf", ".glb")
 DEFAULT_FOV = 40.0  # degrees, shorter image axis
@@ -45,6 +46,7 @@ _OBJ_KEYWORDS = frozenset(
     "call csh".split()
 )
 _PLY_HEADER_WORDS = ("element", "property", "comment", "obj_info")
+_MTL_NUMBERS = frozenset("ka kd ks ke tf ns ni d tr".split())  # MTL statements holding numbers
 
 
 # --------------------------------------------------------------------------------------------
@@ -66,7 +68,8 @@ def load_mesh_file(path, *, camera=None, resolution=(512, 512), fov=None) -> Raw
     a camera dict without one.
 
     Raises `SceneError` ("file[:line]: what was found, what was expected") for a missing file, an
-    unsupported extension, a malformed file, or a file without triangles.
+    unsupported extension, a malformed file (NaN, infinite or float32-overflowing numbers included,
+    in the OBJ's MTL too), or a file without triangles. An ``mtllib`` that is not read is a warning.
     """
     path = Path(path)
     where = str(path)
@@ -79,7 +82,10 @@ def load_mesh_file(path, *, camera=None, resolution=(512, 512), fov=None) -> Raw
             f"unsupported extension '{path.suffix}'; supported: {', '.join(SUPPORTED_EXTENSIONS)}",
         )
     warnings: list[str] = []
-    obj_text = _check_obj_text(path) if ext == ".obj" else None
+    mtllibs: list[tuple[int, str]] = []
+    obj_text = _check_obj_text(path, mtllibs) if ext == ".obj" else None
+    if mtllibs:
+        _check_mtllibs(path, mtllibs, warnings)
     if ext == ".ply":
         _check_ply_header(path)
     gltf_mats = _gltf_materials(path) if ext in (".gltf", ".glb") else None
@@ -165,14 +171,15 @@ def _camera_from_arg(camera, lo, hi, resolution, fov) -> RawCamera:
 # --------------------------------------------------------------------------------------------
 
 
-def _check_obj_text(path: Path) -> bytes | None:
+def _check_obj_text(path: Path, mtllibs: list | None = None) -> bytes | None:
     """Check an OBJ file; return its text with relative (negative) face indices made absolute, or
-    None when it has none.
+    None when it has none. Appends (line, name) of each ``mtllib`` statement to ``mtllibs``.
 
-    Raises SceneError "file:line" on a non-text line, an unknown statement, a bad number, or a face
-    index 0 / out of range (OBJ indices are 1-based; -k is the k-th element defined before the
-    face). trimesh 5 resolves -k against the end of the file instead (mikedh/trimesh#2364), which
-    scrambles files such as McGuire's Cornell box; hence the rewrite.
+    Raises SceneError "file:line" on a non-text line, an unknown statement, a bad number (NaN,
+    infinite or beyond float32 range included), or a face index 0 / out of range (OBJ indices are
+    1-based; -k is the k-th element defined before the face). trimesh 5 resolves -k against the
+    end of the file instead (mikedh/trimesh#2364), which scrambles files such as McGuire's Cornell
+    box; hence the rewrite.
     """
     counts = {"v": 0, "vt": 0, "vn": 0}
     forward: list[tuple[int, int, str]] = []  # (line, index, kind) of positive indices, checked at EOF
@@ -198,9 +205,12 @@ def _check_obj_text(path: Path) -> bytes | None:
                 vals = [float(x) for x in tok[1:]]
             except ValueError:
                 vals = []
-            if len(vals) < need or not np.all(np.isfinite(vals)):
-                raise SceneError(where, f"'{key}' expects {need} or more finite numbers, got '{line.strip()[:80]}'")
+            if len(vals) < need or not np.all(np.abs(vals) <= F32_MAX):
+                raise SceneError(where, f"'{key}' expects {need} or more finite numbers within float32 range "
+                                        f"(|x| <= 3.4e38), got '{line.strip()[:80]}'")
             counts[key] += 1
+        elif key == "mtllib" and mtllibs is not None:
+            mtllibs.append((no, line.split(None, 1)[1].strip() if len(tok) > 1 else ""))
         elif key == "f":
             if len(tok) < 4:
                 raise SceneError(where, f"a face needs 3 or more vertices, got '{line.strip()[:80]}'")
@@ -233,6 +243,50 @@ def _obj_corner(corner: str, counts: dict, no: int, where: str, forward: list) -
             forward.append((no, i, kind))
         out.append(str(i if i > 0 else counts[kind] + i + 1))
     return "/".join(out)
+
+
+def _check_mtllibs(path: Path, mtllibs: list[tuple[int, str]], warnings: list[str]) -> None:
+    """Warn about each ``mtllib`` that is not read (trimesh reads only the first, and only from
+    inside the OBJ's folder); check the numbers of the one that is (`_check_mtl_numbers`)."""
+    root = path.parent.resolve()
+    (no, name), rest = mtllibs[0], mtllibs[1:]
+    for n, other in rest:
+        warnings.append(f"{path}:{n}: mtllib '{other}' is ignored; only the first mtllib ('{name}') is read")
+    found = _resolve_mtl(root, name)
+    if found is None:
+        outside = name and not (root / name).resolve().is_relative_to(root)
+        why = "lies outside the OBJ's folder and is not read" if outside else "is not found beside the OBJ"
+        warnings.append(f"{path}:{no}: mtllib '{name}' {why}; its materials and lights are missing "
+                        "(every face is diffuse 0.5)")
+    else:
+        _check_mtl_numbers(found, path.parent / found.relative_to(root))
+
+
+def _resolve_mtl(root: Path, name: str) -> Path | None:
+    """The file trimesh reads for ``mtllib name`` (its FilePathResolver.get): the first of name,
+    name without a leading "/" and its base name that exists inside ``root``."""
+    for c in (name, name.lstrip("/"), Path(name).name):
+        p = (root / c).resolve()
+        if c and p.is_relative_to(root) and p.is_file():
+            return p
+    return None
+
+
+def _check_mtl_numbers(path: Path, shown: Path) -> None:
+    """SceneError "mtl:line" on a colour or number (Kd, Ke, Ns, ...) that is NaN, infinite or
+    beyond float32 range (trimesh would read it, and a NaN Ke silently drops the light)."""
+    for no, line in enumerate(path.read_bytes().decode("utf-8", "replace").split("\n"), start=1):
+        tok = line.split("#", 1)[0].split()
+        if len(tok) < 2 or tok[0].lower() not in _MTL_NUMBERS:
+            continue
+        for t in tok[1:]:
+            try:
+                v = float(t)
+            except ValueError:
+                continue  # "Tf xyz ...", "Kd spectral file.rfl"
+            if not abs(v) <= F32_MAX:
+                raise SceneError(f"{shown}:{no}", f"'{tok[0]}' has the value '{t}'; expected finite numbers "
+                                                  "within float32 range (|x| <= 3.4e38)")
 
 
 def _check_ply_header(path: Path) -> None:
@@ -290,10 +344,14 @@ def _convert_mesh(geom, transform: np.ndarray, material: int, src: str) -> RawMe
     f = np.asarray(geom.faces, dtype=np.int64)
     if f.min() < 0 or f.max() >= len(v):
         raise SceneError(src, f"face indices span [{f.min()}, {f.max()}], expected [0, {len(v) - 1}]")
-    if not np.all(np.isfinite(v)):
-        raise SceneError(src, "non-finite vertex positions; expected finite numbers")
+    if (i := first_bad_vertex(v)) >= 0:
+        raise SceneError(src, f"vertex {i} is {v[i].tolist()}; expected finite numbers within float32 range "
+                              "(|x| <= 3.4e38)")
     lin = transform[:3, :3]
     positions = v @ lin.T + transform[:3, 3]
+    if (i := first_bad_vertex(positions)) >= 0:
+        raise SceneError(src, f"vertex {i} {v[i].tolist()} becomes {positions[i].tolist()} under the node "
+                              "transform; expected world coordinates within float32 range (|x| <= 3.4e38)")
     normals = None
     if "vertex_normals" in geom._cache and len(geom.vertex_normals) == len(v):
         n = np.asarray(geom.vertex_normals, np.float64) @ np.linalg.inv(lin)  # inverse transpose
