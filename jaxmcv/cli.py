@@ -119,7 +119,11 @@ def _cmd_stats(args) -> int:
     from . import io
     from .estimators._mcv import MCV
 
+    if args.out:
+        _check_writable(args.out)
     scene = _load(args)
+    if scene.num_lights == 0:
+        raise RenderError(f"{scene.info.source}: the scene has no lights, so it has no light cuts or CVs to report")
     mcv = MCV(rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold,
               per_light_max=args.per_light_max)
     st = cut_stats(scene, mcv)
@@ -360,6 +364,10 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
                            pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
                            config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
+    merged = int(np.count_nonzero(report.stats.get("merged", 0)))
+    if merged:
+        print(f"jaxmcv: warning: {merged} pixels had more clusters than --max-clusters {estimator.max_clusters} and "
+              "merged some (their CVs are coarser; the stats.merged layer shows where)", file=sys.stderr)
     _write_outputs(args, scene, estimator, report)
     ckpt.unlink(missing_ok=True)  # the outputs are written: the checkpoint is done with
     return 0

@@ -206,6 +206,18 @@ def read_exr(path) -> np.ndarray:
         raise RenderError(f"{path}: expected R, G, B channels, found {sorted(ch)}")
 
 
+def read_exr_layers(path) -> dict[str, np.ndarray]:
+    """Every layer of an EXR as float32 arrays: "RGB" (H, W, 3) and each extra layer (H, W), e.g.
+    a render's "variance" and "stats.*" layers."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise RenderError(f"{path}: no such EXR file")
+    with OpenEXR.File(str(path)) as f:
+        return {name: np.asarray(c.pixels, np.float32) for name, c in f.channels().items()}
+
+
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """The sRGB transfer function on [0, 1]."""
     x = np.clip(linear, 0.0, 1.0)

@@ -96,6 +96,41 @@ def test_render_writes_exr_png_json(capsys, tmp_path):
     assert meta["spp"] == 4 and meta["seed"] == 0 and meta["estimator"] == "MC"
     assert {"render_seconds", "compile_seconds", "jax_version", "device"} <= set(meta)
     assert out.with_suffix(".png").exists()
+    assert sorted(io.check_outputs(out.with_suffix(".json"))["files"]) == ["cb.exr", "cb.png"]  # one set
+
+
+def test_stats_and_demo_refuse_what_they_cannot_do(capsys, tmp_path):
+    """stats on a scene without lights used to print zeros; demo --out at a file: FileExistsError."""
+    obj = tmp_path / "dark.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    code, out, err = run(capsys, "stats", str(obj))
+    assert code == 2 and "dark.obj: the scene has no lights" in err and not out
+    (tmp_path / "taken").write_text("keep")
+    code, out, err = run(capsys, "demo", "--out", str(tmp_path / "taken"), "--quiet")
+    assert code == 2 and "taken: exists and is not a folder" in err and "Traceback" not in err
+    assert (tmp_path / "taken").read_text() == "keep"
+
+
+def test_render_prints_the_loaders_warnings(capsys, tmp_path):
+    """A zero-area triangle is dropped with a warning; `render` used to print none of them."""
+    (tmp_path / "lit.mtl").write_text("newmtl lamp\nKd 0 0 0\nKe 5 5 5\nnewmtl wall\nKd 0.5 0.5 0.5\n")
+    (tmp_path / "lit.obj").write_text(
+        "mtllib lit.mtl\nv -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nv -0.2 -0.2 1\nv 0.2 -0.2 1\nv 0 0.2 1\n"
+        "usemtl wall\nf 1 2 3\nf 1 3 4\nf 1 1 2\nusemtl lamp\nf 7 6 5\n")
+    code, _, err = run(capsys, "render", str(tmp_path / "lit.obj"), "--resolution", "4x4", "--spp", "1",
+                       "--look-at", "0,0,3,0,0,0,0,1,0", "--out", str(tmp_path / "lit.exr"), "--quiet")
+    assert code == 0, err
+    assert "jaxmcv: warning:" in err and "zero-area" in err
+
+
+def test_merged_clusters_are_reported(capsys, tmp_path):
+    """A --max-clusters below what the pixels need merges clusters: the user is told how many."""
+    out = tmp_path / "m.exr"
+    code, _, err = run(capsys, "render", "cornell-box:lights=40", "--resolution", "4x4", "--spp", "2",
+                       "--estimator", "mcv", "--max-clusters", "2", "--out", str(out), "--quiet")
+    assert code == 0, err
+    merged = io.read_exr_layers(out)["stats.merged"]
+    assert merged.sum() > 0 and f"{int(np.count_nonzero(merged))} pixels had more clusters" in err
 
 
 def test_stats_prints_table1_and_writes_the_cv_map(capsys, tmp_path):

@@ -133,10 +133,7 @@ def _cli(*argv, env):
 
 
 def _layers(path):
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        return {k: np.array(v.pixels) for k, v in f.parts[0].channels.items()}
+    return io.read_exr_layers(path)
 
 
 @pytest.mark.slow
