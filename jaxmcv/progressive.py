@@ -85,11 +85,13 @@ def _gb(b: float) -> str:
 
 
 def _init_image(scene, estimator, tile: int):
+    estimator = estimator.guarded()
     num = scene.resolution[0] * scene.resolution[1]
     return jax.lax.map(lambda pix: estimator.init(scene, pix), tile_pixels(num, tile))
 
 
 def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int):
+    estimator = estimator.guarded()
     num = scene.resolution[0] * scene.resolution[1]
     index = start + jnp.arange(spp, dtype=jnp.int32)
     valid = index < total
@@ -102,6 +104,7 @@ def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int
 
 
 def _finalize_image(scene, estimator, state, tile: int):
+    estimator = estimator.guarded()
     num = scene.resolution[0] * scene.resolution[1]
     rgb, var, stats = jax.lax.map(lambda x: estimator.finalize(scene, x[1], x[0]), (tile_pixels(num, tile), state))
     img = lambda a: untile(a, num, scene.resolution)  # noqa: E731

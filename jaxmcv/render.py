@@ -63,6 +63,9 @@ def check_render_args(scene: Scene, spp, tile, estimator=_UNCHECKED) -> None:
     if scene.num_lights == 0:
         raise RenderError(f"{scene.info.source}: the scene has no lights, so there is nothing to render "
                           "(direct illumination only)")
+    if estimator is not _UNCHECKED:
+        estimator.guarded()  # concrete parameters outside their domain: a RenderError naming them
+        estimator.check(scene)
 
 
 def check_key(key) -> None:
@@ -94,6 +97,7 @@ def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, "
 
 @functools.partial(jax.jit, static_argnames=("spp", "tile"))
 def _render(scene: Scene, estimator, key, spp: int, tile: int) -> Estimate:
+    estimator = estimator.guarded()  # traced parameters: checked when the program runs
     num = scene.resolution[0] * scene.resolution[1]
     seed = stream_seed(key)
     index = jnp.arange(spp, dtype=jnp.int32)

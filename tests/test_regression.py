@@ -348,6 +348,151 @@ def test_sgd_converges_to_direct_solution():
         assert errs[0] > 0.1 and errs[-1] < final, errs
 
 
+# ------------------------------------------------------------------------- the step-size guard
+
+LR_SWEEP = [1e-6, 1e-4, 1e-2, 0.1, 0.5, 1.0, 10.0, 100.0, 1e3]
+
+
+def test_sgd_step_never_overshoots():
+    """One step on one sample (order 3 in 2-D: ‖φ‖² up to 70) from random coefficients, lr swept:
+    the sample's residual shrinks by exactly 1 − min(lr, 1/‖φ‖²)‖φ‖² ∈ [0, 1) (no overshoot, 0 once
+    lr ≥ 1/‖φ‖²: the projection), the same for the centred SGD (‖φ'‖²) and a batch (the mean ‖φ‖²
+    of its samples bounds its Hessian's largest eigenvalue, so a full-batch step never increases
+    the batch's loss); plain SGD while lr‖φ‖² ≤ 1."""
+    from jaxmcv.estimators._regression import sgd_fit_centred
+
+    rng = np.random.default_rng(21)
+    u = rng.random((8, 2)).astype(np.float32)
+    u[0] = (0.97, 0.03)                                          # near a corner: ‖φ‖² ≈ 50
+    X = _phi(B23, jnp.asarray(u))
+    c0 = jnp.asarray(rng.normal(size=(1, 10)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=8) * 3, jnp.float32)
+    one = jnp.arange(8) == 0
+    phi2 = float(X[0] @ X[0])
+    assert phi2 > 20                                             # lr 0.1 would overshoot unguarded
+    r0 = float(c0[0] @ X[0] - y[0])
+    z = jnp.zeros((1,))
+    for lr in LR_SWEEP:
+        c = sgd_fit(X, y, None, 1, lr, mask=one, coeffs0=c0)
+        gain = min(lr, 1 / phi2) * phi2
+        np.testing.assert_allclose(float(c[0] @ X[0] - y[0]), (1 - gain) * r0, rtol=1e-4, atol=1e-5 * abs(r0))
+        if lr * phi2 <= 1:   # plain SGD (bit for bit against the unguarded code: see the report)
+            np.testing.assert_allclose(c, c0 - lr * r0 * X[0], rtol=1e-6, atol=1e-6)
+        # centred: c_0 is set to the running mean (y_0), then the slopes step by min(lr, 1/‖φ'‖²)
+        cc, _, _ = sgd_fit_centred(X, y, jnp.zeros(8, jnp.int32), 1, lr, one, c0, z, z)
+        p2 = phi2 - 1.0
+        r1 = float(c0[0, 1:] @ X[0, 1:])                          # residual after c_0 = y_0
+        np.testing.assert_allclose(float(cc[0] @ X[0] - y[0]), (1 - min(lr, 1 / p2) * p2) * r1,
+                                   rtol=1e-4, atol=1e-5 * abs(r1))
+        # a full batch of 8: gradient descent with step min(lr, 1/mean‖φ‖²) never increases the loss
+        loss = lambda c: float(jnp.mean((X @ c[0] - y) ** 2))  # noqa: E731
+        assert loss(sgd_fit(X, y, None, 1, lr, batch_size=8, coeffs0=c0)) <= loss(c0) * (1 + 1e-6)
+
+
+def test_sgd_stays_bounded_at_any_learning_rate():
+    """Ten passes over 64 noisy samples of exp(u0 + u1) (order 3: ‖φ‖² up to 70): finite, and
+    bounded by the projection property (each step moves c towards every point that fits its sample
+    exactly, so the distance to the LS solution, which fits them nearly, cannot run away; 10× the
+    LS solution's norm is a loose bound; unguarded, lr 0.5 already overflowed to NaN here)."""
+    u, X, cl = _samples(B23, N, 22)
+    y = jnp.exp(u[:, 0] + u[:, 1]) + jnp.asarray(np.random.default_rng(22).normal(size=N) * 0.3, jnp.float32)
+    bound = 10 * float(jnp.abs(fit_ls(X, y, cl, 1)).max())
+    for lr in LR_SWEEP:
+        for batch in (1, 8):
+            c = sgd_fit(X, y, cl, 1, lr, passes=10, batch_size=batch)
+            assert np.isfinite(np.asarray(c)).all() and float(jnp.abs(c).max()) < bound, (lr, batch, c)
+
+
+def test_sgd_guard_rule():
+    """`sgd_guard` (the divergence fallback): a fit whose residuals vary more than DIVERGED_RATIO ×
+    y's, or with a non-finite coefficient or α, is diverged and zeroed (the plain mean); an LS fit,
+    a small SGD fit and an empty cluster are returned bit for bit; α = optimal never diverges."""
+    from jaxmcv.estimators._regression import DIVERGED_RATIO, sgd_guard, stats_residual_m2
+
+    u, X, cl = _samples(B23, N, 23, C=C3)
+    y = jnp.exp(u[:, 0] + u[:, 1])
+    stats = stats_update(stats_init(4, 10), X, y, cl)            # cluster 3 is empty
+    ls = fit_ls(X, y, cl, 4)
+    ok = jnp.concatenate([ls[:2], sgd_fit(X, y, cl, 4, 0.01)[2:]])
+    c, d = sgd_guard(stats, ok)
+    assert not np.asarray(d).any()
+    np.testing.assert_array_equal(c, ok)
+    bad = ok.at[0, 1:].multiply(40.0).at[1, 2].set(jnp.nan).at[2].set(jnp.inf)
+    c, d = sgd_guard(stats, bad)
+    np.testing.assert_array_equal(d, [True, True, True, False])
+    np.testing.assert_array_equal(c[:3], 0)
+    ratio = stats_residual_m2(stats, bad.at[1:].set(0)) / stats.M_yy
+    assert float(ratio[0]) > DIVERGED_RATIO
+    np.testing.assert_array_equal(sgd_guard(stats, ok, jnp.nan)[1], [True] * 4)
+    alpha = stats_optimal_alpha(stats, bad.at[1:].set(0))
+    assert not bool(sgd_guard(stats, bad.at[1:].set(0), alpha)[1][0])   # M2(α*) ≤ M_yy always
+
+
+@pytest.fixture(scope="module")
+def lr_sweep():
+    """The rendered lr sweep (module doc of `jaxmcv.estimators._regression`): RMC (SGD from zero,
+    light tree) and MCV (SGD from the running mean, light-tree regime) on cornell-box:lights=32,
+    8×8 at 32 spp, over R = 8 fixed keys, against MC with the light tree on the same keys; one
+    compilation per estimator (lr is a traced leaf; value and d/d lr together)."""
+    import equinox as eqx
+
+    import jaxmcv
+    from jaxmcv import MC, MCV, RMC, render
+
+    scene = jaxmcv.load_scene("cornell-box:lights=32", resolution=(8, 8))
+    spp, keys = 32, [jax.random.key(100 + k) for k in range(8)]
+    mc = jax.jit(lambda key: render(scene, MC(light_sampler="tree"), spp=spp, key=key).rgb)
+    out = {"MC": np.stack([np.asarray(mc(k)) for k in keys])}
+    for name, est in (("RMC", RMC(solver="sgd", light_sampler="tree")), ("MCV", MCV(solver="sgd"))):
+        def loss(lr, key, est=est):
+            r = render(scene, eqx.tree_at(lambda e: e.lr, est, lr), spp=spp, key=key)
+            return jnp.mean(r.rgb), (r.rgb, r.variance, r.stats["diverged"])
+
+        f = jax.jit(jax.value_and_grad(loss, has_aux=True))
+        for lr in LR_SWEEP:
+            runs = [f(jnp.asarray(lr, jnp.result_type(float)), k) for k in keys]
+            out[name, lr] = dict(rgb=np.stack([np.asarray(r[0][1][0]) for r in runs]),
+                                 var=np.stack([np.asarray(r[0][1][1]) for r in runs]),
+                                 diverged=sum(int(r[0][1][2].sum()) for r in runs),
+                                 grad=np.array([float(r[1]) for r in runs]))
+    return out
+
+
+@pytest.mark.parametrize("name", ["RMC", "MCV"])
+def test_sgd_learning_rate_sweep_renders(lr_sweep, name):
+    """lr 1e-6 … 1e3 (unguarded, on these renders: RMC's CV moved pixels by 25 standard errors at
+    lr 0.5 and its image mean to 8000× MC's at lr 1, MCV's by 300 SE at lr 1; both gave Inf at 10):
+    - every image and every d(image mean)/d lr is finite;
+    - no runaway: in every pixel-channel the CV's correction to the estimate from the same samples
+      at lr 1e-6 (practically the plain mean) is within 10 of that estimate's standard errors. With
+      the guard a fit's residuals vary at most √2× as much as y, so g varies at most (1 + √2)× as
+      much, and a correction mean(α g) of 4 of its own SE is (1 + √2)·4 ≈ 10 SE (measured ≤ 3);
+    - the image mean over the 8 keys is within 3 standard errors of MC's over the same keys (the
+      standard error of the difference of two means, each from the spread of its 8 image means,
+      about 5% here: the same-sample bias of SGD from zero, about −lr (K − 1) relative at small lr,
+      −2% at 0.01, is below this resolution);
+    - a CV estimate α G + mean(y − α g) is not positivity-preserving (a linear correction, as for
+      LS CVs), so pixels may be negative where the integrand is not, but only by noise: no
+      pixel-channel below −4 of its own standard errors (measured ≥ −0.6)."""
+    ref = lr_sweep["MC"].mean(axis=(1, 2, 3))
+    base = lr_sweep[name, LR_SWEEP[0]]
+    lines = []
+    for lr in LR_SWEEP:
+        r = lr_sweep[name, lr]
+        rgb, var = r["rgb"], r["var"]
+        assert np.isfinite(rgb).all() and np.isfinite(var).all() and np.isfinite(r["grad"]).all(), lr
+        jump = float(np.max(np.abs(rgb - base["rgb"]) / np.sqrt(base["var"] + 1e-30)))
+        a = rgb.mean(axis=(1, 2, 3))
+        se = np.sqrt(a.var(ddof=1) / a.size + ref.var(ddof=1) / ref.size)
+        z = (a.mean() - ref.mean()) / se
+        low = float((rgb / np.sqrt(np.maximum(var, 1e-30))).min())
+        lines.append(f"{name} lr {lr:g}: mean {a.mean():.4f} (MC {ref.mean():.4f}, {z:+.2f} SE), CV correction "
+                     f"≤ {jump:.2f} SE, min {rgb.min():.3f} ({low:+.2f} own SE), diverged fits {r['diverged']}, "
+                     f"d/dlr {np.mean(r['grad']):.3g}")
+        assert jump < 10 and abs(z) < 3 and low > -4, lines[-1]
+    print("\n" + "\n".join(lines))
+
+
 # ---------------------------------------------------------------------------------- cross-fitting
 
 def test_crossfit_masks_balanced():

@@ -6,6 +6,7 @@ Every BVH is padded to one fixed size so that each jitted function compiles once
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -335,3 +336,23 @@ def test_shadow_rays_reach_the_light():
     mid = np.abs(np.asarray(p + 0.5 * (q - p))[:, :2])  # the segment crosses z = 1 at its midpoint
     through, clear = np.all(mid < 0.24, 1), np.all(mid > 0.26, 1)
     assert through.any() and occ[through].all() and not occ[clear].any()
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_bad_ray_shapes_name_the_argument_and_both_shapes(shapes_case, jit):
+    """Shapes are static, so the checks run under jit too; (N, 1) origins used to broadcast."""
+    sc = shapes_case[0]
+    tr, oc = (_trace, _occluded) if jit else (trace, occluded)
+    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    for o, d, msg in [(z(5, 1), z(5, 3), "origins has shape (5, 1); expected (..., 3)"),
+                      (z(5, 2), z(5, 2), "origins has shape (5, 2); expected (..., 3)"),
+                      (z(5, 3), z(3), "directions has shape (3,); expected (5, 3)"),
+                      (z(5, 3), z(1, 3), "directions has shape (1, 3); expected (5, 3)")]:
+        with pytest.raises(ValueError, match=re.escape(f"trace: {msg}")):
+            tr(sc, o, d)
+        with pytest.raises(ValueError, match=re.escape(f"occluded: {msg}")):
+            oc(sc, o, d, 1.0)
+    for tmax in (z(4), z(5, 1), z(2, 5)):
+        with pytest.raises(ValueError, match=re.escape(f"occluded: tmax has shape {tmax.shape}; expected (5,)")):
+            oc(sc, z(5, 3), z(5, 3), tmax)
+    assert oc(sc, z(5, 3), z(5, 3), z(1)).shape == (5,)  # a tmax that broadcasts is still fine

@@ -20,7 +20,12 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PyTree
+
+from ..errors import RenderError
 
 
 class Batch(eqx.Module):
@@ -47,6 +52,33 @@ class Estimator(eqx.Module):
 
     def prepare(self, scene) -> "Estimator":
         return self
+
+    def check(self, scene) -> None:
+        """Host-side checks of this estimator against `scene` before a render (default: none)."""
+
+    @property
+    def domains(self) -> dict:
+        """{traced parameter: (predicate on its value, "what is expected")}: the domains `guarded`
+        enforces, also under jit and after `eqx.tree_at` (which bypasses the constructor)."""
+        return {}
+
+    def guarded(self) -> "Estimator":
+        """This estimator with each traced parameter checked against its domain: concrete values
+        on the host (RenderError naming the parameter), traced ones by `eqx.error_if` (the program
+        stops with the same message when it runs)."""
+        est = self
+        for name, (ok, what) in self.domains.items():
+            v = getattr(self, name)
+            msg = f"{type(self).__name__}: {name} must be {what}"
+            if isinstance(v, jax.core.Tracer):
+                v = eqx.error_if(v, ~ok(v), msg)
+                est = eqx.tree_at(lambda e, n=name: getattr(e, n), est, v)
+            else:
+                with jax.ensure_compile_time_eval():  # a concrete value, also while a jit traces
+                    good = bool(np.all(ok(jnp.asarray(v))))
+                if not good:
+                    raise RenderError(f"{msg}, got {np.asarray(v)!r}")
+        return est
 
     @property
     def stream_block(self) -> int:

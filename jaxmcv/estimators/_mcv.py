@@ -87,7 +87,9 @@ the per-pixel kernels are vmapped):
 
 Stats per pixel: ``num_clusters``, ``merged`` (1 where the cap had to merge), ``mean_cut_size``
 (over the rep points with a hit; 0 in the per-light regime), ``fitted_clusters`` (clusters whose CV
-was fitted) and ``empty_clusters`` (clusters with V > 0 that got no sample).
+was fitted) and ``empty_clusters`` (clusters with V > 0 that got no sample), ``diverged`` (of the
+fitted clusters, those whose SGD fit diverged and fell back to the plain mean: `_regression.sgd_guard`;
+0 for LS).
 
 Cluster cap and memory. The coefficient state is C × K per pixel (C = cluster slots). With
 ``max_clusters=None``, `MCV.prepare(scene)` (or `resolve_max_clusters`) runs the rep-point merge
@@ -105,8 +107,11 @@ Differentiable: ``lr`` (SGD), ``alpha``, ``floor`` and ``importance_power`` (w �
 are traced leaves. Gradients flow through the fits and through V's HT / P(n ≥ 1) factors and the
 variance estimate, not through the discrete allocation, cut or merge decisions (``threshold`` is
 traced too so that sweeping it does not recompile, but it has no gradient). With stratified
-allocation the estimate itself depends on V only through its Horvitz–Thompson clusters; the
-variance estimate (s²_c / (S V_c)) carries the V-gradient a weight tuner wants.
+allocation the estimate itself depends on V only through its Horvitz–Thompson clusters. Because
+the allocation carries no pathwise derivative, these gradients of a render are biased for tuning γ
+and the floor: `jaxmcv.tune` minimises a model of the variance as a function of V instead
+(`jaxmcv.tuning`). Each traced parameter is checked against its domain (`domains`) on the host and,
+traced, by `eqx.error_if` when the program runs, also after `eqx.tree_at`.
 """
 
 from __future__ import annotations
@@ -119,6 +124,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ..errors import RenderError
 from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
@@ -130,8 +136,8 @@ from ._clusters import (max_clusters_bound, max_open, mixture_pmf, partition_fro
 from ._mc import (MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, pixel_moments_init,
                   pixel_moments_update)
 from ._moments import Moments, moments_init, moments_merge, moments_update
-from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, solve_ls, stats_cv_estimate,
-                          stats_init, stats_residual_m2, stats_update)
+from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, sgd_guard, solve_ls,
+                          stats_cv_estimate, stats_init, stats_residual_m2, stats_update)
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
 ALLOCATIONS = ("stratified", "random")
@@ -257,6 +263,7 @@ class MCV(Estimator):
     sgd_init: str = eqx.field(static=True)
     emission_cv: bool = eqx.field(static=True)
     mis: str = eqx.field(static=True)
+    prepared_for: tuple | None = eqx.field(static=True)  # (resolution, lights, source) of `prepare`
 
     def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
                  threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
@@ -315,8 +322,18 @@ class MCV(Estimator):
         self.sgd_init = sgd_init
         self.emission_cv = bool(emission_cv)
         self.mis = mis
+        self.prepared_for = None
 
     # -------------------------------------------------------------------------------- config
+    @property
+    def domains(self) -> dict:
+        fin = jnp.isfinite
+        return {"lr": (lambda v: fin(v) & (v > 0), "a finite number > 0"),
+                "threshold": (lambda v: fin(v) & (v >= 0), "a finite number >= 0"),
+                "floor": (lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]"),
+                "alpha": (fin, "a finite number"),
+                "importance_power": (lambda v: fin(v) & (v >= 0), "a finite number >= 0")}
+
     @property
     def basis(self) -> Basis:
         return Basis(len(BASIS_DIMS[self.basis_dims]), self.order)
@@ -351,7 +368,19 @@ class MCV(Estimator):
         unresolved estimator still works, with the worst-case number of cluster slots."""
         if self.max_clusters is not None or self.per_light(scene):
             return self
-        return self.with_max_clusters(resolve_max_clusters(scene, self))
+        new = self.with_max_clusters(resolve_max_clusters(scene, self))
+        object.__setattr__(new, "prepared_for", _identity(scene))
+        return new
+
+    def check(self, scene) -> None:
+        """Refuse a render of another scene or resolution than the one `prepare` sized the cluster
+        cap for: its pixels could need more clusters and would merge them."""
+        if self.prepared_for is not None and self.prepared_for != _identity(scene):
+            (W0, H0), N0, src0 = self.prepared_for
+            W, H = scene.resolution
+            raise RenderError(f"MCV was prepared (max_clusters={self.max_clusters}) for {src0} at {W0}x{H0} with {N0} "
+                              f"lights, but the scene is {scene.info.source} at {W}x{H} with {scene.num_lights}: call "
+                              "prepare(scene) on an unprepared MCV for this scene, or set max_clusters yourself")
 
     # -------------------------------------------------------------------------------- stages
     def rep_raster(self, scene, pixels: Int[Array, " P"]) -> Float[Array, "PM 2"]:
@@ -427,7 +456,7 @@ class MCV(Estimator):
         synthetic tests): V (C,) cluster weights, c (S,) each sample's cluster, y (S,) luminance,
         rgb (S, 3), phi (S, K) features, Le (S, 3) camera-seen emission (default 0; its plain mean,
         no emission CV), index (S,) the samples' global indices (default 0..S−1). Returns
-        (rgb (3,), variance (3,), [fitted, empty] (2,))."""
+        (rgb (3,), variance (3,), [fitted, empty, diverged] (3,))."""
         S = y.shape[0]
         Le = jnp.zeros((S, 3), y.dtype) if Le is None else Le
         index = jnp.arange(S, dtype=jnp.int32) if index is None else index
@@ -525,26 +554,32 @@ class MCV(Estimator):
             var = var + jax.vmap(type(state["bsdf"]).variance_of_mean)(state["bsdf"])
         stats = dict(num_clusters=state["num_clusters"], merged=state["merged"],
                      mean_cut_size=state["mean_cut_size"], fitted_clusters=counts[:, 0],
-                     empty_clusters=counts[:, 1])
+                     empty_clusters=counts[:, 1], diverged=counts[:, 2])
         return out, var, stats
 
     def _coefficients(self, stats, st):
         """The fitted coefficients (H, C, K): LS from each half's statistics, or SGD's carried ones;
-        0 (the plain mean) where the half has fewer than ``min_samples`` samples."""
+        0 (the plain mean) where the half has fewer than ``min_samples`` samples or its SGD fit
+        diverged (`_regression.sgd_guard`, on the half's own samples); and diverged (H, C)."""
         c = jax.vmap(lambda s: solve_ls(s, self.ridge))(stats) if self.solver == "ls" else st["coeffs"]
-        return jnp.where((stats.n >= self.min_samples)[..., None], c, 0)
+        c = jnp.where((stats.n >= self.min_samples)[..., None], c, 0)
+        if self.solver == "sgd":
+            return jax.vmap(lambda s, cf: sgd_guard(s, cf, self.alpha.astype(cf.dtype)))(stats, c)
+        return c, jnp.zeros(c.shape[:2], bool)
 
     def _finalize_pixel(self, st):
-        """One pixel: (rgb (3,), variance (3,), [fitted, empty] cluster counts (2,)) (module doc)."""
+        """One pixel: (rgb (3,), variance (3,), [fitted, empty, diverged] cluster counts (3,)) (module doc)."""
         stats, V_eff = st["stats"], st["V_eff"]
         dt = V_eff.dtype
         em_all = st["emission"]
         N = jnp.sum(em_all.n)                                             # the pixel's samples
         n_h = stats.n                                                     # (H, C)
         n = jnp.sum(n_h, axis=0)
-        alpha, coeffs = self.alpha.astype(dt), self._coefficients(stats, st)
+        alpha, (coeffs, diverged) = self.alpha.astype(dt), self._coefficients(stats, st)
         if self.allocation == "stratified":
-            Q = jnp.exp2(jnp.floor(jnp.log2(jnp.maximum(N, 1))))          # 2^⌊log2 N⌋: a full net
+            # Q = 2^⌊log2 N⌋ (a full net), exactly, from N's binary exponent: XLA's float64 log2 and
+            # exp2 are inexact at powers of 2 (log2(8) = 2.9999999999999996 gave Q = 4 at N = 8).
+            Q = jnp.ldexp(jnp.ones_like(N), jnp.frexp(jnp.maximum(N, 1))[1] - 1)
             cv_form = V_eff * Q >= 2 + 8 * jnp.finfo(dt).eps * Q
         else:
             cv_form = V_eff > 0
@@ -589,7 +624,8 @@ class MCV(Estimator):
             m = moments_merge(*[jax.tree_util.tree_map(lambda a: a[h], em_all) for h in range(self.num_halves())]) \
                 if self.cross_fit else jax.tree_util.tree_map(lambda a: a[0], em_all)
             Le_mean, var_Le = m.mean, m.variance_of_mean()
-        counts = jnp.stack([jnp.sum(fitted), jnp.sum((V_eff > 0) & (n == 0))]).astype(jnp.int32)
+        counts = jnp.stack([jnp.sum(fitted), jnp.sum((V_eff > 0) & (n == 0)),
+                            jnp.sum(fitted & jnp.any(diverged, axis=0))]).astype(jnp.int32)
         return light + Le_mean, var_Y * ratio ** 2 + var_Le, counts
 
 
@@ -629,6 +665,11 @@ def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
     out = _counts(_for_jit(scene), mcv.with_max_clusters(None), pixels, tile)
     names = ("num_clusters", "mean_cut_size", "rep_hits")
     return {k: np.asarray(v)[:num].reshape(H, W) for k, v in zip(names, out)}
+
+
+def _identity(scene) -> tuple:
+    """What `MCV.prepare` sizes the cluster cap for: resolution, light count and source."""
+    return (tuple(scene.resolution), int(scene.num_lights), scene.info.source)
 
 
 def resolve_max_clusters(scene, mcv: MCV) -> int:

@@ -27,6 +27,39 @@ every well-determined direction (a factor (λ/(σ+λ))^(refine+1) for an eigenva
 polynomial data is fitted to float precision, while directions with σ ≲ λ stay damped. y needs no
 internal rescaling: the system is linear in y and A, s, λ do not depend on y, so scaling y scales c;
 the moments are centred, and float32 holds (y − ȳ)² up to |y| ~ 1e19.
+
+SGD step-size guard (`sgd_fit`, `sgd_fit_centred`). A plain SGD step on ½(c·φ − y)² with step η
+changes that sample's own residual r to (1 − η‖φ‖²) r: it overshoots (flips the residual's sign)
+once η‖φ‖² > 1 and grows it once η‖φ‖² > 2. In the orthonormal basis ‖φ‖² reaches Σ_k Π(2k_d + 1)
+at the cube's corners (7 for RMC's default order 1 over 2 dims, 10 for MCV's order 1 over 3, 70 at
+order 3 over 2, 131 at order 2 over 5), so unguarded steps overshoot from lr ≈ 0.1 and diverge
+above. Each step is therefore taken with
+
+    η_i = lr / max(1, lr ‖φ_i‖²) = min(lr, 1 / ‖φ_i‖²)
+
+(‖φ'_i‖², the moving coefficients only, for `sgd_fit_centred`; for a batch, the cluster's mean
+‖φ‖² over its samples in the batch, which bounds the largest eigenvalue of its Hessian): plain SGD
+wherever lr ‖φ_i‖² ≤ 1 (bit for bit; at the paper's lr 0.01, for every basis with ‖φ‖² ≤ 100), and the
+normalised-LMS step of step size 1 (the projection onto the sample's hyperplane c·φ_i = y_i, a
+Kaczmarz step) where lr would overshoot. Every step is then a relaxed projection, which never
+moves the coefficients away from any point that fits the sample, so no lr makes them grow without
+bound; it is implemented as optax.sgd(lr) on the gradient divided by max(1, lr ‖φ_i‖²), and the
+result stays differentiable in lr (d/d lr is 0 on the projected steps). Dividing by a running mean
+of ‖φ‖² instead (power-normalised LMS) was not used: for this orthonormal basis E‖φ‖² = K
+exactly, so it would only rescale lr by about 1/K (breaking the paper's lr 0.01) and still need
+this bound for the samples with ‖φ_i‖² above the mean.
+
+Divergence fallback (`sgd_guard`, applied by RMC and MCV to SGD fits). The CV estimate's variance
+is s²_r / n, r = y − α c·φ, against s²_y / n for the plain mean, both estimated on the samples the
+fit was made on. A cluster's fit is *diverged* when its coefficients are not finite, or when
+Σ(r − r̄)² > 2 Σ(y − ȳ)² (``DIVERGED_RATIO``): the CV at least doubles the estimate's variance.
+Its coefficients are then zeroed, which gives exactly the plain mean. Why 2 and not 1 ("the CV
+made things worse"): SGD fits of a weak correlation from a few samples routinely land slightly
+above 1 where the paper's setting is meant to work, and switching those to the mean would change
+that estimator and make the image jump in lr; a step size out of range lands far above 2. The
+switch is still a discontinuity in lr, at that boundary only. An LS fit (α = 1 or optimal) never qualifies:
+it minimises Σ(r − r̄)², and c' = 0 is one candidate. The test uses the fit's own samples only
+(with cross-fitting, the half it was fitted on), so cross-fitting stays unbiased.
 """
 
 from __future__ import annotations
@@ -43,10 +76,11 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._basis import Basis, integral
 
 __all__ = ["Stats", "stats_init", "stats_update", "stats_merge", "solve_ls", "fit_mask", "fit_ls",
-           "sgd_fit", "sgd_fit_centred", "stats_residual_m2", "cv_estimate", "optimal_alpha", "stats_mean", "stats_cv_estimate",
+           "sgd_fit", "sgd_fit_centred", "sgd_guard", "step_scale", "stats_residual_m2", "cv_estimate", "optimal_alpha", "stats_mean", "stats_cv_estimate",
            "stats_optimal_alpha", "crossfit_masks", "crossfit_estimate", "DEFAULT_RIDGE"]
 
 DEFAULT_RIDGE = 1e-4
+DIVERGED_RATIO = 2.0   # an SGD fit whose residuals vary more than this many times y's is diverged (module doc)
 
 
 class Stats(eqx.Module):
@@ -238,7 +272,8 @@ def sgd_fit(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array,
             num_clusters: int, lr: float | Float[ArrayLike, ""] = 0.01, passes: int = 1,
             batch_size: int = 1, mask: Bool[Array, " n"] | None = None,
             coeffs0: Float[Array, "C K"] | None = None, min_samples: float = 0) -> Float[Array, "C K"]:
-    """Plain SGD (optax.sgd) on ½(c·φ − y)² per sample, in stream order (Salaün et al.'s solver).
+    """SGD (optax.sgd, step-size guard in the module doc) on ½(c·φ − y)² per sample, in stream
+    order (Salaün et al.'s solver; plain SGD wherever lr‖φ‖² ≤ 1).
 
     The n samples are cut into consecutive batches of `batch_size` (the tail padded and masked); each
     step averages the loss over each cluster's own samples in the batch, so a sample only moves its
@@ -257,13 +292,19 @@ def sgd_fit(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: Int[Array,
     c0 = jnp.zeros((C, K), dtype) if coeffs0 is None else jnp.asarray(coeffs0, dtype)
     count = jax.ops.segment_sum(valid.astype(dtype), cl, num_segments=C)
     if B == 1:
-        c = _sgd_per_sample(opt, phi, y, cl, valid, c0, passes)
+        c = _sgd_per_sample(opt, lr, phi, y, cl, valid, c0, passes)
     else:
-        c = _sgd_batched(opt, phi, y, cl, valid, c0, passes, B)
+        c = _sgd_batched(opt, lr, phi, y, cl, valid, c0, passes, B)
     return jnp.where((count >= min_samples)[:, None], c, 0)
 
 
-def _sgd_per_sample(opt, phi, y, cl, valid, c0, passes):
+def step_scale(lr, phi2):
+    """The guard's factor on the gradient, 1 / max(1, lr ‖φ‖²) (module doc): the step lr times it
+    is min(lr, 1 / ‖φ‖²), so one step never overshoots the sample(s) it is taken on."""
+    return 1 / jnp.maximum(1, lr * phi2)
+
+
+def _sgd_per_sample(opt, lr, phi, y, cl, valid, c0, passes):
     """Batch 1: each cluster's SGD sees only its own samples, in stream order, so the clusters are
     run one after another over the samples sorted stably by cluster, with a (K,) carry reset to the
     cluster's coefficients at each cluster's first sample: O(n K) work instead of the O(n C K) of
@@ -278,7 +319,8 @@ def _sgd_per_sample(opt, phi, y, cl, valid, c0, passes):
     def step(w, x):
         phi_i, y_i, first_i, v_i, start_i = x
         w = jnp.where(first_i, start_i, w)
-        updates, _ = opt.update(jax.grad(loss)(w, phi_i, y_i), opt.init(w), w)  # plain SGD: no state
+        g = jax.grad(loss)(w, phi_i, y_i) * step_scale(lr, phi_i @ phi_i).astype(w.dtype)
+        updates, _ = opt.update(g, opt.init(w), w)  # SGD: no state
         w = jnp.where(v_i, optax.apply_updates(w, updates), w)
         return w, w
 
@@ -298,7 +340,8 @@ def sgd_fit_centred(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: In
 
     For the k-th sample of a cluster (k counted over the whole stream: n0 samples came before),
     c_0 = ȳ_k, the mean of the cluster's first k samples, and the other coefficients take one
-    optax.sgd step on ½(c·φ_k − y_k)². ȳ_k is the SGD step on c_0 with step size 1/k, the
+    optax.sgd step on ½(c·φ_k − y_k)² (step min(lr, 1/‖φ'_k‖²), the guard in the module doc,
+    φ' = φ without φ_0). ȳ_k is the SGD step on c_0 with step size 1/k, the
     best-conditioned start a one-pass fit can have and a function of the stream alone, so a stream
     continued batch by batch (coeffs0, n0, sum0 carried) gives the same coefficients as one pass.
     Returns (coefficients (C, K), count (C,), running sum of y (C,)).
@@ -321,6 +364,7 @@ def sgd_fit_centred(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: In
         k1, s1 = k + 1, s + y_i
         w1 = w.at[0].set(s1 / k1)                                 # c_0 = ȳ_k
         g = jax.grad(loss)(w1, phi_i, y_i).at[0].set(0)          # the slopes only
+        g = g * step_scale(lr, phi_i[1:] @ phi_i[1:]).astype(g.dtype)   # the guard: ‖φ'‖²
         updates, _ = opt.update(g, opt.init(w1), w1)
         w1 = optax.apply_updates(w1, updates)
         w, k, s = jnp.where(v_i, w1, w), jnp.where(v_i, k1, k), jnp.where(v_i, s1, s)
@@ -334,9 +378,10 @@ def sgd_fit_centred(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: In
     return (jnp.where(has[:, None], ws[j], coeffs0), jnp.where(has, ks[j], n0), jnp.where(has, ss[j], sum0))
 
 
-def _sgd_batched(opt, phi, y, cl, valid, c0, passes, B):
+def _sgd_batched(opt, lr, phi, y, cl, valid, c0, passes, B):
     """Batches of B consecutive samples (tail padded and masked); each step averages each cluster's
-    loss over its own samples in the batch."""
+    loss over its own samples in the batch. The guard (module doc) scales each cluster's gradient by
+    `step_scale` of its mean ‖φ‖² in the batch, which bounds the largest eigenvalue of its Hessian."""
     n, C = y.shape[0], c0.shape[0]
     nb = -(-n // B)
     pad = nb * B - n
@@ -352,7 +397,11 @@ def _sgd_batched(opt, phi, y, cl, valid, c0, passes, B):
 
     def step(carry, batch):
         c, state = carry
-        updates, state = opt.update(jax.grad(loss)(c, batch), state, c)
+        phi_b, _, cl_b, m_b = batch
+        count = jax.ops.segment_sum(m_b.astype(phi.dtype), cl_b, num_segments=C)
+        phi2 = _safe_div(jax.ops.segment_sum(jnp.where(m_b, jnp.sum(phi_b * phi_b, -1), 0), cl_b, num_segments=C), count)
+        g = jax.grad(loss)(c, batch) * step_scale(lr, phi2).astype(c.dtype)[:, None]
+        updates, state = opt.update(g, state, c)
         return (optax.apply_updates(c, updates), state), None
 
     def one_pass(carry, _):
@@ -360,6 +409,21 @@ def _sgd_batched(opt, phi, y, cl, valid, c0, passes, B):
 
     (c, _), _ = jax.lax.scan(one_pass, (c0, opt.init(c0)), None, length=passes)
     return c
+
+
+@jax.jit
+def sgd_guard(stats: Stats, coeffs: Float[Array, "C K"], alpha: Float[ArrayLike, "*C"] = 1.0
+              ) -> tuple[Float[Array, "C K"], Bool[Array, " C"]]:
+    """The divergence fallback (module doc): (coefficients (C, K) with every diverged cluster's
+    zeroed, i.e. its plain mean, and diverged (C,)). `stats` must hold the samples the fit was made
+    on; diverged: a non-finite coefficient (or α), or Σ(r − r̄)² > DIVERGED_RATIO · Σ(y − ȳ)² for
+    r = y − α c·φ. Clusters that did not diverge are returned unchanged, bit for bit."""
+    alpha = jnp.broadcast_to(jnp.asarray(alpha, coeffs.dtype), coeffs.shape[:1])
+    finite = jnp.all(jnp.isfinite(coeffs), axis=-1) & jnp.isfinite(alpha)
+    c = jnp.where(finite[:, None], coeffs, 0)
+    m2 = stats_residual_m2(stats, c, jnp.where(finite, alpha, 0))
+    diverged = ~finite | (m2 > DIVERGED_RATIO * stats.M_yy)
+    return jnp.where(diverged[:, None], 0, c), diverged
 
 
 def _per_cluster(C, cl, valid, *values):

@@ -22,7 +22,7 @@ from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
 from ._base import Estimator
 from ._basis import Basis, features
 from ._mc import MC
-from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, solve_ls, stats_cv_estimate, stats_init,
+from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_guard, solve_ls, stats_cv_estimate, stats_init,
                           stats_optimal_alpha, stats_residual_m2, stats_update)
 
 # Named groups of primary-sample dimensions a basis may span.
@@ -57,7 +57,9 @@ class RMC(Estimator):
     `passes` > 1 repeats the epoch over the samples of one `accumulate`, so it needs the render in
     one call). alpha: a number (Salaün's default 1; traced, differentiable) or "optimal" (Cov/Var
     from the same samples). light_sampler, sampler and mis as for `MC` (with MIS the CV is fitted
-    to the MIS-combined sample value).
+    to the MIS-combined sample value). SGD steps are bounded (min(lr, 1/‖φ‖²)) and a diverged SGD
+    fit (non-finite, or doubling the estimate's variance) falls back to the plain mean (`_regression`
+    module doc); stats: ``diverged`` (H, W), 1 where that happened (always 0 for LS).
     """
 
     lr: Float[Array, ""]
@@ -91,13 +93,19 @@ class RMC(Estimator):
         self.order, self.basis_dims, self.solver = order, basis_dims, solver
         self.passes, self.batch_size, self.ridge = passes, batch_size, float(ridge)
         self.alpha_mode = "optimal" if isinstance(alpha, str) else "fixed"
-        self.alpha = jnp.asarray(1.0 if isinstance(alpha, str) else alpha, jnp.float32)
-        self.lr = jnp.asarray(lr, jnp.float32)
+        fd = jnp.result_type(float)  # the enabled default float (float64 under jax_enable_x64)
+        self.alpha = jnp.asarray(1.0 if isinstance(alpha, str) else alpha, fd)
+        self.lr = jnp.asarray(lr, fd)
         self.light_sampler, self.sampler, self.mis = light_sampler, sampler, mis
 
     @property
     def basis(self) -> Basis:
         return Basis(len(BASIS_DIMS[self.basis_dims]), self.order)
+
+    @property
+    def domains(self) -> dict:
+        fin = jnp.isfinite
+        return {"lr": (lambda v: fin(v) & (v > 0), "a finite number > 0"), "alpha": (fin, "a finite number")}
 
     @property
     def stream_block(self) -> int:
@@ -132,17 +140,21 @@ class RMC(Estimator):
         return dict(stats=stats, rgb_sum=rgb_sum, coeffs=coeffs)
 
     def finalize(self, scene, state, pixels):
-        rgb, var = jax.vmap(self._pixel)(state["stats"], state["rgb_sum"], state["coeffs"])
-        return rgb, var, {}
+        rgb, var, diverged = jax.vmap(self._pixel)(state["stats"], state["rgb_sum"], state["coeffs"])
+        return rgb, var, {"diverged": diverged.astype(jnp.int32)}
 
     def _pixel(self, stats, rgb_sum, coeffs):
-        """One pixel: (rgb (3,), variance (3,)) from its statistics (Eq. 4, paper §6)."""
+        """One pixel: (rgb (3,), variance (3,), diverged ()) from its statistics (Eq. 4, paper §6)."""
         c = solve_ls(stats, self.ridge) if self.solver == "ls" else coeffs
-        alpha = stats_optimal_alpha(stats, c) if self.alpha_mode == "optimal" else self.alpha
+        alpha_of = lambda c: stats_optimal_alpha(stats, c) if self.alpha_mode == "optimal" else self.alpha  # noqa: E731
+        diverged = jnp.zeros((1,), bool)
+        if self.solver == "sgd":   # the divergence fallback (`_regression.sgd_guard`)
+            c, diverged = sgd_guard(stats, c, alpha_of(c))
+        alpha = alpha_of(c)
         est = stats_cv_estimate(stats, c, alpha)[0]
         n = stats.n[0]
         var_Y = _safe_div(stats_residual_m2(stats, c, alpha)[0], n * (n - 1))
         mean_rgb = _safe_div(rgb_sum, n)
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
         ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), Y_EPSILON)
-        return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2
+        return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, diverged[0]

@@ -11,7 +11,6 @@ whole traversal into one native loop (3-8x faster than the thunk-per-op runtime)
 
 from __future__ import annotations
 
-import time
 
 import equinox as eqx
 import jax.numpy as jnp

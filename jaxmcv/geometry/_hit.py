@@ -30,11 +30,13 @@ class Hit(eqx.Module):
         return self.primitive >= 0
 
 
-def miss(shape=()) -> Hit:
+def miss(shape=(), dtype=None) -> Hit:
+    """All misses, in ``dtype`` (default: the enabled default float)."""
+    dtype = dtype or jnp.result_type(float)
     return Hit(
-        t=jnp.full(shape, jnp.inf, jnp.float32),
+        t=jnp.full(shape, jnp.inf, dtype),
         primitive=jnp.full(shape, -1, jnp.int32),
-        barycentrics=jnp.zeros(shape + (2,), jnp.float32),
-        normal=jnp.zeros(shape + (3,), jnp.float32),
+        barycentrics=jnp.zeros(shape + (2,), dtype),
+        normal=jnp.zeros(shape + (3,), dtype),
         material=jnp.full(shape, -1, jnp.int32),
     )

@@ -71,7 +71,7 @@ def surface_point(scene, hit, origins, directions):
     o = jnp.broadcast_to(origins, prim.shape + (3,))
     d = jnp.broadcast_to(directions, prim.shape + (3,))
     p = o + hit.t[..., None] * d
-    scale = jnp.zeros(prim.shape, jnp.float32)
+    scale = jnp.zeros(prim.shape, p.dtype)
     if T > 0:
         v = scene.vertices[jnp.clip(prim, 0, T - 1)]
         b1, b2 = hit.barycentrics[..., 0:1], hit.barycentrics[..., 1:2]

@@ -77,7 +77,7 @@ def prepare_ray(o: Float[Array, "3"], d: Float[Array, "3"], tmax=jnp.inf, scale=
     one = 1.0 + 0.0 * jnp.abs(dp[2])  # 0·x is not folded for floats (x may be inf/NaN)
     margin = BOX_MARGIN * (jnp.max(jnp.abs(o)) + scale)
     shift = jnp.where(neg == 1, -margin, margin)  # near plane: lo if d >= 0, so start beyond it
-    return Ray(o + shift, o - shift, inv, k, S, o[k], neg, jnp.asarray(tmax, jnp.float32), one, dp,
+    return Ray(o + shift, o - shift, inv, k, S, o[k], neg, jnp.asarray(tmax, o.dtype), one, dp,
                0.5 * margin)
 
 

@@ -3,6 +3,14 @@
 Triangles go through the BVH (``scene.tracer == "jax"``, `_traverse`) or Embree
 (``"embree"``, `_embree`, imported lazily); the few analytic shapes (spheres, disks) are tested
 by brute force and merged: the nearer hit wins, a triangle on a tie (lower primitive id).
+
+Precision. The BVH and Embree are float32 structures (their conservative margins are float32's,
+see `_shapes`), so triangle hits are FOUND in float32: rays are rounded to float32 for the search.
+Everything else follows the rays' dtype (under ``jax_enable_x64`` the scene is float64, DESIGN §4):
+the analytic shapes are tested in it, and for a ray wider than float32 the found triangle's t and
+barycentrics are recomputed in that dtype by the same watertight test (`_refine`), from the scene's
+own (float64) vertices. Only which primitive is hit is a float32 decision; a float32 render is
+unchanged.
 """
 
 from __future__ import annotations
@@ -18,11 +26,29 @@ from ._shapes import disks, spheres
 from ._traverse import hit_barycentrics, traverse
 
 
-def _flat(origins, directions):
-    o = jnp.asarray(origins, jnp.float32)
-    d = jnp.asarray(directions, jnp.float32)
-    shape = jnp.broadcast_shapes(o.shape, d.shape)[:-1]
-    return shape, jnp.broadcast_to(o, shape + (3,)).reshape(-1, 3), jnp.broadcast_to(d, shape + (3,)).reshape(-1, 3)
+def _float(x):
+    """x as an array of its own float dtype (float32 for ints: the BVH's dtype)."""
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
+
+
+def _broadcasts_to(a: tuple, shape: tuple) -> bool:
+    try:
+        return tuple(jnp.broadcast_shapes(a, shape)) == shape
+    except ValueError:
+        return False
+
+
+def _flat(origins, directions, fn="trace"):
+    """(batch shape, origins (N, 3), directions (N, 3)); a ValueError unless both have the same
+    shape (..., 3). Shapes are static, so under jit this fails at trace time."""
+    o, d = _float(origins), _float(directions)
+    if o.ndim == 0 or o.shape[-1] != 3:
+        raise ValueError(f"{fn}: origins has shape {o.shape}; expected (..., 3)")
+    if d.shape != o.shape:
+        raise ValueError(f"{fn}: directions has shape {d.shape}; expected {o.shape}, the shape of origins")
+    o, d = (x.astype(jnp.result_type(o, d)) for x in (o, d))
+    return o.shape[:-1], o.reshape(-1, 3), d.reshape(-1, 3)
 
 
 def _shape_t(scene, o, d) -> Float[Array, "N A"]:
@@ -39,16 +65,18 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
           batching: str | None = None) -> Hit:
     """Closest hit with t in (0, inf) of each ray (directions need not be unit length).
 
-    Jittable and vmappable; any batch shape ``(...)``: prefer one call on the whole batch to
+    Jittable and vmappable; any batch shape ``(...)``, the same for origins and directions (else a
+    ValueError naming the argument and its shape): prefer one call on the whole batch to
     vmapping, which on CPU turns the traversal loop into a masked one (same hits, much slower).
     ``batching`` ("loop" | "vmap", default by backend) picks the JAX traversal driver; both give
     the same hits. See `Hit` for the fields; ties in t go to the lower primitive id.
     """
     shape, o, d = _flat(origins, directions)
     N, T, A = o.shape[0], scene.num_triangles, scene.num_shapes
-    t = jnp.full((N,), jnp.inf, jnp.float32)
+    dt = o.dtype
+    t = jnp.full((N,), jnp.inf, dt)
     prim = jnp.full((N,), -1, jnp.int32)
-    b1 = b2 = jnp.zeros((N,), jnp.float32)
+    b1 = b2 = jnp.zeros((N,), dt)
     if T > 0 and N > 0:
         if scene.tracer == "embree":
             from . import _embree
@@ -57,10 +85,13 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
             prim = jnp.where(prim >= 0, prim, -1).astype(jnp.int32)
         else:
             t, p = traverse(scene.bvh, o, d, batching=batching)
-            b1, b2 = hit_barycentrics(scene.vertices, o, d, p)
             prim = jnp.where(p != NO_PRIM, p, -1)
+            if dt == jnp.float32:
+                b1, b2 = hit_barycentrics(scene.vertices, o, d, p)
+        if dt != jnp.float32:
+            t, b1, b2 = _refine(scene.vertices, o, d, prim, t.astype(dt))
     tri = prim >= 0
-    v = scene.vertices[jnp.maximum(prim, 0)] if T > 0 else jnp.zeros((N, 3, 3), jnp.float32)
+    v = scene.vertices[jnp.maximum(prim, 0)] if T > 0 else jnp.zeros((N, 3, 3), dt)
     n = jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     ln = jnp.linalg.norm(n, axis=-1, keepdims=True)
     normal = jnp.where(tri[:, None] & (ln > 0), n / jnp.where(ln > 0, ln, 1.0), 0.0)
@@ -84,11 +115,26 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
     return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), hit)
 
 
+def _refine(vertices, o, d, prim, t):
+    """(t, b1, b2) of each ray's found triangle ``prim`` (-1: a miss) recomputed in the rays' dtype
+    by the watertight test; where that test rejects the float32 hit (rounding at an edge), the
+    float32 t is kept (the barycentrics are still the edge functions' ratios, on the edge)."""
+    p = jnp.where(prim >= 0, prim, NO_PRIM)
+    tw, b1, b2 = hit_barycentrics(vertices.astype(o.dtype), o, d, p, with_t=True)
+    return jnp.where((prim >= 0) & (tw < jnp.inf), tw, t), b1, b2
+
+
 def occluded(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3"],
              tmax: Float[Array, "..."], *, batching: str | None = None) -> Bool[Array, "..."]:
-    """Whether anything (triangle or shape) is hit at t in (0, tmax), for each ray."""
-    shape, o, d = _flat(origins, directions)
-    tm = jnp.broadcast_to(jnp.asarray(tmax, jnp.float32), shape).reshape(-1)
+    """Whether anything (triangle or shape) is hit at t in (0, tmax), for each ray.
+
+    origins and directions as in `trace`; tmax of their batch shape, or broadcastable to it."""
+    shape, o, d = _flat(origins, directions, "occluded")
+    tm = jnp.asarray(tmax, o.dtype)
+    if not _broadcasts_to(tm.shape, shape):
+        raise ValueError(f"occluded: tmax has shape {tm.shape}; expected {shape} (the batch shape of "
+                         "origins) or one that broadcasts to it")
+    tm = jnp.broadcast_to(tm, shape).reshape(-1)
     N, T, A = o.shape[0], scene.num_triangles, scene.num_shapes
     occ = jnp.zeros((N,), bool)
     if T > 0 and N > 0:

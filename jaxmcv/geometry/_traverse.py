@@ -184,6 +184,9 @@ def traverse(bvh: BVH, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmax=None
     (ties in t go to the lowest triangle id). Any hit: occluded (N,) bool, hits with t in (0, tmax).
     """
     N = o.shape[0]
+    # The BVH is float32 (boxes and leaves, the packed ray rows): wider rays are rounded for the
+    # search (`_trace` recomputes a found hit in their dtype); a no-op in float32.
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
     bvh, o, d = lax.stop_gradient((bvh, o, d))  # hits are constants for autodiff
     tm = jnp.full((N,), jnp.inf, jnp.float32) if tmax is None else jnp.broadcast_to(tmax, (N,))
     tm = lax.stop_gradient(tm)
@@ -205,17 +208,19 @@ def scene_scale(vertices) -> Float[Array, ""]:
     return jnp.nanmax(jnp.abs(vertices)) if vertices.shape[0] else jnp.float32(0)
 
 
-def hit_barycentrics(vertices: Float[Array, "T 3 3"], o, d, prim: Int[Array, " N"]):
+def hit_barycentrics(vertices: Float[Array, "T 3 3"], o, d, prim: Int[Array, " N"], with_t: bool = False):
     """(b1, b2) of each ray's hit triangle ``prim`` (NO_PRIM: zeros), by the same watertight test
-    (the edge functions do not depend on the box margin, so none is needed here)."""
+    (the edge functions do not depend on the box margin, so none is needed here), in the dtype of
+    the inputs; ``with_t``: (t, b1, b2), t = inf where the test rejects (and for NO_PRIM)."""
     T = vertices.shape[0]
 
     def one(o, d, p):
         v = vertices[jnp.clip(p, 0, T - 1)].reshape(9, 1)
-        _, b1, b2 = triangles(prepare_ray(o, d), lambda r: _ds(v, (r, 0), (1, 1))[0], barycentrics=True)
+        t, b1, b2 = triangles(prepare_ray(o, d), lambda r: _ds(v, (r, 0), (1, 1))[0], barycentrics=True)
         ok = p != NO_PRIM
-        return jnp.where(ok, b1[0], 0.0), jnp.where(ok, b2[0], 0.0)
+        return jnp.where(ok, t[0], jnp.inf), jnp.where(ok, b1[0], 0.0), jnp.where(ok, b2[0], 0.0)
 
-    return jax.vmap(one)(o, d, prim)
+    t, b1, b2 = jax.vmap(one)(o, d, prim)
+    return (t, b1, b2) if with_t else (b1, b2)
 
 

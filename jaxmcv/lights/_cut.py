@@ -101,7 +101,7 @@ def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_c
         threshold = float(threshold)
         if not threshold >= 0:
             raise ValueError(f"light_cut: threshold must be >= 0, got {threshold}")
-    dt = tree.phi.dtype
+    dt = jnp.result_type(tree.phi, p, n)
 
     def stats(node):
         imp, err = node_stats(tree, node, p, n)

@@ -62,7 +62,7 @@ def sample(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], u: Float
     u is one uniform in [0, 1). Returns (light, pmf): the ORIGINAL light index and its probability
     P(light | from_node, p, n), equal to ``pmf(tree, p, n, light, from_node)``.
     """
-    dt = tree.phi.dtype
+    dt = jnp.result_type(tree.phi, p, n)  # the tree's and the point's widest (float64 under x64)
     top = one_minus_eps(dt)
     u = jnp.clip(jnp.asarray(u, dt), 0.0, top)
 
@@ -91,7 +91,7 @@ def pmf(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], light: Int[
 
     ``light`` is an ORIGINAL light index.
     """
-    dt = tree.phi.dtype
+    dt = jnp.result_type(tree.phi, p, n)
     pos = tree.inv_perm[light]
     node0 = jnp.asarray(from_node, jnp.int32)
     inside = (tree.begin[node0] <= pos) & (pos < tree.end[node0])

@@ -99,9 +99,9 @@ def _materials(raw: RawScene) -> m.Materials:
         rows.append((m.MATERIAL_KINDS[mat.kind], mat.reflectance, mat.reflectance_texture, mat.alpha,
                      mat.eta, mat.k))
     kind, refl, tex, alpha, eta, k = zip(*rows)
-    f32 = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), jnp.float32)  # noqa: E731
-    return m.Materials(kind=jnp.asarray(kind, jnp.int32), reflectance=f32(refl), texture=jnp.asarray(tex, jnp.int32),
-                       alpha=f32(alpha), eta=f32(eta), k=f32(k), names=tuple(x.name for x in raw.materials))
+    fd = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), jnp.result_type(float))  # noqa: E731
+    return m.Materials(kind=jnp.asarray(kind, jnp.int32), reflectance=fd(refl), texture=jnp.asarray(tex, jnp.int32),
+                       alpha=fd(alpha), eta=fd(eta), k=fd(k), names=tuple(x.name for x in raw.materials))
 
 
 def _textures(raw: RawScene) -> m.Textures:
@@ -114,7 +114,7 @@ def _textures(raw: RawScene) -> m.Textures:
     sizes = [img.shape[0] * img.shape[1] for img in imgs]
     offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32) if imgs else np.zeros(0, np.int32)
     texel = np.concatenate([img.reshape(-1, 3) for img in imgs]) if imgs else np.zeros((1, 3), np.float32)
-    return m.Textures(texel=jnp.asarray(texel), offset=jnp.asarray(offset),
+    return m.Textures(texel=jnp.asarray(texel, jnp.result_type(float)), offset=jnp.asarray(offset),
                       width=jnp.asarray([img.shape[1] for img in imgs], jnp.int32),
                       height=jnp.asarray([img.shape[0] for img in imgs], jnp.int32))
 
@@ -136,7 +136,7 @@ def _shapes(raw: RawScene):
         c, n = np.asarray(d.center, dtype=np.float64), np.asarray(d.normal, dtype=np.float64)
         if not (np.isfinite(c).all() and np.isfinite(n).all() and np.linalg.norm(n) > 0
                 and math.isfinite(d.radius) and d.radius > 0):
-            raise SceneError(where, f"disk needs finite centre, non-zero normal and radius > 0")
+            raise SceneError(where, "disk needs finite centre, non-zero normal and radius > 0")
         kind.append(m.DISK), center.append(c), normal.append(_unit(n)), radius.append(d.radius)
         material.append(d.material), two.append(d.two_sided)
         L.append(np.zeros(3) if d.emission is None else _check_emission(d.emission, where))
@@ -151,8 +151,9 @@ def _shapes(raw: RawScene):
     # Disk extent along axis i is r * sqrt(1 - n_i^2); a sphere's is r.
     ext = np.where((kind == m.DISK)[:, None], radius[:, None] * np.sqrt(np.clip(1 - normal**2, 0, 1)),
                    radius[:, None])
-    shapes = m.Shapes(kind=jnp.asarray(kind), center=jnp.asarray(center, jnp.float32),
-                      normal=jnp.asarray(normal, jnp.float32), radius=jnp.asarray(radius, jnp.float32),
+    fd = jnp.result_type(float)  # the enabled default: float32, or float64 under jax_enable_x64
+    shapes = m.Shapes(kind=jnp.asarray(kind), center=jnp.asarray(center, fd),
+                      normal=jnp.asarray(normal, fd), radius=jnp.asarray(radius, fd),
                       material=jnp.asarray(np.asarray(material, np.int32).reshape(A)))
     return (shapes, np.asarray(L, np.float64).reshape(A, 3), np.asarray(two, bool).reshape(A),
             center, normal, radius, kind, center - ext, center + ext)
@@ -189,11 +190,11 @@ def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
     prim = np.concatenate([emit_t, T + emit_s]).astype(np.int32)
     light_of = np.full(T + A, -1, np.int32)
     light_of[prim] = np.arange(N, dtype=np.int32)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    fd = lambda x: jnp.asarray(x, jnp.result_type(float))  # noqa: E731
     lights = m.Lights(kind=jnp.asarray(np.concatenate([np.full(n_t, m.TRIANGLE), ks]).astype(np.int32)),
-                      p=f32(p), radius=f32(r), area=f32(area), L=f32(L), power=f32(power), axis=f32(axis),
-                      theta_o=f32(theta_o), theta_e=f32(np.full(N, np.pi / 2)), two_sided=jnp.asarray(two),
-                      lo=f32(lo), hi=f32(hi), primitive=jnp.asarray(prim))
+                      p=fd(p), radius=fd(r), area=fd(area), L=fd(L), power=fd(power), axis=fd(axis),
+                      theta_o=fd(theta_o), theta_e=fd(np.full(N, np.pi / 2)), two_sided=jnp.asarray(two),
+                      lo=fd(lo), hi=fd(hi), primitive=jnp.asarray(prim))
     return lights, light_of
 
 
@@ -253,8 +254,10 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     tri, ns, uv, mat, L_tri, two_tri = _mesh_arrays(raw)
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     keep = area2 > 0
+    dropped_emitters = int((~keep & (L_tri > 0).any(axis=1)).sum())
     if not keep.all():
-        warnings.append(f"{raw.source}: dropped {int((~keep).sum())} zero-area triangles")
+        of_them = f" ({dropped_emitters} of them emitters)" if dropped_emitters else ""
+        warnings.append(f"{raw.source}: dropped {int((~keep).sum())} zero-area triangles{of_them}")
         tri, ns, uv, mat, L_tri, two_tri = (a[keep] for a in (tri, ns, uv, mat, L_tri, two_tri))
     # Shading normals: unit length, and the geometric normal where the file gave a zero normal.
     ng = np.repeat(_unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))[:, None], 3, axis=1)
@@ -264,7 +267,9 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     shapes, lo_s, hi_s = shape_data[0], shape_data[7], shape_data[8]
     lights, light_of = _lights(tri, L_tri, two_tri, shape_data)
     if lights.area.shape[0] == 0:
-        warnings.append(f"{raw.source}: the scene has no lights; it loads, but rendering it is an error")
+        n = dropped_emitters
+        why = f" (dropped {n} zero-area emitter{'s' * (n != 1)})" if n else ""
+        warnings.append(f"{raw.source}: the scene has no lights{why}; it loads, but rendering it is an error")
     pts = [tri.reshape(-1, 3), lo_s, hi_s]
     allp = np.concatenate([p for p in pts if len(p)]) if any(len(p) for p in pts) else np.zeros((1, 3))
     bounds = (allp.min(axis=0), allp.max(axis=0))
@@ -276,7 +281,8 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     from ..lights._simple import power_table
     from ..lights._tree_build import build_light_tree
 
-    tri32 = tri.astype(np.float32)
+    tri32 = tri.astype(np.float32)  # the BVH and Embree are float32 structures (jaxmcv.geometry)
+    fd = jnp.result_type(float)  # the enabled default float: float64 under jax_enable_x64
     handle = -1
     if tracer == "embree":
         from ..geometry import _embree
@@ -285,11 +291,11 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     info = m.SceneInfo(name=raw.name, source=str(raw.source), warnings=tuple(warnings),
                        bounds=(tuple(map(float, bounds[0])), tuple(map(float, bounds[1]))), handle=handle)
     return m.Scene(
-        vertices=jnp.asarray(tri32), normals=jnp.asarray(ns, jnp.float32), uvs=jnp.asarray(uv, jnp.float32),
+        vertices=jnp.asarray(tri, fd), normals=jnp.asarray(ns, fd), uvs=jnp.asarray(uv, fd),
         material=jnp.asarray(mat, jnp.int32), shapes=shapes, materials=_materials(raw), textures=_textures(raw),
         lights=lights, light_of=jnp.asarray(light_of),
-        camera=m.Camera(camera_to_world=jnp.asarray(M, jnp.float32),
-                        tan_half_fov=jnp.asarray(math.tan(math.radians(cam.fov) / 2), jnp.float32),
+        camera=m.Camera(camera_to_world=jnp.asarray(M, fd),
+                        tan_half_fov=jnp.asarray(math.tan(math.radians(cam.fov) / 2), fd),
                         resolution=tuple(cam.resolution)),
         bvh=build_bvh(tri32), tracer=tracer, info=info,
         power_table=power_table(lights.power) if lights.area.shape[0] else None,

@@ -6,7 +6,8 @@ intermediate form means validation, zero-area culling, the light table and the B
 once, whatever the file format.
 
 Units and conventions
-- Positions are world space, float64 on the host (cast to float32 on the device).
+- Positions are world space, float64 on the host (on the device, JAX's default float dtype:
+  float32, or float64 under x64).
 - A light is what pbrt-v4 makes a light (DESIGN §1): every triangle of an emissive mesh, and every
   emissive sphere or disk.
 - Emission ``L`` is linear RGB radiance (W sr⁻¹ m⁻² per channel, unitless scale). One-sided area
