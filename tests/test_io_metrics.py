@@ -124,6 +124,8 @@ rng = np.random.default_rng(seed)
 for kill in range(20):
     pid = os.fork()
     if pid == 0:  # the writer: a render's write window, over and over, each set a different image
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # its "wrote ..." lines, cut by the kill, must not
+                                                      # run into the server's "killed"
         cli._check_writable(out)  # as a render does first: removes a killed writer's temporaries
         scene = types.SimpleNamespace(resolution=(8, 4), tracer="jax")
         for i in range(1_000_000):
@@ -152,9 +154,8 @@ def test_sigkill_in_the_write_window_never_leaves_a_mismatched_set(tmp_path):
     complete = 0
     try:
         for _ in range(20):
-            while (line := proc.stdout.readline()) and line.strip() != "killed":  # skip the writer's "wrote ..."
-                pass
-            assert line, "the writer process ended early"
+            line = proc.stdout.readline()
+            assert line.strip() == "killed", f"the writer process ended early: {line!r}"
             if (tmp_path / "r.json").exists():
                 meta = io.check_outputs(tmp_path / "r.json")
                 assert sorted(meta["files"]) == ["r.cvs.png", "r.exr", "r.png"]

@@ -77,5 +77,8 @@ def pick(rows: list[PilotRow], tolerance: float = 0.05) -> int:
 
 def with_order(mcv, order: int, **changes):
     """`mcv` rebuilt (and so re-validated) with another ``order`` and any other ``changes``: its
-    fields are its constructor's arguments."""
-    return type(mcv)(**{**{f.name: getattr(mcv, f.name) for f in dataclasses.fields(mcv)}, "order": order, **changes})
+    fields are its constructor's arguments (all but ``prepared_for``, which the copy keeps)."""
+    args = {f.name: getattr(mcv, f.name) for f in dataclasses.fields(mcv) if f.name != "prepared_for"}
+    new = type(mcv)(**{**args, "order": order, **changes})
+    object.__setattr__(new, "prepared_for", mcv.prepared_for)
+    return new
