@@ -372,11 +372,16 @@ def test_sgd_step_never_overshoots():
     assert phi2 > 20                                             # lr 0.1 would overshoot unguarded
     r0 = float(c0[0] @ X[0] - y[0])
     z = jnp.zeros((1,))
+    # Tolerances: float32 residuals c·φ − y of ten terms with ‖φ‖² ≈ 50 and |c| ~ 1 carry rounding
+    # of about 1e-6 of the terms' size, a few times |r0|·1e-6; rtol 1e-4 (with atol 1e-5 |r| for a
+    # residual the projection drives to 0) is a hundred times that, while a step that overshoots or
+    # is unguarded misses by O(1). The plain-SGD branch compares one fused update c0 − lr r0 φ:
+    # rtol/atol 1e-6, a few ulps of coefficients of size ~1.
     for lr in LR_SWEEP:
         c = sgd_fit(X, y, None, 1, lr, mask=one, coeffs0=c0)
         gain = min(lr, 1 / phi2) * phi2
         np.testing.assert_allclose(float(c[0] @ X[0] - y[0]), (1 - gain) * r0, rtol=1e-4, atol=1e-5 * abs(r0))
-        if lr * phi2 <= 1:   # plain SGD (bit for bit against the unguarded code: see the report)
+        if lr * phi2 <= 1:   # plain SGD: the guard's factor is exactly 1
             np.testing.assert_allclose(c, c0 - lr * r0 * X[0], rtol=1e-6, atol=1e-6)
         # centred: c_0 is set to the running mean (y_0), then the slopes step by min(lr, 1/‖φ'‖²)
         cc, _, _ = sgd_fit_centred(X, y, jnp.zeros(8, jnp.int32), 1, lr, one, c0, z, z)

@@ -21,11 +21,18 @@ import abc
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
 from ..errors import RenderError
+
+
+# Domains of traced parameters, (predicate, what is expected): the predicates use only comparisons
+# and abs, so they hold for Python and NumPy numbers and for JAX tracers alike (NaN fails each).
+FINITE = (lambda v: abs(v) < np.inf, "a finite number")
+POSITIVE = (lambda v: (abs(v) < np.inf) & (v > 0), "a finite number > 0")
+NONNEGATIVE = (lambda v: (abs(v) < np.inf) & (v >= 0), "a finite number >= 0")
+UNIT_INTERVAL = (lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]")
 
 
 class Batch(eqx.Module):
@@ -73,11 +80,8 @@ class Estimator(eqx.Module):
             if isinstance(v, jax.core.Tracer):
                 v = eqx.error_if(v, ~ok(v), msg)
                 est = eqx.tree_at(lambda e, n=name: getattr(e, n), est, v)
-            else:
-                with jax.ensure_compile_time_eval():  # a concrete value, also while a jit traces
-                    good = bool(np.all(ok(jnp.asarray(v))))
-                if not good:
-                    raise RenderError(f"{msg}, got {np.asarray(v)!r}")
+            elif not bool(np.all(ok(np.asarray(v)))):
+                raise RenderError(f"{msg}, got {np.asarray(v)!r}")
         return est
 
     @property

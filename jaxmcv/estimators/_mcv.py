@@ -129,7 +129,7 @@ from ..integrand import bsdf_contribution, light_contribution, primary, raster_p
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
-from ._base import Estimator
+from ._base import FINITE, NONNEGATIVE, POSITIVE, UNIT_INTERVAL, Estimator
 from ._basis import Basis, features
 from ._clusters import (max_clusters_bound, max_open, mixture_pmf, partition_from_opened, pixel_clusters,
                         rep_offsets)
@@ -141,6 +141,9 @@ from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, sg
 from ._rmc import BASIS_DIMS, SOLVERS, luminance
 
 ALLOCATIONS = ("stratified", "random")
+# The traced parameters' domains, checked by the constructor and by `Estimator.guarded`.
+DOMAINS = {"lr": POSITIVE, "threshold": NONNEGATIVE, "floor": UNIT_INTERVAL, "alpha": FINITE,
+           "importance_power": NONNEGATIVE}
 SGD_INITS = ("mean", "zero")
 RESOLVE_TILE = 1024  # pixels per tile of the resolve pass
 
@@ -301,15 +304,14 @@ class MCV(Estimator):
             raise ValueError(f"MCV: mis={mis!r}; expected one of {', '.join(MIS_MODES)}")
         if sgd_init not in SGD_INITS:
             raise ValueError(f"MCV: sgd_init={sgd_init!r}; expected one of {', '.join(SGD_INITS)}")
-        checks = (("lr", lr, lambda v: v > 0, "> 0"), ("threshold", threshold, lambda v: v >= 0, ">= 0"),
-                  ("floor", floor, lambda v: 0 <= v <= 1, "in [0, 1]"), ("alpha", alpha, lambda v: True, ""),
-                  ("importance_power", importance_power, lambda v: v >= 0, ">= 0"))
-        for name, v, ok, what in checks:
+        values = dict(lr=lr, threshold=threshold, floor=floor, alpha=alpha, importance_power=importance_power)
+        for name, (ok, what) in DOMAINS.items():
+            v = values[name]
             if isinstance(v, (bool, str)) or (np.ndim(v) != 0 if not isinstance(v, jax.core.Tracer) else v.ndim != 0):
-                raise ValueError(f"MCV: {name}={v!r}; expected a number {what}".rstrip())
+                raise ValueError(f"MCV: {name}={v!r}; expected {what}")
             c = _concrete(v)
-            if c is not None and not (np.isfinite(c) and ok(c)):
-                raise ValueError(f"MCV: {name}={v!r}; expected a finite number {what}".rstrip())
+            if c is not None and not ok(c):
+                raise ValueError(f"MCV: {name}={v!r}; expected {what}")
         if not ridge > 0:
             raise ValueError(f"MCV: ridge={ridge!r}; expected > 0")
         self.lr, self.threshold, self.floor = _traced(lr), _traced(threshold), _traced(floor)
@@ -327,12 +329,7 @@ class MCV(Estimator):
     # -------------------------------------------------------------------------------- config
     @property
     def domains(self) -> dict:
-        fin = jnp.isfinite
-        return {"lr": (lambda v: fin(v) & (v > 0), "a finite number > 0"),
-                "threshold": (lambda v: fin(v) & (v >= 0), "a finite number >= 0"),
-                "floor": (lambda v: (v >= 0) & (v <= 1), "a number in [0, 1]"),
-                "alpha": (fin, "a finite number"),
-                "importance_power": (lambda v: fin(v) & (v >= 0), "a finite number >= 0")}
+        return DOMAINS
 
     @property
     def basis(self) -> Basis:

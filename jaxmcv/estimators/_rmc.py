@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
-from ._base import Estimator
+from ._base import FINITE, POSITIVE, Estimator
 from ._basis import Basis, features
 from ._mc import MC
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_guard, solve_ls, stats_cv_estimate, stats_init,
@@ -104,8 +104,7 @@ class RMC(Estimator):
 
     @property
     def domains(self) -> dict:
-        fin = jnp.isfinite
-        return {"lr": (lambda v: fin(v) & (v > 0), "a finite number > 0"), "alpha": (fin, "a finite number")}
+        return {"lr": POSITIVE, "alpha": FINITE}
 
     @property
     def stream_block(self) -> int:

@@ -198,6 +198,13 @@ def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
     return lights, light_of
 
 
+def _finite(value) -> bool:
+    try:
+        return bool(np.isfinite(np.asarray(value, dtype=np.float64)).all())
+    except (TypeError, ValueError):
+        return False
+
+
 def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None, bounds=None,
                    where: str = "", left_handed: bool = False) -> RawCamera:
     """Apply the `camera=` and `resolution=` overrides that every spec accepts.
@@ -217,6 +224,9 @@ def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None
             eye, target = camera["eye"], camera["target"]
         except (TypeError, KeyError):
             raise SceneError(where, f"camera= must be a RawCamera or dict(eye=, target=, up=, fov=), got {camera!r}")
+        bad = [k for k in ("eye", "target", "up", "fov") if k in camera and not _finite(camera[k])]
+        if bad:
+            raise SceneError("camera", f"{bad[0]}={camera[bad[0]]!r}; expected finite numbers")
         fov = float(camera.get("fov", cam.fov if cam else 40.0))
         res = cam.resolution if cam else (512, 512)
         cam = RawCamera(look(eye, target, camera.get("up", (0, 1, 0))), fov, res, source="camera=")

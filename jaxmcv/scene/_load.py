@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import SceneError
 from ._build import build_scene
 from ._model import Scene
@@ -20,13 +18,6 @@ def _is_path(spec) -> bool:
         return True
     s = str(spec)
     return "/" in s or "\\" in s or s.lower().endswith(SUFFIXES)
-
-
-def _finite(value) -> bool:
-    try:
-        return bool(np.isfinite(np.asarray(value, dtype=np.float64)).all())
-    except (TypeError, ValueError):
-        return False
 
 
 def load_raw(spec, **options):
@@ -77,10 +68,6 @@ def load_scene(spec, *, camera=None, tracer: str = "jax", **options) -> Scene:
 
     Raises SceneError (a ValueError) naming the file and line, or the option, on bad input.
     """
-    if isinstance(camera, dict):
-        bad = [k for k in ("eye", "target", "up", "fov") if k in camera and not _finite(camera[k])]
-        if bad:
-            raise SceneError("camera", f"{bad[0]}={camera[bad[0]]!r}; expected finite numbers")
     resolution = options.get("resolution")
     raw = load_raw(spec, **options)
     return build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)
