@@ -206,8 +206,9 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     """Render `spp` samples per pixel, or as many passes as fit in `seconds` (module doc).
 
     Exactly one of spp and seconds. With `seconds`, passes are rendered while the time spent plus
-    half a pass is within the budget (at least one pass), so the time spent is the budget ± half
-    a pass; the budget counts rendering only (the programs are compiled ahead of time).
+    half a mean pass (time spent / passes so far, which is steadier than the last pass on a noisy
+    machine) is within the budget (at least one pass), so the time spent ends within half a mean
+    pass of the budget; the budget counts rendering only (the programs are compiled ahead of time).
     checkpoint: a path for the resumable state (module doc); config: what identifies the render
     in it (scene, resolution, seed, ...), with the estimator, key and budget added here.
     log: a function for one-line notices (a long render's expected time); default print.
@@ -255,7 +256,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     def more():
         if spp is not None:
             return done < spp
-        return done == 0 or elapsed + 0.5 * dt < seconds
+        return done == 0 or elapsed + 0.5 * elapsed / -(-done // pass_spp) < seconds
 
     while more():
         t = time.perf_counter()

@@ -41,7 +41,7 @@ def test_demo_prints_one_row_per_estimator(demo_run):
     for label, spp, seconds, relmse, eff, speedup in rows:
         spp, seconds, relmse, eff = int(spp), float(seconds), float(relmse), float(eff)
         assert spp >= DEFAULT_PASS_SPP and spp % DEFAULT_PASS_SPP == 0, (label, spp)  # whole passes, >= 1
-        # the budget is met to within half a pass (render_passes stops once time + half a pass is
+        # the budget is met to within half a mean pass (render_passes stops once time + half a mean pass is
         # over it); a pass takes about seconds / passes; 0.01: the printed rounding
         half_pass = 0.5 * seconds / (spp // DEFAULT_PASS_SPP)
         assert 0.2 - half_pass - 0.01 <= seconds < 10, (label, seconds)
@@ -67,7 +67,8 @@ def test_demo_writes_images_and_results(demo_run):
         assert img.shape == (8, 8, 3) and np.all(np.isfinite(img))
         assert (out / f"{r['name']}.png").stat().st_size > 0
         assert r["relmse"] > 0 and r["compile_seconds"] >= 0
-        assert r["seconds"] >= 0.2 - 0.5 * r["seconds"] / r["passes"]   # within half a pass of the budget
+        # within half a mean pass of the budget, the rule render_passes stops by (1e-9: rounding)
+        assert r["seconds"] >= 0.2 - 0.5 * r["seconds"] / r["passes"] - 1e-9
         assert r["efficiency"] == pytest.approx(1 / (r["relmse"] * r["seconds"]), rel=1e-5)
     assert (out / "reference.png").is_file()
     assert not list(out.rglob("*.partial.npz")), "the reference checkpoint is left behind"

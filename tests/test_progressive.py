@@ -90,6 +90,8 @@ def test_time_budget_spends_the_budget_and_refuses_infinity(few):
     est = jaxmcv.MC()
     rep = render_passes(few, est, key=jax.random.key(0), seconds=0.3, pass_spp=8, progress=False)
     assert rep.passes >= 1 and rep.spp == 8 * rep.passes and np.isfinite(rep.rgb).all()
+    # it stops once the time plus half a mean pass reaches the budget (1e-9: rounding)
+    assert rep.seconds >= 0.3 - 0.5 * rep.seconds / rep.passes - 1e-9
     for bad in (float("inf"), float("nan"), 0.0, -1.0):
         with pytest.raises(RenderError, match="finite"):
             render_passes(few, est, key=jax.random.key(0), seconds=bad, progress=False)
