@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -504,8 +505,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warnings(show):
+    """A `warnings.showwarning` printing jaxmcv's own warnings as one line, like the loader's, and
+    passing the others to `show`."""
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        if category.__module__.startswith("jaxmcv"):
+            print(f"jaxmcv: warning: {message}", file=sys.stderr)
+        else:
+            show(message, category, filename, lineno, file, line)
+    return showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    previous = warnings.showwarning
+    warnings.showwarning = _one_line_warnings(previous)
     try:
         return args.run(args)
     except (SceneError, RenderError, ValueError) as e:
@@ -516,6 +530,8 @@ def main(argv: list[str] | None = None) -> int:
         print("jaxmcv: interrupted" + ("; re-run the same command to resume from its checkpoint" if resumable else ""),
               file=sys.stderr)
         return 130
+    finally:
+        warnings.showwarning = previous
 
 
 if __name__ == "__main__":

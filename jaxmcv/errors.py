@@ -18,3 +18,7 @@ class SceneError(ValueError):
 
 class RenderError(ValueError):
     """A render request cannot be carried out (bad argument, scene without lights, ...)."""
+
+
+class VarianceUnavailableWarning(UserWarning):
+    """A render's variance could not be estimated (fewer than 2 samples per pixel): it is NaN."""

@@ -34,7 +34,7 @@ import numpy as np
 
 from . import io
 from .errors import RenderError
-from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile
+from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan
 from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).
@@ -283,6 +283,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     if bar is not None:
         bar.close()
     rgb, var, stats = prog.finalize(state)
+    var = variance_or_nan(var, done)
     return RenderReport(rgb, var, stats, done, -(-done // pass_spp), elapsed, prog.compile_seconds, prog.state_bytes)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 
 import equinox as eqx
 import jax
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt32
 
-from .errors import RenderError
+from .errors import RenderError, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
 from .scene._model import Scene, SceneInfo
@@ -36,6 +37,20 @@ class Estimate(eqx.Module):
     rgb: Float[Array, "H W 3"]
     variance: Float[Array, "H W 3"]
     stats: dict
+
+
+# A sample variance needs two samples: below this many per pixel the variance is unavailable, and
+# every render path returns it as NaN with a VarianceUnavailableWarning (never a silent 0).
+MIN_VARIANCE_SPP = 2
+
+
+def variance_or_nan(variance, spp: int):
+    """`variance` if `spp` (static) samples per pixel can estimate it, else NaN (and a warning)."""
+    if spp >= MIN_VARIANCE_SPP:
+        return variance
+    warnings.warn(f"spp={spp}: a variance needs at least {MIN_VARIANCE_SPP} samples per pixel, so the "
+                  f"variance is NaN (unavailable)", VarianceUnavailableWarning, stacklevel=3)
+    return jnp.full_like(variance, jnp.nan) if isinstance(variance, jax.Array) else np.full_like(variance, np.nan)
 
 
 def default_tile(num_pixels: int, spp: int) -> int:
@@ -135,12 +150,14 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
         depend on it.
 
     Returns an `Estimate` with rgb (H, W, 3), variance (H, W, 3) (of the pixel estimate) and stats.
+    At spp = 1 the variance is NaN, with a `VarianceUnavailableWarning` (it needs 2 samples).
     """
     check_render_args(scene, spp, tile, estimator)
     check_key(key)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
-    return _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H))
+    est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H))
+    return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
 
 
 def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None):
@@ -155,4 +172,8 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     scene = _for_jit(scene)
     compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile).compile()
     seconds = time.perf_counter() - t0
-    return (lambda key: compiled(scene, estimator, key)), seconds
+
+    def run(key):
+        est = compiled(scene, estimator, key)
+        return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
+    return run, seconds

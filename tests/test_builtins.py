@@ -254,7 +254,7 @@ def test_unknown_builtin_lists_choices():
         ("cornell-box", dict(seed=-1), r"seed=-1"),
         ("veach-mis", dict(resolution=(0, 10)), r"resolution=\(0, 10\): expected \(W, H\)"),
         ("veach-mis", dict(resolution="big"), r"resolution='big'"),
-        ("cornell-box", dict(light=3), r"unknown option 'light'; cornell-box accepts lights, resolution, seed"),
+        ("cornell-box", dict(light=3), r"unknown option 'light'; cornell-box accepts emission_scale, lights, resolution, seed"),
         ("veach-mis", dict(lights=3), r"unknown option 'lights'"),
     ],
 )

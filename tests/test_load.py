@@ -52,7 +52,7 @@ TRI_PBRT = 'WorldBegin\nShape "trianglemesh" "point3 P" [0 0 0 1 0 0 0 1 0]\n'
 @pytest.mark.parametrize("spec, option, accepted", [
     ("x.pbrt", "foo", "a .pbrt file accepts resolution"),
     ("x.obj", "lights", "a .obj file accepts camera, fov, resolution"),
-    ("veach-mis", "lights", "veach-mis accepts resolution, seed"),
+    ("veach-mis", "lights", "veach-mis accepts emission_scale, resolution, seed"),
 ])
 def test_unknown_option_is_refused_naming_it_and_the_accepted_ones(tmp_path, spec, option, accepted):
     (tmp_path / "x.pbrt").write_text(TRI_PBRT)

@@ -525,14 +525,14 @@ def _blocked_scene(block_y):
     return build_scene(RawScene([plane, blocker, lamp], mats, cam, source="blocked"))
 
 
-def test_one_light_one_spp_all_occluded():
-    """One light, 1 spp: with every shadow ray blocked the image is exactly 0 with variance 0;
-    without the blocker it is positive and finite."""
+def test_one_light_two_spp_all_occluded():
+    """One light, 2 spp (the fewest with a variance): with every shadow ray blocked the image is
+    exactly 0 with variance 0; without the blocker it is positive and finite."""
     est = MCV()
     for block_y, lit in ((1.0, False), (-3.0, True)):
         scene = _blocked_scene(block_y)
         assert scene.num_lights == 1
-        e = render(scene, est, spp=1, key=jax.random.key(2))
+        e = render(scene, est, spp=2, key=jax.random.key(2))
         rgb, var = np.asarray(e.rgb), np.asarray(e.variance)
         assert np.all(np.isfinite(rgb)) and np.all(np.isfinite(var))
         if lit:

@@ -12,6 +12,7 @@ import pytest
 
 import jaxmcv
 from jaxmcv import MC, RMC
+from jaxmcv.errors import VarianceUnavailableWarning
 P, SPP = 36, 64
 KEY = jax.random.key(0)
 
@@ -53,8 +54,10 @@ def test_orders_and_solvers_are_finite_and_close_to_mc(scene, mc):
 
 
 def test_one_sample_per_pixel_is_finite(scene):
-    rgb, v = rmc(scene, RMC(order=3), spp=1)
-    assert np.isfinite(rgb).all() and np.isfinite(v).all()
+    """The image is finite; the variance is unavailable at 1 spp, NaN by rule (tests/test_radiance.py)."""
+    with pytest.warns(VarianceUnavailableWarning):
+        rgb, v = rmc(scene, RMC(order=3), spp=1)
+    assert np.isfinite(rgb).all() and np.isnan(v).all()
 
 
 def test_gradients_match_finite_differences(scene):

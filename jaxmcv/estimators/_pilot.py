@@ -51,6 +51,9 @@ def choose_order(scene, mcv, *, key, pilot_spp: int = 64, orders=(0, 1, 2), tole
     orders = tuple(orders)
     if not orders or any(not isinstance(k, int) or isinstance(k, bool) or not 0 <= k <= 6 for k in orders):
         raise ValueError(f"choose_order: orders={orders!r}; expected a non-empty list of integers 0..6")
+    if isinstance(pilot_spp, bool) or not isinstance(pilot_spp, int) or pilot_spp < 2:
+        raise ValueError(f"choose_order: pilot_spp={pilot_spp!r}; the pilot compares variance estimates, "
+                         f"which need at least 2 samples per pixel")
     rows = []
     for k in orders:
         est = with_order(mcv, k, cross_fit=True).prepare(scene)

@@ -33,7 +33,6 @@ BASIS_DIMS = {
 }
 SOLVERS = ("ls", "sgd")
 LUMINANCE = jnp.array([0.2126, 0.7152, 0.0722])  # linear Rec. 709
-Y_EPSILON = 1e-12  # below this luminance of the mean, RGB falls back to the plain mean
 
 
 def luminance(rgb: Float[Array, "... 3"]) -> Float[Array, "..."]:
@@ -41,9 +40,11 @@ def luminance(rgb: Float[Array, "... 3"]) -> Float[Array, "..."]:
 
 
 def rgb_from_luminance(mean_rgb, Y_est):
-    """Paper §6: scale the mean colour so its luminance is the CV estimate; guard Y ≈ 0."""
+    """Paper §6: scale the mean colour so its luminance is the CV estimate; where the mean's
+    luminance is 0 (or subnormal) the plain mean. The guard is relative to the float range, not an
+    absolute radiance, so the estimate is linear in the scene's radiance scale."""
     Y = luminance(mean_rgb)
-    ok = jnp.abs(Y) > Y_EPSILON
+    ok = jnp.abs(Y) > jnp.finfo(Y.dtype).tiny
     return jnp.where(ok[..., None], mean_rgb * (Y_est / jnp.where(ok, Y, 1.0))[..., None], mean_rgb)
 
 
@@ -155,5 +156,5 @@ class RMC(Estimator):
         var_Y = _safe_div(stats_residual_m2(stats, c, alpha)[0], n * (n - 1))
         mean_rgb = _safe_div(rgb_sum, n)
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
-        ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), Y_EPSILON)
+        ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), jnp.finfo(mean_rgb.dtype).tiny)
         return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, diverged[0]

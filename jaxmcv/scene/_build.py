@@ -252,6 +252,34 @@ def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None
     return cam
 
 
+def radiance_range(dtype) -> tuple[float, float]:
+    """(lo, hi): the brightest emitter's radiance a render in `dtype` supports.
+
+    The variance estimates square the sample values, and a sample is the radiance times the BSDF,
+    geometry and 1/pdf factors, which can reach many times the radiance: hi = √max / 10⁴ and
+    lo = √tiny · 10⁴ keep those squares inside the float range, with 8 decades of headroom
+    (float32: 1.8e15 and 1.1e-15).
+    """
+    f = np.finfo(dtype)
+    return float(np.sqrt(f.tiny) * 1e4), float(np.sqrt(f.max) / 1e4)
+
+
+def _check_radiance_range(L: np.ndarray, where) -> None:
+    """SceneError when the brightest emitter lies outside `radiance_range` of L's dtype."""
+    if L.size == 0:
+        return
+    lo, hi = radiance_range(L.dtype)
+    top = float(np.max(L))
+    if lo <= top <= hi:
+        return
+    name = np.dtype(L.dtype).name
+    side = f"above {hi:.2g}, the brightest" if top > hi else f"below {lo:.2g}, the dimmest"
+    raise SceneError(str(where), f"the brightest emitter's radiance {top:.3g} is {side} a {name} render supports "
+                     f"(its variance squares the samples; {name} spans {np.finfo(L.dtype).tiny:.2g} to "
+                     f"{np.finfo(L.dtype).max:.2g}): rescale the emission (built-in scenes: emission_scale=)"
+                     + (" or enable float64 (JAX_ENABLE_X64=1)" if name == "float32" else ""))
+
+
 def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "jax") -> m.Scene:
     """Validate a RawScene and assemble the device Scene (see module docstring).
 
@@ -276,6 +304,7 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     shape_data = _shapes(raw)
     shapes, lo_s, hi_s = shape_data[0], shape_data[7], shape_data[8]
     lights, light_of = _lights(tri, L_tri, two_tri, shape_data)
+    _check_radiance_range(np.asarray(lights.L), raw.source)
     if lights.area.shape[0] == 0:
         n = dropped_emitters
         why = f" (dropped {n} zero-area emitter{'s' * (n != 1)})" if n else ""

@@ -7,7 +7,9 @@
 - ``veach-mis``: the classic 5-light Veach MIS scene (Mitsuba ``veach_mi``, 5 sphere lights).
 - ``lit-plane`` (lights=N, default 64): the paper's Fig. 2: a diffuse square under N small lights.
 
-Every built-in accepts ``resolution=(W, H)`` and ``seed`` (unused by veach-mis). Option values may
+Every built-in accepts ``resolution=(W, H)``, ``seed`` (unused by veach-mis) and
+``emission_scale`` (default 1: every emitter's radiance times it, to study how estimators behave
+at other radiance scales; `build_scene` refuses a scale the float type cannot render). Option values may
 be strings as from the command line: ``parse_spec("cornell-box:lights=1494,seed=3,resolution=512x512")``.
 "Power" below is luminous-weighted flux, π · area · Y(L) per one-sided Lambertian emitter, with
 Y = 0.2126 R + 0.7152 G + 0.0722 B (linear Rec. 709).
@@ -15,6 +17,7 @@ Y = 0.2126 R + 0.7152 G + 0.0722 B (linear Rec. 709).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 
@@ -133,10 +136,27 @@ def load_builtin(name: str, **options) -> RawScene:
     """The built-in scene ``name`` with ``options`` (values may be strings); see the module doc."""
     if name not in BUILTINS:
         raise SceneError(str(name), f"unknown built-in scene '{name}'; choices: {', '.join(sorted(BUILTINS))}")
-    unknown = sorted(set(options) - set(_OPTIONS[name]))
+    accepted = sorted([*_OPTIONS[name], "emission_scale"])
+    unknown = sorted(set(options) - set(accepted))
     if unknown:
-        raise SceneError(name, f"unknown option '{unknown[0]}'; {name} accepts {', '.join(sorted(_OPTIONS[name]))}")
-    return BUILTINS[name](**options)
+        raise SceneError(name, f"unknown option '{unknown[0]}'; {name} accepts {', '.join(accepted)}")
+    if "emission_scale" not in options:
+        return BUILTINS[name](**options)
+    k = _check(name, "emission_scale", options.pop("emission_scale"), *EMISSION_SCALE)
+    return scale_emission(BUILTINS[name](**options), k)
+
+
+EMISSION_SCALE = ("float", 0.0, 1e300)  # a number in (0, 1e300]; build_scene checks the float range
+
+
+def scale_emission(raw: RawScene, k: float) -> RawScene:
+    """`raw` with every emitter's radiance times k (its source names the scale)."""
+    def one(shape):
+        L = None if shape.emission is None else tuple(float(k * v) for v in shape.emission)
+        return dataclasses.replace(shape, emission=L)
+    return dataclasses.replace(raw, meshes=[one(s) for s in raw.meshes], spheres=[one(s) for s in raw.spheres],
+                               disks=[one(s) for s in raw.disks],
+                               source=f"{raw.source}{',' if ':' in raw.source else ':'}emission_scale={k:g}")
 
 
 # ------------------------------------------------------------------------------------------------
