@@ -22,3 +22,7 @@ class RenderError(ValueError):
 
 class VarianceUnavailableWarning(UserWarning):
     """A render's variance could not be estimated (fewer than 2 samples per pixel): it is NaN."""
+
+
+class TuningWarning(UserWarning):
+    """`jaxmcv.tune`'s variance model disagrees with renders of the weights it chose."""

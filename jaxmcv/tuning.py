@@ -28,6 +28,13 @@ The Neyman limit. For fixed τ, Σ_c τ_c² / (S V_c) with Σ_c V_c = 1 is least
 is (Σ_c τ_c)² / S. No weighting of the stratified estimator does better. `tune` reports this
 limit next to the defaults' and the tuned objective, on the training keys and on held-out keys.
 
+The check. The model is only as good as the pilots' τ²: a pilot that misses a cluster's rare
+bright samples (fireflies) underrates it, and the weights then starve it. So `tune` renders the
+default and the tuned estimator at `spp` on ``verify`` fresh keys and measures each pixel's
+relative variance across them (var_k Y / (mean_k Y² + ε), Y the luminance). Where the tuned
+weights render measurably worse (the mean paired difference over the pixels more than 2 standard
+errors above 0) it warns with a `TuningWarning`; the figures are in ``history.measured``.
+
 The pilots. τ_c² is estimated where the pilot gives cluster c samples, so the pilots allocate them
 uniformly over the pixel's clusters (floor = 1): each gets about pilot_spp / C samples, also those
 the final weights starve (a pilot at the default weights leaves them with none, and any stand-in
@@ -40,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import equinox as eqx
 import jax
@@ -47,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .errors import RenderError
+from .errors import RenderError, TuningWarning
 from .estimators._mcv import MCV
 from .estimators._regression import _safe_div, stats_mean
 from .metrics import EPSILON
@@ -77,6 +85,12 @@ class TuneHistory:
     neyman: dict
     objective: str
     spp: int
+    measured: dict | None = None  # the check's renders (module doc): default, tuned, gain, z, keys
+
+
+# The check warns when the tuned renders are worse than the defaults' by more than this many
+# standard errors of the mean paired difference of the pixels' relative variances.
+WORSE_Z = 2.0
 
 
 class Pilot(eqx.Module):
@@ -225,9 +239,43 @@ class VarianceObjective:
         return float(sum(terms) / len(terms))
 
 
+def measured_relvar(scene, estimators, *, spp: int, keys, tile: int | None = None) -> list[np.ndarray]:
+    """Per estimator, each pixel's relative variance across renders with `keys` (P,): var_k Y /
+    (mean_k Y² + ε) of the luminance Y, ddof 1 (needs ≥ 2 keys)."""
+    from .estimators._rmc import luminance
+    from .render import render
+
+    run = jax.jit(lambda m, k: luminance(render(scene, m, spp=spp, key=k, tile=tile).rgb))
+    out = []
+    for est in estimators:
+        ys = np.stack([np.asarray(run(est, k), np.float64).ravel() for k in keys])
+        out.append(ys.var(0, ddof=1) / (ys.mean(0) ** 2 + EPSILON))
+    return out
+
+
+def check_gain(scene, default: MCV, tuned: MCV, *, spp: int, keys, predicted: float, tile=None) -> dict:
+    """The module doc's check: renders of both on `keys`; a `TuningWarning` if the tuned one is
+    measurably worse. Returns {default, tuned (mean relvars), gain (default ÷ tuned), z, keys}."""
+    r_d, r_t = measured_relvar(scene, (default, tuned), spp=spp, keys=keys, tile=tile)
+    d = r_t - r_d
+    se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("inf")
+    z = float(np.mean(d) / se) if se > 0 else 0.0
+    m = {"default": float(np.mean(r_d)), "tuned": float(np.mean(r_t)),
+         "gain": float(np.mean(r_d) / np.mean(r_t)) if np.mean(r_t) > 0 else float("inf"), "z": z,
+         "keys": len(keys)}
+    if z > WORSE_Z:
+        warnings.warn(
+            f"tune: the tuned weights render worse than the defaults on {len(keys)} fresh keys (relative variance "
+            f"{m['tuned']:.3g} against {m['default']:.3g}, {z:.1f} standard errors), though the variance model "
+            f"predicted a {predicted:.3g}x gain: the pilots' cluster variances miss what the renders see (rare "
+            "bright samples?). Raise pilot_spp or the number of keys, or keep the defaults (history.measured)",
+            TuningWarning, stacklevel=3)
+    return m
+
+
 def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objective: str = "relvar",
          spp: int = 64, steps: int = 50, keys=None, held_out=None, optimizer=None, pilot_spp: int | None = None,
-         tile: int | None = None, progress: bool = False) -> tuple[MCV, TuneHistory]:
+         verify: int = 8, tile: int | None = None, progress: bool = False) -> tuple[MCV, TuneHistory]:
     """Tune an MCV's traced weights for renders of `scene` at `spp` (module doc).
 
     Args:
@@ -240,7 +288,9 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
         on (default: 2 keys each, independent). optimizer: an optax transformation (default
         adam(0.05)) acting on the unconstrained parameters (log γ, logit floor, α).
       pilot_spp: samples per pixel of each pilot render (default 4 spp; module doc).
-    Returns the tuned MCV and a `TuneHistory`.
+      verify: renders per estimator at `spp` on fresh keys to check the model's gain (module doc;
+        0: no check, else ≥ 2).
+    Returns the tuned MCV and a `TuneHistory` (``measured``: the check's figures, or None).
     """
     if not isinstance(estimator, MCV):
         raise RenderError(f"tune: estimator must be a jaxmcv.MCV, got {estimator!r}")
@@ -252,6 +302,8 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
         raise RenderError(f"tune: objective={objective!r}; expected one of {', '.join(OBJECTIVES)}")
     if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 0:
         raise RenderError(f"tune: steps={steps!r}; expected an integer >= 0")
+    if not isinstance(verify, (int, np.integer)) or isinstance(verify, bool) or verify < 0 or verify == 1:
+        raise RenderError(f"tune: verify={verify!r}; expected 0 (no check) or a number of renders >= 2")
     pilot_spp = 4 * spp if pilot_spp is None else pilot_spp
     check_render_args(scene, spp, tile, estimator)
     check_render_args(scene, pilot_spp, tile, estimator)
@@ -294,7 +346,11 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
         updates, opt_state = opt.update(grad, opt_state, u)
         u = optax.apply_updates(u, updates)
     tuned = _with(mcv, to_values(u))
+    measured = None
+    if verify:
+        fresh = list(jax.random.split(jax.random.key(0x5EED), verify))
+        measured = check_gain(scene, mcv, tuned, spp=spp, keys=fresh, predicted=held[0] / held[-1], tile=tile)
     return tuned, TuneHistory(train=np.asarray(train), held_out=np.asarray(held), params=history,
                               default={"train": train[0], "held_out": held[0]},
                               neyman={"train": J["train"].neyman(), "held_out": J["held_out"].neyman()},
-                              objective=objective, spp=int(spp))
+                              objective=objective, spp=int(spp), measured=measured)

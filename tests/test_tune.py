@@ -7,6 +7,8 @@ render's whole variance is the light part the model describes (module doc of jax
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +16,7 @@ import pytest
 
 import jaxmcv
 from jaxmcv import MCV
-from jaxmcv.errors import RenderError
+from jaxmcv.errors import RenderError, TuningWarning
 from jaxmcv.estimators._rmc import luminance
 from jaxmcv.tuning import VarianceObjective, _with
 
@@ -69,7 +71,12 @@ def test_tune_beats_the_defaults_on_fresh_keys_and_nears_the_neyman_limit(scene)
     and a ratio of two about 3.2%: a required drop of 5% (measured 18%) is 4 standard errors from
     the measured ratio."""
     mcv = MCV(solver="ls", emission_cv=False)
-    tuned, h = jaxmcv.tune(scene, mcv, spp=SPP, steps=30, params=("importance_power", "floor"), pilot_spp=1024)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TuningWarning)  # the check agrees with the model here
+        tuned, h = jaxmcv.tune(scene, mcv, spp=SPP, steps=30, params=("importance_power", "floor"),
+                               pilot_spp=1024, verify=8)
+    # the check's 8 renders each (their own keys): measured 4.07e-5 -> 3.21e-5, a gain of 1.27
+    assert h.measured["keys"] == 8 and h.measured["gain"] > 1 and h.measured["z"] < 0, h.measured
     assert len(h.train) == len(h.held_out) == 31 and h.params[0] == pytest.approx(
         {"importance_power": 1.0, "floor": 0.02}, rel=1e-5)
     assert np.all(np.isfinite(h.train)) and h.train[-1] < h.train[0]
@@ -84,6 +91,20 @@ def test_tune_beats_the_defaults_on_fresh_keys_and_nears_the_neyman_limit(scene)
         assert measured / 1.5 < model <= 1.5 * measured
 
 
+@pytest.mark.slow
+def test_the_check_warns_when_the_model_is_wrong(scene, monkeypatch):
+    """A model with its sign flipped makes tune maximise the variance; the check's renders must
+    say so. Measured: the tuned weights (gamma 4.5, floor 0.005) render 137x worse, 9.2 standard
+    errors (WORSE_Z = 2); the figures travel in history.measured."""
+    import jaxmcv.tuning as tuning
+
+    right = tuning.variance_model
+    monkeypatch.setattr(tuning, "variance_model", lambda *a: -right(*a))
+    with pytest.warns(TuningWarning, match="the tuned weights render worse than the defaults on 8 fresh keys"):
+        _, h = jaxmcv.tune(scene, MCV(solver="ls", emission_cv=False), spp=SPP, steps=30, pilot_spp=1024, verify=8)
+    assert h.measured["gain"] < 1 and h.measured["z"] > tuning.WORSE_Z
+
+
 def test_bad_requests_name_what_was_expected(scene):
     with pytest.raises(RenderError, match="must be a jaxmcv.MCV"):
         jaxmcv.tune(scene, jaxmcv.MC(), spp=4)
@@ -93,6 +114,8 @@ def test_bad_requests_name_what_was_expected(scene):
         jaxmcv.tune(scene, MCV(), objective="mse", spp=4)
     with pytest.raises(RenderError, match="steps=-1"):
         jaxmcv.tune(scene, MCV(), steps=-1, spp=4)
+    with pytest.raises(RenderError, match="verify=1; expected 0 \\(no check\\) or a number of renders >= 2"):
+        jaxmcv.tune(scene, MCV(), verify=1, spp=4)
     small = jaxmcv.load_scene("veach-mis", resolution=(4, 4))
     with pytest.raises(RenderError, match="per-light regime"):
         jaxmcv.tune(small, MCV(), spp=4)
