@@ -28,6 +28,7 @@ import argparse
 import statistics
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -36,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402  (puts the repository on sys.path)
 
 import jaxmcv  # noqa: E402
+from jaxmcv.errors import TuningWarning  # noqa: E402
 
 SECTION = "## Tuning MCV's cluster weights (benchmarks/tuning.py)"
 COFFEE = C.SCENES_DIR / "corpus" / "coffee" / "pbrt-v4" / "scene-v4.pbrt"
@@ -105,13 +107,18 @@ def main(argv=None):
                                  f"{1 - free.mean():.0%} of the pixels see an emitter)"))
         print(refs[-1], flush=True)
         t0 = time.perf_counter()
-        tuned, h = jaxmcv.tune(scene, mcv, params=("importance_power", "floor"), spp=spp, steps=steps,
-                               keys=train_keys, held_out=held_keys, pilot_spp=pilot_spp)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TuningWarning)
+            tuned, h = jaxmcv.tune(scene, mcv, params=("importance_power", "floor"), spp=spp, steps=steps,
+                                   keys=train_keys, held_out=held_keys, pilot_spp=pilot_spp)
+        warned = any(issubclass(w.category, TuningWarning) for w in caught)
         tune_s = time.perf_counter() - t0
         p0, p1 = h.params[0], h.params[-1]
         print(f"  tuned in {tune_s:.0f} s: importance_power {p0['importance_power']:.3f} -> "
               f"{p1['importance_power']:.3f}, floor {p0['floor']:.3f} -> {p1['floor']:.3f}; model (held-out) "
-              f"{h.default['held_out']:.3e} -> {h.held_out[-1]:.3e}, Neyman {h.neyman['held_out']:.3e}", flush=True)
+              f"{h.default['held_out']:.3e} -> {h.held_out[-1]:.3e}, Neyman {h.neyman['held_out']:.3e}; check: "
+              f"measured gain {h.measured['gain']:.3g} ({h.measured['z']:+.1f} s.e.){', warned' if warned else ''}",
+              flush=True)
         ests = dict(zip(NAMES, (mcv.prepare(scene), tuned)))
         got = C.compare(label, scene, ests, ref, spps=[spp], reps=reps, seconds=seconds, time_reps=time_reps,
                         seed=args.seed, free=free, pass_spp=PASS_SPP)
@@ -123,6 +130,7 @@ def main(argv=None):
         cells = [label, lights, f"{p1['importance_power']:.3f} / {p1['floor']:.3f}", f"{tune_s:.0f}",
                  f"{C.e3(h.default['held_out'])} → {C.e3(h.held_out[-1])} ({C.e3(h.neyman['held_out'])})",
                  C.ratio(h.default["held_out"] / h.held_out[-1]), C.ratio(h.default["held_out"] / h.neyman["held_out"]),
+                 f"{C.ratio(h.measured['gain'])}, {h.measured['z']:+.1f} s.e.{' **warned**' if warned else ''}",
                  f"{C.e3(d_s.median)} → {C.e3(t_s.median)}", C.ratio(d_s.median / t_s.median),
                  f"{C.e3(d_s.mean)} → {C.e3(t_s.mean)}", C.ratio(d_s.mean / t_s.mean)]
         if d_s.errors_free:
@@ -144,14 +152,16 @@ def main(argv=None):
         f"pilot_spp={pilot_spp})`, relvar objective, adam(0.05), from the defaults γ = 1, floor = 0.02; pilots on 2 "
         "keys, the model judged on 2 held-out keys (its objective: the mean over pixels of the modelled Var / "
         "(Î² + 1e-2) of the light estimate, the relMSE a render is expected to reach; Neyman: the least any weights "
-        "give, V_c ∝ τ_c). tune (s): pilots, compilation and steps. Measured on keys neither used: relMSE at "
+        "give, V_c ∝ τ_c). tune's check: its own renders of both weights on 8 fresh keys (`verify=8`, the default), the "
+        "measured gain in the mean relative variance across them and the paired difference in standard errors "
+        "(z > 2: the tuned render worse, and tune warns). tune (s): pilots, compilation, steps and the check. Measured on keys neither used: relMSE at "
         f"{spp} spp, {reps} renders each, interleaved (median and mean over the renders: the model predicts the "
         "mean, which on the heavy-tailed scenes is set by rare fireflies that the median leaves out); equal time: "
         f"`render_passes(seconds={seconds:g}, pass_spp={PASS_SPP})`, {time_reps} renders each (median, and the median "
         f"spp reached; the weights are the ones tuned for {spp} spp). Gains: default ÷ tuned, > 1: tuning helped.",
         ""] + C.markdown_table(
         ["scene", "lights", "tuned γ / floor", "tune (s)", "model: default → tuned (Neyman)", "model gain",
-         "default ÷ Neyman", f"relMSE {spp} spp, median", "gain", "mean", "gain", "gain, emitter-free pixels (median)",
+         "default ÷ Neyman", "tune's check: gain, z", f"relMSE {spp} spp, median", "gain", "mean", "gain", "gain, emitter-free pixels (median)",
          f"equal time {seconds:g} s, median (spp reached)", "gain"], summary) + [
         "",
         "Caveats. Light-only renders of staircase2 and coffee are heavy-tailed (their fireflies: see the references' "

@@ -1,4 +1,4 @@
-"""The `jaxmcv` command line: info, stats, render, reference, demo."""
+"""The `jaxmcv` command line: info, stats, render, reference, demo, compare."""
 
 from __future__ import annotations
 
@@ -262,6 +262,12 @@ def _prepared(estimator, scene, args=None):
             print(f"pilot order {r.order}: relative variance {r.relvar:.3e} x {r.seconds:.2f} s = {r.cost:.3e}"
                   + ("  <- chosen" if r.order == order else ""))
         estimator = with_order(estimator, order)
+    from .estimators._mcv import MCV
+
+    if args is not None and getattr(args, "size_to_budget", False) and isinstance(estimator, MCV):
+        if not getattr(args, "spp", None):
+            raise RenderError("--size-to-budget sizes the clusters to --spp; give --spp, not --time")
+        return estimator.prepare(scene, spp=args.spp)
     return estimator.prepare(scene)
 
 
@@ -346,8 +352,11 @@ def _write_outputs(args, scene, estimator, report):
     print(f"wrote {', '.join(map(str, written + [sidecar]))}: {report.spp} spp in {report.seconds:.2f} s "
           f"(+ {report.compile_seconds:.1f} s compile)")
     if "num_clusters" in report.stats:
+        fitted = np.asarray(report.stats["fitted_clusters"])
         print(f"{cv_png}: control variates per pixel, mean {np.mean(n):.2f}, range {np.min(n):g}–{np.max(n):g} "
-              f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters)")
+              f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters); fitted "
+              f"{fitted.sum() / max(np.minimum(n, estimator.num_slots(scene)).sum(), 1):.1%} of them "
+              "(stats.fitted_clusters; the others use their plain mean)")
 
 
 def _run_passes(args, *, spp, seconds, reference: bool) -> int:
@@ -366,7 +375,10 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
                            config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
     merged = int(np.count_nonzero(report.stats.get("merged", 0)))
-    if merged:
+    if merged and getattr(args, "size_to_budget", False):
+        print(f"{merged} pixels merged clusters down to --size-to-budget's {estimator.max_clusters} "
+              "(the stats.merged layer shows where)")
+    elif merged:
         print(f"jaxmcv: warning: {merged} pixels had more clusters than --max-clusters {estimator.max_clusters} and "
               "merged some (their CVs are coarser; the stats.merged layer shows where)", file=sys.stderr)
     _write_outputs(args, scene, estimator, report)
@@ -391,6 +403,44 @@ def _cmd_demo(args) -> int:
     run_demo(args.out, seconds_per_estimator=args.seconds, resolution=args.resolution, progress=not args.quiet,
              reference_spp=args.reference_spp, compile_cache=cache)
     return 0
+
+
+def _cmd_compare(args) -> int:
+    from .compare import run_cli
+
+    return run_cli(args)
+
+
+def _add_compare_parser(sub) -> None:
+    """`jaxmcv compare`: equal-time convergence curves of several estimators (`jaxmcv.compare`)."""
+    from . import compare as _cmp
+
+    cmp = sub.add_parser("compare", help="equal-time convergence of several estimators: relMSE vs seconds, "
+                                         "efficiency vs a baseline, plots, images and an offline HTML viewer")
+    _add_scene_args(cmp)
+    cmp.add_argument("--estimators", nargs="+", required=True, metavar="SPEC",
+                     type=_cmp.spec_arg,
+                     help="[LABEL=]mc|rmc|mcv[:OPTIONS], OPTIONS comma-separated key=value (the render options, "
+                          "e.g. light_sampler=tree, sampler=stratified, order=2) or shorthands (uniform, power, tree, "
+                          "independent, stratified, ls, sgd, cross_fit, no_emission_cv): 'mc:tree,stratified' "
+                          "'mcv:sampler=stratified'; the label defaults to the spec")
+    cmp.add_argument("--budgets", type=_cmp.parse_budgets, default=list(_cmp.DEFAULT_BUDGETS), metavar="S,S,...",
+                     help="render-time budgets in seconds, compilation excluded (default "
+                          + ",".join(f"{b:g}" for b in _cmp.DEFAULT_BUDGETS) + ")")
+    cmp.add_argument("--reps", type=_positive(int), default=_cmp.DEFAULT_REPS,
+                     help=f"independent renders per estimator and budget (default {_cmp.DEFAULT_REPS})")
+    cmp.add_argument("--baseline", metavar="LABEL", help="the label efficiency ratios are relative to (default: the first)")
+    cmp.add_argument("--reference-spp", type=_cmp.parse_reference_spp, default=_cmp.DEFAULT_REFERENCE_SPP,
+                     help=f"samples per pixel of the MC-tree reference, two halves (default {_cmp.DEFAULT_REFERENCE_SPP})")
+    cmp.add_argument("--pass-spp", type=_positive(int), default=_cmp.DEFAULT_PASS_SPP,
+                     help=f"samples per pixel of one pass (default {_cmp.DEFAULT_PASS_SPP})")
+    cmp.add_argument("--seed", type=_seed, default=0, help="the renders' keys derive from jax.random.key(SEED)")
+    cmp.add_argument("--out", default=_cmp.DEFAULT_OUT, metavar="DIR",
+                     help=f"output folder (default {_cmp.DEFAULT_OUT}); the reference is cached in DIR/cache")
+    cmp.add_argument("--no-compile-cache", action="store_true",
+                     help="do not keep compiled programs in DIR/cache/xla (JAX's persistent compilation cache)")
+    cmp.add_argument("--quiet", action="store_true", help="no progress bar or step messages")
+    cmp.set_defaults(run=_cmd_compare)
 
 
 def _add_scene_args(p, look_at: bool = True):
@@ -428,6 +478,9 @@ def _add_estimator_args(p):
     _add_cluster_args(p)
     p.add_argument("--max-clusters", type=_positive(int), default=None,
                    help="mcv: cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
+    p.add_argument("--size-to-budget", action="store_true",
+                   help="mcv with --spp: at most spp / (3 K) clusters per pixel, so that each expects the samples "
+                        "its fit needs (MCV.prepare(scene, spp=...); benchmarks/RESULTS.md: where it helps)")
     p.add_argument("--allocation", choices=("stratified", "random"), default="stratified",
                    help="mcv: samples per cluster, floor(V n) plus random remainder, or each drawn by V")
     p.add_argument("--sgd-init", choices=("mean", "zero"), default="mean",
@@ -502,6 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="do not keep compiled programs in DIR/cache/xla (JAX's persistent compilation cache)")
     dem.add_argument("--quiet", action="store_true", help="no progress bars or step messages")
     dem.set_defaults(run=_cmd_demo)
+    _add_compare_parser(sub)
     return parser
 
 

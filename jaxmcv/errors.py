@@ -26,3 +26,7 @@ class VarianceUnavailableWarning(UserWarning):
 
 class TuningWarning(UserWarning):
     """`jaxmcv.tune`'s variance model disagrees with renders of the weights it chose."""
+
+
+class UnfittedWarning(UserWarning):
+    """A control-variate estimator cannot fit most of its CVs at the budget it was given."""

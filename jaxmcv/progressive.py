@@ -34,7 +34,7 @@ import numpy as np
 
 from . import io
 from .errors import RenderError
-from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan
+from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
 from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).
@@ -234,6 +234,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     log = log or print
     if programs is not None and (programs.estimator is not estimator or programs.pass_spp != pass_spp):
         raise RenderError("programs: compiled for another estimator or pass size")
+    if spp is not None:
+        warn_fits(scene, estimator, spp)   # before any compile: a budget that fits no CV
     prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile)
     seed = stream_seed(key)
     ckpt = None if checkpoint is None else Path(checkpoint)
@@ -284,6 +286,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         bar.close()
     rgb, var, stats = prog.finalize(state)
     var = variance_or_nan(var, done)
+    warn_fits(scene, estimator, done, stats)
     return RenderReport(rgb, var, stats, done, -(-done // pass_spp), elapsed, prog.compile_seconds, prog.state_bytes)
 
 

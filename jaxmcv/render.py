@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt32
 
-from .errors import RenderError, VarianceUnavailableWarning
+from .errors import RenderError, UnfittedWarning, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
 from .scene._model import Scene, SceneInfo
@@ -51,6 +51,15 @@ def variance_or_nan(variance, spp: int):
     warnings.warn(f"spp={spp}: a variance needs at least {MIN_VARIANCE_SPP} samples per pixel, so the "
                   f"variance is NaN (unavailable)", VarianceUnavailableWarning, stacklevel=3)
     return jnp.full_like(variance, jnp.nan) if isinstance(variance, jax.Array) else np.full_like(variance, np.nan)
+
+
+def warn_fits(scene, estimator, spp: int, stats: dict | None = None) -> None:
+    """`Estimator.fit_warnings` as `UnfittedWarning`s: before a render (stats None) or after one
+    whose stats are concrete (under jit they are tracers, and only the budget check speaks)."""
+    if stats is not None and any(isinstance(v, jax.core.Tracer) for v in stats.values()):
+        return
+    for message in estimator.fit_warnings(scene, int(spp), stats):
+        warnings.warn(message, UnfittedWarning, stacklevel=3)
 
 
 def default_tile(num_pixels: int, spp: int) -> int:
@@ -150,13 +159,16 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
         depend on it.
 
     Returns an `Estimate` with rgb (H, W, 3), variance (H, W, 3) (of the pixel estimate) and stats.
-    At spp = 1 the variance is NaN, with a `VarianceUnavailableWarning` (it needs 2 samples).
+    At spp = 1 the variance is NaN, with a `VarianceUnavailableWarning` (it needs 2 samples). An
+    `UnfittedWarning` says when the budget fits no CV, or (outside jit) when most went unfitted.
     """
     check_render_args(scene, spp, tile, estimator)
     check_key(key)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
+    warn_fits(scene, estimator, spp)
     est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H))
+    warn_fits(scene, estimator, spp, est.stats)
     return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
 
 
@@ -168,6 +180,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     check_render_args(scene, spp, tile, estimator)
     W, H = scene.resolution
     tile = min(int(tile or default_tile(W * H, spp)), W * H)
+    warn_fits(scene, estimator, spp)
     t0 = time.perf_counter()
     scene = _for_jit(scene)
     compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile).compile()

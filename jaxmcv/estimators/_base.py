@@ -63,6 +63,11 @@ class Estimator(eqx.Module):
     def check(self, scene) -> None:
         """Host-side checks of this estimator against `scene` before a render (default: none)."""
 
+    def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
+        """What the user must hear about fits this render cannot make (default: nothing): from the
+        budget alone (`stats` None, before a render) or from a finished render's concrete stats."""
+        return []
+
     @property
     def domains(self) -> dict:
         """{traced parameter: (predicate on its value, "what is expected")}: the domains `guarded`

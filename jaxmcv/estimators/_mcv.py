@@ -359,15 +359,56 @@ class MCV(Estimator):
         object.__setattr__(new, "max_clusters", max_clusters)
         return new
 
-    def prepare(self, scene) -> "MCV":
+    def budget_clusters(self, spp: int) -> int | None:
+        """The most clusters whose CVs can all be fitted from `spp` samples per pixel at equal
+        shares: ⌊spp / (min_samples · halves)⌋, at least 1 (None: min_samples_factor 0, no limit)."""
+        need = self.min_samples * self.num_halves()
+        return None if need <= 0 else max(1, int(spp // need))
+
+    def prepare(self, scene, spp: int | None = None) -> "MCV":
         """This estimator with ``max_clusters`` resolved for `scene` by `resolve_max_clusters`
-        (unchanged if already set, or in the per-light regime). Call it before `render`; an
-        unresolved estimator still works, with the worst-case number of cluster slots."""
-        if self.max_clusters is not None or self.per_light(scene):
-            return self
-        new = self.with_max_clusters(resolve_max_clusters(scene, self))
+        (unchanged if already set). Call it before `render`; an unresolved estimator still works,
+        with the worst-case number of cluster slots.
+
+        spp: size the model to the budget too. The cap becomes at most `budget_clusters(spp)`
+        (the cap's merge makes coarser clusters, each expecting the samples its fit needs), and a
+        scene of the per-light regime whose N lights exceed it moves to the light-tree regime
+        (``per_light_max`` = 0) with that cap."""
+        budget = None if spp is None else self.budget_clusters(int(spp))
+        est = self
+        if budget is not None and self.per_light(scene) and scene.num_lights > budget and self.max_clusters is None:
+            est = self.with_max_clusters(None)
+            object.__setattr__(est, "per_light_max", 0)
+        if est.max_clusters is not None or est.per_light(scene):
+            return est
+        cap = resolve_max_clusters(scene, est)
+        new = est.with_max_clusters(cap if budget is None else min(cap, budget))
         object.__setattr__(new, "prepared_for", _identity(scene))
         return new
+
+    def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
+        """Before a render: a warning when no cluster can be fitted at `spp` (a half's fit needs
+        min_samples = min_samples_factor · K samples). After one (concrete `stats`): when fewer
+        than half of the clusters in use were fitted. Either way the unfitted clusters are
+        estimated by their plain (cluster-stratified MC) mean."""
+        need, H = self.min_samples, self.num_halves()
+        what = (f"MCV order {self.order} needs {need:g} samples per cluster{' and cross-fit half' * (H > 1)} "
+                f"to fit a CV ({self.min_samples_factor:g} x {self.basis.num_coeffs} coefficients)")
+        fix = ("fewer clusters (prepare(scene, spp=...) sizes them to the budget; jaxmcv render "
+               "--size-to-budget), a lower order, more spp or a lower min_samples_factor fit more")
+        if stats is None:
+            if need > 0 and spp < need * H:
+                return [f"{what}, but spp={spp} gives at most {spp // H}: no CV is fitted, every cluster is "
+                        f"estimated by its plain mean; {fix}"]
+            return []
+        if "fitted_clusters" not in stats or self.fit_warnings(scene, spp):  # said before the render
+            return []
+        fitted = float(np.sum(np.asarray(stats["fitted_clusters"])))
+        used = float(np.sum(np.minimum(np.asarray(stats["num_clusters"]), self.num_slots(scene))))
+        if used > 0 and fitted < 0.5 * used:
+            return [f"{what}: at spp={spp} only {fitted / used:.1%} of the {used / max(stats['num_clusters'].size, 1):.1f} "
+                    f"clusters per pixel were fitted, the rest are estimated by their plain mean; {fix}"]
+        return []
 
     def check(self, scene) -> None:
         """Refuse a render of another scene or resolution than the one `prepare` sized the cluster
@@ -599,16 +640,22 @@ class MCV(Estimator):
         mean_rgb = _safe_div(sum_rgb, n[:, None])
         if self.allocation == "stratified":
             pi = V_eff * N
-            F = jnp.where(cv_form, est, _safe_div(sum_y, pi))
-            plain = jnp.where(cv_form[:, None], mean_rgb, _safe_div(sum_rgb, pi[:, None]))
-            var = jnp.where(cv_form, _safe_div(s2, pi),                           # Eq. 10, n_c = N V_c
-                            _safe_div(sum_y2 * jnp.maximum(1 - pi, 0.0), pi * pi))
+            # Divide only where the cluster has samples. Without any, every numerator below is a sum
+            # over no sample, 0 for every π, so the value is the same and the derivative in π is 0;
+            # dividing by a tiny positive π (V ≈ 1e-20 with floor = 0 and a large importance_power)
+            # gave that derivative as 0 · ∞ = NaN (x / π² overflows in the quotient rule).
+            pi_s = jnp.where(n > 0, pi, 0.0)
+            F = jnp.where(cv_form, est, _safe_div(sum_y, pi_s))
+            plain = jnp.where(cv_form[:, None], mean_rgb, _safe_div(sum_rgb, pi_s[:, None]))
+            var = jnp.where(cv_form, _safe_div(s2, pi_s),                         # Eq. 10, n_c = N V_c
+                            _safe_div(sum_y2 * jnp.maximum(1 - pi, 0.0), pi_s * pi_s))
         else:
             P = _prob_any(V_eff, N)
             got = n >= 1
-            F = jnp.where(got, _safe_div(est, P), 0.0)
-            plain = jnp.where(got[:, None], _safe_div(mean_rgb, P[:, None]), 0.0)
-            var = jnp.where(got, _safe_div(_safe_div(est * est * (1 - P), P) + _safe_div(s2, n), P), 0.0)
+            P_s = jnp.where(got, P, 0.0)   # as above: the unused quotients of an empty cluster, NaN-free
+            F = jnp.where(got, _safe_div(est, P_s), 0.0)
+            plain = jnp.where(got[:, None], _safe_div(mean_rgb, P_s[:, None]), 0.0)
+            var = jnp.where(got, _safe_div(_safe_div(est * est * (1 - P), P_s) + _safe_div(s2, n), P_s), 0.0)
         Y_est, plain = jnp.sum(F), jnp.sum(plain, axis=0)
         var_Y = jnp.sum(var)
         Yp = luminance(plain)
