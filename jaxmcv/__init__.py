@@ -14,9 +14,10 @@ from .estimators._rmc import RMC
 from .geometry import Hit, occluded, trace
 from .render import Estimate, render
 from .scene import Scene, load_scene
+from .sweep import SweepTable, sweep
 from .tuning import TuneHistory, tune
 
 __version__ = "0.1.0"
 
 __all__ = ["MC", "MCV", "RMC", "Estimate", "Estimator", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
-           "occluded", "render", "trace", "tune", "TuneHistory"]
+           "occluded", "render", "sweep", "SweepTable", "trace", "tune", "TuneHistory"]

@@ -161,6 +161,13 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     Returns an `Estimate` with rgb (H, W, 3), variance (H, W, 3) (of the pixel estimate) and stats.
     At spp = 1 the variance is NaN, with a `VarianceUnavailableWarning` (it needs 2 samples). An
     `UnfittedWarning` says when the budget fits no CV, or (outside jit) when most went unfitted.
+
+    Many keys: ``jax.vmap`` over `key` (inside your `jax.jit`) or ``lax.map`` over keys costs about
+    a loop of renders. (Vmapped generically, the CPU BVH traversal's one while loop over all rays
+    would step every lane until the longest is done and select over its whole carried output
+    arrays at every node visit; it carries a batching rule that traverses the batch as one flat
+    batch of rays instead, `geometry._traverse`.) `jaxmcv.sweep` renders keys × parameter grids in
+    one program and scores them.
     """
     check_render_args(scene, spp, tile, estimator)
     check_key(key)

@@ -66,8 +66,9 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
     """Closest hit with t in (0, inf) of each ray (directions need not be unit length).
 
     Jittable and vmappable; any batch shape ``(...)``, the same for origins and directions (else a
-    ValueError naming the argument and its shape): prefer one call on the whole batch to
-    vmapping, which on CPU turns the traversal loop into a masked one (same hits, much slower).
+    ValueError naming the argument and its shape). Vmapped, the CPU traversal folds the vmapped
+    axis into its one ray loop (`_traverse` module doc), so vmap costs about one call on the whole
+    batch.
     ``batching`` ("loop" | "vmap", default by backend) picks the JAX traversal driver; both give
     the same hits. See `Hit` for the fields; ties in t go to the lower primitive id.
     """

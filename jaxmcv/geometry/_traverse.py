@@ -19,8 +19,14 @@ One node visit (`_visit`) is shared by two drivers with identical results:
   benchmarks/_traverse_dev.py.
 - ``"vmap"`` (the GPU default): a per-ray while loop, vmapped; lanes step together.
 
-Vmapping a caller of `traverse` batches the CPU loop too (it then runs masked, much slower):
-pass the whole batch instead, any leading shape is accepted by `trace`/`occluded`.
+Vmapped (e.g. a render vmapped over keys), the loop driver does not batch its while loop: vmap's
+generic rule for a while loop with a batched carry runs every lane until the longest is done and
+turns every update of the carry into a select over the whole carried array, here the (N + 1,)
+outputs at each ray step, i.e. O(N) work per node visit instead of O(1), and a body past the
+hoisting limit. Since rays are independent, `_loop_flat` carries a `jax.custom_batching.custom_vmap`
+rule instead: the B batched batches of N rays are traversed as one flat batch of B · N rays (the
+same hits, ray by ray), at the cost of one loop over B · N rays. A batched BVH (vmap over scenes)
+keeps the generic rule.
 """
 
 from __future__ import annotations
@@ -154,6 +160,29 @@ def _loop(bvh: BVH, rows: Float[Array, "N 27"], any_hit: bool):
     return s[5][:N], s[6][:N]
 
 
+def _make_loop_flat(any_hit: bool):
+    """`_loop` with a batching rule that folds vmapped axes into the ray axis (module doc)."""
+
+    @jax.custom_batching.custom_vmap
+    def flat(bvh: BVH, rows):
+        return _loop(bvh, rows, any_hit)
+
+    @flat.def_vmap
+    def _rule(axis_size, in_batched, bvh, rows):
+        bvh_batched, rows_batched = in_batched
+        if any(jax.tree_util.tree_leaves(bvh_batched)) or not rows_batched:  # the generic rule
+            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, bvh_batched), 0 if rows_batched else None)
+            return jax.vmap(lambda b, r: _loop(b, r, any_hit), in_axes=axes)(bvh, rows), (True, True)
+        B, N = rows.shape[:2]
+        t, p = flat(bvh, rows.reshape((B * N,) + rows.shape[2:]))  # the wrapped one: nested vmaps fold too
+        return (t.reshape(B, N), p.reshape(B, N)), (True, True)
+
+    return flat
+
+
+_loop_flat = {False: _make_loop_flat(False), True: _make_loop_flat(True)}
+
+
 def _one(bvh: BVH, row: Float[Array, "27"], any_hit: bool):
     """The vmap driver's per-ray loop (same node visits as `_loop`)."""
     ray = unpack_ray(lambda a, b: row[a:b])
@@ -195,7 +224,7 @@ def traverse(bvh: BVH, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmax=None
     if N == 0:
         t, p = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
     elif batching == "loop":
-        t, p = _loop(bvh, rows, any_hit)
+        t, p = _loop_flat[any_hit](bvh, rows)
     elif batching == "vmap":
         t, p = jax.vmap(lambda r: _one(bvh, r, any_hit))(rows)
     else:
