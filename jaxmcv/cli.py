@@ -360,11 +360,17 @@ def _write_outputs(args, scene, estimator, report):
 
 
 def _run_passes(args, *, spp, seconds, reference: bool) -> int:
+    _check_writable(args.out)  # fail before rendering, not after
+    if not args.no_compile_cache:  # before anything is compiled (jaxmcv.compile_cache)
+        from . import compile_cache
+
+        why = compile_cache.enable(args.compile_cache or compile_cache.default_dir())
+        if why:
+            print(f"jaxmcv: warning: {why}", file=sys.stderr)
     import jax
 
     from .progressive import render_passes
 
-    _check_writable(args.out)  # fail before rendering, not after
     scene = _load(args)
     for w in scene.info.warnings:
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
@@ -502,6 +508,14 @@ def _add_estimator_args(p):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_compile_cache_args(p) -> None:
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--compile-cache", metavar="DIR", default=None,
+                       help="keep compiled programs in DIR (JAX's persistent compilation cache; default "
+                            "$JAXMCV_COMPILE_CACHE or ~/.cache/jaxmcv/xla): a second run compiles little")
+    cache.add_argument("--no-compile-cache", action="store_true", help="compile from scratch, keep nothing")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxmcv", description="Many-light direct illumination in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -531,12 +545,14 @@ def build_parser() -> argparse.ArgumentParser:
                       help="samples per pixel of one pass (default 32); the fits see every sample whatever the passes")
     rend.add_argument("--checkpoint-every", type=float, default=10.0, metavar="SECONDS",
                       help="write the resumable state at most this often (default 10; 0: after every pass)")
+    _add_compile_cache_args(rend)
     rend.set_defaults(run=_cmd_render)
 
     ref = sub.add_parser("reference", help="a high-spp reference in chunks, resumable after an interruption")
     _add_scene_args(ref)
     _add_estimator_args(ref)
     ref.add_argument("--spp", type=_positive(int), required=True)
+    _add_compile_cache_args(ref)
     ref.set_defaults(run=_cmd_reference)
 
     from . import demo as _demo

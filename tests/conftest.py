@@ -14,6 +14,13 @@ from pathlib import Path
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 
+# The CLI's persistent compilation cache (jaxmcv.compile_cache) goes to a folder of this test
+# session, not the user's ~/.cache (the CLI tests run main() in this process; subprocesses inherit it).
+if "JAXMCV_COMPILE_CACHE" not in os.environ:
+    import tempfile
+
+    os.environ["JAXMCV_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="jaxmcv-test-xla-")
+
 import pytest  # noqa: E402
 
 

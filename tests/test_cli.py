@@ -194,3 +194,38 @@ def test_render_mcv_order_auto_runs_the_pilot(capsys, tmp_path):
     code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", "--estimator", "rmc", "--order", "auto",
                        "--out", str(tmp_path / "x.exr"))
     assert code == 2 and "'auto' is only available with --estimator mcv" in err
+
+
+@pytest.mark.slow
+def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
+    """A fresh process (JAX reads the cache setting at its first compile): --compile-cache DIR
+    fills DIR; --no-compile-cache leaves its folder empty. (How much a warm cache saves is measured
+    in benchmarks, not asserted here.)"""
+    import os
+    import subprocess
+    import sys
+
+    def render(*extra):
+        return subprocess.run([sys.executable, "-m", "jaxmcv", "render", "cornell-box", "--resolution", "2x2",
+                               "--spp", "2", "--out", str(tmp_path / "a.exr"), "--quiet", *extra],
+                              capture_output=True, text=True, timeout=600)
+
+    cache = tmp_path / "xla"
+    r = render("--compile-cache", str(cache))
+    assert r.returncode == 0, r.stderr
+    assert any(cache.iterdir()), "nothing was cached"
+    off = tmp_path / "off"
+    r = subprocess.run([sys.executable, "-m", "jaxmcv", "render", "cornell-box", "--resolution", "2x2", "--spp", "2",
+                        "--out", str(tmp_path / "b.exr"), "--quiet", "--no-compile-cache"], capture_output=True,
+                       text=True, timeout=600, env={**os.environ, "JAXMCV_COMPILE_CACHE": str(off)})
+    assert r.returncode == 0, r.stderr
+    assert not off.exists() or not any(off.iterdir())
+
+
+def test_an_unwritable_compile_cache_is_a_warning_not_an_error(tmp_path):
+    from jaxmcv import compile_cache
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    why = compile_cache.enable(blocker / "xla")   # a folder under a file cannot be made
+    assert why is not None and "is off" in why and str(blocker / "xla") in why
