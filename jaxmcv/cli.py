@@ -486,7 +486,7 @@ def _add_estimator_args(p):
                    help="mcv: cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
     p.add_argument("--size-to-budget", action="store_true",
                    help="mcv with --spp: at most spp / (3 K) clusters per pixel, so that each expects the samples "
-                        "its fit needs (MCV.prepare(scene, spp=...); benchmarks/RESULTS.md: where it helps)")
+                        "its fit needs (MCV.prepare(scene, spp=...); benchmarks/RESULTS.md: whether it helps)")
     p.add_argument("--allocation", choices=("stratified", "random"), default="stratified",
                    help="mcv: samples per cluster, floor(V n) plus random remainder, or each drawn by V")
     p.add_argument("--sgd-init", choices=("mean", "zero"), default="mean",
