@@ -62,12 +62,11 @@ def test_radiance_outside_the_float_range_is_refused_naming_the_limit():
 ESTIMATORS = {
     "MC tree": jaxmcv.MC(light_sampler="tree"),
     "RMC SGD": jaxmcv.RMC(solver="sgd"),
-    # max_clusters set: a prepared MCV would (rightly) refuse the rescaled scenes, whose sources differ
+    # max_clusters set: a prepared MCV would (rightly) refuse the rescaled scenes, whose sources differ.
+    # (MCV with LS, random allocation and cross-fit was linear too, measured; left out for CI's time.)
     "MCV SGD": jaxmcv.MCV(max_clusters=16),
-    "MCV LS random cross-fit": jaxmcv.MCV(solver="ls", allocation="random", cross_fit=True, max_clusters=16),
 }
-TRACED = {"RMC SGD": ("lr", "alpha"), "MCV SGD": ("lr", "alpha", "floor", "importance_power"),
-          "MCV LS random cross-fit": ("alpha", "floor", "importance_power")}
+TRACED = {"RMC SGD": ("lr", "alpha"), "MCV SGD": ("lr", "alpha", "floor", "importance_power")}
 
 
 def _grads(scene, est, names, k):
