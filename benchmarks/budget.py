@@ -31,7 +31,7 @@ import _common as C  # noqa: E402  (puts the repository on sys.path)
 import jaxmcv  # noqa: E402
 from jaxmcv.errors import UnfittedWarning  # noqa: E402
 
-SECTION = "Models sized to the budget (benchmarks/budget.py)"
+SECTION = "## Models sized to the budget (benchmarks/budget.py)"
 SCENES = ("cornell-box:lights=1494", "cornell-box:lights=32", "lit-plane:lights=4")
 NAMES = ("MCV", "MCV sized")
 
