@@ -1,5 +1,5 @@
-"""notebooks/quickstart.ipynb and notebooks/tuning.ipynb: stored without outputs, and run top to bottom
-(nbclient, Agg backend)."""
+"""notebooks/quickstart.ipynb, notebooks/tuning.ipynb and notebooks/studies.ipynb: stored without
+outputs, and run top to bottom (nbclient, Agg backend)."""
 
 from __future__ import annotations
 
@@ -72,3 +72,45 @@ def test_tuning_runs(monkeypatch):
     # standard error of about 5%, so a ratio's about 7%: requiring 0.85x is 2.5 of those from the
     # measured ratio, and the defaults' error is what tuning must beat.
     assert 0 < err["tuned"] < 0.85 * err["default"], err
+
+
+STUDIES = NOTEBOOK.with_name("studies.ipynb")
+
+
+@pytest.mark.slow
+def test_studies_runs(monkeypatch):
+    """notebooks/studies.ipynb: stored without outputs; run, its last cell's name=value figures must
+    show what each study is about."""
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = _read(STUDIES)
+    _assert_no_outputs(nb)
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                            resources={"metadata": {"path": str(STUDIES.parent)}}).execute()
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+    got = {}
+    for study in ("lr_study", "order_study", "clusters_study"):
+        line = re.search(rf"^{study} (.*)$", text, re.M)
+        assert line, f"no {study} line in the notebook's output:\n{text[-2000:]}"
+        got[study] = {k: float(v) for k, v in re.findall(r"(\w+)=([0-9.eE+-]+)", line.group(1))}
+    lr, order, cl = got["lr_study"], got["order_study"], got["clusters_study"]
+    # Learning rate (one program over the grid): no fit diverges at the smallest lr, some do at the
+    # largest (steps that big make noisy fits too), and the error rises there.
+    assert lr["min_lr_diverged"] == 0 and lr["max_lr_diverged"] > 0.02, lr
+    assert lr["max_lr_relmse"] > lr["best_relmse"] + 3 * lr["best_se"], lr
+    # Orders at 32 spp, 4 samples per light: order 0 fits (3 samples), orders 1-3 (12, 30, 60) fit
+    # nothing and so give order 0's estimate; only order 3 cannot fit even one cluster (the warning).
+    assert order["fitted0"] > 0.5 and order["fitted1"] == order["fitted2"] == order["fitted3"] == 0, order
+    assert abs(order["relmse3"] / order["relmse0"] - 1) < 1e-3, order
+    assert order["warned3"] == 1 and order["warned0"] == 0, order
+    # prepare(scene, spp=32): per light (8) at order 0, then floor(32 / (3 K)) clusters, at least 1.
+    assert [order[f"budget{o}"] for o in range(4)] == [8, 2, 1, 1], order
+    # Clusters x spp (order 1, 12 samples per fit): per light (8 clusters) the stratified allocation
+    # gives each light exactly spp / 8 samples, so nothing is fitted up to 64 spp and everything at
+    # 512; prepare(spp=32) makes 2 light-tree clusters, fitted from 32 spp on. Both converge.
+    assert cl["need_clusters"] == 8 and cl["capped_clusters"] == 2, cl
+    assert cl["need_fitted_32"] == cl["need_fitted_64"] == 0 and cl["need_fitted_512"] == 1, cl
+    assert cl["capped_fitted_32"] > 0.5 and cl["capped_fitted_64"] > 0.95, cl
+    for which in ("capped", "need"):
+        assert 0 < cl[f"{which}_relmse_512"] < cl[f"{which}_relmse_16"] / 8, cl
