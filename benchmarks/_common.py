@@ -364,7 +364,7 @@ def compare(label: str, scene, estimators: dict, ref: "Reference", *, spps, reps
     s: Summary, compile}.
     """
     from jaxmcv.progressive import render_passes
-    from jaxmcv.render import compile_render
+    from jaxmcv._rendering import compile_render
 
     key = jax.random.key(seed + 1)
     rows = []

@@ -8,7 +8,7 @@ carried array, here the (N + 1,) outputs at every node visit. The traversal now 
 `custom_vmap` rule that traverses the batch as one flat batch of rays. Measured here, side by side
 in interleaved rounds (median ms per key over ``--reps`` rounds, each round all K keys):
 
-- loop: `jaxmcv.render.compile_render` once, then a Python loop over the keys;
+- loop: `jaxmcv.compile_render` once, then a Python loop over the keys;
 - vmap: ``jax.jit(jax.vmap(render over keys))``;
 - vmap, generic traversal rule: the same with the batching rule switched off (the issue's case);
 - lax.map: ``jax.jit(lax.map(render over keys))``;
@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 import jaxmcv  # noqa: E402
-from jaxmcv.sweep import _program as sweep_program  # noqa: E402  (jaxmcv.sweep is the function)
+from jaxmcv._sweeping import _program as sweep_program  # noqa: E402  (jaxmcv.sweep is the function)
 from jaxmcv.geometry import _traverse  # noqa: E402
-from jaxmcv.render import _for_jit, _render, compile_render, default_tile  # noqa: E402
+from jaxmcv._rendering import _for_jit, _render, compile_render, default_tile  # noqa: E402
 
 SECTION = "## Batches of keys (benchmarks/key_batch.py)"
 ESTIMATORS = {"MC tree": lambda scene: jaxmcv.MC(light_sampler="tree"),

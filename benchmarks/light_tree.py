@@ -291,7 +291,7 @@ TAIL_MIS = {  # with MIS of BSDF sampling, at the largest spp only
 
 def tails_table(args, res) -> list[str]:
     """Part 4: relMSE distribution over many paired renders on staircase2 (printed as it goes)."""
-    from jaxmcv.render import compile_render
+    from jaxmcv._rendering import compile_render
 
     spec = str(C.STAIRCASE)
     scene = C.load(spec, res, args.tracer)

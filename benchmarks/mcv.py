@@ -40,7 +40,7 @@ import _common as C  # noqa: E402  (puts the repository on sys.path)
 
 import jaxmcv  # noqa: E402
 from jaxmcv.cli import cut_stats  # noqa: E402
-from jaxmcv.render import compile_render  # noqa: E402
+from jaxmcv._rendering import compile_render  # noqa: E402
 
 SECTION = "## Multiple control variates (benchmarks/mcv.py)"
 SCENES = {"veach-mis": (48, 32), str(C.STAIRCASE): (48, 48), "cornell-box:lights=40": (48, 48),

@@ -48,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402  (puts the repository on sys.path)
 
 import jaxmcv  # noqa: E402
-from jaxmcv.render import compile_render  # noqa: E402
+from jaxmcv._rendering import compile_render  # noqa: E402
 
 SECTION = "## Regression MC (benchmarks/rmc.py)"
 SCENES = {"veach-mis": (48, 32), "cornell-box": (48, 48), "cornell-box:lights=1494": (48, 48)}

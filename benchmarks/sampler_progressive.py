@@ -31,7 +31,7 @@ os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_th
 sys.path.insert(0, sys.argv[1])
 import jax, numpy as np, jaxmcv
 from jaxmcv.metrics import relmse
-from jaxmcv.render import compile_render
+from jaxmcv._rendering import compile_render
 ref = np.load(sys.argv[2])["rgb"]
 res, keys, tracer = int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 scene = jaxmcv.load_scene("cornell-box:lights=1494", resolution=(res, res), tracer=tracer)

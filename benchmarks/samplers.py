@@ -53,7 +53,7 @@ from _host import cpu_model, loadavg, revision, usable_cores  # noqa: E402
 import jaxmcv  # noqa: E402
 from jaxmcv.metrics import EPSILON, relmse  # noqa: E402
 from jaxmcv.progressive import render_reference  # noqa: E402
-from jaxmcv.render import compile_render  # noqa: E402
+from jaxmcv._rendering import compile_render  # noqa: E402
 
 SECTION = "## Samplers (benchmarks/samplers.py)"
 # spec -> (resolution, the reference's MIS mode, the MIS modes tested). veach-mis under light sampling
@@ -251,7 +251,7 @@ def summarise(gains, spps) -> list[str]:
 
 def padding_notes(args, spps) -> list[str]:
     """Where jaxmcv.render's last tile is padded (the padded pixels are rendered too, for both samplers)."""
-    from jaxmcv.render import default_tile
+    from jaxmcv._rendering import default_tile
 
     notes = []
     for spec in args.scenes.split(","):

@@ -56,7 +56,7 @@ sys.path.insert(0, str(REPO))
 
 from _host import cpu_model, loadavg, revision, usable_cores  # noqa: E402
 import jaxmcv  # noqa: E402
-from jaxmcv.render import compile_render  # noqa: E402
+from jaxmcv._rendering import compile_render  # noqa: E402
 
 SCENES = REPO.parent / "shared" / "scenes"
 MITSUBA_XML = SCENES / "cornell-box" / "mitsuba-3" / "scene_v3.xml"
@@ -356,7 +356,7 @@ def stage_profile(scene, spp: int, n_pixels: int, runs: int = 5):
     """
     from jaxmcv.integrand import light_contribution, primary, raster_positions
     from jaxmcv.lights._select import select
-    from jaxmcv.render import _for_jit
+    from jaxmcv._rendering import _for_jit
     from jaxmcv.sampling import LIGHT_CHOICE, pixel_samples, stream_seed
 
     sc = _for_jit(scene)
@@ -577,7 +577,7 @@ def main(argv=None):
                   (f"jaxmcv {t}, MC power, MIS balance", "Mitsuba direct, MIS, box")]
 
     prof_lines, profs = [], {}
-    from jaxmcv.render import default_tile
+    from jaxmcv._rendering import default_tile
 
     tile_pixels = min(default_tile(res[0] * res[1], args.spp), res[0] * res[1])  # one render wavefront
     if stages:

@@ -1,23 +1,47 @@
 """jaxmcv: Monte Carlo estimators for many-light direct illumination in JAX.
 
-Public names: load_scene, render, Estimate, trace, occluded, Hit, the estimators MC, RMC and MCV and
-their protocol Estimator, tune (gradient tuning of MCV's cluster weights), the metrics module, and
-the errors SceneError and RenderError.
+Public names: load_scene, Scene, render, compile_render, Estimate, render_passes, RenderReport,
+trace, occluded, Hit, the estimators MC, RMC and MCV and their protocol Estimator, sweep and
+SweepTable (studies over parameters and keys), tune and TuneHistory (gradient tuning of MCV's
+cluster weights), the metrics module, and the errors SceneError and RenderError.
+
+Each name is imported on first use (PEP 562), so `import jaxmcv` and the command line start
+without loading JAX until they need it (a Ctrl-C while starting up is then one line, not a
+traceback from inside an import).
 """
 
-from . import metrics
-from .errors import RenderError, SceneError
-from .estimators._base import Estimator
-from .estimators._mc import MC
-from .estimators._mcv import MCV
-from .estimators._rmc import RMC
-from .geometry import Hit, occluded, trace
-from .render import Estimate, render
-from .scene import Scene, load_scene
-from .sweep import SweepTable, sweep
-from .tuning import TuneHistory, tune
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["MC", "MCV", "RMC", "Estimate", "Estimator", "Hit", "RenderError", "Scene", "SceneError", "load_scene", "metrics",
-           "occluded", "render", "sweep", "SweepTable", "trace", "tune", "TuneHistory"]
+# public name -> the module that defines it
+_WHERE = {
+    "metrics": None,
+    "RenderError": "errors", "SceneError": "errors",
+    "Estimator": "estimators._base", "MC": "estimators._mc", "MCV": "estimators._mcv", "RMC": "estimators._rmc",
+    "Hit": "geometry", "occluded": "geometry", "trace": "geometry",
+    "Estimate": "_rendering", "compile_render": "_rendering", "render": "_rendering",
+    "RenderReport": "progressive", "render_passes": "progressive",
+    "Scene": "scene", "load_scene": "scene",
+    "SweepTable": "_sweeping", "sweep": "_sweeping",
+    "TuneHistory": "tuning", "tune": "tuning",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module 'jaxmcv' has no attribute {name!r}")
+    where = _WHERE[name]
+    value = importlib.import_module(f".{name}" if where is None else f".{where}", __name__)
+    if where is not None:
+        value = getattr(value, name)
+    globals()[name] = value   # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -8,8 +8,7 @@ import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
-
+from . import interrupt
 from .errors import RenderError, SceneError
 
 
@@ -26,6 +25,7 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 def scene_summary(scene) -> dict:
     """The facts `jaxmcv info` prints, as plain Python values."""
+    import numpy as np
 
     cam = scene.camera
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
@@ -86,6 +86,8 @@ def cut_stats(scene, mcv) -> dict:
     """The Table 1 analogue for one scene and MCV configuration: lights, regime, the mean cut size
     and the number of CVs per pixel (over the pixels whose rep points hit), and the coefficient
     memory the resolved ``max_clusters`` needs against the worst case."""
+    import numpy as np
+
     from .estimators._clusters import max_clusters_bound
     from .estimators._mcv import cluster_maps
 
@@ -290,15 +292,20 @@ def _outputs(out: str):
     return path, path.with_suffix(".png"), path.with_suffix(".json")
 
 
-def _check_writable(out: str) -> None:
-    """Fail before any rendering if the outputs cannot be written: the folder must exist and take
-    a file, and no output path may be a folder. Removes temporary files a killed run left."""
+def _check_writable(out: str, checkpoint: Path | None = None) -> None:
+    """Fail before any rendering if the outputs (and the checkpoint) cannot be written: the folder
+    must exist and take a file, and no output path may be a folder. Removes temporary files a
+    killed run left."""
     from . import io
 
     for p in _outputs(out):
         if p.is_dir():
             raise SceneError("--out", f"{p} is a folder; expected a file path")
     io.check_writable(out)
+    if checkpoint is not None:
+        if checkpoint.is_dir():
+            raise SceneError("--checkpoint", f"{checkpoint} is a folder; expected a file path")
+        io.check_writable(checkpoint)
     for p in _outputs(out) + (Path(out).with_suffix(".cvs.png"),):
         io.remove_stale_temps(p)
 
@@ -317,6 +324,7 @@ def _sidecar(args, scene, estimator, report) -> dict:
     import dataclasses
 
     import jax
+    import numpy as np
 
     config = {f.name: getattr(estimator, f.name) for f in dataclasses.fields(estimator)}
     return {
@@ -334,6 +342,8 @@ def _sidecar(args, scene, estimator, report) -> dict:
 
 def _write_outputs(args, scene, estimator, report):
     """The EXR, its PNG preview (and MCV's CV map) and the JSON sidecar, as one `io.OutputSet`."""
+    import numpy as np
+
     from . import io
 
     exr, png, sidecar = _outputs(args.out)
@@ -360,7 +370,10 @@ def _write_outputs(args, scene, estimator, report):
 
 
 def _run_passes(args, *, spp, seconds, reference: bool) -> int:
-    _check_writable(args.out)  # fail before rendering, not after
+    import numpy as np
+
+    ckpt = _checkpoint_path(args)
+    _check_writable(args.out, ckpt)  # fail before rendering, not after
     if not args.no_compile_cache:  # before anything is compiled (jaxmcv.compile_cache)
         from . import compile_cache
 
@@ -371,11 +384,12 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
 
     from .progressive import render_passes
 
+    interrupt.check()   # a Ctrl-C Python dropped while importing: stop at each phase's end
     scene = _load(args)
     for w in scene.info.warnings:
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
+    interrupt.check()
     estimator = _prepared(make_estimator(args), scene, args)
-    ckpt = _checkpoint_path(args)
     report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds,
                            pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
                            config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
@@ -587,21 +601,32 @@ def _one_line_warnings(show):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    previous = warnings.showwarning
-    warnings.showwarning = _one_line_warnings(previous)
-    try:
-        return args.run(args)
-    except (SceneError, RenderError, ValueError) as e:
-        print(f"jaxmcv: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        resumable = args.command in ("render", "reference")
-        print("jaxmcv: interrupted" + ("; re-run the same command to resume from its checkpoint" if resumable else ""),
-              file=sys.stderr)
-        return 130
-    finally:
-        warnings.showwarning = previous
+    with interrupt.handled():   # first: Ctrl-C from here on is one line (jaxmcv.interrupt)
+        args, previous = None, warnings.showwarning
+        try:
+            args = build_parser().parse_args(argv)
+            warnings.showwarning = _one_line_warnings(previous)
+            return args.run(args)
+        except (SceneError, RenderError, ValueError) as e:
+            print(f"jaxmcv: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(_interrupted(args), file=sys.stderr)
+            return 130
+        except Exception:
+            if interrupt.requested():   # e.g. an extension module's import failing on the interrupt
+                print(_interrupted(args), file=sys.stderr)
+                return 130
+            raise
+        finally:
+            warnings.showwarning = previous
+
+
+def _interrupted(args) -> str:
+    """The line Ctrl-C prints: whether re-running resumes, if this command keeps a checkpoint."""
+    if args is not None and args.command in ("render", "reference") and _checkpoint_path(args).exists():
+        return f"jaxmcv: interrupted; re-run the same command to resume from its checkpoint {_checkpoint_path(args)}"
+    return "jaxmcv: interrupted"
 
 
 if __name__ == "__main__":

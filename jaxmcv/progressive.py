@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import io
+from . import interrupt, io
 from .errors import RenderError
-from .render import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
+from ._rendering import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
 from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).
@@ -43,6 +43,8 @@ PROGRESS_AFTER = 2.0
 DEFAULT_PASS_SPP = 32
 # The render state may take at most this share of the machine's memory.
 MEMORY_SHARE = 0.5
+# Say how much memory a render needs when it needs more than this (bytes).
+MEMORY_NOTE = 2**30
 # Warn before a render expected to take longer than this (seconds).
 LONG_RENDER = 3600.0
 
@@ -115,7 +117,8 @@ class Passes:
     """The compiled programs of a render in passes of `pass_spp` (init, one pass, finalize).
 
     `state_bytes` is the size of the image's state, checked against the machine's memory before
-    anything is compiled."""
+    anything is compiled; `work_bytes` a program's largest working set (XLA's temporaries), checked
+    with the state once compiled."""
 
     def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None):
         check_render_args(scene, pass_spp, tile, estimator)
@@ -140,6 +143,15 @@ class Passes:
             self.scene, estimator, shape, tile).compile()
         self.compile_seconds = time.perf_counter() - t0
         self.shape = shape
+        # the pass's working set beside the state (XLA's temporaries; 0 where the backend gives none)
+        stats = [p.memory_analysis() for p in (self._init, self._pass, self._final)]
+        self.work_bytes = max((int(getattr(m, "temp_size_in_bytes", 0) or 0) for m in stats if m is not None), default=0)
+        if limit and self.state_bytes + self.work_bytes > limit:
+            raise RenderError(
+                f"the render of {type(estimator).__name__} at {W}x{H} needs {_gb(self.state_bytes + self.work_bytes)} "
+                f"(state {_gb(self.state_bytes)}, a pass's working set {_gb(self.work_bytes)} for tiles of {tile} "
+                f"pixels), more than {MEMORY_SHARE:.0%} of this machine's {_gb(machine_memory())}: lower the "
+                "resolution or the pass's spp (or for MCV max_clusters or the order)")
 
     def init(self):
         return self._init(self.scene, self.estimator)
@@ -237,6 +249,11 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     if spp is not None:
         warn_fits(scene, estimator, spp)   # before any compile: a budget that fits no CV
     prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile)
+    interrupt.check()   # a Ctrl-C while compiling that Python dropped
+    need = prog.state_bytes + prog.work_bytes
+    if need > MEMORY_NOTE:
+        log(f"jaxmcv: this render needs about {_gb(need)} of memory (state {_gb(prog.state_bytes)}, a pass's "
+            f"working set {_gb(prog.work_bytes)}; this machine has {_gb(machine_memory())})")
     seed = stream_seed(key)
     ckpt = None if checkpoint is None else Path(checkpoint)
     fp = fingerprint({**(config or {}), "estimator": repr(estimator), "key": _key_words(key),
@@ -260,30 +277,34 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
             return done < spp
         return done == 0 or elapsed + 0.5 * elapsed / -(-done // pass_spp) < seconds
 
-    while more():
-        t = time.perf_counter()
-        state = prog.step(state, seed, done, total)
-        jax.block_until_ready(state)
-        dt = time.perf_counter() - t
-        elapsed += dt
-        done = min(done + pass_spp, total)
-        if bar is None:  # after one pass we know whether the render is long enough for a bar
-            expected = dt * (-(-(spp - done) // pass_spp)) if spp is not None else seconds - elapsed
-            if expected > LONG_RENDER:
-                log(f"jaxmcv: this render is expected to take {expected / 3600:.1f} hours "
-                    f"({dt:.3g} s per pass of {pass_spp} spp); Ctrl-C stops it"
-                    + (f", and re-running the same command resumes it from {ckpt}" if ckpt else ""))
-            units = n_passes if spp is not None else None
-            bar = _progress(units, "pass", progress and expected > PROGRESS_AFTER)
-            bar.update(done // pass_spp)
-        else:
-            bar.update(1)
-        bar.set_postfix(spp=done)
-        if ckpt is not None and more() and time.perf_counter() - last_write >= checkpoint_every:
-            save_checkpoint(ckpt, state, {"fingerprint": fp, "samples": done, "seconds": elapsed})
-            last_write = time.perf_counter()
-    if bar is not None:
-        bar.close()
+    try:
+        while more():
+            t = time.perf_counter()
+            state = prog.step(state, seed, done, total)
+            jax.block_until_ready(state)
+            dt = time.perf_counter() - t
+            elapsed += dt
+            done = min(done + pass_spp, total)
+            if bar is None:  # after one pass we know whether the render is long enough for a bar
+                expected = dt * (-(-(spp - done) // pass_spp)) if spp is not None else seconds - elapsed
+                if expected > LONG_RENDER:
+                    log(f"jaxmcv: this render is expected to take {expected / 3600:.1f} hours "
+                        f"({dt:.3g} s per pass of {pass_spp} spp); Ctrl-C stops it"
+                        + (f", and re-running the same command resumes it from {ckpt}" if ckpt else ""))
+                units = n_passes if spp is not None else None
+                bar = _progress(units, "pass", progress and expected > PROGRESS_AFTER)
+                bar.update(done // pass_spp)
+            else:
+                bar.update(1)
+            bar.set_postfix(spp=done)
+            stop = interrupt.requested()   # Ctrl-C that Python dropped (jaxmcv.interrupt)
+            if ckpt is not None and more() and (stop or time.perf_counter() - last_write >= checkpoint_every):
+                save_checkpoint(ckpt, state, {"fingerprint": fp, "samples": done, "seconds": elapsed})
+                last_write = time.perf_counter()
+            interrupt.check()
+    finally:
+        if bar is not None:
+            bar.close()   # before any message, so that it does not share the bar's line
     rgb, var, stats = prog.finalize(state)
     var = variance_or_nan(var, done)
     warn_fits(scene, estimator, done, stats)

@@ -13,8 +13,9 @@ from its own conditional pmf whatever its weight. The variance model per pixel i
 
 with π_c = S V_c the expected samples (Eq. 10, n_c = S V_c). The second terms are the price of a
 random count. In the stratified allocation, G are the clusters of the Horvitz–Thompson form (below
-two samples of a full net of Q = 2^⌊log2 S⌋, `_mcv`), V_G and I_G their total weight and
-estimate: their samples are modelled as one pool drawn in proportion to V, whose estimator
+two samples of a full net of Q = 2^⌊log2 S⌋, `_mcv`, laid out as one interval at the end of the
+allocation's CDF), V_G and I_G their total weight and estimate: their samples are modelled as one
+pool drawn in proportion to V, whose estimator
 Σ y / (S V_c) has this variance (0 where I_c ∝ V_c; the net's stratification only lowers it), as
 their counts are not independent (they share the pool's samples). In the random allocation's
 conditional estimator a cluster gets no sample with probability q_c. Here
@@ -60,7 +61,7 @@ from .estimators._mcv import MCV
 from .estimators._regression import _safe_div, stats_mean
 from .metrics import EPSILON
 from .progressive import _init_image, _pass_image
-from .render import _for_jit, check_key, check_render_args, default_tile
+from ._rendering import _for_jit, check_key, check_render_args, default_tile
 from .sampling import stream_seed
 
 OBJECTIVES = ("relvar", "var")
@@ -243,7 +244,7 @@ def measured_relvar(scene, estimators, *, spp: int, keys, tile: int | None = Non
     """Per estimator, each pixel's relative variance across renders with `keys` (P,): var_k Y /
     (mean_k Y² + ε) of the luminance Y, ddof 1 (needs ≥ 2 keys)."""
     from .estimators._rmc import luminance
-    from .render import render
+    from ._rendering import render
 
     run = jax.jit(lambda m, k: luminance(render(scene, m, spp=spp, key=k, tile=tile).rgb))
     out = []

@@ -54,23 +54,25 @@ def test_errors_are_one_clear_line(capsys, argv, message):
     assert code == 2 and message in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("argv", [
-    ["render", "cornell-box", "--spp", "0", "--out", "a.exr"],
-    ["render", "cornell-box", "--spp", "4", "--time", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--resolution", "0x4", "--spp", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--light-sampler", "magic", "--spp", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--look-at", "1,2,3", "--spp", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--seed", "99999999999999999999", "--spp", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--seed", "-1", "--spp", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--estimator", "rmc", "--alpha", "abc", "--spp", "1", "--out", "a.exr"],
-    ["render", "cornell-box", "--time", "inf", "--out", "a.exr"],
-    ["render", "cornell-box", "--time", "nan", "--out", "a.exr"],
+@pytest.mark.parametrize("argv, option", [
+    (["render", "cornell-box", "--spp", "0", "--out", "a.exr"], "--spp"),
+    (["render", "cornell-box", "--spp", "4", "--time", "1", "--out", "a.exr"], "--time"),
+    (["render", "cornell-box", "--resolution", "0x4", "--spp", "1", "--out", "a.exr"], "--resolution"),
+    (["render", "cornell-box", "--light-sampler", "magic", "--spp", "1", "--out", "a.exr"], "--light-sampler"),
+    (["render", "cornell-box", "--look-at", "1,2,3", "--spp", "1", "--out", "a.exr"], "--look-at"),
+    (["render", "cornell-box", "--seed", "99999999999999999999", "--spp", "1", "--out", "a.exr"], "--seed"),
+    (["render", "cornell-box", "--seed", "-1", "--spp", "1", "--out", "a.exr"], "--seed"),
+    (["render", "cornell-box", "--estimator", "rmc", "--alpha", "abc", "--spp", "1", "--out", "a.exr"], "--alpha"),
+    (["render", "cornell-box", "--time", "inf", "--out", "a.exr"], "--time"),
+    (["render", "cornell-box", "--time", "nan", "--out", "a.exr"], "--time"),
 ])
-def test_bad_arguments_are_usage_errors(capsys, argv):
+def test_bad_arguments_are_usage_errors(capsys, argv, option):
+    """Exit 2 with argparse's usage error, which names the option."""
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
-    assert "error:" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "error:" in err and option in err and "Traceback" not in err, err
 
 
 def test_outputs_are_checked_before_rendering(capsys, tmp_path, monkeypatch):
@@ -83,6 +85,20 @@ def test_outputs_are_checked_before_rendering(capsys, tmp_path, monkeypatch):
     for out, folder in ((tmp_path / "x.exr", "x.exr"), (tmp_path / "y.exr", "y.png")):
         code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", "--out", str(out))
         assert code == 2 and f"{folder} is a folder" in err and "Traceback" not in err
+
+
+def test_checkpoint_path_is_checked_before_rendering(capsys, tmp_path, monkeypatch):
+    """A --checkpoint in a missing folder, or at a folder, fails at once naming it, before the
+    scene is loaded (it failed after compiling and the first pass)."""
+    import jaxmcv.cli as cli
+
+    monkeypatch.setattr(cli, "_load", lambda args: pytest.fail("loaded the scene before checking the checkpoint"))
+    (tmp_path / "c.npz").mkdir()
+    for cmd in ("render", "reference"):
+        for ckpt, message in ((tmp_path / "nodir" / "c.npz", "folder"), (tmp_path / "c.npz", "is a folder")):
+            code, _, err = run(capsys, cmd, "cornell-box", "--spp", "64", "--out", str(tmp_path / "x.exr"),
+                               "--checkpoint", str(ckpt))
+            assert code == 2 and str(ckpt) in err and message in err and "Traceback" not in err, err
 
 
 def test_render_writes_exr_png_json(capsys, tmp_path):

@@ -30,10 +30,10 @@ import jaxmcv
 from conftest import glossy_scene
 from jaxmcv.estimators._basis import features
 from jaxmcv.estimators._regression import sgd_fit, sgd_fit_centred
-from jaxmcv.estimators._mcv import MCV, allocate, selection_cdf
+from jaxmcv.estimators._mcv import MCV, allocate, clusters_of, selection_cdf
 from jaxmcv.estimators._rmc import RMC, luminance
 from jaxmcv.integrand import light_contribution, primary, raster_positions
-from jaxmcv.render import render
+from jaxmcv._rendering import render
 from jaxmcv.sampling import CLUSTER, DIM, allocation_uniforms, pixel_samples, stream_seed
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
 
@@ -50,15 +50,14 @@ import json, jax
 jax.config.update("jax_enable_x64", True)
 import equinox as eqx, jax.numpy as jnp
 from jaxmcv.estimators._basis import features
-from jaxmcv.estimators._mcv import MCV, allocate, selection_cdf
+from jaxmcv.estimators._mcv import MCV, clusters_of
 from jaxmcv.sampling import DIM, allocation_uniforms, stream_seed
 out = {}
 m = MCV(solver="sgd", lr=0.05, min_samples_factor=1)
 keys = jax.random.split(jax.random.key(0), 8)
 def one(mm, V, key):
     u = jax.random.uniform(key, (32, DIM))
-    cdf, _ = selection_cdf(V)
-    c = allocate(cdf, allocation_uniforms(stream_seed(jax.random.fold_in(key, 1)), 0, jnp.arange(32)))
+    c = clusters_of(V, allocation_uniforms(stream_seed(jax.random.fold_in(key, 1)), 0, jnp.arange(32)))
     y = (1 + jnp.arange(4.0))[c] * 3 * u[:, 2] ** 2 * (1 + u[:, 3])
     phi = jax.vmap(features, in_axes=(None, 0))(mm.basis, u[:, jnp.array([2, 3, 4])])
     o, v, _ = mm.pixel(V, c, y, y[:, None] * jnp.array([1.0, 0.5, 0.25]), phi)   # no emission
@@ -73,7 +72,7 @@ fd = (f(0.05 + h, V)[0] - f(0.05 - h, V)[0]) / (2 * h)
 out["kernel"] = dict(dtype=str(v.dtype), grad=float(g), fd=float(fd), grad_V=[float(t) for t in gV])
 try:
     import jaxmcv
-    from jaxmcv.render import render
+    from jaxmcv._rendering import render
     s = jaxmcv.load_scene("lit-plane:lights=2", resolution=(2, 2))
     mr = MCV(lr=0.05, min_samples_factor=1)
     def rloss(lr):
@@ -93,7 +92,7 @@ _GRAD_SCRIPT = r"""
 import json, jax
 import equinox as eqx, jax.numpy as jnp, jaxmcv
 from jaxmcv.estimators._mcv import MCV
-from jaxmcv.render import render
+from jaxmcv._rendering import render
 s = jaxmcv.load_scene("cornell-box:lights=12,seed=2", resolution=(3, 3))
 m = MCV(lr=0.05, min_samples_factor=1, max_cut=4, max_clusters=4, allocation="random")
 def loss(knobs):
@@ -267,12 +266,11 @@ def test_same_sample_bias_is_measured(cornell, reference, crossfit_runs):
 
 
 def _synthetic(m: MCV, V, F, S, key):
-    """One synthetic pixel: clusters with known sums F_c, y = F_c · 3 u² (E = F_c) drawn by
-    `allocate`; returns the luminance estimate."""
+    """One synthetic pixel: clusters with known sums F_c, y = F_c · 3 u² (E = F_c) allocated as a
+    render does (`clusters_of`); returns the luminance estimate."""
     u = jax.random.uniform(key, (S, DIM))
-    cdf, _ = selection_cdf(V)
     t = allocation_uniforms(stream_seed(jax.random.fold_in(key, 1)), 0, jnp.arange(S))
-    c = allocate(cdf, t if m.allocation == "stratified" else u[:, CLUSTER])
+    c = clusters_of(V, t if m.allocation == "stratified" else u[:, CLUSTER])
     y = F[c] * 3 * u[:, 2] ** 2
     phi = jax.vmap(features, in_axes=(None, 0))(m.basis, u[:, jnp.array([2, 3, 4])])
     rgb = y[:, None] * jnp.array([1.0, 1.0, 1.0])
@@ -366,6 +364,43 @@ def test_kernel_unbiased_for_both_allocations():
         if cross:
             assert abs(z) < 3, lines[-1]
     print("\n" + "\n".join(lines))
+
+
+def test_stratified_layout_pools_the_horvitz_thompson_clusters():
+    """Heavy and light clusters interleaved in index order (V 0.125 / 0.025, F ∝ V within ±20%, as
+    a light cut's importance gives): the render's CDF layout (by decreasing V, `clusters_of`) puts
+    the Horvitz–Thompson clusters in one interval, whose count is then nearly fixed. In index order
+    each light cluster's count rounds on its own and the pool's count noise added variance (4.1x at
+    16 spp, 3.7x at 32 and 2.8x at 64 here; relMSE x spp on lit-plane:lights=64 was 5x higher at 32
+    and 48 spp than at 16 or 128). The layout must at least halve the variance at 16–64 spp; the
+    estimator stays unbiased (3 SE), and its variance estimate (the pool's, `_pool_variance`;
+    before it, the Poisson form clamped at π ≥ 1 gave 0.14–0.46 of the truth on lit-plane) is
+    within 0.6–1.3 of the variance over 4096 keys (whose own relative SE is about 3%; the estimate
+    is an approximation that ignores the net's stratification, hence the band)."""
+    V = jnp.array([0.125, 0.025] * 6) / 0.9
+    F = V * (1 + 0.2 * jnp.cos(jnp.arange(12.0)))
+    L = float(F.sum())
+    m = MCV(order=0, solver="ls", emission_cv=False)
+    keys = jax.random.split(jax.random.key(11), 4096)
+
+    def one(S, key, layout):
+        u = jax.random.uniform(key, (S, DIM))
+        t = allocation_uniforms(stream_seed(jax.random.fold_in(key, 1)), 0, jnp.arange(S))
+        c = clusters_of(V, t) if layout == "render" else allocate(selection_cdf(V)[0], t)
+        y = F[c] * (1 + 0.3 * (u[:, 2] - 0.5))
+        phi = jax.vmap(features, in_axes=(None, 0))(m.basis, u[:, jnp.array([2, 3, 4])])
+        out, var, _ = m.pixel(V, c, y, y[:, None] * jnp.ones(3), phi)
+        return out[0], var[0]
+
+    for S in (16, 32, 64):
+        (e, v), (e_idx, _) = (jax.jit(jax.vmap(lambda k: one(S, k, lay)))(keys) for lay in ("render", "index"))
+        e, e_idx = np.asarray(e, np.float64), np.asarray(e_idx, np.float64)
+        z = (e.mean() - L) / (e.std(ddof=1) / math.sqrt(len(e)))
+        calib = float(np.mean(v)) / e.var(ddof=1)
+        print(f"S={S}: variance {e.var():.3g} (index order {e_idx.var():.3g}), bias {z:+.2f} SE, calibration {calib:.2f}")
+        assert abs(z) < 3
+        assert e.var() < 0.5 * e_idx.var()
+        assert 0.6 < calib < 1.3
 
 
 def test_sgd_started_at_the_mean_keeps_a_constant_exact():

@@ -8,6 +8,7 @@ one (subprocesses, SIGKILL)."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import signal
 import subprocess
@@ -111,6 +112,21 @@ def test_memory_is_checked_before_compiling(few, monkeypatch):
         Passes(few, jaxmcv.MCV(), pass_spp=8)
 
 
+def test_large_and_long_renders_say_so_before_committing(few, monkeypatch):
+    """A render that needs much memory prints its estimate (state and a pass's working set) before
+    the first pass, and one expected to take long prints its expected time after it, with how to
+    stop it (thresholds lowered so that a small render crosses them)."""
+    import jaxmcv.progressive as prog
+
+    monkeypatch.setattr(prog, "MEMORY_NOTE", 0)
+    monkeypatch.setattr(prog, "LONG_RENDER", 0.0)
+    lines = []
+    render_passes(few, jaxmcv.MC(), key=jax.random.key(0), spp=16, pass_spp=8, progress=False, log=lines.append)
+    assert len(lines) == 2, lines
+    assert re.search(r"needs about .*B of memory \(state .*B, a pass's working set .*B; this machine has", lines[0])
+    assert re.search(r"expected to take .* hours \(.* s per pass of 8 spp\); Ctrl-C stops it", lines[1])
+
+
 def test_checkpoint_refusals(few, tmp_path):
     """A checkpoint from another render is refused, and a corrupt or truncated one gets one line
     naming the file and saying to delete it; nothing is mixed in."""
@@ -190,4 +206,5 @@ def test_cli_spp_not_a_multiple_and_interrupt_is_one_line(tmp_path, capsys, monk
     capsys.readouterr()
     assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "4", "--out", str(out), "--quiet"]) == 130
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "resume" in err and "Traceback" not in err
+    # no checkpoint was written, so the line does not promise a resume (tests/test_interrupt.py: one that does)
+    assert err.count("\n") == 1 and "interrupted" in err and "resume" not in err and "Traceback" not in err

@@ -21,7 +21,7 @@ import jaxmcv
 from jaxmcv.cli import main
 from jaxmcv.errors import SceneError, VarianceUnavailableWarning
 from jaxmcv.progressive import render_passes
-from jaxmcv.render import compile_render
+from jaxmcv._rendering import compile_render
 from jaxmcv.scene._build import radiance_range
 
 SPEC = "cornell-box:lights=32"

@@ -20,7 +20,7 @@ from conftest import glossy_scene
 from jaxmcv.errors import RenderError
 from jaxmcv.estimators._mc import MC, mis_weight
 from jaxmcv.integrand import light_contribution, primary, raster_positions
-from jaxmcv.render import render
+from jaxmcv._rendering import render
 from jaxmcv.sampling import DIM, pixel_samples, stream_seed
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
 

@@ -182,7 +182,7 @@ def test_errors_for_mc_and_rmc(scene):
 
 
 def test_rebuild_keeps_the_constructor_arguments():
-    from jaxmcv.sweep import rebuild
+    from jaxmcv._sweeping import rebuild
 
     rmc = jaxmcv.RMC(order=2, alpha="optimal", solver="sgd", lr=0.05)
     new = rebuild(rmc, basis_dims="light")

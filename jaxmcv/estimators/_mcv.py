@@ -23,7 +23,12 @@ the per-pixel kernels are vmapped):
    (`sampling.allocation_uniforms`), so the first 2^m samples of the stream put exactly one t in
    each interval [j/2^m, (j+1)/2^m) and cluster c gets about V_c n samples at every n, in passes
    of any size (each t_s is exactly uniform, so P(c_s = c) = V_c). V is used as the widths of the
-   float CDF that is actually inverted (`selection_cdf`: exact selection probabilities).
+   float CDF that is actually inverted (`selection_cdf`: exact selection probabilities). The CDF
+   lays the clusters out by decreasing V (`allocation_order`), so the Horvitz–Thompson clusters of
+   item 5, the lightest at any spp, form one interval at its end: their pool's count is then
+   ⌊S V_G⌋ or ⌈S V_G⌉, not a sum of each one's rounding. Interleaved with the others (index order),
+   the pool's count noise made relMSE × spp on lit-plane:lights=64 five times worse at 32 and 48
+   spp than at 16 or 128 (tests/test_mcv.py).
 4. Light: l_s = tree `sample` from the cluster's node with u[LIGHT_CHOICE] at the sample's own
    shading point, pmf p(l | c); F̂ from `light_contribution`; y_s = Y(F̂_s) / p(l_s | c_s) estimates
    F_c (Eq. 22). Primary misses give y = 0 and keep their place in the cluster counts; direct
@@ -58,8 +63,11 @@ the per-pixel kernels are vmapped):
    reached the pixel) the plain estimate is used, so such a pixel is exactly 0 plus its Le.
 7. Variance (an approximation, documented): Var(L̂) ≈ Σ_c Var_c with s²_c the sample variance of
    a cluster's residuals y − α g (ddof 1; 0 for n_c = 1) and, for stratified CV clusters,
-   s²_c / (S V_c) (Eq. 10 with n_c = S V_c, so that it is differentiable in V), for HT clusters
-   Σ_{s∈c} y_s² (1 − π_c)/π_c² (π_c = S V_c, the Poisson-sampling HT variance estimate), and for
+   s²_c / (S V_c) (Eq. 10 with n_c = S V_c, so that it is differentiable in V); the HT clusters
+   as one pool G (`_pool_variance`: their estimate is the mean of z = y / V_c over the pool's n_G
+   samples times n_G / S, so n_G s_z² / S² plus the count's f (1 − f) (z̄ / S)², f the fractional
+   part of S V_G), or with fewer than 2 samples in the pool, Σ_{s∈c} y_s² (1 − π_c)/π_c² per
+   cluster (π_c = S V_c, the Poisson-sampling HT variance estimate); and for
    random allocation, where n_c ≥ 1, (⟨CV_c⟩² (1 − P_c)/P_c + s²_c / n_c) / P_c (the binomial count
    included; weighted by 1/P_c as the estimate is). RGB variance: Var(L̂) · (plain / Y(plain))²
    + Var(Le)/S (the colour ratio treated as fixed).
@@ -174,9 +182,41 @@ def selection_cdf(V: Float[Array, " C"]) -> tuple[Float[Array, " C"], Float[Arra
 
 
 def allocate(cdf: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
-    """Each sample's cluster: the inverse CDF at its allocation uniform t (module doc, 3)."""
+    """Each sample's position in the CDF: its inverse at the allocation uniform t (module doc, 3)."""
     c = jnp.searchsorted(jax.lax.stop_gradient(cdf), t, side="right")
     return jnp.clip(c, 0, cdf.shape[0] - 1).astype(jnp.int32)
+
+
+def allocation_order(V: Float[Array, " C"]) -> Int[Array, " C"]:
+    """The clusters in the order the allocation CDF lays them out (C,): by decreasing weight (ties
+    in index order), so that at every spp the Horvitz–Thompson clusters (the lightest) form one
+    interval at the CDF's end and their pool gets a nearly fixed count (module doc, 3)."""
+    return jnp.argsort(-jax.lax.stop_gradient(V), stable=True).astype(jnp.int32)
+
+
+def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y2, N):
+    """(pooled, Var): the variance estimate of the stratified allocation's Horvitz–Thompson clusters
+    ``ht`` (C,) with samples, as one pool (module doc, 7): their estimate is (1/N) Σ_{s∈G} z_s with
+    z = y / V_c, of variance n_G s_z² / N² given the pool's count n_G, plus that count's, about
+    f (1 − f) (z̄ / N)² with f the fractional part of N V_G (the pool is one interval at the CDF's
+    end, so n_G is ⌊N V_G⌋ or ⌈N V_G⌉). pooled: n_G ≥ 2, else s_z² is unknown and each cluster
+    keeps its Poisson estimate."""
+    inv = _safe_div(jnp.ones_like(V), jnp.where(ht, V, 0.0))
+    n_G = jnp.sum(jnp.where(ht, n, 0))
+    Z1, Z2 = jnp.sum(sum_y * inv), jnp.sum(sum_y2 * inv * inv)
+    zbar = _safe_div(Z1, n_G)
+    s2z = jnp.maximum(_safe_div(Z2 - Z1 * zbar, n_G - 1), 0.0)
+    NV = N * jnp.sum(jnp.where(ht, V, 0.0))
+    f = NV - jnp.floor(jax.lax.stop_gradient(NV))
+    pooled = n_G >= 2
+    return pooled, jnp.where(pooled, (n_G * s2z + f * (1 - f) * zbar * zbar) / (N * N), 0.0)
+
+
+def clusters_of(V: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
+    """The cluster of each allocation uniform t (S,) under weights V (C,), as a render allocates
+    (`allocation_order`, `selection_cdf`, `allocate`; the render keeps the order and CDF per pixel)."""
+    order = allocation_order(V)
+    return order[allocate(selection_cdf(V[order])[0], t)]
 
 
 def _prob_any(V, S: int):
@@ -481,8 +521,10 @@ class MCV(Estimator):
         C, K, H = V.shape[0], self.basis.num_coeffs, self.num_halves()
         dtype = V.dtype
         halves = lambda f: jax.vmap(lambda _: f())(jnp.arange(H))  # noqa: E731
-        cdf, V_eff = selection_cdf(V)
-        st = dict(cdf=cdf, V_eff=V_eff, stats=halves(lambda: stats_init(C, K, dtype)),
+        order = allocation_order(V)
+        cdf, V_sorted = selection_cdf(V[order])
+        V_eff = jnp.zeros_like(V).at[order].set(V_sorted)
+        st = dict(cdf=cdf, order=order, V_eff=V_eff, stats=halves(lambda: stats_init(C, K, dtype)),
                   rgb_sum=jnp.zeros((C, 3), dtype),
                   emission=halves(lambda: moments_init(6 if self.emission_cv else 3, dtype)))
         if self.solver == "sgd":
@@ -515,7 +557,7 @@ class MCV(Estimator):
         uf = u.reshape(P * S, D)
         surf = primary(scene, raster_positions(jnp.repeat(pixels, S), uf, scene.resolution[0]))
         t = batch.t if self.allocation == "stratified" else u[:, :, CLUSTER]
-        c = jax.vmap(allocate)(state["cdf"], t)                                   # (P, S)
+        c = jnp.take_along_axis(state["order"], jax.vmap(allocate)(state["cdf"], t), axis=1)   # (P, S)
         V_eff = state["V_eff"]
         if self.per_light(scene):
             light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
@@ -650,6 +692,8 @@ class MCV(Estimator):
             plain = jnp.where(cv_form[:, None], mean_rgb, _safe_div(sum_rgb, pi_s[:, None]))
             var = jnp.where(cv_form, _safe_div(s2, pi_s),                         # Eq. 10, n_c = N V_c
                             _safe_div(sum_y2 * jnp.maximum(1 - pi, 0.0), pi_s * pi_s))
+            pooled, pool_var = _pool_variance(~cv_form & (n > 0), V_eff, n, sum_y, sum_y2, N)
+            var = jnp.where(pooled & ~cv_form, 0.0, var)
         else:
             P = _prob_any(V_eff, N)
             got = n >= 1
@@ -658,7 +702,7 @@ class MCV(Estimator):
             plain = jnp.where(got[:, None], _safe_div(mean_rgb, P_s[:, None]), 0.0)
             var = jnp.where(got, _safe_div(_safe_div(est * est * (1 - P), P_s) + _safe_div(s2, n), P_s), 0.0)
         Y_est, plain = jnp.sum(F), jnp.sum(plain, axis=0)
-        var_Y = jnp.sum(var)
+        var_Y = jnp.sum(var) + (pool_var if self.allocation == "stratified" else 0.0)
         Yp = luminance(plain)
         ok = Yp > jnp.finfo(dt).tiny
         ratio = jnp.where(ok, plain / jnp.where(ok, Yp, 1.0), 0.0)
@@ -703,7 +747,7 @@ def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
         return {"num_clusters": np.full((H, W), scene.num_lights, np.int32),
                 "mean_cut_size": np.zeros((H, W), np.float32),
                 "rep_hits": np.full((H, W), mcv.rep_points, np.int32)}
-    from ..render import _for_jit
+    from .._rendering import _for_jit
 
     tile = min(RESOLVE_TILE, num)
     pixels = jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1)

@@ -46,7 +46,7 @@ def choose_order(scene, mcv, *, key, pilot_spp: int = 64, orders=(0, 1, 2), tole
     mcv: an `MCV` whose other settings are kept; key: the pilot's PRNG key (use one independent of
     the final render's). Returns (order, rows). Raises ValueError for an empty or invalid list.
     """
-    from ..render import compile_render
+    from .._rendering import compile_render
 
     orders = tuple(orders)
     if not orders or any(not isinstance(k, int) or isinstance(k, bool) or not 0 <= k <= 6 for k in orders):

@@ -63,7 +63,7 @@ import numpy as np
 
 from .errors import RenderError
 from .metrics import EPSILON, relmse
-from .render import MIN_VARIANCE_SPP, _for_jit, _render, check_key, check_render_args, default_tile, warn_fits
+from ._rendering import MIN_VARIANCE_SPP, _for_jit, _render, check_key, check_render_args, default_tile, warn_fits
 
 
 @dataclasses.dataclass(frozen=True)
