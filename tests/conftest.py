@@ -21,6 +21,14 @@ if "JAXMCV_COMPILE_CACHE" not in os.environ:
 
     os.environ["JAXMCV_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="jaxmcv-test-xla-")
 
+# Every test uses that cache, from the first compile on (JAX reads the setting then), so a program
+# that several tests build (the same estimator and scene; again after `_release_compiled_programs`
+# drops the in-memory caches at each module's end, or in the other xdist worker) compiles once per
+# session. Before, only a worker that had run an in-process CLI test had it.
+import jax  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAXMCV_COMPILE_CACHE"])
+
 import pytest  # noqa: E402
 
 

@@ -58,9 +58,11 @@ def _fitted_share(est, scene, r):
 
 
 def test_a_budget_that_fits_nothing_says_so_before_rendering(many):
+    # render's host-side check warns before its program is built, so tracing the render (lower, no
+    # compile or run) runs the same check as a render would, at a small part of its cost
     with pytest.warns(UnfittedWarning, match=r"MCV order 1 needs 12 samples per cluster .* but spp=8 gives at most "
                                              r"8: no CV is fitted"):
-        jaxmcv.render(many, MCV(), spp=8, key=KEY)
+        jax.jit(lambda k: jaxmcv.render(many, MCV(), spp=8, key=k).rgb).lower(KEY)
     with pytest.warns(UnfittedWarning, match="needs 12 samples per cluster and cross-fit half"):
         jax.jit(lambda k: jaxmcv.render(many, MCV(cross_fit=True), spp=16, key=k).rgb).lower(KEY)  # at trace time
 

@@ -73,14 +73,14 @@ def test_jitted_gradients_are_finite_for_every_traced_parameter(scene, name):
     def loss(values):
         m = eqx.tree_at(lambda e: tuple(getattr(e, k) for k in names), mcv, tuple(values[k] for k in names))
         est = jaxmcv.render(scene, m, spp=8, key=KEY)
-        return jnp.mean(est.rgb) + jnp.mean(est.variance)
+        return jnp.mean(est.rgb) + jnp.mean(est.variance), est.stats.get("num_clusters")
 
+    x = {"lr": 0.01, "alpha": 1.0, "floor": 0.02, "importance_power": 1.0}
+    # One program: the cluster counts come from the differentiated render itself (no separate render).
+    grads, counts = jax.jit(jax.grad(loss, has_aux=True))({k: jnp.float32(v) for k, v in x.items()})
     if not mcv.per_light(scene):
         C = mcv.num_slots(scene)
-        counts = np.asarray(jaxmcv.render(scene, mcv, spp=1, key=KEY).stats["num_clusters"])
-        assert counts.min() < C, "no pixel has padded cluster slots: the test would not test them"
-    x = {"lr": 0.01, "alpha": 1.0, "floor": 0.02, "importance_power": 1.0}
-    grads = jax.jit(jax.grad(loss))({k: jnp.float32(v) for k, v in x.items()})
+        assert np.asarray(counts).min() < C, "no pixel has padded cluster slots: the test would not test them"
     for k, g in grads.items():
         assert np.isfinite(float(g)), (name, k, g)
 

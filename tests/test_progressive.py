@@ -45,10 +45,11 @@ CONFIGS = {
     "mcv sgd": (lambda: jaxmcv.MCV(min_samples_factor=1), "many"),
     "mcv ls cross-fit random strat.": (lambda: jaxmcv.MCV(solver="ls", cross_fit=True, allocation="random",
                                                           sampler="stratified", min_samples_factor=1), "many"),
-    "mcv per-light sgd cross-fit mis": (lambda: jaxmcv.MCV(cross_fit=True, mis="power", lr=0.05,
-                                                           min_samples_factor=1), "few"),
-    "mcv sgd zero, no emission cv": (lambda: jaxmcv.MCV(sgd_init="zero", emission_cv=False, lr=0.05,
-                                                        min_samples_factor=1), "many"),
+    # the paper's SGD from zero and the plain emission mean ride along here (one compile fewer):
+    # the state they carry is the same in either regime
+    "mcv per-light sgd zero cross-fit mis, no emission cv": (
+        lambda: jaxmcv.MCV(cross_fit=True, mis="power", lr=0.05, sgd_init="zero", emission_cv=False,
+                           min_samples_factor=1), "few"),
 }
 
 
@@ -156,13 +157,15 @@ def _layers(path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command, spp, extra", [
-    ("render", 8192, ["--estimator", "mcv", "--pass-spp", "16", "--checkpoint-every", "0"]),
+    ("render", 4096, ["--estimator", "mcv", "--pass-spp", "16", "--checkpoint-every", "0"]),
     ("reference", 16384, ["--estimator", "mc", "--light-sampler", "tree"]),
 ])
 def test_sigkill_and_resume_is_bit_identical(tmp_path, command, spp, extra):
     """Kill the CLI with SIGKILL once its checkpoint exists, re-run the same command: every EXR
     layer (RGB, variance, stats.*) equals an uninterrupted run's bit for bit, and the JSON counts
-    the rendering time of both runs. The three processes share a compilation cache."""
+    the rendering time of both runs (at least what the checkpoint held). The three processes share
+    a compilation cache. MCV's stats layers and JSON stats come through the checkpoint too (the
+    code path of `render` and `reference` alike: `render_passes`)."""
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
     common = ["cornell-box:lights=40,seed=5", "--resolution", "6x6", "--spp", str(spp), "--quiet", *extra]
     killed, clean = tmp_path / "killed.exr", tmp_path / "clean.exr"
@@ -176,7 +179,8 @@ def test_sigkill_and_resume_is_bit_identical(tmp_path, command, spp, extra):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert ckpt.exists() and not killed.exists()
-    done_before = json.loads(str(np.load(ckpt)["meta"]))["samples"]
+    meta = json.loads(str(np.load(ckpt)["meta"]))
+    done_before, seconds_before = meta["samples"], meta["seconds"]
     assert 0 < done_before < spp
     for out in (killed, clean):
         p = _cli(command, *common, "--out", str(out), env=env)
@@ -189,7 +193,7 @@ def test_sigkill_and_resume_is_bit_identical(tmp_path, command, spp, extra):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     ma, mb = (json.loads(p.with_suffix(".json").read_text()) for p in (killed, clean))
     assert ma["stats"] == mb["stats"] and ma["spp"] == mb["spp"] == spp
-    assert ma["render_seconds"] > 0
+    assert ma["render_seconds"] >= seconds_before > 0
 
 
 def test_cli_spp_not_a_multiple_and_interrupt_is_one_line(tmp_path, capsys, monkeypatch):

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import equinox as eqx
@@ -21,7 +22,7 @@ import jaxmcv
 from jaxmcv.cli import main
 from jaxmcv.errors import SceneError, VarianceUnavailableWarning
 from jaxmcv.progressive import render_passes
-from jaxmcv._rendering import compile_render
+from jaxmcv._rendering import _for_jit, compile_render
 from jaxmcv.scene._build import radiance_range
 
 SPEC = "cornell-box:lights=32"
@@ -69,13 +70,27 @@ ESTIMATORS = {
 TRACED = {"RMC SGD": ("lr", "alpha"), "MCV SGD": ("lr", "alpha", "floor", "importance_power")}
 
 
-def _grads(scene, est, names, k):
-    """d mean(rgb) / k w.r.t. each traced parameter (jitted), as float64 numbers."""
+@functools.partial(jax.jit, static_argnames="names")
+def _program(values, scene, est, k, names):
+    """The render and d mean(rgb) / k w.r.t. the traced parameters `names`, in one program."""
     def loss(values):
         e = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in names), est, values)
-        return jnp.mean(jaxmcv.render(scene, e, spp=8, key=KEY).rgb) / k
-    g = jax.jit(jax.grad(loss))(tuple(getattr(est, n) for n in names))
-    return np.array([float(v) for v in g])
+        r = jaxmcv.render(scene, e, spp=8, key=KEY)
+        return jnp.mean(r.rgb) / k, (r.rgb, r.variance)
+    return jax.grad(loss, has_aux=True)(values)
+
+
+def _render(scene, est, name, k):
+    """(rgb, variance, gradients or None) as float64. With traced parameters, one program per
+    estimator for every scale: the scene (its metadata stripped, as `render` does, so that the
+    scaled scenes share one treedef) and k are arguments of the program, not constants of it, and
+    the image and variance come from the gradient's own forward pass (the same render)."""
+    if name not in TRACED:
+        out = jaxmcv.render(scene, est, spp=8, key=KEY)
+        return np.asarray(out.rgb, np.float64), np.asarray(out.variance, np.float64), None
+    names = TRACED[name]
+    g, (rgb, var) = _program(tuple(getattr(est, n) for n in names), _for_jit(scene), est, jnp.float32(k), names)
+    return np.asarray(rgb, np.float64), np.asarray(var, np.float64), np.array([float(v) for v in g])
 
 
 @pytest.mark.slow
@@ -88,19 +103,13 @@ def test_images_variances_and_gradients_are_linear_in_the_emission_scale(name):
     sums more terms) leaves a wide margin and still catches a threshold that is absolute in
     radiance (the old RMC luminance guard was off by 6% at 1e-12)."""
     est = ESTIMATORS[name]
-    base = _scene()
-    ref = jaxmcv.render(base, est, spp=8, key=KEY)
-    rgb0, var0 = np.asarray(ref.rgb, np.float64), np.asarray(ref.variance, np.float64)
-    g0 = _grads(base, est, TRACED[name], 1.0) if name in TRACED else None
+    rgb0, var0, g0 = _render(_scene(), est, name, 1.0)
     for k in (1e-12, 1e12):
-        scene = _scene(k)
-        out = jaxmcv.render(scene, est, spp=8, key=KEY)
-        rgb, var = np.asarray(out.rgb, np.float64), np.asarray(out.variance, np.float64)
+        rgb, var, g = _render(_scene(k), est, name, k)
         assert np.isfinite(rgb).all() and np.isfinite(var).all()
         assert np.abs(rgb / k - rgb0).max() <= 1e-5 * np.abs(rgb0).max(), (k, name)
         assert np.abs(var / k**2 - var0).max() <= 2e-4 * np.abs(var0).max(), (k, name)
         if g0 is not None:
-            g = _grads(scene, est, TRACED[name], k)
             assert np.isfinite(g).all(), (k, name, g)
             np.testing.assert_allclose(g, g0, rtol=1e-4, atol=1e-5 * np.abs(g0).max(), err_msg=f"{name} at {k}")
 

@@ -64,11 +64,12 @@ def test_gradients_match_finite_differences(scene):
     """d(image mean)/d(alpha) and d/d(lr): the estimate is linear in alpha (Eq. 4), so a central
     difference with h = 0.05 is exact up to float32 rounding; in lr it is smooth, h = 1e-3."""
 
-    @jax.jit
-    def loss(alpha, lr):
-        return jaxmcv.render(scene, RMC(order=1, solver="sgd", lr=lr, alpha=alpha), spp=SPP, key=KEY).rgb.mean()
-
-    g_alpha, g_lr = jax.jit(jax.grad(loss, argnums=(0, 1)))(0.7, 0.05)
+    # One program: the differences take the value from the gradient's program (the same render).
+    vg = jax.jit(jax.value_and_grad(
+        lambda alpha, lr: jaxmcv.render(scene, RMC(order=1, solver="sgd", lr=lr, alpha=alpha), spp=SPP,
+                                        key=KEY).rgb.mean(), argnums=(0, 1)))
+    loss = lambda alpha, lr: vg(alpha, lr)[0]  # noqa: E731
+    g_alpha, g_lr = vg(0.7, 0.05)[1]
     fd_alpha = (loss(0.75, 0.05) - loss(0.65, 0.05)) / 0.1
     fd_lr = (loss(0.7, 0.051) - loss(0.7, 0.049)) / 0.002
     np.testing.assert_allclose(g_alpha, fd_alpha, rtol=1e-2, atol=1e-6)
@@ -77,7 +78,8 @@ def test_gradients_match_finite_differences(scene):
 
 
 def test_render_through_the_public_api(scene):
-    est = jaxmcv.render(scene, RMC(order=1), spp=8, key=jax.random.key(0))
+    # RMC(order=1) at SPP with KEY: the program test_orders_and_solvers_are_finite_and_close_to_mc compiled
+    est = jaxmcv.render(scene, RMC(order=1), spp=SPP, key=KEY)
     assert est.rgb.shape == (6, 6, 3) and np.isfinite(est.rgb).all()
 
 

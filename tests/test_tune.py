@@ -28,10 +28,15 @@ def scene():
     return jaxmcv.load_scene("lit-plane:lights=1000", resolution=(8, 8))
 
 
+@jax.jit
+def _luminance(scene, mcv, key):
+    """One program for every estimator of equal structure (default and tuned share it)."""
+    return luminance(jaxmcv.render(scene, mcv, spp=SPP, key=key).rgb)
+
+
 def _empirical_relvar(scene, mcv, keys):
     """Mean over pixels of the across-key variance of the rendered luminance / (mean² + ε)."""
-    run = jax.jit(lambda m, k: luminance(jaxmcv.render(scene, m, spp=SPP, key=k).rgb))
-    ys = np.stack([np.asarray(run(mcv, k), np.float64) for k in keys])
+    ys = np.stack([np.asarray(_luminance(scene, mcv, k), np.float64) for k in keys])
     return float(np.mean(ys.var(0, ddof=1) / (ys.mean(0) ** 2 + jaxmcv.metrics.EPSILON)))
 
 
@@ -48,12 +53,14 @@ def test_objective_gradient_matches_central_differences(scene, allocation):
     mcv = MCV(solver="ls", emission_cv=False, allocation=allocation, min_samples_factor=0).prepare(scene)
     J = VarianceObjective(scene, mcv, spp=SPP, keys=[jax.random.key(3)], pilot_spp=256)
     x0 = {"importance_power": 0.8, "floor": 0.05, "alpha": 0.9}
-    f = jax.jit(lambda v: J(v))
-    grad = jax.jit(jax.grad(lambda v: J(v)))({k: jnp.float32(v) for k, v in x0.items()})
-    J0 = float(f({k: jnp.float32(v) for k, v in x0.items()}))
+    # One program for J and its gradient: the differences evaluate J with it too (the same rounding).
+    vg = jax.jit(jax.value_and_grad(lambda v: J(v)))
+    f = lambda v: float(vg(v)[0])  # noqa: E731
+    J0, grad = vg({k: jnp.float32(v) for k, v in x0.items()})
+    J0 = float(J0)
     for name, v in x0.items():
         h = 1e-3 * v
-        up, dn = (float(f({**{k: jnp.float32(w) for k, w in x0.items()}, name: jnp.float32(v + s * h)}))
+        up, dn = (f({**{k: jnp.float32(w) for k, w in x0.items()}, name: jnp.float32(v + s * h)})
                   for s in (1, -1))
         fd = (up - dn) / (2 * h)
         g = float(grad[name])
