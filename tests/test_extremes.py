@@ -1,4 +1,4 @@
-"""Gradients against finite differences, and the extremes: polynomial orders 0-3 in float32 and
+"""Gradients against finite differences, and the extremes: polynomial orders 0 and 3 in float32 and
 float64, 1 and 10^5 lights, 1 sample per pixel (the learning-rate sweep 1e-6 … 1e3 is in
 tests/test_regression.py).
 
@@ -28,7 +28,7 @@ tests/test_regression.py).
 
 2. Sweeps: no NaN or Inf in any image, variance or jitted gradient (reverse mode, of mean(rgb) +
    mean(variance), with respect to every traced parameter and the lights' radiance L) for
-   - orders 0-3 × {float32, float64} for MCV SGD, orders 0 and 3 for MCV LS and RMC SGD, in MCV's per-light regime
+   - orders 0 and 3 × {float32, float64} for MCV SGD, MCV LS and RMC SGD, in MCV's per-light regime
      (cornell-box, 2 lights, 2×2, 16 spp, ``min_samples_factor=0.25``): about 8 samples per
      cluster, so the fits at orders 2 and 3 (K = 10, 20 coefficients) are under-determined, the
      ridge's case. d/dL runs back through the fits (the LS solve, the SGD scan), which no traced
@@ -129,10 +129,12 @@ FD_CONFIGS = {   # name: (estimator, keyword arguments, spp); min_samples_factor
 }
 FD_SCENE, FD_RES, FD_KEYS, FD_REF_SPP, FD_H = "cornell-box:lights=32", (4, 4), 64, 1024, 1e-6
 SWEEP_SCENE, SWEEP_RES, SWEEP_SPP = "cornell-box", (2, 2), 16
-# Every order for MCV with SGD (the default solver); LS and RMC at the ends, 0 and 3 (the CI budget:
-# each configuration is a compilation of 10-16 CPU-seconds, in both float types).
-SWEEP = [("MCV SGD", order) for order in (0, 1, 2, 3)] + [(name, order) for order in (0, 3)
-                                                          for name in ("MCV LS", "RMC SGD")]
+# The ends of the orders, 0 (K = 1: the constant only) and 3 (K = 20, the most under-determined),
+# for each of MCV SGD, MCV LS and RMC SGD (the CI budget: each configuration is a compilation of
+# 10-16 CPU-seconds, in both float types). Orders 1 and 2 of MCV SGD were here too; order 1 is the
+# default every other MCV test renders, and order 2 lies between the ends in every quantity the
+# sweep checks (K, the ridge's share, the SGD step bound).
+SWEEP = [(name, order) for name in ("MCV SGD", "MCV LS", "RMC SGD") for order in (0, 3)]
 
 
 @functools.lru_cache(maxsize=None)
@@ -240,7 +242,7 @@ def _float64():
     return _PROC["result"]
 
 
-# ------------------------------------------------------------------ 2a. orders 0-3, float32 here
+# ------------------------------------------------------------------ 2a. orders 0 and 3, float32 here
 
 @pytest.mark.parametrize("name,order", SWEEP, ids=[f"{n.replace(' ', '-')}-order{o}" for n, o in SWEEP])
 def test_orders_float32(name, order):
@@ -278,7 +280,9 @@ def _marked(names, slow):
     return [pytest.param(n, marks=pytest.mark.slow) if n in slow else n for n in names]
 
 
-@pytest.mark.parametrize("name", list(LIGHT_ESTIMATORS))
+# MC uniform and power pick the one light with probability 1 through the same code as any other
+# count (a CDF of one entry); the light tree's one-leaf tree is the degenerate case kept here.
+@pytest.mark.parametrize("name", [n for n in LIGHT_ESTIMATORS if n not in ("MC uniform", "MC power")])
 def test_one_light(name):
     scene = _scene("lit-plane:lights=1", (2, 2))
     est = LIGHT_ESTIMATORS[name]().prepare(scene)
@@ -376,7 +380,7 @@ def test_empty_cluster_of_tiny_weight_has_finite_gradients(allocation):
         assert np.any(np.asarray(g) != 0), (tiny, g)
 
 
-# ------------------------------------------------------------------ 2a. orders 0-3, float64 (subprocess)
+# ------------------------------------------------------------------ 2a. orders 0 and 3, float64 (subprocess)
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,order", SWEEP, ids=[f"{n.replace(' ', '-')}-order{o}" for n, o in SWEEP])

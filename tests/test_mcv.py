@@ -392,8 +392,8 @@ def test_stratified_layout_pools_the_horvitz_thompson_clusters():
         out, var, _ = m.pixel(V, c, y, y[:, None] * jnp.ones(3), phi)
         return out[0], var[0]
 
-    for S in (16, 32, 64):
-        (e, v), (e_idx, _) = (jax.jit(jax.vmap(lambda k: one(S, k, lay)))(keys) for lay in ("render", "index"))
+    for S in (16, 32, 64):   # one program per S for both layouts
+        (e, v), (e_idx, _) = jax.jit(jax.vmap(lambda k: (one(S, k, "render"), one(S, k, "index"))))(keys)
         e, e_idx = np.asarray(e, np.float64), np.asarray(e_idx, np.float64)
         z = (e.mean() - L) / (e.std(ddof=1) / math.sqrt(len(e)))
         calib = float(np.mean(v)) / e.var(ddof=1)

@@ -68,10 +68,13 @@ def test_tuning_runs(monkeypatch):
     # weighting beats the limit, and the tuned objective lies within 1.5x of it (1.19x).
     assert neyman <= tuned < default and tuned < 1.5 * neyman, (default, tuned, neyman)
     # Renders at 64 spp, mean relMSE over 8 fresh keys against a 4096-spp reference whose floor
-    # (7.6e-8) is under 1% of either: measured 1.911e-5 -> 1.289e-5 (0.67x), each mean with a
-    # standard error of about 5%, so a ratio's about 7%: requiring 0.85x is 2.5 of those from the
-    # measured ratio, and the defaults' error is what tuning must beat.
-    assert 0 < err["tuned"] < 0.85 * err["default"], err
+    # (7.6e-8) is under 1% of either. Measured 1.911e-5 -> 1.289e-5 (0.67x) while the stratified
+    # allocation interleaved its Horvitz-Thompson clusters with the others; the tuned weights then
+    # mostly escaped that count noise. With the clusters laid out by weight (_mcv.allocation_order)
+    # the defaults render 1.325e-5 and the tuned weights 1.222e-5 (0.92x; a ratio's standard error
+    # is about 7%), as the model predicts a small gain. So: the tuned renders must beat the defaults
+    # (this was 0.85x before the layout fix; the defaults' gain is why it is lowered).
+    assert 0 < err["tuned"] < err["default"], err
 
 
 STUDIES = NOTEBOOK.with_name("studies.ipynb")
