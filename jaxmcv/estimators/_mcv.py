@@ -27,8 +27,8 @@ the per-pixel kernels are vmapped):
    lays the clusters out by decreasing V (`allocation_order`), so the Horvitz–Thompson clusters of
    item 5, the lightest at any spp, form one interval at its end: their pool's count is then
    ⌊S V_G⌋ or ⌈S V_G⌉, not a sum of each one's rounding. Interleaved with the others (index order),
-   the pool's count noise made relMSE × spp on lit-plane:lights=64 five times worse at 32 and 48
-   spp than at 16 or 128 (tests/test_mcv.py).
+   the pool's count noise made the error per sample rise between 16 and 128 spp
+   (benchmarks/stratified_layout.py; tests/test_mcv.py).
 4. Light: l_s = tree `sample` from the cluster's node with u[LIGHT_CHOICE] at the sample's own
    shading point, pmf p(l | c); F̂ from `light_contribution`; y_s = Y(F̂_s) / p(l_s | c_s) estimates
    F_c (Eq. 22). Primary misses give y = 0 and keep their place in the cluster counts; direct
