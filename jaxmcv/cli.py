@@ -624,8 +624,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _interrupted(args) -> str:
     """The line Ctrl-C prints: whether re-running resumes, if this command keeps a checkpoint."""
-    if args is not None and args.command in ("render", "reference") and _checkpoint_path(args).exists():
-        return f"jaxmcv: interrupted; re-run the same command to resume from its checkpoint {_checkpoint_path(args)}"
+    ckpt = _checkpoint_path(args) if args is not None and args.command in ("render", "reference") else None
+    if ckpt is not None and ckpt.exists():
+        return f"jaxmcv: interrupted; re-run the same command to resume from its checkpoint {ckpt}"
     return "jaxmcv: interrupted"
 
 

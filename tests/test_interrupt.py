@@ -46,7 +46,10 @@ def _render_args(out: Path, spp: int) -> list[str]:
             "--checkpoint-every", "0", "--out", str(out), "--quiet", "--no-compile-cache"]
 
 
-@pytest.mark.parametrize("delay", [0.4, 1.2, 2.5])
+# From 0.8 s: before `main` installs its handler (the interpreter's own start-up, tens of ms idle,
+# several hundred under CI's load) nothing can turn SIGINT into one line; a 0.4 s case failed once here
+# at a load of 5.
+@pytest.mark.parametrize("delay", [0.8, 1.5, 3.0])
 def test_ctrl_c_while_starting_up_is_one_line(tmp_path, delay):
     """SIGINT while Python imports numpy, JAX and jaxlib's extensions (the first seconds; an
     interrupted extension import raised ImportError with a 36-line traceback before), or compiles."""

@@ -212,11 +212,19 @@ def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y
     return pooled, jnp.where(pooled, (n_G * s2z + f * (1 - f) * zbar * zbar) / (N * N), 0.0)
 
 
+def allocation_layout(V: Float[Array, " C"]) -> tuple[Int[Array, " C"], Float[Array, " C"], Float[Array, " C"]]:
+    """(order, cdf, V_eff): the clusters as the CDF lays them out (`allocation_order`), the CDF over
+    them in that order (`selection_cdf`), and each cluster's selection probability in index order."""
+    order = allocation_order(V)
+    cdf, V_sorted = selection_cdf(V[order])
+    return order, cdf, jnp.zeros_like(V).at[order].set(V_sorted)
+
+
 def clusters_of(V: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
     """The cluster of each allocation uniform t (S,) under weights V (C,), as a render allocates
-    (`allocation_order`, `selection_cdf`, `allocate`; the render keeps the order and CDF per pixel)."""
-    order = allocation_order(V)
-    return order[allocate(selection_cdf(V[order])[0], t)]
+    (`allocation_layout`, `allocate`; the render keeps the layout per pixel)."""
+    order, cdf, _ = allocation_layout(V)
+    return order[allocate(cdf, t)]
 
 
 def _prob_any(V, S: int):
@@ -521,9 +529,7 @@ class MCV(Estimator):
         C, K, H = V.shape[0], self.basis.num_coeffs, self.num_halves()
         dtype = V.dtype
         halves = lambda f: jax.vmap(lambda _: f())(jnp.arange(H))  # noqa: E731
-        order = allocation_order(V)
-        cdf, V_sorted = selection_cdf(V[order])
-        V_eff = jnp.zeros_like(V).at[order].set(V_sorted)
+        order, cdf, V_eff = allocation_layout(V)
         st = dict(cdf=cdf, order=order, V_eff=V_eff, stats=halves(lambda: stats_init(C, K, dtype)),
                   rgb_sum=jnp.zeros((C, 3), dtype),
                   emission=halves(lambda: moments_init(6 if self.emission_cv else 3, dtype)))
@@ -695,6 +701,7 @@ class MCV(Estimator):
             pooled, pool_var = _pool_variance(~cv_form & (n > 0), V_eff, n, sum_y, sum_y2, N)
             var = jnp.where(pooled & ~cv_form, 0.0, var)
         else:
+            pool_var = 0.0
             P = _prob_any(V_eff, N)
             got = n >= 1
             P_s = jnp.where(got, P, 0.0)   # as above: the unused quotients of an empty cluster, NaN-free
@@ -702,7 +709,7 @@ class MCV(Estimator):
             plain = jnp.where(got[:, None], _safe_div(mean_rgb, P_s[:, None]), 0.0)
             var = jnp.where(got, _safe_div(_safe_div(est * est * (1 - P), P_s) + _safe_div(s2, n), P_s), 0.0)
         Y_est, plain = jnp.sum(F), jnp.sum(plain, axis=0)
-        var_Y = jnp.sum(var) + (pool_var if self.allocation == "stratified" else 0.0)
+        var_Y = jnp.sum(var) + pool_var
         Yp = luminance(plain)
         ok = Yp > jnp.finfo(dt).tiny
         ratio = jnp.where(ok, plain / jnp.where(ok, Yp, 1.0), 0.0)
