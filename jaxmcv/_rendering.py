@@ -63,7 +63,11 @@ def warn_fits(scene, estimator, spp: int, stats: dict | None = None) -> None:
 
 
 def default_tile(num_pixels: int, spp: int) -> int:
-    return int(max(1, min(num_pixels, SAMPLES_PER_TILE // max(spp, 1))))
+    """At most SAMPLES_PER_TILE samples per tile, and tiles of equal size, so that the last one
+    is not mostly padding (2304 pixels at 32 spp: 3 tiles of 768, not 3 of 1024)."""
+    cap = int(max(1, min(num_pixels, SAMPLES_PER_TILE // max(spp, 1))))
+    tiles = -(-num_pixels // cap)
+    return -(-num_pixels // tiles)
 
 
 def _is_count(v) -> bool:

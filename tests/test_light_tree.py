@@ -117,11 +117,11 @@ def sampled(tree, P, Nn, U, from_node=0):
 def check_tree(tree, lights):
     """Structural invariants of a built tree (DESIGN §3 layout)."""
     t = {k: np.asarray(getattr(tree, k)) for k in ("lo", "hi", "w", "theta_o", "phi", "begin", "end",
-                                                  "second_or_light", "parent", "depth", "perm", "inv_perm",
-                                                  "leaf_of")}
+                                                  "second_or_light", "parent", "depth", "right_turns", "perm",
+                                                  "inv_perm", "leaf_of")}
     N, K = len(t["perm"]), len(t["phi"])
     assert K == 2 * N - 1
-    assert (t["begin"][0], t["end"][0], t["parent"][0], t["depth"][0]) == (0, N, -1, 0)
+    assert (t["begin"][0], t["end"][0], t["parent"][0], t["depth"][0], t["right_turns"][0]) == (0, N, -1, 0, 0)
     assert (np.sort(t["perm"]) == np.arange(N)).all() and (t["inv_perm"][t["perm"]] == np.arange(N)).all()
     power = np.asarray(lights.power, np.float64)
     leaf = t["end"] - t["begin"] == 1
@@ -132,6 +132,7 @@ def check_tree(tree, lights):
         b, e, a, s = t["begin"][i], t["end"][i], i + 1, t["second_or_light"][i]
         assert t["begin"][a] == b and t["end"][s] == e and t["end"][a] == t["begin"][s] and b < t["begin"][s] < e
         assert t["parent"][a] == t["parent"][s] == i and t["depth"][a] == t["depth"][s] == t["depth"][i] + 1
+        assert t["right_turns"][a] == t["right_turns"][i] and t["right_turns"][s] == t["right_turns"][i] + 1
         members = t["leaf_of"][t["perm"][b:e]]
         assert (t["lo"][members] >= t["lo"][i]).all() and (t["hi"][members] <= t["hi"][i]).all()
         ang = np.arccos(np.clip(t["w"][members] @ t["w"][i], -1, 1))

@@ -84,16 +84,16 @@ def max_clusters_bound(num_lights: int, rep_points: int, max_cut: int) -> int:
 
 
 def _dedupe(x: Int[Array, " L"], size: int, fill: int) -> Int[Array, " size"]:
-    """Sorted distinct values of x (which may contain ``fill``), padded with ``fill`` to ``size``.
+    """Sorted distinct values of x (which may contain ``fill``, the largest value), padded with
+    ``fill`` to ``size``: one sort, then the first of each run moved to its rank (a scatter, where
+    a second sort would cost as much again on the CPU).
 
     The caller guarantees at most ``size`` distinct values below ``fill``.
     """
     s = jnp.sort(x)
-    dup = jnp.concatenate([jnp.zeros((1,), bool), s[1:] == s[:-1]])
-    s = jnp.sort(jnp.where(dup, fill, s))
-    if s.shape[0] >= size:
-        return s[:size]
-    return jnp.concatenate([s, jnp.full((size - s.shape[0],), fill, s.dtype)])
+    first = jnp.concatenate([jnp.ones((1,), bool), s[1:] != s[:-1]]) & (s != fill)
+    rank = jnp.where(first, jnp.cumsum(first) - 1, size)
+    return jnp.full((size,), fill, s.dtype).at[rank].set(s, mode="drop")
 
 
 def open_nodes(tree: LightTree, cut_nodes: Int[Array, " L"], size: int) -> Int[Array, " size"]:
@@ -118,27 +118,32 @@ def open_nodes(tree: LightTree, cut_nodes: Int[Array, " L"], size: int) -> Int[A
     return buf
 
 
-def _is_member(sorted_set: Int[Array, " O"], x: Int[Array, "..."]) -> Bool[Array, "..."]:
-    i = jnp.clip(jnp.searchsorted(sorted_set, x), 0, sorted_set.shape[0] - 1)
-    return sorted_set[i] == x
-
-
 def frontier(tree: LightTree, open_sorted: Int[Array, " O"], size: int) -> tuple[Int[Array, " size"], Int[Array, ""]]:
-    """The children of open nodes that are not open (the root if none is open): (nodes padded -1,
-    count). ``open_sorted`` is sorted and padded with K; ``size`` ≥ |O| + 1."""
-    K = tree.num_nodes
+    """The children of open nodes that are not open (the root if none is open), in tree order:
+    (nodes padded -1, count). ``open_sorted`` is sorted and padded with K; ``size`` ≥ |O| + 1.
+
+    No sort: the open nodes and the frontier are the interior nodes and the leaves of a full binary
+    tree, and in depth-first order the nodes before a leaf f are its depth(f) ancestors and whole
+    subtrees left of its path, one per step of that path to a second child (each with one leaf
+    more than interior nodes). So f's rank among the leaves is #(open nodes < f) − depth(f) +
+    right_turns(f), all from the light tree but the count, a binary search in ``open_sorted``.
+    """
+    K, O = tree.num_nodes, open_sorted.shape[0]
     live = open_sorted < K
     o = jnp.minimum(open_sorted, K - 1)
-    kids = jnp.concatenate([o + 1, tree.second_or_light[o]])
-    ok = jnp.concatenate([live, live]) & ~_is_member(open_sorted, kids)
-    kids = jnp.sort(jnp.where(ok, kids, K))
-    if kids.shape[0] < size:
-        kids = jnp.concatenate([kids, jnp.full((size - kids.shape[0],), K, kids.dtype)])
-    kids = kids[:size]
+    live2 = jnp.concatenate([live, live])
+    kids = jnp.where(live2, jnp.concatenate([o + 1, tree.second_or_light[o]]), 0)
+    # #(open nodes < kid): j + 1 for the first child of open_sorted[j] (nothing lies between a node
+    # and node + 1), a binary search for the second.
+    j = jnp.arange(O, dtype=jnp.int32)
+    before = jnp.concatenate([j + 1, jnp.searchsorted(open_sorted, kids[O:]).astype(jnp.int32)])
+    is_open = open_sorted[jnp.minimum(before, O - 1)] == kids
+    rank = before - tree.depth[kids] + tree.right_turns[kids]
+    rank = jnp.where(live2 & ~is_open, rank, size)
     n_open = jnp.sum(live).astype(jnp.int32)
+    nodes = jnp.full((size,), -1, jnp.int32).at[rank].set(kids.astype(jnp.int32), mode="drop")
     root_only = n_open == 0
-    kids = jnp.where(root_only, jnp.full_like(kids, K).at[0].set(0), kids)
-    return jnp.where(kids < K, kids, -1), n_open + 1
+    return jnp.where(root_only, jnp.full((size,), -1, jnp.int32).at[0].set(0), nodes), n_open + 1
 
 
 def partition(tree: LightTree, cut_nodes: Int[Array, "M C"], hit: Bool[Array, " M"],

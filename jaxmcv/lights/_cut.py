@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._importance import NodeGeometry, cos_sub_clamped, importance_from_cones, node_geometry
+from ._importance import NodeGeometry, cos_sub_clamped, importance_from_cones, tree_geometry
 from ._tree_build import LightTree
 
 
@@ -76,7 +76,7 @@ def error_from_geometry(g: NodeGeometry, cos_o: Float[Array, ""], sin_o: Float[A
 def node_stats(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"],
                n: Float[Array, "3"]) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """(importance, error bound) of ``node`` at p, n, sharing one `node_geometry`."""
-    g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
+    g = tree_geometry(tree, node, p, n)
     imp = importance_from_cones(g, tree.cos_o[node], tree.sin_o[node], tree.cos_e[node], tree.phi[node])
     return imp, error_from_geometry(g, tree.cos_o[node], tree.sin_o[node], imp)
 
@@ -114,29 +114,30 @@ def light_cut(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], max_c
     keys = jnp.full((max_cut,), -1.0, dt).at[0].set(key0)
     opened = jnp.full((max(max_cut - 1, 1),), -1, jnp.int32)
 
-    def go_on(state):
-        size, done = state[-2:]
-        return (~done) & (size < max_cut)
-
-    def split(state):
-        nodes, imps, errs, keys, opened, size, _ = state
+    def split(_, state):
+        # Written for vmap over points on the CPU: max_cut − 1 steps, where a step after the stop
+        # changes nothing (a while loop with a per-point condition, once vmapped, selects between
+        # its whole old and new state at every step), and in-place scatters of the two new entries
+        # (a select over each carried array would rewrite all of it).
+        nodes, imps, errs, keys, opened, size = state
         k = jnp.argmax(keys)
         best = keys[k]
         total = jnp.sum(imps)
-        stop = (best < 0) | ((threshold > 0) & (best <= threshold * total))
+        stop = (size >= max_cut) | (best < 0) | ((threshold > 0) & (best <= threshold * total))
         node = jnp.where(stop, 0, nodes[k])
         a, b = node + 1, tree.second_or_light[node]
         (ia, ib), (ea, eb), (ka, kb) = jax.vmap(stats)(jnp.stack([a, b]))
+        i, j = jnp.where(stop, max_cut, k), jnp.where(stop, max_cut, size)   # max_cut: dropped
 
         def put(arr, va, vb):
-            return jnp.where(stop, arr, arr.at[k].set(va).at[size].set(vb))
+            return arr.at[i].set(va, mode="drop").at[j].set(vb, mode="drop")
 
-        opened = jnp.where(stop, opened, opened.at[size - 1].set(node))
+        opened = opened.at[jnp.where(stop, opened.shape[0], size - 1)].set(node, mode="drop")
         return (put(nodes, a, b), put(imps, ia, ib), put(errs, ea, eb), put(keys, ka, kb), opened,
-                jnp.where(stop, size, size + 1), stop)
+                jnp.where(stop, size, size + 1))
 
-    state = (nodes, imps, errs, keys, opened, jnp.int32(1), jnp.asarray(False))
-    nodes, imps, errs, _, opened, size, _ = jax.lax.while_loop(go_on, split, state)
+    state = (nodes, imps, errs, keys, opened, jnp.int32(1))
+    nodes, imps, errs, _, opened, size = jax.lax.fori_loop(0, max_cut - 1, split, state)
     return Cut(nodes=nodes, size=size, importance=imps, error=errs, opened=opened)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
@@ -53,32 +54,52 @@ def sin_sub_clamped(sin_a, cos_a, sin_b, cos_b):
     return jnp.where(cos_a >= cos_b, 0.0, sin_a * cos_b - cos_a * sin_b)
 
 
-def node_geometry(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"], two_sided: Bool[Array, ""],
-                  p: Float[Array, "3"], n: Float[Array, "3"]) -> NodeGeometry:
-    """Distance and angles of a node (box lo/hi, cone axis w) seen from the point p with normal n."""
-    dt = p.dtype
+def sphere_geometry(c, r2: Float[Array, ""], w, two_sided: Bool[Array, ""], p, n) -> NodeGeometry:
+    """Distance and angles of a node (bounding sphere: centre c, squared radius r2; cone axis w)
+    seen from the point p with normal n. c, w, p and n are any 3-sequences (arrays (3,) or tuples
+    of scalars), read component by component: vmapped over points and nodes, every step is then an
+    operation on whole (N,) arrays that XLA fuses into one loop, and a node's fields are scalar
+    gathers (`node_importance`); (N, 3) intermediates and row gathers ran several times slower on
+    the CPU (benchmarks/RESULTS.md, light sampling cost)."""
+    dt = jnp.result_type(p[0], c[0])
     tiny = jnp.sqrt(jnp.finfo(dt).tiny)  # ~1e-19 in float32: φ / tiny stays finite for φ < 3e19
-    pc = 0.5 * (lo + hi)
-    r2 = 0.25 * jnp.sum((hi - lo) ** 2)  # squared radius of the box's bounding sphere
-    v = p - pc
-    d2_true = jnp.sum(v * v)
+    v = [p[i] - c[i] for i in range(3)]
+    d2_true = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
     # The d² clamp compares squared lengths with squared lengths: d² ≥ r² (pbrt-v4 compares d²
     # with the unsquared half-diagonal, which under-clamps small nodes and over-clamps large ones).
     # The `tiny` floor keeps a point-sized node at x finite.
     d2 = jnp.maximum(jnp.maximum(d2_true, r2), tiny)
-    wi = v / jnp.sqrt(jnp.maximum(d2_true, tiny))  # unit direction node centre -> p (0 when p = pc)
-    cos_w = jnp.dot(w, wi)
+    inv_d = jax.lax.rsqrt(jnp.maximum(d2_true, tiny))  # wi = v / d: node centre -> p (0 when p = c)
+    cos_w = (w[0] * v[0] + w[1] * v[1] + w[2] * v[2]) * inv_d
     cos_w = jnp.clip(jnp.where(two_sided, jnp.abs(cos_w), cos_w), -1.0, 1.0)
     sin_w = _safe_sqrt(1.0 - cos_w * cos_w)
     inside = d2_true <= r2
-    sin2_b = jnp.minimum(r2 / jnp.maximum(d2_true, tiny), 1.0)
+    sin2_b = jnp.minimum(r2 * inv_d * inv_d, 1.0)
     cos_b = jnp.where(inside, -1.0, _safe_sqrt(1.0 - sin2_b))
     sin_b = jnp.where(inside, 0.0, jnp.sqrt(sin2_b))
-    nn = jnp.sum(n * n)
+    nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
     has_n = nn > 0
-    cos_i = jnp.clip(jnp.abs(jnp.dot(n, wi)) / jnp.sqrt(jnp.where(has_n, nn, 1.0)), 0.0, 1.0)
+    n_dot_v = n[0] * v[0] + n[1] * v[1] + n[2] * v[2]
+    cos_i = jnp.clip(jnp.abs(n_dot_v) * inv_d * jax.lax.rsqrt(jnp.where(has_n, nn, 1.0)), 0.0, 1.0)
     sin_i = _safe_sqrt(1.0 - cos_i * cos_i)
     return NodeGeometry(d2, cos_w, sin_w, cos_b, sin_b, cos_i, sin_i, has_n, r2, d2_true)
+
+
+def node_geometry(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"], two_sided: Bool[Array, ""],
+                  p: Float[Array, "3"], n: Float[Array, "3"]) -> NodeGeometry:
+    """`sphere_geometry` of a node given by its box lo/hi (its bounding sphere)."""
+    e = hi - lo
+    return sphere_geometry(0.5 * (lo + hi), 0.25 * jnp.sum(e * e), w, two_sided, p, n)
+
+
+def tree_geometry(tree: LightTree, node: Int[Array, ""], p, n) -> NodeGeometry:
+    """`sphere_geometry` of node ``node`` of ``tree``, its fields read as scalars: ``centre`` and
+    ``axis`` are stored (3, K) and read as ``centre[i][node]`` (a 1-D gather per component), which
+    XLA on the CPU fuses into the arithmetic; row gathers ``lo[node]`` (K, 3), or ``centre[i, node]``,
+    made the light-tree descent about 3x slower (benchmarks/mcv_cost.py)."""
+    c = tuple(tree.centre[i][node] for i in range(3))
+    w = tuple(tree.axis[i][node] for i in range(3))
+    return sphere_geometry(c, tree.radius2[node], w, tree.two_sided[node], p, n)
 
 
 def importance_from_geometry(g: NodeGeometry, theta_o: Float[Array, ""], theta_e: Float[Array, ""],
@@ -115,5 +136,5 @@ def importance(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, "3"
 def node_importance(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"],
                     n: Float[Array, "3"]) -> Float[Array, ""]:
     """`importance` of node ``node`` of ``tree`` at p, n."""
-    g = node_geometry(tree.lo[node], tree.hi[node], tree.w[node], tree.two_sided[node], p, n)
+    g = tree_geometry(tree, node, p, n)
     return importance_from_cones(g, tree.cos_o[node], tree.sin_o[node], tree.cos_e[node], tree.phi[node])

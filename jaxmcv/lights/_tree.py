@@ -55,6 +55,13 @@ def first_child_prob(tree: LightTree, node: Int[Array, ""], p: Float[Array, "3"]
     return jnp.where(Ia + Ib > 0, _ratio(Ia, Ib), jnp.where(pa + pb > 0, _ratio(pa, pb), ca / (ca + cb)))
 
 
+def _descend(tree: LightTree, step, state):
+    """``tree.max_depth`` steps of a descent whose step leaves a leaf as it is: a fixed trip count,
+    so that vmapped over points the loop does not select between its old and new state at every
+    step, as a while loop with a per-point condition does (about half the cost on the CPU)."""
+    return jax.lax.fori_loop(0, tree.max_depth, step, state)
+
+
 def sample(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], u: Float[Array, ""],
            from_node: Int[Array, ""] | int = 0) -> tuple[Int[Array, ""], Float[Array, ""]]:
     """Sample a light under ``from_node`` (default: the root) at point p with normal n (0: none).
@@ -66,22 +73,19 @@ def sample(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], u: Float
     top = one_minus_eps(dt)
     u = jnp.clip(jnp.asarray(u, dt), 0.0, top)
 
-    def interior(state):
-        node, _, _ = state
-        return tree.end[node] - tree.begin[node] > 1
-
-    def step(state):
+    def step(_, state):
         node, u, prob = state
+        inner = tree.end[node] - tree.begin[node] > 1   # a leaf stays as it is
         pa = first_child_prob(tree, node, p, n)
         first = u < pa
         # Rescale u to [0, 1) inside the chosen interval (denominators are > 0 on the taken side).
-        u = jnp.where(first, u / jnp.where(first, pa, 1.0), (u - pa) / jnp.where(first, 1.0, 1.0 - pa))
-        u = jnp.clip(u, 0.0, top)
-        prob = prob * jnp.where(first, pa, 1.0 - pa)
-        return jnp.where(first, node + 1, tree.second_or_light[node]), u, prob
+        u2 = jnp.where(first, u / jnp.where(first, pa, 1.0), (u - pa) / jnp.where(first, 1.0, 1.0 - pa))
+        u = jnp.where(inner, jnp.clip(u2, 0.0, top), u)
+        prob = jnp.where(inner, prob * jnp.where(first, pa, 1.0 - pa), prob)
+        return jnp.where(inner, jnp.where(first, node + 1, tree.second_or_light[node]), node), u, prob
 
     node0 = jnp.asarray(from_node, jnp.int32)
-    node, _, prob = jax.lax.while_loop(interior, step, (node0, u, jnp.ones((), dt)))
+    node, _, prob = _descend(tree, step, (node0, u, jnp.ones((), dt)))
     return tree.second_or_light[node], prob
 
 
@@ -96,16 +100,13 @@ def pmf(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], light: Int[
     node0 = jnp.asarray(from_node, jnp.int32)
     inside = (tree.begin[node0] <= pos) & (pos < tree.end[node0])
 
-    def interior(state):
-        node, _ = state
-        return tree.end[node] - tree.begin[node] > 1
-
-    def step(state):
+    def step(_, state):
         node, prob = state
+        inner = tree.end[node] - tree.begin[node] > 1
         pa = first_child_prob(tree, node, p, n)
         first = pos < tree.end[node + 1]
-        prob = prob * jnp.where(first, pa, 1.0 - pa)
-        return jnp.where(first, node + 1, tree.second_or_light[node]), prob
+        prob = jnp.where(inner, prob * jnp.where(first, pa, 1.0 - pa), prob)
+        return jnp.where(inner, jnp.where(first, node + 1, tree.second_or_light[node]), node), prob
 
-    _, prob = jax.lax.while_loop(interior, step, (node0, jnp.ones((), dt)))
+    _, prob = _descend(tree, step, (node0, jnp.ones((), dt)))
     return jnp.where(inside, prob, 0.0)

@@ -42,11 +42,15 @@ NUM_BUCKETS = 12
 class LightTree(eqx.Module):
     """Flattened light BVH, K = 2N − 1 nodes in depth-first order (first child at index + 1).
 
-    Per node: bounds lo/hi, orientation cone (w, theta_o, theta_e; radians; and cos_o, sin_o,
-    cos_e, their cosines and sine, so that the per-sample kernels need no trigonometry: set at build;
-    an edit of theta_o or theta_e must update them too), power phi, two_sided,
+    Per node: bounds lo/hi and their bounding sphere (``centre`` (3, K), components first, and
+    ``radius2``, the squared radius), orientation cone (w, and ``axis`` = wᵀ (3, K); theta_o,
+    theta_e in radians, and cos_o, sin_o, cos_e, their cosines and sine, so that the per-sample
+    kernels need no trigonometry: set at build; an edit of lo, hi, w, theta_o or theta_e must
+    update them too), power phi, two_sided,
     the light range [begin, end) in tree order, ``second_or_light`` (second child's index for an
-    interior node, the ORIGINAL light index for a leaf), parent (-1 at the root) and depth.
+    interior node, the ORIGINAL light index for a leaf), parent (-1 at the root), depth, and
+    right_turns (how many steps of the root-to-node path go to a second child); max_depth (static):
+    the deepest node's depth.
     perm (N,): tree order -> original light index; inv_perm its inverse; leaf_of (N,): original
     light -> its leaf node.
     """
@@ -54,6 +58,9 @@ class LightTree(eqx.Module):
     lo: Float[Array, "K 3"]
     hi: Float[Array, "K 3"]
     w: Float[Array, "K 3"]
+    centre: Float[Array, "3 K"]
+    radius2: Float[Array, " K"]
+    axis: Float[Array, "3 K"]
     theta_o: Float[Array, " K"]
     theta_e: Float[Array, " K"]
     cos_o: Float[Array, " K"]
@@ -66,9 +73,11 @@ class LightTree(eqx.Module):
     second_or_light: Int[Array, " K"]
     parent: Int[Array, " K"]
     depth: Int[Array, " K"]
+    right_turns: Int[Array, " K"]
     perm: Int[Array, " N"]
     inv_perm: Int[Array, " N"]
     leaf_of: Int[Array, " N"]
+    max_depth: int = eqx.field(static=True)   # the deepest leaf's depth: the descents' step count
 
     @property
     def num_nodes(self) -> int:
@@ -354,14 +363,23 @@ def build_light_tree(lights: Lights) -> LightTree:
     leaf_nodes = np.flatnonzero(out["end"] - out["begin"] == 1)
     leaf_of = np.empty(N, np.int64)
     leaf_of[out["second_or_light"][leaf_nodes]] = leaf_nodes
+    right_turns = np.zeros(K, np.int64)
+    second = np.arange(K) != out["parent"] + 1     # not at parent + 1: a second child (root: parent -1)
+    for d in range(1, int(out["depth"].max()) + 1):  # parents first, one level at a time
+        at = np.flatnonzero(out["depth"] == d)
+        right_turns[at] = right_turns[out["parent"][at]] + second[at]
     f = jnp.asarray(lights.lo).dtype
     i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
     return LightTree(
         lo=jnp.asarray(out["lo"], f), hi=jnp.asarray(out["hi"], f), w=jnp.asarray(out["w"], f),
+        centre=jnp.asarray(0.5 * (out["lo"] + out["hi"]).T, f),
+        radius2=jnp.asarray(0.25 * np.sum((out["hi"] - out["lo"]) ** 2, axis=1), f),
+        axis=jnp.asarray(out["w"].T, f),
         theta_o=jnp.asarray(out["theta_o"], f), theta_e=jnp.asarray(out["theta_e"], f),
         cos_o=jnp.asarray(np.cos(out["theta_o"]), f), sin_o=jnp.asarray(np.sin(out["theta_o"]), f),
         cos_e=jnp.asarray(np.cos(out["theta_e"]), f),
         phi=jnp.asarray(out["phi"], f), two_sided=jnp.asarray(out["two_sided"]),
         begin=i32(out["begin"]), end=i32(out["end"]), second_or_light=i32(out["second_or_light"]),
-        parent=i32(out["parent"]), depth=i32(out["depth"]), perm=i32(order), inv_perm=i32(inv),
-        leaf_of=i32(leaf_of))
+        parent=i32(out["parent"]), depth=i32(out["depth"]),
+        right_turns=i32(right_turns), perm=i32(order), inv_perm=i32(inv),
+        leaf_of=i32(leaf_of), max_depth=int(out["depth"].max()))
