@@ -3,7 +3,8 @@
 Public names: load_scene, Scene, render, compile_render, Estimate, render_passes, RenderReport,
 trace, occluded, Hit, the estimators MC, RMC and MCV and their protocol Estimator, sweep and
 SweepTable (studies over parameters and keys), tune and TuneHistory (gradient tuning of MCV's
-cluster weights), the metrics module, and the errors SceneError and RenderError.
+cluster weights), the metrics module, the errors SceneError and RenderError, and compiler_options
+(the XLA options jaxmcv compiles with: pass them to your own ``jax.jit`` around a render).
 
 Each name is imported on first use (PEP 562), so `import jaxmcv` and the command line start
 without loading JAX until they need it (a Ctrl-C while starting up is then one line, not a
@@ -26,6 +27,7 @@ _WHERE = {
     "RenderReport": "progressive", "render_passes": "progressive",
     "Scene": "scene", "load_scene": "scene",
     "SweepTable": "_sweeping", "sweep": "_sweeping",
+    "compiler_options": "_xla",
     "TuneHistory": "tuning", "tune": "tuning",
 }
 

@@ -11,7 +11,6 @@ the pixel and the global sample index), so the image depends neither on the tile
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 import warnings
 
@@ -21,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt32
 
+from . import _xla
 from .errors import RenderError, UnfittedWarning, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
@@ -123,7 +123,7 @@ def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, "
     return Batch(u=u, t=t.astype(u.dtype), index=index, valid=valid)
 
 
-@functools.partial(jax.jit, static_argnames=("spp", "tile"))
+@_xla.jit(static_argnames=("spp", "tile"))
 def _render(scene: Scene, estimator, key, spp: int, tile: int) -> Estimate:
     estimator = estimator.guarded()  # traced parameters: checked when the program runs
     num = scene.resolution[0] * scene.resolution[1]

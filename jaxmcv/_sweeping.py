@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import functools
 import inspect
 import itertools
 import math
@@ -61,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _xla
 from .errors import RenderError
 from .metrics import EPSILON, relmse
 from ._rendering import MIN_VARIANCE_SPP, _for_jit, _render, check_key, check_render_args, default_tile, warn_fits
@@ -333,7 +333,7 @@ def _summary(rgb, var, stats: dict, ref):
     return rel, jnp.mean(w * jnp.mean(var, axis=0)), jnp.mean(w * emp), sums
 
 
-@functools.partial(jax.jit, static_argnames=("names", "spp", "tile"))
+@_xla.jit(static_argnames=("names", "spp", "tile"))
 def _program(scene, estimator, values, keys, ref, names: tuple, spp: int, tile: int):
     """(G, ...) summaries of the G grid points `values` (G, len(names)) × the K `keys`."""
 

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import interrupt, io
+from . import _xla, interrupt, io
 from .errors import RenderError
 from ._rendering import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
 from .sampling import stream_seed
@@ -134,12 +134,12 @@ class Passes:
                 f"({self.state_bytes // (W * H)} B per pixel), more than {MEMORY_SHARE:.0%} of this machine's "
                 f"{_gb(machine_memory())}: lower the resolution (or for MCV max_clusters or the order)")
         t0 = time.perf_counter()
-        self._init = jax.jit(_init_image, static_argnames=("tile",)).lower(self.scene, estimator, tile).compile()
+        self._init = _xla.jit(_init_image, static_argnames=("tile",)).lower(self.scene, estimator, tile).compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        self._pass = jax.jit(_pass_image, static_argnames=("spp", "tile"), donate_argnums=(2,)).lower(
+        self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile"), donate_argnums=(2,)).lower(
             self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile).compile()
-        self._final = jax.jit(_finalize_image, static_argnames=("tile",)).lower(
+        self._final = _xla.jit(_finalize_image, static_argnames=("tile",)).lower(
             self.scene, estimator, shape, tile).compile()
         self.compile_seconds = time.perf_counter() - t0
         self.shape = shape

@@ -47,7 +47,6 @@ variance that no cluster weight changes.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import warnings
 
 import equinox as eqx
@@ -56,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import _xla
 from .errors import RenderError, TuningWarning
 from .estimators._mcv import MCV
 from .estimators._regression import _safe_div, stats_mean
@@ -129,7 +129,7 @@ def _pixel_pilot(mcv: MCV, st) -> tuple:
     return n, m_yy, m_yg, m_gg, ybar, gbar, c0, st["V_eff"] > 0
 
 
-@functools.partial(jax.jit, static_argnames=("spp", "tile"))
+@_xla.jit(static_argnames=("spp", "tile"))
 def _pilot(scene, mcv: MCV, seed, spp: int, tile: int) -> Pilot:
     num = scene.resolution[0] * scene.resolution[1]
     state = _init_image(scene, mcv, tile)
@@ -246,7 +246,7 @@ def measured_relvar(scene, estimators, *, spp: int, keys, tile: int | None = Non
     from .estimators._rmc import luminance
     from ._rendering import render
 
-    run = jax.jit(lambda m, k: luminance(render(scene, m, spp=spp, key=k, tile=tile).rgb))
+    run = _xla.jit(lambda m, k: luminance(render(scene, m, spp=spp, key=k, tile=tile).rgb))
     out = []
     for est in estimators:
         ys = np.stack([np.asarray(run(est, k), np.float64).ravel() for k in keys])
@@ -324,8 +324,8 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
     fwd = {k: _TRANSFORMS[k][0] for k in params}
     u = {k: _TRANSFORMS[k][1](jnp.asarray(getattr(mcv, k), jnp.result_type(float))) for k in params}
     to_values = lambda u: {k: fwd[k](v) for k, v in u.items()}  # noqa: E731
-    f = jax.jit(lambda u, pilots, sc: J["train"].evaluate(to_values(u), pilots, sc))
-    train_loss = jax.jit(jax.value_and_grad(f))
+    f = _xla.jit(lambda u, pilots, sc: J["train"].evaluate(to_values(u), pilots, sc))
+    train_loss = _xla.jit(jax.value_and_grad(f))
     sc = _for_jit(scene)
     opt = optimizer if optimizer is not None else optax.adam(0.05)
     opt_state = opt.init(u)

@@ -208,3 +208,44 @@ def test_stratified_dimensions_are_padded():
 def test_bad_sampler_name():
     with pytest.raises(ValueError, match=r"sampler='sobol-ish'; expected one of independent, stratified"):
         pixel_samples(stream_seed(jax.random.key(0)), 0, jnp.arange(4), "sobol-ish")
+
+
+_TWO_DEVICES = r"""
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+import jaxmcv
+from jaxmcv.sampling import allocation_uniforms, pixel_samples, stream_seed
+devices = jax.devices()
+assert len(devices) == 2, devices
+seed = stream_seed(jax.random.key(3))
+index = jnp.arange(64, dtype=jnp.int32)
+f = jax.jit(jax.vmap(lambda p: jnp.concatenate([pixel_samples(seed, p, index, "stratified"),
+                                                pixel_samples(seed, p, index, "independent"),
+                                                allocation_uniforms(seed, p, index)[:, None]], -1)))
+pixels = jnp.arange(1024, dtype=jnp.int32)
+one = np.asarray(f(jax.device_put(pixels, devices[0])))
+two = np.asarray(f(jax.device_put(pixels, NamedSharding(Mesh(np.array(devices), ("x",)), PartitionSpec("x")))))
+assert (one == two).all(), "sharded over two devices: different samples"
+scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(8, 8))
+imgs = []
+for d in devices:
+    with jax.default_device(d):
+        imgs.append(np.asarray(jaxmcv.render(scene, jaxmcv.MCV(), spp=8, key=jax.random.key(1)).rgb))
+assert (imgs[0] == imgs[1]).all(), "device 1 renders another image"
+print("ok")
+"""
+
+
+def test_streams_do_not_depend_on_the_device():
+    """Two host devices (a subprocess with --xla_force_host_platform_device_count=2): the samples of
+    1024 pixels x 64 indices drawn on one device and sharded over both are bit-identical, and an
+    MCV render on each device gives the same image (the stream is a hash of key, pixel, index and
+    dimension, with nothing that depends on where it runs)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"),
+               JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]

@@ -132,6 +132,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .. import _xla
 from ..errors import RenderError
 from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
 from ..lights._cut import light_cut
@@ -725,7 +726,7 @@ class MCV(Estimator):
         return light + Le_mean, var_Y * ratio ** 2 + var_Le, counts
 
 
-@functools.partial(jax.jit, static_argnames=("tile",))
+@_xla.jit(static_argnames=("tile",))
 def _counts(scene, mcv: MCV, pixels, tile: int):
     """Per pixel: the cluster count before any cap (P,), the mean cut size over the rep points
     with a hit (P,), and how many rep points hit (P,)."""
