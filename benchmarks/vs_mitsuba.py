@@ -73,11 +73,23 @@ MIS_DEFAULT = '<integrator type="direct"/>'
 
 
 def pick_variant(preferred=("llvm_ad_rgb", "scalar_rgb")):
-    """The first Mitsuba variant that renders a 4x4 test image, and why the others did not."""
+    """The first Mitsuba variant that renders a 4x4 test image, and why the others did not. Each is
+    tried in a subprocess first: Dr.Jit's LLVM backend can abort the process (LLVM 15 on an AMD EPYC
+    here: "LLVM ERROR: Cannot select: fminimum"), which no except clause catches."""
+    import subprocess
+
     import mitsuba as mi
 
     notes = []
+    probe = ("import mitsuba as mi, numpy as np; mi.set_variant({v!r}); "
+             "np.asarray(mi.render(mi.load_dict(mi.cornell_box()), spp=1))")
     for v in preferred:
+        r = subprocess.run([sys.executable, "-c", probe.format(v=v)], capture_output=True, text=True)
+        if r.returncode:
+            lines = [x for x in (r.stderr or "").splitlines() if x.strip()]
+            why = next((x for x in lines if "ERROR" in x or "Error" in x), lines[-1] if lines else "")
+            notes.append(f"{v} unavailable (exit {r.returncode}): {why.strip()[:160]}")
+            continue
         try:
             mi.set_variant(v)
             img = mi.render(mi.load_dict(mi.cornell_box()), spp=1)

@@ -79,7 +79,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke run: 16x16, 2 s, 1 round, small reference")
     ap.add_argument("--seconds", type=float, default=20.0, help="the time budget per render (default 20)")
     ap.add_argument("--rounds", type=int, default=3, help="renders per configuration, interleaved (default 3)")
-    ap.add_argument("--resolution", type=int, default=64, help="square image side (default 64)")
+    ap.add_argument("--resolution", type=int, default=128, help="square image side (default 128)")
     ap.add_argument("--chunk", type=int, default=16, help="Mitsuba's spp per call (default 16)")
     C.add_common_args(ap)
     args = ap.parse_args(argv)
