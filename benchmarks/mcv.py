@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402  (puts the repository on sys.path)
 
 import jaxmcv  # noqa: E402
-from jaxmcv.cli import cut_stats  # noqa: E402
+from jaxmcv.estimators import cut_stats  # noqa: E402
 from jaxmcv._rendering import compile_render  # noqa: E402
 
 SECTION = "## Multiple control variates (benchmarks/mcv.py)"

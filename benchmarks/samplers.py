@@ -50,6 +50,7 @@ REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
 from _host import cpu_model, loadavg, revision, usable_cores  # noqa: E402
+from _common import write_section  # noqa: E402
 import jaxmcv  # noqa: E402
 from jaxmcv.metrics import EPSILON, relmse  # noqa: E402
 from jaxmcv.progressive import render_reference  # noqa: E402
@@ -269,22 +270,6 @@ def padding_notes(args, spps) -> list[str]:
             + "; ".join(notes) + "."]
 
 
-def write_results(lines: list[str]):
-    path = HERE / "RESULTS.md"
-    text = path.read_text() if path.exists() else "# Benchmark results\n"
-    body = SECTION + "\n\n" + "\n".join(lines).rstrip() + "\n"
-    if SECTION in text:
-        start = text.index(SECTION)
-        nxt = text.find("\n## ", start + len(SECTION))
-        text = text[:start] + body + ("" if nxt < 0 else "\n" + text[nxt + 1:])
-    else:
-        text = text.rstrip() + "\n\n" + body
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    print(f"wrote {path.relative_to(REPO)}")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="smoke run: 16x16, 1024-spp reference, 2 rounds")
@@ -344,7 +329,7 @@ def main(argv=None):
     print()
     print("\n".join(lines))
     if write:
-        write_results(lines)
+        write_section(SECTION, lines)
     return rows, gains
 
 

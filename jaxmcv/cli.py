@@ -82,42 +82,6 @@ def _cmd_info(args) -> int:
     return 0
 
 
-def cut_stats(scene, mcv) -> dict:
-    """The Table 1 analogue for one scene and MCV configuration: lights, regime, the mean cut size
-    and the number of CVs per pixel (over the pixels whose rep points hit), and the coefficient
-    memory the resolved ``max_clusters`` needs against the worst case."""
-    import numpy as np
-
-    from .estimators._clusters import max_clusters_bound
-    from .estimators._mcv import cluster_maps
-
-    maps = cluster_maps(scene, mcv)
-    seen = maps["rep_hits"] > 0
-    n = maps["num_clusters"][seen] if seen.any() else np.zeros(1)
-    cut = maps["mean_cut_size"][seen] if seen.any() else np.zeros(1)
-    N = scene.num_lights
-    K = mcv.basis.num_coeffs
-    slots = int(np.max(maps["num_clusters"]))
-    bound = N if mcv.per_light(scene) else max_clusters_bound(N, mcv.rep_points, mcv.max_cut)
-    import jax
-    import jax.numpy as jnp
-
-    from .progressive import tree_nbytes
-
-    resolved = mcv if mcv.per_light(scene) else mcv.with_max_clusters(slots)
-    state = tree_nbytes(jax.eval_shape(lambda: resolved.init(scene, jnp.zeros((1,), jnp.int32))))
-    return {
-        "render_state_bytes_per_pixel": state, "render_state_bytes": state * int(seen.size),
-        "lights": N, "regime": "per-light" if mcv.per_light(scene) else "light tree",
-        "pixels": int(seen.size), "pixels_with_a_hit": int(seen.sum()),
-        "mean_cut_size": float(np.mean(cut)), "cut_size_range": [float(np.min(cut)), float(np.max(cut))],
-        "mean_cvs": float(np.mean(n)), "cv_range": [int(np.min(n)), int(np.max(n))],
-        "max_clusters": slots, "max_clusters_bound": int(bound), "coefficients_per_cv": int(K),
-        "coefficient_bytes_per_pixel": slots * K * 4, "worst_case_bytes_per_pixel": int(bound) * K * 4,
-        "maps": maps,
-    }
-
-
 def _cmd_stats(args) -> int:
     from . import io
     from .estimators._mcv import MCV
@@ -129,6 +93,8 @@ def _cmd_stats(args) -> int:
         raise RenderError(f"{scene.info.source}: the scene has no lights, so it has no light cuts or CVs to report")
     mcv = MCV(rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold,
               per_light_max=args.per_light_max)
+    from .estimators import cut_stats
+
     st = cut_stats(scene, mcv)
     maps = st.pop("maps")
     if args.out:
@@ -220,6 +186,46 @@ def _order(text: str):
     if not 0 <= value <= 6:
         raise argparse.ArgumentTypeError(f"expected an integer 0..6 or 'auto', got {text!r}")
     return value
+
+
+# The estimator options each estimator takes (as argparse dests); another one given with it is an
+# error, not silently ignored. --lr, --passes and --sgd-init are for the SGD solver only.
+_TAKES = {
+    "mc": {"light_sampler", "sampler", "mis"},
+    "rmc": {"order", "solver", "lr", "passes", "alpha", "light_sampler", "sampler", "mis"},
+    "mcv": {"order", "solver", "lr", "alpha", "rep_points", "max_cut", "threshold", "max_clusters", "size_to_budget",
+            "allocation", "sgd_init", "cross_fit", "emission_cv", "sampler", "mis"},
+}
+_SGD_ONLY = {"lr", "passes", "sgd_init"}
+_WHY_NOT = {("mcv", "light_sampler"): "MCV picks a cluster by its weight and descends the light tree inside it"}
+
+
+def _given_options(argv: list[str]) -> set[str]:
+    """The estimator options (dests) that `argv` gives explicitly (abbreviations resolved by argparse):
+    the same parse with those options' defaults suppressed."""
+    parser = build_parser()
+    dests = set().union(*_TAKES.values())
+    for action in parser._actions:   # the subcommands' parsers
+        for sub in getattr(action, "choices", None) and action.choices.values() or ():
+            for a in sub._actions:
+                if a.dest in dests:
+                    a.default = argparse.SUPPRESS
+    return set(vars(parser.parse_args(argv))) & dests
+
+
+def check_estimator_options(args, argv: list[str]) -> None:
+    """A SceneError naming the first estimator option in `argv` that the chosen estimator (or its
+    solver) does not take."""
+    est = args.estimator
+    flag = lambda d: "--" + d.replace("_", "-")  # noqa: E731
+    given = _given_options(argv)
+    for d in sorted(given - _TAKES[est]):
+        why = _WHY_NOT.get((est, d), f"--estimator {est} takes " + ", ".join(flag(x) for x in sorted(_TAKES[est])))
+        raise SceneError(flag(d), f"does not apply to --estimator {est} ({why})")
+    solver = args.solver or ("sgd" if est == "mcv" else "ls")
+    for d in sorted(given & _SGD_ONLY):
+        if solver != "sgd":
+            raise SceneError(flag(d), f"applies to --solver sgd only; this {est} solves by least squares (--solver ls)")
 
 
 def make_estimator(args):
@@ -604,7 +610,10 @@ def main(argv: list[str] | None = None) -> int:
     with interrupt.handled():   # first: Ctrl-C from here on is one line (jaxmcv.interrupt)
         args, previous = None, warnings.showwarning
         try:
+            argv = sys.argv[1:] if argv is None else list(argv)
             args = build_parser().parse_args(argv)
+            if getattr(args, "estimator", None) is not None:
+                check_estimator_options(args, argv)
             warnings.showwarning = _one_line_warnings(previous)
             return args.run(args)
         except (SceneError, RenderError, ValueError) as e:

@@ -245,3 +245,20 @@ def test_an_unwritable_compile_cache_is_a_warning_not_an_error(tmp_path):
     blocker.write_text("x")
     why = compile_cache.enable(blocker / "xla")   # a folder under a file cannot be made
     assert why is not None and "is off" in why and str(blocker / "xla") in why
+
+
+@pytest.mark.parametrize("extra, flag, says", [
+    (["--estimator", "mcv", "--light-sampler", "uniform"], "--light-sampler", "descends the light tree"),
+    (["--estimator", "mcv", "--light-s", "tree"], "--light-sampler", "does not apply to --estimator mcv"),
+    (["--estimator", "mcv", "--solver", "ls", "--lr", "0.1"], "--lr", "--solver sgd only"),
+    (["--estimator", "rmc", "--passes", "2"], "--passes", "--solver sgd only"),
+    (["--estimator", "mc", "--order", "2"], "--order", "does not apply to --estimator mc"),
+    (["--estimator", "mc", "--no-emission-cv"], "--emission-cv", "does not apply to --estimator mc"),
+    (["--estimator", "rmc", "--rep-points", "4"], "--rep-points", "does not apply to --estimator rmc"),
+])
+def test_an_option_the_estimator_does_not_take_is_an_error(capsys, tmp_path, extra, flag, says):
+    """Given explicitly (even at its default value, or abbreviated), an option of another estimator
+    or solver is refused before anything is loaded, naming it; it used to be ignored silently."""
+    code, _, err = run(capsys, "render", "cornell-box", "--spp", "1", *extra, "--out", str(tmp_path / "x.exr"))
+    assert code == 2 and f"jaxmcv: error: {flag}: " in err and says in err and "Traceback" not in err
+    assert not (tmp_path / "x.exr").exists()

@@ -19,3 +19,21 @@ def test_quick_start_is_two_commands_and_ci_runs_the_second():
 def test_readme_says_why_no_jaxopt():
     readme = (REPO / "README.md").read_text()
     assert "jaxopt" in readme and "not" in readme
+
+
+def test_every_dotted_name_in_the_readme_is_public_and_imports():
+    """Each `jaxmcv.a.b` the README names resolves by importing its modules and reading its
+    attributes, with no private (underscore) part: users need no private module for it."""
+    import importlib
+
+    names = sorted(set(re.findall(r"\bjaxmcv(?:\.[A-Za-z_]\w*)+", (REPO / "README.md").read_text())))
+    assert names, "the README names no jaxmcv.* object"
+    for name in names:
+        parts = name.split(".")
+        assert not any(p.startswith("_") for p in parts), f"the README points into a private module: {name}"
+        obj = importlib.import_module(parts[0])
+        for i, p in enumerate(parts[1:], 1):
+            try:
+                obj = getattr(obj, p)
+            except AttributeError:
+                obj = importlib.import_module(".".join(parts[: i + 1]))

@@ -230,7 +230,7 @@ scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(8, 8))
 imgs = []
 for d in devices:
     with jax.default_device(d):
-        imgs.append(np.asarray(jaxmcv.render(scene, jaxmcv.MCV(), spp=8, key=jax.random.key(1)).rgb))
+        imgs.append(np.asarray(jaxmcv.render(scene, jaxmcv.MC(light_sampler="tree"), spp=8, key=jax.random.key(1)).rgb))
 assert (imgs[0] == imgs[1]).all(), "device 1 renders another image"
 print("ok")
 """
@@ -238,9 +238,9 @@ print("ok")
 
 def test_streams_do_not_depend_on_the_device():
     """Two host devices (a subprocess with --xla_force_host_platform_device_count=2): the samples of
-    1024 pixels x 64 indices drawn on one device and sharded over both are bit-identical, and an
-    MCV render on each device gives the same image (the stream is a hash of key, pixel, index and
-    dimension, with nothing that depends on where it runs)."""
+    1024 pixels x 64 indices drawn on one device and sharded over both are bit-identical, and a
+    light-tree MC render on each device gives the same image (the stream is a hash of key, pixel,
+    index and dimension, with nothing that depends on where it runs)."""
     import os
     import subprocess
     import sys

@@ -1,5 +1,5 @@
-"""Choosing the CVs' polynomial order per scene from a pilot pass (issue 6, "model only what the
-scene requires").
+"""Choosing the CVs' polynomial order per scene from a pilot pass: a model only as rich as the
+scene requires, since each coefficient costs samples to fit.
 
 The rule. For each candidate order k, render the scene once with ``pilot_spp`` samples per pixel
 using the cross-fit form of the estimator (``cross_fit=True``: every cluster's residuals are

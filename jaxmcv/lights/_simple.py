@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._tree import one_minus_eps
+from ..sampling import one_minus_epsilon
 
 
 def uniform_sample(num_lights: int, u: Float[Array, ""]) -> tuple[Int[Array, ""], Float[Array, ""]]:
@@ -65,7 +65,7 @@ def power_table(power) -> PowerTable:
 
 def power_sample(table: PowerTable, u: Float[Array, ""]) -> tuple[Int[Array, ""], Float[Array, ""]]:
     """Light with probability proportional to its power: (light, pmf)."""
-    u = jnp.clip(jnp.asarray(u, table.cdf.dtype), 0.0, one_minus_eps(table.cdf.dtype))
+    u = jnp.clip(jnp.asarray(u, table.cdf.dtype), 0.0, one_minus_epsilon(table.cdf.dtype))
     light = jnp.searchsorted(table.cdf, u, side="right").astype(jnp.int32)
     light = jnp.minimum(light, table.num_lights - 1)
     return light, table.pmf[light]

@@ -27,13 +27,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from ..sampling import one_minus_epsilon
 from ._importance import node_importance
 from ._tree_build import LightTree
-
-
-def one_minus_eps(dtype) -> Float[Array, ""]:
-    """The largest float below 1 of ``dtype``: uniforms are kept in [0, this]."""
-    return jnp.nextafter(jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype))
 
 
 def _ratio(a, b):
@@ -70,13 +66,13 @@ def sample(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], u: Float
     P(light | from_node, p, n), equal to ``pmf(tree, p, n, light, from_node)``.
     """
     dt = jnp.result_type(tree.phi, p, n)  # the tree's and the point's widest (float64 under x64)
-    top = one_minus_eps(dt)
+    top = one_minus_epsilon(dt)
     u = jnp.clip(jnp.asarray(u, dt), 0.0, top)
 
     def step(_, state):
         node, u, prob = state
         inner = tree.end[node] - tree.begin[node] > 1   # a leaf stays as it is
-        pa = first_child_prob(tree, node, p, n)
+        pa = first_child_prob(tree, jnp.where(inner, node, 0), p, n)   # (a leaf's children: none)
         first = u < pa
         # Rescale u to [0, 1) inside the chosen interval (denominators are > 0 on the taken side).
         u2 = jnp.where(first, u / jnp.where(first, pa, 1.0), (u - pa) / jnp.where(first, 1.0, 1.0 - pa))
@@ -103,8 +99,9 @@ def pmf(tree: LightTree, p: Float[Array, "3"], n: Float[Array, "3"], light: Int[
     def step(_, state):
         node, prob = state
         inner = tree.end[node] - tree.begin[node] > 1
-        pa = first_child_prob(tree, node, p, n)
-        first = pos < tree.end[node + 1]
+        node_in = jnp.where(inner, node, 0)          # (a leaf's children: none)
+        pa = first_child_prob(tree, node_in, p, n)
+        first = pos < tree.end[node_in + 1]
         prob = jnp.where(inner, prob * jnp.where(first, pa, 1.0 - pa), prob)
         return jnp.where(inner, jnp.where(first, node + 1, tree.second_or_light[node]), node), prob
 
