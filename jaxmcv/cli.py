@@ -205,11 +205,11 @@ def _given_options(argv: list[str]) -> set[str]:
     the same parse with those options' defaults suppressed."""
     parser = build_parser()
     dests = set().union(*_TAKES.values())
-    for action in parser._actions:   # the subcommands' parsers
-        for sub in getattr(action, "choices", None) and action.choices.values() or ():
-            for a in sub._actions:
-                if a.dest in dests:
-                    a.default = argparse.SUPPRESS
+    subcommands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    for sub in (p for a in subcommands for p in a.choices.values()):
+        for a in sub._actions:
+            if a.dest in dests:
+                a.default = argparse.SUPPRESS
     return set(vars(parser.parse_args(argv))) & dests
 
 
