@@ -28,6 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 import _common as C  # noqa: E402  (puts the repository on sys.path)
@@ -113,7 +114,7 @@ def main(argv=None):
         from jaxmcv.progressive import Passes, render_passes
         progs = {name: Passes(scene, e, pass_spp=32) for name, e in est.items()}   # compiled once
         for name, e in est.items():   # warm up outside the timed renders
-            render_passes(scene, e, key=jax_key(99), spp=32, pass_spp=32, progress=False, programs=progs[name])
+            render_passes(scene, e, key=jax.random.key(99), spp=32, pass_spp=32, progress=False, programs=progs[name])
         names = list(mts) + list(est)
         out = {k: [] for k in names}
         for r, order in C.rotations(names, rounds):
@@ -121,7 +122,7 @@ def main(argv=None):
                 if name in mts:
                     img, spp, spent = mitsuba_equal_time(mts[name], seconds, args.chunk, 1000 * (r + 1))
                 else:
-                    rep = render_passes(scene, est[name], key=jax_key(r + 1), seconds=seconds, pass_spp=32,
+                    rep = render_passes(scene, est[name], key=jax.random.key(r + 1), seconds=seconds, pass_spp=32,
                                         progress=False, programs=progs[name])
                     img, spp, spent = np.asarray(rep.rgb, np.float64), rep.spp, rep.seconds
                 out[name].append((C.error(img, ref), spp, spent, img.mean(axis=(0, 1))))
@@ -145,12 +146,6 @@ def main(argv=None):
     lines += C.markdown_table(["renderer", "relMSE", "spp", "seconds", "mean vs reference (R / G / B)",
                                f"gain vs {base}"], rows)
     C.finish("vs_mitsuba_many.py", argv, SECTION, head + [ref.describe(SPEC)], lines, t_start, write)
-
-
-def jax_key(i: int):
-    import jax
-
-    return jax.random.key(i)
 
 
 if __name__ == "__main__":

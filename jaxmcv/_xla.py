@@ -3,8 +3,7 @@
 On the CPU, XLA hands reductions and dot products over short axes (the 3 of a vector) to
 YNNPACK, one library call per operation, which the surrounding element-wise work cannot fuse
 with; turned off (``xla_cpu_experimental_ynn_fusion_type`` empty), XLA emits them into its own
-loop fusions, and a render spends 15–40% less time (benchmarks/RESULTS.md, "The cost of an MCV
-sample"). The option applies to the programs jaxmcv compiles; a render called inside your own
+loop fusions (benchmarks/xla_options.py measures what that changes). The option applies to the programs jaxmcv compiles; a render called inside your own
 ``jax.jit`` gets your program's options, so pass ``compiler_options=jaxmcv.compiler_options()``
 there for the same code.
 """

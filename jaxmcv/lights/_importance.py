@@ -58,9 +58,8 @@ def sphere_geometry(c, r2: Float[Array, ""], w, two_sided: Bool[Array, ""], p, n
     """Distance and angles of a node (bounding sphere: centre c, squared radius r2; cone axis w)
     seen from the point p with normal n. c, w, p and n are any 3-sequences (arrays (3,) or tuples
     of scalars), read component by component: vmapped over points and nodes, every step is then an
-    operation on whole (N,) arrays that XLA fuses into one loop, and a node's fields are scalar
-    gathers (`node_importance`); (N, 3) intermediates and row gathers ran several times slower on
-    the CPU (benchmarks/RESULTS.md, light sampling cost)."""
+    operation on (N,) arrays that XLA fuses into one loop with the node's scalar gathers
+    (`tree_geometry`)."""
     dt = jnp.result_type(p[0], c[0])
     tiny = jnp.sqrt(jnp.finfo(dt).tiny)  # ~1e-19 in float32: φ / tiny stays finite for φ < 3e19
     v = [p[i] - c[i] for i in range(3)]
@@ -95,8 +94,8 @@ def node_geometry(lo: Float[Array, "3"], hi: Float[Array, "3"], w: Float[Array, 
 def tree_geometry(tree: LightTree, node: Int[Array, ""], p, n) -> NodeGeometry:
     """`sphere_geometry` of node ``node`` of ``tree``, its fields read as scalars: ``centre`` and
     ``axis`` are stored (3, K) and read as ``centre[i][node]`` (a 1-D gather per component), which
-    XLA on the CPU fuses into the arithmetic; row gathers ``lo[node]`` (K, 3), or ``centre[i, node]``,
-    made the light-tree descent about 3x slower (benchmarks/mcv_cost.py)."""
+    XLA on the CPU fuses into the arithmetic; row gathers ``lo[node]`` from (K, 3), and
+    ``centre[i, node]`` too, it emits as scalar code that the whole fused loop then runs in."""
     c = tuple(tree.centre[i][node] for i in range(3))
     w = tuple(tree.axis[i][node] for i in range(3))
     return sphere_geometry(c, tree.radius2[node], w, tree.two_sided[node], p, n)
