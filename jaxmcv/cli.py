@@ -29,7 +29,9 @@ def scene_summary(scene) -> dict:
 
     cam = scene.camera
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
-    kinds = {0: "diffuse", 1: "conductor", 2: "coateddiffuse", 3: "dielectric"}
+    from .scene._model import MATERIAL_KINDS
+
+    kinds = {v: k for k, v in MATERIAL_KINDS.items()}
     light_kinds = np.bincount(np.asarray(scene.lights.kind), minlength=3) if scene.num_lights else [0, 0, 0]
     return {
         "name": scene.info.name,

@@ -14,8 +14,8 @@ A sample's path, stage by stage (each stage maps a batch of N samples to arrays,
    importance sampling with step 3.
 
 Geometry conventions: `ng` is flipped to the side the camera ray came from, and `ns` to the side of
-`ng`; only reflection is evaluated (wi on the same geometric side as wo), and dielectrics give no
-direct light, as in pbrt's direct-lighting integrator.
+`ng`; only reflection is evaluated (wi on the same geometric side as wo) but for diffuse
+transmission, and dielectrics give no direct light, as in pbrt's direct-lighting integrator.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from .geometry import occluded, offset_origin, spawn_ray_to, surface_point, trac
 from .lights._points import emitted, sample_point
 from .sampling import BSDF_DIR, BSDF_LOBE, JITTER, LIGHT_POS
 from .scene._camera import generate_ray
-from .scene._model import DIELECTRIC, Scene
+from .scene._model import DIELECTRIC, DIFFUSE_TRANSMISSION, Scene
 from .scene._texture import lookup
 
 class Surface(eqx.Module):
@@ -45,6 +45,13 @@ class Surface(eqx.Module):
     params: _bsdf.BSDFParams
     Le: Float[Array, "N 3"]
     primitive: Int[Array, " N"]
+
+
+def _textured(scene: Scene, tex, uv, factor):
+    """A material's RGB: ``factor`` times texture ``tex`` at uv, or ``factor`` itself (tex < 0)."""
+    if scene.textures.offset.shape[0] == 0:
+        return factor
+    return jnp.where(tex >= 0, lookup(scene.textures, tex, uv) * factor, factor)
 
 
 def _shade_one(scene: Scene, d, prim, bary, ng, mat):
@@ -69,8 +76,11 @@ def _shade_one(scene: Scene, d, prim, bary, ng, mat):
     ns = jnp.where(jnp.dot(ns, ng) < 0, -ns, ns)
     m = jnp.maximum(mat, 0)
     tex = scene.materials.texture[m]
-    refl = jnp.where(tex >= 0, lookup(scene.textures, tex, uv), scene.materials.reflectance[m])
-    params = _bsdf.params_from_table(scene.materials, m, refl)
+    refl = _textured(scene, tex, uv, scene.materials.reflectance[m])
+    trans = None
+    if scene.materials.transmissive:
+        trans = _textured(scene, scene.materials.transmittance_texture[m], uv, scene.materials.transmittance[m])
+    params = _bsdf.params_from_table(scene.materials, m, refl, trans)
     return ng, ns, wo, params, Le
 
 
@@ -87,8 +97,11 @@ def primary(scene: Scene, raster: Float[Array, "N 2"]) -> Surface:
 
 
 def _bsdf_cos(params, ns, ng, wo, wi):
-    """f(wo, wi) |cos θ_i| in the shading frame; 0 for transmission or a dielectric."""
+    """f(wo, wi) |cos θ_i| in the shading frame; 0 for a dielectric, and for wi below the geometric
+    surface unless the material transmits (DIFFUSE_TRANSMISSION)."""
     same_side = jnp.dot(ng, wi) > 0
+    if params.transmittance is not None:
+        same_side = same_side | (params.kind == DIFFUSE_TRANSMISSION)
     frame = _bsdf.frame(ns)
     f = _bsdf.f(params, _bsdf.to_local(frame, wo), _bsdf.to_local(frame, wi))
     ok = same_side & (params.kind != DIELECTRIC)

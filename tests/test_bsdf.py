@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from jaxmcv import bsdf as B
-from jaxmcv.scene._model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, Materials
+from jaxmcv.scene._model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, Materials
 
 
 def mk(kind, R=(0.8, 0.6, 0.4), alpha=(0.2, 0.2), eta=(1.5, 1.5, 1.5), k=(0.0, 0.0, 0.0)):
@@ -657,3 +657,67 @@ def test_float64_agrees_with_float32():
         assert np.allclose(ws32, ws[rows], atol=1e-5)
         assert np.allclose(ps32, ps[rows], rtol=1e-3, atol=1e-7)
         assert np.allclose(fs32, fs[rows], rtol=1e-3, atol=1e-7)
+
+
+# ------------------------------------------------------------------------- diffuse transmission
+
+def mk_dt(R=(0.3, 0.2, 0.1), T=(0.5, 0.4, 0.6)):
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    base = mk(DIFFUSE_TRANSMISSION, R=R)
+    return B.BSDFParams(kind=base.kind, reflectance=base.reflectance, alpha=base.alpha, eta=base.eta, k=base.k,
+                        transmittance=f32(T))
+
+
+FLIP = jnp.array([1.0, 1.0, -1.0], jnp.float32)
+
+
+def test_diffuse_transmission_values_reciprocity_and_sides():
+    p = mk_dt()
+    R, T = np.array([0.3, 0.2, 0.1]), np.array([0.5, 0.4, 0.6])
+    wo, wi = random_upper(30, NB), random_upper(31, NB)
+    assert np.allclose(f_b(p, wo, wi), R / math.pi, rtol=1e-6)
+    assert np.allclose(f_b(p, wo, wi * FLIP), T / math.pi, rtol=1e-6)
+    assert np.allclose(f_b(p, wo * FLIP, wi), T / math.pi, rtol=1e-6)  # lit from below: the same
+    assert np.allclose(f_b(p, wo * FLIP, wi * FLIP), R / math.pi, rtol=1e-6)
+    for a, b in ((wo, wi), (wo, wi * FLIP)):  # reciprocity on both sides
+        assert jnp.array_equal(f_b(p, a, b), f_b(p, b, a))
+    # p_R = max R / (max R + max T) = 0.3 / 0.9 (pbrt-v4's lobe choice)
+    assert np.allclose(pdf_b(p, wo, wi), (1 / 3) * wi[:, 2] / math.pi, rtol=1e-5)
+    assert np.allclose(pdf_b(p, wo, wi * FLIP), (2 / 3) * wi[:, 2] / math.pi, rtol=1e-5)
+    black = mk_dt(R=(0, 0, 0), T=(0, 0, 0))
+    _, ps, fs = sample_b(black, wo, uniforms(32, (NB, 3)))
+    assert jnp.all(ps == 0) and jnp.all(fs == 0) and jnp.all(pdf_b(black, wo, wi) == 0)
+    # Without a transmittance the kind has no branch and is black, like any unknown kind.
+    assert jnp.all(f_b(mk(DIFFUSE_TRANSMISSION), wo, wi * FLIP) == 0)
+
+
+def test_diffuse_transmission_sampling_chi2_and_albedo(grid):
+    """Both hemispheres binned (the lower one mirrored into the upper grid); the pdf integrates to
+    1 over the sphere, the samples match it by chi-square, and the albedo ∫ f |cos| dω = R + T."""
+    wi_grid, dw = grid
+    p = mk_dt()
+    for i, c in enumerate([1.0, 0.4, -0.7]):  # wo above, grazing-ish, and below the surface
+        wo = direction(abs(c), phi=0.3) * (FLIP if c < 0 else 1.0)
+        up = _quadrature(p, wo, wi_grid, dw)
+        down = _quadrature(p, wo, wi_grid * FLIP, dw)
+        assert abs(float(up[0]) + float(down[0]) - 1) < 2e-3
+        u = uniforms(40 + i, (NSAMP, 3))
+        wi, pdf, fv = (np.concatenate(x) for x in zip(*[
+            _sample_b(p, jnp.broadcast_to(wo, (NB, 3)), u[j * NB:(j + 1) * NB]) for j in range(NSAMP // NB)]))
+        assert np.all(pdf > 0)
+        theta = np.arccos(np.clip(np.abs(wi[:, 2].astype(np.float64)), 0, 1))
+        phi = np.mod(np.arctan2(wi[:, 1], wi[:, 0]), 2 * np.pi)
+        b = np.clip((theta / (np.pi / 2) * BT).astype(int), 0, BT - 1) * BP + \
+            np.clip((phi / (2 * np.pi) * BP).astype(int), 0, BP - 1)
+        lower = wi[:, 2] < 0
+        counts = np.concatenate([np.bincount(b[~lower], minlength=BT * BP), np.bincount(b[lower], minlength=BT * BP)])
+        mass = np.concatenate([np.asarray(up[1]), np.asarray(down[1])])
+        pv, chi2, dof = chi2_pvalue(counts, mass / mass.sum() * NSAMP)
+        assert pv > 1e-3, (c, pv, chi2, dof)
+        # Albedo by the samples: R / p_R or T / (1 − p_R) per sample; mean R + T within 4 s.e.
+        # (float64 sums: NumPy adds a float32 column sequentially, 1e-3 off over 1e5 samples.) The
+        # green channel has R / p_R = T / (1 − p_R) = 0.6 exactly, so its s.e. is float rounding:
+        # 1e-6 absolute covers that.
+        x = (fv * np.abs(wi[:, 2:3]) / pdf[:, None]).astype(np.float64)
+        se = x.std(0) / math.sqrt(len(x))
+        assert np.all(np.abs(x.mean(0) - np.array([0.8, 0.6, 0.7])) < 4 * se + 1e-6), (x.mean(0), se)

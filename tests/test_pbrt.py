@@ -485,8 +485,8 @@ def test_textured_mesh_without_uvs_gets_pbrts_default_uvs(tmp_path):
 def test_texture_errors_and_constant_textures(tmp_path):
     fails(tmp_path, world('Texture "w" "spectrum" "imagemap"\n "string filename" "none.tga"'), 4,
           "none.tga not found")
-    fails(tmp_path, world('Texture "w" "spectrum" "checkerboard"'), 3,
-          '"checkerboard" is not supported')
+    fails(tmp_path, world('Texture "w" "spectrum" "wrinkled"'), 3,
+          '"wrinkled" is not supported', "expected imagemap, checkerboard, scale, mix or constant")
     fails(tmp_path, world('Texture "w" "spectrum" "imagemap" "string filename" "/etc/hostname"'), 3,
           "outside the scene")
     s = load(tmp_path, world('Texture "r" "float" "constant" "float value" 0.09\n'
@@ -503,6 +503,74 @@ def test_texture_errors_and_constant_textures(tmp_path):
     fails(tmp_path, world('Texture "a" "spectrum" "imagemap" "string filename" "a.png"\n'
                           'Material "diffuse" "texture reflectance" "a"\nShape "sphere"'), 5,
           "triangle meshes only")
+
+
+def test_checkerboard_is_exact_at_pbrt_cells(tmp_path):
+    """pbrt-v4's 2-D checkerboard: tex1 where floor(s) + floor(t) is even, tex2 where odd, at
+    (s, t) = (uscale u + udelta, vscale v + vdelta); checked through the device lookup at random
+    uv away from the cell edges (the nearest lookup is exact, not filtered)."""
+    import jax.numpy as jnp
+
+    from jaxmcv.scene import build_scene
+    from jaxmcv.scene._texture import lookup
+
+    quad = QUAD + ' "point2 uv" [0 0 1 0 1 1 0 1]'
+    raw = load(tmp_path, world('Texture "c" "spectrum" "checkerboard" "rgb tex1" [0.1 0.2 0.3] '
+                               '"rgb tex2" [0.7 0.6 0.5] "float uscale" 6 "float vscale" 4 '
+                               '"float udelta" 0.25\nMaterial "diffuse" "texture reflectance" "c"\n' + quad))
+    mat = raw.materials[0]
+    assert mat.reflectance_texture == 0 and raw.textures[0].nearest
+    # The loader bakes the texture's uv mapping into the mesh's uvs.
+    np.testing.assert_allclose(raw.meshes[0].uvs, np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) * [3, 2] + [0.125, 0])
+    scene = build_scene(raw)
+    rng = np.random.default_rng(0)
+    uv = rng.random((400, 2))
+    st = uv * [6, 4] + [0.25, 0]
+    keep = np.all(np.abs(st - np.round(st)) > 1e-3, axis=1)
+    uv, st = uv[keep], st[keep]
+    mapped = uv * [3, 2] + [0.125, 0]
+    got = np.array([np.asarray(lookup(scene.textures, jnp.int32(0), jnp.asarray(x, jnp.float32))) for x in mapped])
+    even = (np.floor(st[:, 0]) + np.floor(st[:, 1])) % 2 == 0
+    want = np.where(even[:, None], [0.1, 0.2, 0.3], [0.7, 0.6, 0.5])
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    fails(tmp_path, world('Texture "c" "spectrum" "checkerboard" "integer dimension" 3'), 3, "dimension 3")
+    png(tmp_path / "a.png", [[[1, 2, 3]]])
+    fails(tmp_path, world('Texture "i" "spectrum" "imagemap" "string filename" "a.png"\n'
+                          'Texture "c" "spectrum" "checkerboard" "texture tex1" "i"'), 4, "textured tex1/tex2")
+
+
+def test_scale_and_mix_textures(tmp_path):
+    png(tmp_path / "a.png", [[[255, 0, 51]]])
+    raw = load(tmp_path, world(
+        'Texture "k" "spectrum" "constant" "rgb value" [0.2 0.4 0.6]\n'
+        'Texture "s" "spectrum" "scale" "texture tex" "k" "float scale" 0.5\n'
+        'Texture "m" "spectrum" "mix" "texture tex1" "s" "rgb tex2" [1 1 1] "float amount" 0.25\n'
+        'Material "diffuse" "texture reflectance" "m"\n'
+        'Texture "i" "spectrum" "imagemap" "string filename" "a.png"\n'
+        'Texture "is" "spectrum" "scale" "texture tex" "i" "float scale" 0.5\n'
+        'Material "diffuse" "texture reflectance" "is"\n' + QUAD + ' "point2 uv" [0 0 1 0 1 1 0 1]'))
+    # constants fold: 0.75 * (0.1, 0.2, 0.3) + 0.25
+    assert raw.materials[0].reflectance == pytest.approx((0.325, 0.4, 0.475)) and raw.materials[0].reflectance_texture == -1
+    t = raw.textures[raw.materials[1].reflectance_texture]
+    np.testing.assert_allclose(t.image, raw.textures[0].image * 0.5, rtol=1e-6)  # sRGB-decoded, then scaled
+    png(tmp_path / "b.png", [[[1, 1, 1]], [[2, 2, 2]]])
+    fails(tmp_path, world('Texture "i" "spectrum" "imagemap" "string filename" "a.png"\n'
+                          'Texture "j" "spectrum" "imagemap" "string filename" "b.png"\n'
+                          'Texture "m" "spectrum" "mix" "texture tex1" "i" "texture tex2" "j"'), 5,
+          "two different image textures")
+
+
+def test_diffuse_transmission_and_conductor_k_zero(tmp_path):
+    raw = load(tmp_path, world('Material "diffusetransmission" "rgb reflectance" [0.2 0.3 0.4] '
+                               '"rgb transmittance" [0.6 0.5 0.4] "float scale" 0.5\n'
+                               'Material "diffusetransmission"\n'
+                               'Material "conductor" "rgb eta" [0.5 0.6 0.7] "rgb k" [0 0 0]'))
+    a, b, c = raw.materials
+    assert a.kind == "diffusetransmission" and a.reflectance == (0.2, 0.3, 0.4) and a.transmittance == (0.6, 0.5, 0.4)
+    assert a.scale == 0.5 and b.reflectance == b.transmittance == (0.25,) * 3  # pbrt-v4's defaults
+    assert c.kind == "conductor" and c.k == (0, 0, 0)
+    fails(tmp_path, world('Material "diffusetransmission" "rgb transmittance" [0.6 1.5 0.4]'), 3, "in [0, 1]")
+    fails(tmp_path, world('Material "conductor" "rgb eta" [0.5 0.6 0.7] "rgb k" [0 -1 0]'), 3, "non-negative")
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,9 +2,9 @@
 
 Kernels are for ONE shading point; vmap them. Directions are in the local shading frame (z = the
 shading normal; see `frame`, `to_local`), unit length, pointing away from the surface. The BSDF is
-reflection only (direct illumination) and two-sided: when wo is below the surface (wo_z < 0) both
-directions are mirrored through the tangent plane first, so the result depends only on whether wo
-and wi are on the same side; different sides give f = 0, pdf = 0. DIELECTRIC (and any unknown kind)
+two-sided: when wo is below the surface (wo_z < 0) both directions are mirrored through the tangent
+plane first, so the result depends only on whether wo and wi are on the same side. Every kind but
+DIFFUSE_TRANSMISSION reflects only: different sides give f = 0, pdf = 0. DIELECTRIC (and any unknown kind)
 is f = 0, pdf = 0, and `sample` returns pdf 0: pbrt's direct-lighting integrator gets no direct light
 through a delta BSDF.
 
@@ -20,18 +20,21 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ..scene._model import DIELECTRIC, DIFFUSE, Materials
+from ..scene._model import DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, Materials
 from ._coated import coated_f, coated_pdf, coated_sample
 from ._conductor import conductor_f, conductor_pdf, conductor_sample
 from ._diffuse import diffuse_f, diffuse_pdf, diffuse_sample
+from ._transmission import transmission_f, transmission_pdf, transmission_sample
 
 
 class BSDFParams(eqx.Module):
     """The BSDF at one shading point (texture lookups already done by the caller).
 
-    kind: DIFFUSE, CONDUCTOR, COATED_DIFFUSE or DIELECTRIC (int32 scalar). reflectance (3,): the
-    diffuse / base albedo in [0, 1]. alpha (2,): GGX (α_u, α_v) along the frame's (s, t).
-    eta (3,), k (3,): the conductor's complex IOR η + iκ per RGB channel; the coat's IOR is eta[0].
+    kind: DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC or DIFFUSE_TRANSMISSION (int32 scalar).
+    reflectance (3,): the diffuse / base albedo in [0, 1]. alpha (2,): GGX (α_u, α_v) along the
+    frame's (s, t). eta (3,), k (3,): the conductor's complex IOR η + iκ per RGB channel; the coat's
+    IOR is eta[0]. transmittance (3,) in [0, 1]: DIFFUSE_TRANSMISSION's T; None means 0 (a scene
+    without transmissive materials carries none).
     """
 
     kind: Int[Array, ""]
@@ -39,20 +42,32 @@ class BSDFParams(eqx.Module):
     alpha: Float[Array, "2"]
     eta: Float[Array, "3"]
     k: Float[Array, "3"]
+    transmittance: Float[Array, "3"] | None = None
+
+    @property
+    def T(self) -> Float[Array, "3"]:
+        return jnp.zeros_like(self.reflectance) if self.transmittance is None else self.transmittance
 
 
 def params_from_table(materials: Materials, material_id: Int[Array, ""],
-                      reflectance_override: Float[Array, "3"] | None = None) -> BSDFParams:
-    """Row ``material_id`` of the material table. ``reflectance_override`` (e.g. a texture lookup)
-    replaces the table's reflectance. An id of −1 (a miss) reads the last row: mask the result."""
+                      reflectance_override: Float[Array, "3"] | None = None,
+                      transmittance_override: Float[Array, "3"] | None = None) -> BSDFParams:
+    """Row ``material_id`` of the material table. ``reflectance_override`` and
+    ``transmittance_override`` (e.g. texture lookups) replace the table's values. An id of −1 (a
+    miss) reads the last row: mask the result. The transmittance is carried only when the table has
+    a transmissive material (`Materials.transmissive`)."""
     i = material_id
     R = materials.reflectance[i] if reflectance_override is None else jnp.asarray(reflectance_override)
+    T = None
+    if materials.transmissive:
+        T = materials.transmittance[i] if transmittance_override is None else jnp.asarray(transmittance_override)
     return BSDFParams(kind=jnp.asarray(materials.kind[i], jnp.int32), reflectance=R,
-                      alpha=materials.alpha[i], eta=materials.eta[i], k=materials.k[i])
+                      alpha=materials.alpha[i], eta=materials.eta[i], k=materials.k[i], transmittance=T)
 
 
-def _branch(kind: Int[Array, ""]) -> Int[Array, ""]:
-    known = (kind >= DIFFUSE) & (kind <= DIELECTRIC)
+def _branch(kind: Int[Array, ""], n: int) -> Int[Array, ""]:
+    """The switch index of `kind` among `n` branches; unknown kinds take DIELECTRIC's (black)."""
+    known = (kind >= DIFFUSE) & (kind < n)
     return jnp.where(known, kind, DIELECTRIC).astype(jnp.int32)
 
 
@@ -62,13 +77,19 @@ def _upper(wo: Float[Array, "3"]):
     return jnp.stack([jnp.ones_like(sign), jnp.ones_like(sign), sign])
 
 
-def _switch(kind, branches, *like):
+def _switch(params, branches, transmission, *like):
     """lax.switch over the material kinds with every branch's outputs in one float dtype (that of
     ``like``'s arrays and the parameters promoted): under jax_enable_x64 float32 scene parameters
-    meet float64 directions, and the branches would otherwise disagree. A no-op in float32."""
+    meet float64 directions, and the branches would otherwise disagree (a no-op in float32).
+
+    The DIFFUSE_TRANSMISSION branch `transmission` is there only when the parameters carry a
+    transmittance: vmapped, a switch evaluates every branch, so a scene without such a material
+    does not pay for it."""
+    if params.transmittance is not None:
+        branches = [*branches, transmission]
     dtype = jnp.result_type(*like)
     cast = lambda fn: (lambda: jax.tree_util.tree_map(lambda x: x.astype(dtype), fn()))  # noqa: E731
-    return jax.lax.switch(kind, [cast(b) for b in branches])
+    return jax.lax.switch(_branch(params.kind, len(branches)), [cast(b) for b in branches])
 
 
 def f(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, "3"]:
@@ -83,7 +104,7 @@ def f(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float
         lambda: coated_f(p.reflectance, p.alpha, p.eta[0], wo, wi),                # COATED_DIFFUSE
         lambda: zero,                                                              # DIELECTRIC
     ]
-    return _switch(_branch(p.kind), branches, wo, wi, p.reflectance)
+    return _switch(p, branches, lambda: transmission_f(p.reflectance, p.T, wo, wi), wo, wi, p.reflectance)
 
 
 def pdf(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, ""]:
@@ -98,14 +119,15 @@ def pdf(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Flo
         lambda: coated_pdf(p.reflectance, p.alpha, p.eta[0], wo, wi),
         lambda: zero,
     ]
-    return _switch(_branch(p.kind), branches, wo, wi, p.reflectance)
+    return _switch(p, branches, lambda: transmission_pdf(p.reflectance, p.T, wo, wi), wo, wi, p.reflectance)
 
 
 def sample(params: BSDFParams, wo: Float[Array, "3"], u: Float[Array, "3"]):
     """Draw wi for wo from u ∈ [0, 1)³ → (wi (3,), pdf (), f (3,)).
 
-    u₀ chooses the lobe (coated diffuse only), u₁, u₂ the direction. Diffuse: cosine-weighted;
-    conductor: GGX visible normals; coated: the p_spec mixture of the two; dielectric: pdf 0.
+    u₀ chooses the lobe (coated diffuse, diffuse transmission), u₁, u₂ the direction. Diffuse:
+    cosine-weighted; conductor: GGX visible normals; coated: the p_spec mixture of the two;
+    dielectric: pdf 0; diffuse transmission: a cosine-weighted direction on the side u₀ picks.
     """
     m = _upper(wo)
     wo = wo * m
@@ -121,6 +143,7 @@ def sample(params: BSDFParams, wo: Float[Array, "3"], u: Float[Array, "3"]):
         lambda: coated_sample(p.reflectance, p.alpha, p.eta[0], wo, u),
         dielectric,
     ]
-    wi, pdf_, f_ = _switch(_branch(p.kind), branches, wo, u, p.reflectance)
+    wi, pdf_, f_ = _switch(p, branches, lambda: transmission_sample(p.reflectance, p.T, wo, u), wo, u,
+                           p.reflectance)
     ok = pdf_ > 0
     return wi * m, jnp.where(ok, pdf_, 0.0), jnp.where(ok, f_, 0.0)

@@ -86,22 +86,36 @@ def _check_emission(L, where: str):
 
 
 def _materials(raw: RawScene) -> m.Materials:
+    """The material table. A textured channel stores its factor (the material's ``scale``) in place
+    of the constant, as `integrand` multiplies the texture's value by it."""
     if not raw.materials:
         raise SceneError(raw.source, "scene has no materials")
+    X = len(raw.textures)
     rows = []
-    for i, mat in enumerate(raw.materials):
+    for mat in raw.materials:
+        where = mat.source or raw.source
         if mat.kind not in m.MATERIAL_KINDS:
-            raise SceneError(mat.source or raw.source, f"material {mat.name!r} has kind {mat.kind!r}; "
-                                                       f"expected one of {sorted(m.MATERIAL_KINDS)}")
-        if not -1 <= mat.reflectance_texture < len(raw.textures):
-            raise SceneError(mat.source or raw.source, f"material {mat.name!r} refers to texture "
-                                                       f"{mat.reflectance_texture}, but there are {len(raw.textures)}")
-        rows.append((m.MATERIAL_KINDS[mat.kind], mat.reflectance, mat.reflectance_texture, mat.alpha,
-                     mat.eta, mat.k))
-    kind, refl, tex, alpha, eta, k = zip(*rows)
+            raise SceneError(where, f"material {mat.name!r} has kind {mat.kind!r}; "
+                                    f"expected one of {sorted(m.MATERIAL_KINDS)}")
+        for what, t in (("reflectance", mat.reflectance_texture), ("transmittance", mat.transmittance_texture)):
+            if not -1 <= t < X:
+                raise SceneError(where, f"material {mat.name!r}: {what} refers to texture {t}, but there are {X}")
+        if not (math.isfinite(mat.scale) and mat.scale >= 0):
+            raise SceneError(where, f"material {mat.name!r}: scale {mat.scale}; expected a non-negative number")
+
+        def channel(rgb, tex, hi=1.0 if mat.kind == "diffusetransmission" else np.inf):
+            return (mat.scale,) * 3 if tex >= 0 else tuple(np.minimum(np.asarray(rgb, float) * mat.scale, hi))
+
+        rows.append((m.MATERIAL_KINDS[mat.kind], channel(mat.reflectance, mat.reflectance_texture),
+                     mat.reflectance_texture, mat.alpha, mat.eta, mat.k,
+                     channel(mat.transmittance, mat.transmittance_texture), mat.transmittance_texture))
+    kind, refl, tex, alpha, eta, k, trans, trans_tex = zip(*rows)
     fd = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), jnp.result_type(float))  # noqa: E731
+    transmissive = any(mat.kind == "diffusetransmission" for mat in raw.materials)
     return m.Materials(kind=jnp.asarray(kind, jnp.int32), reflectance=fd(refl), texture=jnp.asarray(tex, jnp.int32),
-                       alpha=fd(alpha), eta=fd(eta), k=fd(k), names=tuple(x.name for x in raw.materials))
+                       alpha=fd(alpha), eta=fd(eta), k=fd(k), names=tuple(x.name for x in raw.materials),
+                       transmittance=fd(trans) if transmissive else None,
+                       transmittance_texture=jnp.asarray(trans_tex, jnp.int32) if transmissive else None)
 
 
 def _textures(raw: RawScene) -> m.Textures:
@@ -114,9 +128,11 @@ def _textures(raw: RawScene) -> m.Textures:
     sizes = [img.shape[0] * img.shape[1] for img in imgs]
     offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32) if imgs else np.zeros(0, np.int32)
     texel = np.concatenate([img.reshape(-1, 3) for img in imgs]) if imgs else np.zeros((1, 3), np.float32)
+    nearest = [t.nearest for t in raw.textures]
     return m.Textures(texel=jnp.asarray(texel, jnp.result_type(float)), offset=jnp.asarray(offset),
                       width=jnp.asarray([img.shape[1] for img in imgs], jnp.int32),
-                      height=jnp.asarray([img.shape[0] for img in imgs], jnp.int32))
+                      height=jnp.asarray([img.shape[0] for img in imgs], jnp.int32),
+                      nearest=jnp.asarray(nearest, bool) if any(nearest) else None)
 
 
 def _shapes(raw: RawScene):

@@ -14,9 +14,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 # Material kinds (Materials.kind).
-DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC = 0, 1, 2, 3
+DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC, DIFFUSE_TRANSMISSION = 0, 1, 2, 3, 4
 MATERIAL_KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "coateddiffuse": COATED_DIFFUSE,
-                  "dielectric": DIELECTRIC}
+                  "dielectric": DIELECTRIC, "diffusetransmission": DIFFUSE_TRANSMISSION}
 
 # Light / analytic shape kinds (Lights.kind, Shapes.kind).
 TRIANGLE, SPHERE, DISK = 0, 1, 2
@@ -45,9 +45,12 @@ class Camera(eqx.Module):
 class Materials(eqx.Module):
     """Material table, one row per material (struct of arrays).
 
-    kind: one of DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC. reflectance (M, 3) is the diffuse
-    albedo (used when texture < 0). alpha (M, 2) is the GGX (alpha_u, alpha_v). eta, k (M, 3): the
-    conductor's complex IOR; eta[:, 0] is the coat's / dielectric's IOR.
+    kind: one of DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC, DIFFUSE_TRANSMISSION. reflectance
+    (M, 3) is the diffuse albedo, or the factor the texture's value is multiplied by where
+    texture >= 0. alpha (M, 2) is the GGX (alpha_u, alpha_v). eta, k (M, 3): the conductor's
+    complex IOR; eta[:, 0] is the coat's / dielectric's IOR. transmittance (M, 3) and
+    transmittance_texture (M,) likewise for DIFFUSE_TRANSMISSION's T; both None when no material
+    transmits (`transmissive`), so that such scenes compile no transmission code.
     """
 
     kind: Int[Array, " M"]
@@ -57,19 +60,27 @@ class Materials(eqx.Module):
     eta: Float[Array, "M 3"]
     k: Float[Array, "M 3"]
     names: tuple[str, ...] = eqx.field(static=True)
+    transmittance: Float[Array, "M 3"] | None = None
+    transmittance_texture: Int[Array, " M"] | None = None
+
+    @property
+    def transmissive(self) -> bool:
+        return self.transmittance is not None
 
 
 class Textures(eqx.Module):
     """All image textures packed in one flat texel array (static total size).
 
     texel (P, 3) linear RGB; offset (X,), width (X,), height (X,) locate texture x in it, row-major
-    with row 0 at v = 1 (image top). X may be 0.
+    with row 0 at v = 1 (image top). X may be 0. nearest (X,): look the texel up without
+    interpolation (a checkerboard is a 2 x 2 nearest texture); None when no texture is.
     """
 
     texel: Float[Array, "P 3"]
     offset: Int[Array, " X"]
     width: Int[Array, " X"]
     height: Int[Array, " X"]
+    nearest: Bool[Array, " X"] | None = None
 
 
 class Shapes(eqx.Module):

@@ -21,7 +21,8 @@ from jaxmcv.scene._pbrt_files import read_image, substitute_image
 from jaxmcv.scene._pbrt_lexer import Params
 from jaxmcv.scene._raw import RawMaterial, RawTexture
 
-MATERIALS = ("diffuse", "conductor", "coateddiffuse", "dielectric", "thindielectric", "interface")
+MATERIALS = ("diffuse", "conductor", "coateddiffuse", "dielectric", "thindielectric", "diffusetransmission",
+             "interface")
 INTERFACE = -2  # material index of pbrt's invisible "interface" material
 
 # RGB fits of pbrt-v4's named metal spectra (sRGB primaries), the values Tungsten/Mitsuba use.
@@ -156,7 +157,7 @@ class MaterialDirectives:
             raise SceneError(p.where, f"{owner} takes 1 name")
         n = p.values[0]
         m = re.fullmatch(r"metal-(\w+)-(eta|k)", n)
-        if m and m.group(1) in _METALS and kind == "ior":
+        if m and m.group(1) in _METALS and kind in ("ior", "extinction"):
             self.warn(p.where, f'{owner} "{n}" is approximated by its RGB fit')
             return _METALS[m.group(1)][0 if m.group(2) == "eta" else 1]
         if n == "stdillum-D65" and kind == "illuminant":
@@ -167,7 +168,7 @@ class MaterialDirectives:
             self.warn(p.where, f'{owner} "{n}" is read as eta 1.5 (dielectrics add no direct '
                                "light)")
             return (1.5, 1.5, 1.5)
-        known = ", ".join(f"metal-{k}-eta/k" for k in _METALS) if kind == "ior" else \
+        known = ", ".join(f"metal-{k}-eta/k" for k in _METALS) if kind in ("ior", "extinction") else \
             "stdillum-D65, stdillum-A" if kind == "illuminant" else "none"
         raise SceneError(p.where, f'{owner}: named spectrum or spectrum file "{n}" is not '
                                   f"supported; expected rgb values (named spectra known here: "
@@ -194,18 +195,17 @@ class MaterialDirectives:
             self.unused(ps)
             self.named_textures[name] = ("constant", spectral, value, where)
             return
+        if tclass in ("checkerboard", "scale", "mix"):
+            self.named_textures[name] = getattr(self, "texture_" + tclass)(ps, owner, spectral) + (where,)
+            self.unused(ps)
+            return
         if tclass != "imagemap":
             raise SceneError(where, f'{owner}: class "{tclass}" is not supported; expected '
-                                    "imagemap or constant")
+                                    "imagemap, checkerboard, scale, mix or constant")
         fname = ps.one("filename", "string", None)
         if not fname:
             raise SceneError(where, f'{owner}: needs "string filename"')
-        mapping = ps.one("mapping", "string", "uv")
-        if mapping != "uv":
-            raise SceneError(ps.at("mapping"), f'{owner}: mapping "{mapping}" is not '
-                                               'supported; expected "uv"')
-        uvmap = tuple(ps.one(n, "float", d) for n, d in
-                      (("uscale", 1.0), ("vscale", 1.0), ("udelta", 0.0), ("vdelta", 0.0)))
+        uvmap = self.uv_mapping(ps, owner)
         wrap = ps.one("wrap", "string", "repeat")
         if wrap != "repeat":
             self.warn(ps.at("wrap"), f'{owner}: wrap "{wrap}" is ignored (textures repeat)')
@@ -234,6 +234,95 @@ class MaterialDirectives:
             self.textures.append(RawTexture(image=img, source=str(full)))
             self.image_cache[key] = len(self.textures) - 1
         self.named_textures[name] = ("image", True, (self.image_cache[key], uvmap), where)
+
+    def uv_mapping(self, ps: Params, owner):
+        """(uscale, vscale, udelta, vdelta) of a texture's "uv" mapping (the only one supported)."""
+        mapping = ps.one("mapping", "string", "uv")
+        if mapping != "uv":
+            raise SceneError(ps.at("mapping"), f'{owner}: mapping "{mapping}" is not '
+                                               'supported; expected "uv"')
+        return tuple(ps.one(n, "float", d) for n, d in
+                     (("uscale", 1.0), ("vscale", 1.0), ("udelta", 0.0), ("vdelta", 0.0)))
+
+    def texture_operand(self, ps: Params, name, default, spectral):
+        """A texture's input: ("constant", rgb or float) or ("image", (index, uvmap)), from a value
+        or a named texture. Float inputs must be constant (float images have no pixels here)."""
+        p = ps.find(name, (("rgb", "spectrum", "blackbody") if spectral else ("float",)) + ("texture",))
+        if p is None:
+            return ("constant", default)
+        if p.type == "texture":
+            kind, _, value, _ = self.texture_ref(("texture", p.values[0], p.where), spectral)
+            if kind == "image" and value is None:
+                raise SceneError(p.where, f'{ps.owner}: "{name}" names a float image texture; '
+                                          "expected a float or a constant texture")
+            return (kind, value)
+        return ("constant", self.spectrum(ps, name, default, "texture") if spectral else
+                ps.one(name, "float", default))
+
+    def derived_image(self, images, fn, source, owner, where):
+        """("image", (index, uvmap)) of a new texture fn(*operands): each operand an RGB triple or
+        a float (constants), or an (index, uvmap) of an image texture. The image operands must all
+        be one texture, since only one uv mapping reaches a shape."""
+        refs = {v for k, v in images if k == "image"}
+        if len(refs) > 1:
+            raise SceneError(where, f"{owner}: combines two different image textures; expected at "
+                                    "most one image (the others constant)")
+        (index, uvmap), = refs
+        src = self.textures[index]
+        args = [np.asarray(src.image) if k == "image" else np.broadcast_to(np.asarray(v, np.float32), (3,))
+                for k, v in images]
+        img = np.maximum(np.asarray(fn(*args), np.float32), 0.0)
+        self.textures.append(RawTexture(image=img, source=source, nearest=src.nearest))
+        return ("image", True, (len(self.textures) - 1, uvmap))
+
+    def texture_checkerboard(self, ps: Params, owner, spectral):
+        """pbrt-v4's 2-D checkerboard: tex1 where ⌊s⌋ + ⌊t⌋ is even, tex2 where it is odd, at
+        (s, t) = (uscale u + udelta, vscale v + vdelta). Stored as a 2 x 2 nearest texture over
+        half that frequency, so it is exact (no filtering), as pbrt-v4 evaluates it unfiltered."""
+        dim = ps.one("dimension", "integer", 2)
+        if dim != 2:
+            raise SceneError(ps.at("dimension"), f"{owner}: dimension {dim} is not supported; "
+                                                 "expected 2")
+        su, sv, du, dv = self.uv_mapping(ps, owner)
+        ps.ignore("filter")
+        one, zero = ((1.0,) * 3, (0.0,) * 3) if spectral else (1.0, 0.0)
+        t1, t2 = (self.texture_operand(ps, n, d, spectral) for n, d in (("tex1", one), ("tex2", zero)))
+        if t1[0] != "constant" or t2[0] != "constant":
+            raise SceneError(ps.at("tex1") if t1[0] != "constant" else ps.at("tex2"),
+                             f"{owner}: textured tex1/tex2 are not supported; expected constants")
+        if not spectral:  # no float texture reaches a material here (module doc)
+            return ("image", False, None)
+        a, b = np.asarray(t1[1], np.float32), np.asarray(t2[1], np.float32)
+        # Row 0 is v' in [1/2, 1) (the image top): cell ⌊t⌋ odd; column 0 is ⌊s⌋ even.
+        self.textures.append(RawTexture(image=np.stack([np.stack([b, a]), np.stack([a, b])]),
+                                        source=owner, nearest=True))
+        return ("image", True, (len(self.textures) - 1, (su / 2, sv / 2, du / 2, dv / 2)))
+
+    def texture_scale(self, ps: Params, owner, spectral):
+        """pbrt-v4's "scale": tex · scale."""
+        one = (1.0,) * 3 if spectral else 1.0
+        tex = self.texture_operand(ps, "tex", one, spectral)
+        scale = self.texture_operand(ps, "scale", 1.0, False)
+        if tex[0] == "constant":
+            return ("constant", spectral, tuple(np.asarray(tex[1]) * scale[1]) if spectral else tex[1] * scale[1])
+        if not spectral:
+            return ("image", False, None)
+        return self.derived_image([tex, scale], lambda t, c: t * c[..., :1], owner, owner, ps.at("tex"))
+
+    def texture_mix(self, ps: Params, owner, spectral):
+        """pbrt-v4's "mix": (1 − amount) · tex1 + amount · tex2."""
+        one, zero = ((1.0,) * 3, (0.0,) * 3) if spectral else (1.0, 0.0)
+        t1, t2 = (self.texture_operand(ps, n, d, spectral) for n, d in (("tex1", zero), ("tex2", one)))
+        amount = self.texture_operand(ps, "amount", 0.5, False)
+        if t1[0] == "constant" and t2[0] == "constant":
+            a = amount[1]
+            value = tuple((1 - a) * np.asarray(t1[1]) + a * np.asarray(t2[1])) if spectral else \
+                (1 - a) * t1[1] + a * t2[1]
+            return ("constant", spectral, value)
+        if not spectral:
+            return ("image", False, None)
+        return self.derived_image([t1, t2, amount], lambda x, y, a: (1 - a[..., :1]) * x + a[..., :1] * y,
+                                  owner, owner, ps.at("tex1") or ps.at("tex2"))
 
     def texture_ref(self, ref, spectral):
         _, tname, where = ref
@@ -270,19 +359,19 @@ class MaterialDirectives:
             u, v = math.sqrt(u), math.sqrt(v)
         return (float(u), float(v))
 
-    def reflectance(self, ps: Params):
-        """(rgb, texture index, uv mapping) of a material's "reflectance"."""
-        r = self.spectrum(ps, "reflectance", (0.5, 0.5, 0.5), "albedo")
+    def reflectance(self, ps: Params, name="reflectance", default=(0.5, 0.5, 0.5)):
+        """(rgb, texture index, uv mapping) of a material's "reflectance" (or another albedo)."""
+        r = self.spectrum(ps, name, default, "albedo")
         if r[0] != "texture":
             return r, -1, None
         kind, _, value, _ = self.texture_ref(r, spectral=True)
         if kind == "constant":
             if not all(0 <= c <= 1 for c in value):
-                raise SceneError(r[2], f"{ps.owner}: reflectance texture value {value}; "
+                raise SceneError(r[2], f"{ps.owner}: {name} texture value {value}; "
                                        "expected values in [0, 1]")
             return tuple(value), -1, None
         index, uvmap = value
-        return (0.5, 0.5, 0.5), index, uvmap
+        return (1.0, 1.0, 1.0), index, uvmap
 
     def make_material(self, mtype, ps: Params, where, name=""):
         """A material directive → (index into materials or INTERFACE, uv mapping or None)."""
@@ -290,12 +379,27 @@ class MaterialDirectives:
             if ps.has(n):
                 raise SceneError(ps.at(n), f'{ps.owner}: "{n}" is not supported')
         uvmap, mat = None, None
+        if mtype == "diffusetransmission":
+            rgb, tex, uvmap = self.reflectance(ps, "reflectance", (0.25,) * 3)
+            trgb, ttex, tuvmap = self.reflectance(ps, "transmittance", (0.25,) * 3)
+            if uvmap is not None and tuvmap is not None and uvmap != tuvmap:
+                raise SceneError(ps.at("transmittance"), f"{ps.owner}: the reflectance and "
+                                 "transmittance textures have different uv mappings; expected one")
+            scale = self.float_param(ps, "scale", 1.0)
+            if not (math.isfinite(scale) and scale >= 0):
+                raise SceneError(ps.at("scale"), f"{ps.owner}: scale {scale}; expected a "
+                                                 "non-negative number")
+            mat = RawMaterial("diffusetransmission", name, reflectance=rgb, reflectance_texture=tex,
+                              transmittance=trgb, transmittance_texture=ttex, scale=float(scale))
+            uvmap = uvmap or tuvmap
         if mtype == "interface":
             self.unused(ps)
             return INTERFACE, None
         if mtype == "diffuse":
             rgb, tex, uvmap = self.reflectance(ps)
             mat = RawMaterial("diffuse", name, reflectance=rgb, reflectance_texture=tex)
+        elif mat is not None:
+            pass
         elif mtype == "conductor":
             alpha = self.roughness(ps)
             if ps.has("reflectance"):  # pbrt-v4's artist mode: eta = 1, k from the reflectance
@@ -308,7 +412,7 @@ class MaterialDirectives:
                 ps.ignore("eta", "k")
             else:
                 eta = self.spectrum(ps, "eta", None, "ior")
-                k = self.spectrum(ps, "k", None, "ior")
+                k = self.spectrum(ps, "k", None, "extinction")  # k = 0 is a dielectric-like metal
                 if eta is None or k is None:
                     self.warn(where, f"{ps.owner}: eta/k default to pbrt's copper (metal-Cu), "
                                      "approximated by its RGB fit")

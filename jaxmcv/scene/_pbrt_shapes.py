@@ -144,7 +144,8 @@ class ShapeDirectives:
                 self.warn(where, f'Shape "{kind}": area lights inside ObjectBegin are dropped '
                                  "(as in pbrt-v4)")
                 emission, two_sided = None, False
-        textured = material >= 0 and self.materials[material].reflectance_texture >= 0
+        textured = material >= 0 and max(self.materials[material].reflectance_texture,
+                                          self.materials[material].transmittance_texture) >= 0
         shape = getattr(self, "shape_" + kind)(ps, where, st.ctm, st.reverse, material, uvmap,
                                                emission, two_sided, textured)
         self.unused(ps)

@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-MaterialKind = Literal["diffuse", "conductor", "coateddiffuse", "dielectric"]
+MaterialKind = Literal["diffuse", "conductor", "coateddiffuse", "dielectric", "diffusetransmission"]
 F32_MAX = float(np.finfo(np.float32).max)  # ≈ 3.4e38: larger coordinates overflow on the device
 
 
@@ -35,10 +35,12 @@ def first_bad_vertex(P) -> int:
 
 @dataclasses.dataclass
 class RawTexture:
-    """An RGB image texture, linear values in [0, inf), shape (H, W, 3), row 0 at the top (v = 1)."""
+    """An RGB image texture, linear values in [0, inf), shape (H, W, 3), row 0 at the top (v = 1).
+    ``nearest``: looked up without interpolation (a checkerboard's 2 x 2 cells)."""
 
     image: np.ndarray
     source: str  # file the pixels came from, for messages
+    nearest: bool = False
 
 
 @dataclasses.dataclass
@@ -52,6 +54,12 @@ class RawMaterial:
       - "coateddiffuse": a dielectric coat of IOR ``eta`` and roughness ``alpha`` over a diffuse
         base of ``reflectance``/``reflectance_texture``.
       - "dielectric": glass; contributes no direct lighting (pbrt's direct-lighting integrator).
+      - "diffusetransmission": Lambertian reflection of ``reflectance`` on the side light comes
+        from and Lambertian transmission of ``transmittance`` (or ``transmittance_texture``) to
+        the other.
+
+    ``scale`` multiplies the reflectance and transmittance, textured or not (pbrt-v4's
+    diffusetransmission "scale"); the results are clamped to [0, 1].
     """
 
     kind: MaterialKind
@@ -62,6 +70,9 @@ class RawMaterial:
     eta: tuple[float, float, float] = (1.5, 1.5, 1.5)
     k: tuple[float, float, float] = (0.0, 0.0, 0.0)
     source: str = ""
+    transmittance: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    transmittance_texture: int = -1
+    scale: float = 1.0
 
 
 @dataclasses.dataclass
