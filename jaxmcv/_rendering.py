@@ -88,7 +88,7 @@ def check_render_args(scene: Scene, spp, tile, estimator=_UNCHECKED) -> None:
         raise RenderError(f"spp must be a positive integer, got {spp!r}")
     if tile is not None and (not _is_count(tile) or tile <= 0):
         raise RenderError(f"tile must be a positive integer number of pixels, got {tile!r}")
-    if scene.num_lights == 0:
+    if not scene.has_lights:
         raise RenderError(f"{scene.info.source}: the scene has no lights, so there is nothing to render "
                           "(direct illumination only)")
     if estimator is not _UNCHECKED:

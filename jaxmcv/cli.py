@@ -42,6 +42,7 @@ def scene_summary(scene) -> dict:
         "lights_by_kind": {"triangle": int(light_kinds[0]), "sphere": int(light_kinds[1]),
                            "disk": int(light_kinds[2])},
         "total_light_power": float(np.asarray(scene.lights.power).sum()),
+        "other_lights": _other_lights(scene),
         "materials": [{"name": n, "kind": kinds[int(k)]}
                       for n, k in zip(scene.materials.names, np.asarray(scene.materials.kind))],
         "bounds": {"min": list(scene.info.bounds[0]), "max": list(scene.info.bounds[1])},
@@ -53,6 +54,22 @@ def scene_summary(scene) -> dict:
     }
 
 
+def _other_lights(scene) -> dict:
+    """Counts of the lights outside the area-light table, by kind (jaxmcv.lights._infinite)."""
+    import numpy as np
+
+    ex = scene.extra_lights
+    if ex is None:
+        return {}
+    names = ("distant", "point", "spot")
+    kinds = np.bincount(np.asarray(ex.kind), minlength=3) if ex.num_delta else [0, 0, 0]
+    out = {n: int(c) for n, c in zip(names, kinds) if c}
+    if ex.environment is not None:
+        out["infinite"] = 1
+        out["infinite_resolution"] = ex.environment.resolution
+    return out
+
+
 def _print_summary(s: dict) -> None:
     print(f"scene      {s['name']}  ({s['source']})")
     print(f"triangles  {s['triangles']}" + (f"  + {s['analytic_shapes']} analytic shapes" if s["analytic_shapes"] else ""))
@@ -60,8 +77,13 @@ def _print_summary(s: dict) -> None:
         k = s["lights_by_kind"]
         print(f"lights     {s['lights']}  (triangles {k['triangle']}, spheres {k['sphere']}, disks {k['disk']}; "
               f"total power {s['total_light_power']:.4g})")
-    else:
+    elif not s["other_lights"]:
         print("lights     0  -- this scene has no lights: it loads, but rendering it is an error")
+    if s["other_lights"]:
+        o = dict(s["other_lights"])
+        res = o.pop("infinite_resolution", None)
+        print("lights     " + ", ".join(f"{n} {c}" for n, c in o.items()) + (f" (image {res}x{res})" if res else "")
+              + "  (MCV renders area lights only; use MC or RMC)")
     print(f"materials  {len(s['materials'])}  " + ", ".join(f"{m['name'] or '?'}:{m['kind']}" for m in s["materials"]))
     b = s["bounds"]
     print("bounds     min (" + ", ".join(f"{v:.4g}" for v in b["min"]) + ")  max ("
@@ -70,7 +92,9 @@ def _print_summary(s: dict) -> None:
     fmt = lambda v: "(" + ", ".join(f"{x:.4g}" for x in v) + ")"  # noqa: E731
     print(f"camera     eye {fmt(c['eye'])}  forward {fmt(c['forward'])}  up {fmt(c['up'])}  "
           f"fov {c['fov_deg']:.4g} deg  {c['resolution'][0]}x{c['resolution'][1]}")
-    for w in s["warnings"]:
+    from .scene._load import group_warnings
+
+    for w in group_warnings(s["warnings"]):
         print(f"warning    {w}")
 
 
@@ -290,7 +314,7 @@ def _load(args):
         camera = dict(args.look_at, **({"fov": args.fov} if args.fov else {}))
     elif getattr(args, "fov", None):
         raise SceneError("--fov", "--fov needs --look-at (it sets the camera of OBJ, PLY and glTF scenes)")
-    return load_scene(args.scene, camera=camera, tracer=args.tracer, **options)
+    return load_scene(args.scene, camera=camera, tracer=args.tracer, strict=args.strict, **options)
 
 
 def _outputs(out: str):
@@ -394,7 +418,9 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
 
     interrupt.check()   # a Ctrl-C Python dropped while importing: stop at each phase's end
     scene = _load(args)
-    for w in scene.info.warnings:
+    from .scene._load import group_warnings
+
+    for w in group_warnings(scene.info.warnings):
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
     interrupt.check()
     estimator = _prepared(make_estimator(args), scene, args)
@@ -476,6 +502,8 @@ def _add_scene_args(p, look_at: bool = True):
                                  "cornell-box, cornell-box:lights=1494, veach-mis, lit-plane:lights=1000")
     p.add_argument("--resolution", type=parse_resolution, help="override the resolution, WxH")
     p.add_argument("--tracer", choices=("jax", "embree"), default="jax")
+    p.add_argument("--strict", action="store_true",
+                   help="make every loader warning (approximated, ignored, dropped) an error")
     if look_at:
         p.add_argument("--look-at", type=parse_look_at, metavar="ex,ey,ez,tx,ty,tz,ux,uy,uz",
                        help="camera for OBJ, PLY and glTF scenes (right-handed look-at)")

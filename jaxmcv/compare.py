@@ -548,7 +548,7 @@ def compare(scene, estimators: dict, *, budgets=DEFAULT_BUDGETS, reps: int = DEF
         sc, scene_name = scene, scene.info.source
     else:
         sc, scene_name = load_scene(scene, **({"resolution": tuple(resolution)} if resolution else {})), str(scene)
-    if sc.num_lights == 0:
+    if not sc.has_lights:
         raise RenderError(f"{scene_name}: the scene has no lights")
     W, H = sc.resolution
     ests = {label: est.prepare(sc) for label, est in estimators.items()}
@@ -844,8 +844,10 @@ def run_cli(args) -> int:
 
         (out / "cache" / "xla").mkdir(parents=True, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", str(out / "cache" / "xla"))
+    from .scene._load import group_warnings
+
     scene = _load(args)
-    for w in scene.info.warnings:
+    for w in group_warnings(scene.info.warnings):
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
     estimators = {}
     for s in specs:

@@ -27,6 +27,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import bsdf as _bsdf
 from .geometry import occluded, offset_origin, spawn_ray_to, surface_point, trace
+from .lights._infinite import POINT, SPOT, environment_lookup, environment_sample, spot_falloff
 from .lights._points import emitted, sample_point
 from .sampling import BSDF_DIR, BSDF_LOBE, JITTER, LIGHT_POS
 from .scene._camera import generate_ray
@@ -92,6 +93,10 @@ def primary(scene: Scene, raster: Float[Array, "N 2"]) -> Surface:
     valid = hit.primitive >= 0
     ng, ns, wo, params, Le = jax.vmap(_shade_one, in_axes=(None, 0, 0, 0, 0, 0))(
         scene, d, hit.primitive, hit.barycentrics, hit.normal, hit.material)
+    env = None if scene.extra_lights is None else scene.extra_lights.environment
+    if env is not None:  # a camera ray that leaves the scene sees the infinite light
+        d_unit = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+        Le = jnp.where(valid[:, None], Le, jax.vmap(lambda w: environment_lookup(env, w)[0])(d_unit))
     return Surface(valid=valid, p=jnp.where(valid[:, None], p, 0.0), scale=scale, ng=ng, ns=ns, wo=wo,
                    params=params, Le=Le, primitive=hit.primitive)
 
@@ -138,7 +143,10 @@ def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: 
 
 
 class BSDFSample(eqx.Module):
-    """A BSDF-sampled ray's direct emission: f Le |cos| / pdf, the light it hit, and pdfs for MIS."""
+    """A BSDF-sampled ray's direct emission: f Le |cos| / pdf, the light it hit, and pdfs for MIS.
+    F holds an area light's emission only; ``F_env`` the infinite light's, where the ray left the
+    scene (zeros without one), ``pdf_env`` that light's pdf of the direction and ``pdf_bsdf_env``
+    the BSDF's (both 0 where the ray hit something)."""
 
     F: Float[Array, "N 3"]
     pdf_bsdf: Float[Array, " N"]
@@ -146,6 +154,9 @@ class BSDFSample(eqx.Module):
     y: Float[Array, "N 3"]
     dist2: Float[Array, " N"]
     cos_y: Float[Array, " N"]
+    F_env: Float[Array, "N 3"] | None = None
+    pdf_env: Float[Array, " N"] | None = None
+    pdf_bsdf_env: Float[Array, " N"] | None = None
 
 
 def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> BSDFSample:
@@ -164,13 +175,63 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> 
     hit = trace(scene, origin, wi)
     light = jnp.where(hit.primitive >= 0, scene.light_of[jnp.maximum(hit.primitive, 0)], -1)
     lc = jnp.maximum(light, 0)
-    Le = jax.vmap(emitted, in_axes=(None, 0, 0, 0))(scene.lights, lc, hit.normal, -wi)
+    Le = jax.vmap(emitted, in_axes=(None, 0, 0, 0))(scene.lights, lc, hit.normal, -wi) if scene.num_lights > 0 \
+        else jnp.zeros_like(wi)
     ok = surf.valid & (light >= 0) & (pdf > 0)
     F = jnp.where(ok[:, None], fcos * Le / jnp.maximum(pdf, 1e-30)[:, None], 0.0)
     y = origin + jnp.where(ok, hit.t, 0.0)[:, None] * wi
     dist2 = jnp.sum((y - surf.p) ** 2, axis=-1)
     cos_y = jnp.abs(jnp.sum(hit.normal * wi, axis=-1))
-    return BSDFSample(F=F, pdf_bsdf=jnp.where(ok, pdf, 0.0), light=light, y=y, dist2=dist2, cos_y=cos_y)
+    F_env = pdf_env = pdf_bsdf_env = None
+    env = None if scene.extra_lights is None else scene.extra_lights.environment
+    if env is not None:
+        Le_env, pdf_env = jax.vmap(lambda w: environment_lookup(env, w))(wi)
+        out = surf.valid & (hit.primitive < 0) & (pdf > 0)
+        F_env = jnp.where(out[:, None], fcos * Le_env / jnp.maximum(pdf, 1e-30)[:, None], 0.0)
+        pdf_env, pdf_bsdf_env = jnp.where(out, pdf_env, 0.0), jnp.where(out, pdf, 0.0)
+    return BSDFSample(F=F, pdf_bsdf=jnp.where(ok, pdf, 0.0), light=light, y=y, dist2=dist2, cos_y=cos_y,
+                      F_env=F_env, pdf_env=pdf_env, pdf_bsdf_env=pdf_bsdf_env)
+
+
+def extra_contribution(scene: Scene, surf: Surface, k: Int[Array, " N"], u: Float[Array, "N DIM"]) -> LightSample:
+    """F̂ of light k of `scene.extra_lights` (delta lights 0..D−1, then the infinite light) with one
+    shadow ray: f |cos| Le / pdf(ω) for the infinite light (ω from its texel distribution, u[LIGHT_POS]),
+    f |cos| L for a distant light, f |cos| I / r² (times the spot falloff) for a point or spot light.
+    pdf_w is the infinite light's pdf of ω, 0 for a delta light (no BSDF sample reaches one)."""
+    ex = scene.extra_lights
+    N, D = k.shape[0], ex.num_delta
+    zeros3 = jnp.zeros((N, 3), surf.p.dtype)
+    wi, value, finite, q = zeros3, zeros3, jnp.zeros(N, bool), surf.p
+    pdf_w = jnp.zeros(N, surf.p.dtype)
+    if D > 0:
+        kd = jnp.clip(k, 0, D - 1)
+        kind, L, p, w = ex.kind[kd], ex.L[kd], ex.p[kd], ex.w[kd]
+        finite = kind >= POINT
+        v = p - surf.p
+        d2 = jnp.maximum(jnp.sum(v * v, -1), 1e-30)
+        to_p = v * jax.lax.rsqrt(d2)[:, None]
+        fall = jnp.where(kind == SPOT, spot_falloff(ex.cos_start[kd], ex.cos_end[kd], -jnp.sum(to_p * w, -1)), 1.0)
+        wi = jnp.where(finite[:, None], to_p, w)
+        value = jnp.where(finite[:, None], L * (fall / d2)[:, None], L)
+        q = p
+    if ex.environment is not None:
+        w_e, pdf_e, Le_e = jax.vmap(environment_sample, in_axes=(None, 0))(ex.environment, u[:, LIGHT_POS])
+        is_env = k >= D
+        wi = jnp.where(is_env[:, None], w_e, wi)
+        value = jnp.where(is_env[:, None], Le_e / jnp.maximum(pdf_e, 1e-30)[:, None], value)
+        finite = finite & ~is_env
+        pdf_w = jnp.where(is_env, pdf_e, 0.0)
+    fcos = jax.vmap(_bsdf_cos)(surf.params, surf.ns, surf.ng, surf.wo, wi)
+    F = fcos * value
+    live = surf.valid & jnp.any(F > 0, axis=-1)
+    o_fin, d_fin, t_fin = spawn_ray_to(surf.p, surf.ng, q, None, surf.scale)
+    o_inf = offset_origin(surf.p, surf.ng, wi, surf.scale)
+    origin = jnp.where(finite[:, None], o_fin, o_inf)
+    direction = jnp.where(finite[:, None], d_fin, wi)
+    tmax = jnp.where(finite, t_fin, jnp.inf)
+    blocked = occluded(scene, origin, direction, tmax)
+    F = jnp.where((live & ~blocked)[:, None], F, 0.0)
+    return LightSample(F=F, pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi)
 
 
 def raster_positions(pixels: Int[Array, " N"], u: Float[Array, "N DIM"], width: int) -> Float[Array, "N 2"]:

@@ -13,6 +13,13 @@ from pathlib import Path
 # subprocesses inherit it.
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+# The suite is compile-bound (tiny images, many programs): LLVM's optimisation level 0 cuts its
+# compile time by a quarter to a third (measured on tests/test_rmc.py, test_progressive.py and
+# test_tune.py) and changes no result a test checks: the programs' semantics are their HLO, which
+# XLA optimises as before; the level only changes how well LLVM's machine code runs. Subprocesses
+# inherit it. A user's renders and the benchmarks compile at XLA's default level.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ["XLA_FLAGS"] + " --xla_backend_optimization_level=0").strip()
 
 # The CLI's persistent compilation cache (jaxmcv.compile_cache) goes to a folder of this test
 # session, not the user's ~/.cache (the CLI tests run main() in this process; subprocesses inherit it).

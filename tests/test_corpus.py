@@ -2,15 +2,16 @@
 at 4 spp with MC, RMC and MCV to finite images, with the lights its file defines.
 
 The light count is checked against the file's own text: each AreaLightSource block makes at least
-one light, and a scene whose file defines other lights (LightSource: infinite, distant, ...) is
-one jaxmcv does not model yet; such a scene must say so (a warning naming the light and "the
-scene has no lights"), and is an expected failure until issue 16's lights land. MISSING_FILES.txt
-lists the files of a scene too large to ship: each stand-in it names must be there.
+one area light, and each infinite, distant, point or spot LightSource one light of
+`Scene.extra_lights`. MCV has no clusters for those yet, so it must refuse such a scene, naming
+why. MISSING_FILES.txt lists the files of a scene too large to ship: each stand-in it names must be
+there, and a scene that needs a file listed as absent must be refused naming that file.
 """
 
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,11 +19,12 @@ import pytest
 
 import jaxmcv
 from conftest import SHARED_SCENES
+from jaxmcv.errors import RenderError, SceneError
 
 CORPUS = SHARED_SCENES / "corpus"
 SCENES = sorted(p.parent.parent.name for p in CORPUS.glob("*/pbrt-v4/scene-v4.pbrt")) if CORPUS.is_dir() else []
 ESTIMATORS = {"MC tree": jaxmcv.MC(light_sampler="tree"), "RMC": jaxmcv.RMC(), "MCV": jaxmcv.MCV()}
-UNMODELLED = ("infinite", "distant", "point", "spot", "goniometric", "projection")
+MODELLED = ("infinite", "distant", "point", "spot")
 
 
 def _file(name):
@@ -49,24 +51,29 @@ def test_corpus_scene_loads_and_renders(name):
         pytest.skip(f"{CORPUS} not found: the corpus lives in ../shared/scenes/corpus next to the clone; CI has it")
     path = _file(name)
     area_blocks, others = _lights_in_file(path.read_text(errors="replace"))
-    scene = jaxmcv.load_scene(path, resolution=(8, 8))
-    assert scene.num_lights >= area_blocks
-    warnings = "\n".join(scene.info.warnings)
     missing = CORPUS / name / "MISSING_FILES.txt"
-    for line in (missing.read_text().splitlines() if missing.exists() else []):
+    listed = missing.read_text().splitlines() if missing.exists() else []
+    for line in listed:
         if "stand-in" in line:  # "pbrt-v4/textures/x.tga (8x8 mid-grey stand-in; ...)": it is there
             assert (CORPUS / name / line.split(" (")[0].strip()).is_file(), line
-    for kind in others:
-        assert kind in UNMODELLED, kind
-        assert f'LightSource "{kind}" is not supported' in warnings, warnings
-    if scene.num_lights == 0:
-        assert "the scene has no lights" in warnings
-        pytest.xfail(f"{name} is lit only by {', '.join(sorted(set(others)))} lights, which jaxmcv does not "
-                     "model yet (issue 16)")
+    absent = [Path(line.split(" (")[0].strip()).name.removesuffix(".xz") for line in listed if "(absent)" in line]
+    needed = [a for a in absent if a in path.read_text(errors="replace")]
+    if needed:  # the scene names a file that is not shipped: refused, naming it
+        with pytest.raises(SceneError, match=re.escape(needed[0]) + " not found"):
+            jaxmcv.load_scene(path, resolution=(8, 8))
+        return
+    scene = jaxmcv.load_scene(path, resolution=(8, 8))
+    assert scene.num_lights >= area_blocks
+    assert all(kind in MODELLED for kind in others), others
+    extra = scene.extra_lights
+    assert (extra.count if extra is not None else 0) == len(others), (others, extra)
     for est_name, est in ESTIMATORS.items():
-        est = est.prepare(scene) if hasattr(est, "prepare") else est
-        with np.errstate(all="ignore"):
-            out = jaxmcv.render(scene, est, spp=4, key=jax.random.key(1))
+        if est_name == "MCV" and extra is not None:
+            with pytest.raises(RenderError, match="MCV models area lights only"):
+                est.prepare(scene)
+            continue
+        est = est.prepare(scene)
+        out = jaxmcv.render(scene, est, spp=4, key=jax.random.key(1))
         rgb = np.asarray(out.rgb)
         assert rgb.shape == (8, 8, 3) and np.all(np.isfinite(rgb)), (name, est_name)
         assert np.all(np.isfinite(np.asarray(out.variance))), (name, est_name)

@@ -573,6 +573,54 @@ def test_diffuse_transmission_and_conductor_k_zero(tmp_path):
     fails(tmp_path, world('Material "conductor" "rgb eta" [0.5 0.6 0.7] "rgb k" [0 -1 0]'), 3, "non-negative")
 
 
+def test_repeated_warnings_fold_and_strict_makes_them_errors(tmp_path, capsys):
+    from jaxmcv.cli import main
+    from jaxmcv.scene import load_scene
+    from jaxmcv.scene._load import group_warnings
+
+    tri = TRI + ' "normal S" [1 0 0 1 0 0 1 0 0]'
+    path = write(tmp_path, world('AreaLightSource "diffuse" "rgb L" [1 1 1]\n' + "\n".join([tri] * 3)))
+    scene = load_scene(path)
+    ws = [w for w in scene.info.warnings if 'tangents "S" are ignored' in w]
+    assert len(ws) == 3
+    folded = [w for w in group_warnings(scene.info.warnings) if "tangents" in w]
+    assert folded == [f'{ws[0]} (and 2 more places)'], folded
+    assert main(["info", str(path)]) == 0
+    assert capsys.readouterr().out.count("tangents") == 1
+    with pytest.raises(SceneError, match=r"scene.pbrt:4: .*tangents.*strict: every loader warning is an error; \d+ more warnings"):
+        load_scene(path, strict=True)
+    assert main(["info", str(path), "--strict"]) != 0
+    assert "strict" in capsys.readouterr().err
+
+
+def test_light_sources_infinite_distant_point_spot(tmp_path):
+    """pbrt-v4's LightSource parameters: the CTM moves point lights and turns directions; "scale",
+    "illuminance" (distant: L times it; infinite: the upper-hemisphere illuminance) and "power"
+    (point: I = Φ / 4π); an image must be square; goniometric is dropped with a warning."""
+    from jaxmcv.scene._pbrt_materials import upper_illuminance
+
+    raw = load(tmp_path, world('AttributeBegin\nTranslate 1 2 3\nLightSource "point" "rgb I" [1 2 3] "float scale" 2\nAttributeEnd\n'
+                               'LightSource "point" "float power" 100\n'
+                               'LightSource "distant" "point3 from" [0 0 0] "point3 to" [0 -1 0] "rgb L" [1 1 1] "float illuminance" 5\n'
+                               'LightSource "spot" "point3 from" [0 4 0] "point3 to" [0 0 0] "float coneangle" 30 "float conedelta" 10\n'
+                               'AttributeBegin\nRotate 90 1 0 0\nLightSource "infinite" "rgb L" [0.5 0.5 0.5] "float illuminance" 2\nAttributeEnd\n'
+                               'LightSource "goniometric"'))
+    p, q, d, spot, env = raw.lights
+    assert p.kind == "point" and p.p == pytest.approx((1, 2, 3)) and p.L == pytest.approx((2, 4, 6))
+    assert q.L == pytest.approx((100 / (4 * math.pi),) * 3)
+    assert d.kind == "distant" and np.allclose(np.asarray(d.w) / np.linalg.norm(d.w), [0, 1, 0]) and d.L == pytest.approx((5, 5, 5))
+    assert spot.kind == "spot" and spot.cos_end == pytest.approx(math.cos(math.radians(30)))
+    assert spot.cos_start == pytest.approx(math.cos(math.radians(20))) and np.allclose(np.asarray(spot.w) / 4, [0, -1, 0])
+    assert env.kind == "infinite" and env.image.shape == (1, 1, 3)
+    assert upper_illuminance(env.image) == pytest.approx(2.0, rel=1e-3)  # a constant sky: π L
+    np.testing.assert_allclose(env.to_world @ [0, 0, 1], [0, -1, 0], atol=1e-12)  # Rotate 90 about x
+    assert any('LightSource "goniometric" is not supported and is dropped' in w for w in raw.warnings)
+    png(tmp_path / "wide.png", [[[1, 2, 3], [4, 5, 6]]])
+    fails(tmp_path, world('LightSource "infinite" "string filename" "wide.png"'), 3, "2x1", "square")
+    fails(tmp_path, world('LightSource "infinite" "string filename" "sky.pfm"'), 3, "sky.pfm not found")
+    fails(tmp_path, world('LightSource "distant" "point3 from" [1 1 1] "point3 to" [1 1 1]'), 3, "coincide")
+
+
 # --------------------------------------------------------------------------------------------
 # Area lights
 # --------------------------------------------------------------------------------------------
@@ -639,8 +687,8 @@ Option "bool disablepixeljitter" true
 WorldBegin
 MakeNamedMedium "fog" "string type" "homogeneous"
 MediumInterface "fog" ""
-LightSource "infinite" "rgb L" [1 1 1]
-LightSource "distant"
+LightSource "projection"
+LightSource "goniometric"
 ''' + TRI)
     text = "\n".join(s.warnings)
     assert ('scene.pbrt:1: Integrator "path" is ignored (jaxmcv renders direct illumination only)'
@@ -648,8 +696,8 @@ LightSource "distant"
     for line, word in [(2, "Sampler"), (3, "PixelFilter"), (4, "Accelerator"), (5, "ColorSpace"),
                        (6, "Option"), (8, "MakeNamedMedium"), (9, "MediumInterface")]:
         assert f"scene.pbrt:{line}: {word}" in text
-    assert 'scene.pbrt:10: LightSource "infinite" is not supported and is dropped' in text
-    assert 'scene.pbrt:11: LightSource "distant" is not supported and is dropped' in text
+    assert 'scene.pbrt:10: LightSource "projection" is not supported and is dropped' in text
+    assert 'scene.pbrt:11: LightSource "goniometric" is not supported and is dropped' in text
     assert len(s.meshes) == 1
 
 

@@ -60,7 +60,8 @@ ESTIMATORS = {"MC tree MIS": jaxmcv.MC(light_sampler="tree", mis="balance"), "RM
 def test_diffuse_transmission_plane_matches_lambert(below):
     scene, quad = _scene(below)
     truth = _truth(scene, quad, T if below else R)
-    for i, (name, est) in enumerate(ESTIMATORS.items()):
+    # Reflection is every BSDF's path; transmission, new, takes each estimator.
+    for i, (name, est) in enumerate(ESTIMATORS.items() if below else list(ESTIMATORS.items())[:1]):
         got = render(scene, est, spp=256, key=jax.random.key(20 + i))
         assert_matches(got, truth, f"{name}, light {'below' if below else 'above'}")
 

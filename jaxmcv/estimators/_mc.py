@@ -14,9 +14,9 @@ import jax
 import jax.numpy as jnp
 
 from .. import bsdf as _bsdf
-from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
+from ..integrand import bsdf_contribution, extra_contribution, light_contribution, primary, raster_positions
 from ..lights._select import SELECTORS, select, selection_pmf
-from ..sampling import LIGHT_CHOICE, SAMPLERS
+from ..sampling import LIGHT_CHOICE, SAMPLERS, one_minus_epsilon
 from ._base import Estimator
 from ._moments import moments_init, moments_update
 
@@ -81,24 +81,54 @@ class MC(Estimator):
             raise ValueError(f"mis={self.mis!r}; expected one of {', '.join(MIS_MODES)}")
 
     def sample_values(self, scene, pixels, u):
-        """Per-sample estimates (P*S, 3) of the pixel radiance, pixels (P,), u (P, S, DIM)."""
+        """Per-sample estimates (P*S, 3) of the pixel radiance, pixels (P,), u (P, S, DIM).
+
+        With `scene.extra_lights`, u[LIGHT_CHOICE] < p_extra picks one of them uniformly, and the
+        rest of its range (rescaled to [0, 1)) the area light, as before."""
         P, S, D = u.shape
         u = u.reshape(P * S, D)
         pix = jnp.repeat(pixels, S)
         surf = primary(scene, raster_positions(pix, u, scene.resolution[0]))
-        sel = jax.vmap(lambda p, n, uc: select(scene, self.light_sampler, p, n, uc))
-        light, pmf = sel(surf.p, surf.ns, u[:, LIGHT_CHOICE])
-        ls = light_contribution(scene, surf, light, u)
-        inv_pmf = jnp.where(pmf > 0, 1.0 / jnp.where(pmf > 0, pmf, 1.0), 0.0)
-        value = surf.Le + ls.F * inv_pmf[:, None]
+        ex = scene.extra_lights
+        uc = u[:, LIGHT_CHOICE]
+        p_area = jnp.ones_like(uc)
+        if ex is not None:
+            pe = ex.p_extra
+            extra = uc < pe
+            k = jnp.clip(jnp.floor(uc / pe * ex.count).astype(jnp.int32), 0, ex.count - 1)
+            xs = extra_contribution(scene, surf, k, u)
+            pmf_x = pe / ex.count
+            uc = jnp.clip((uc - pe) / jnp.where(pe < 1, 1 - pe, 1.0), 0.0, one_minus_epsilon(uc.dtype))
+            p_area = p_area * (1 - pe)
+        value = surf.Le
+        if scene.num_lights > 0:
+            sel = jax.vmap(lambda p, n, uc: select(scene, self.light_sampler, p, n, uc))
+            light, pmf = sel(surf.p, surf.ns, uc)
+            pmf = pmf * p_area
+            ls = light_contribution(scene, surf, light, u)
+            inv_pmf = jnp.where(pmf > 0, 1.0 / jnp.where(pmf > 0, pmf, 1.0), 0.0)
+            if ex is not None:
+                inv_pmf = jnp.where(extra, 0.0, inv_pmf)
         if self.mis == "none":
+            if scene.num_lights > 0:
+                value = value + ls.F * inv_pmf[:, None]
+            if ex is not None:
+                value = value + jnp.where(extra[:, None], xs.F / pmf_x, 0.0)
             return value
-        w_light = mis_weight(pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
         bs = bsdf_contribution(scene, surf, u)
-        lc = jnp.maximum(bs.light, 0)
-        pmf_hit = jax.vmap(lambda p, n, l: selection_pmf(scene, self.light_sampler, p, n, l))(surf.p, surf.ns, lc)
-        w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, pmf_hit), self.mis)
-        return surf.Le + ls.F * (inv_pmf * w_light)[:, None] + bs.F * w_bsdf[:, None]
+        if scene.num_lights > 0:
+            w_light = mis_weight(pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
+            lc = jnp.maximum(bs.light, 0)
+            pmf_hit = jax.vmap(lambda p, n, l: selection_pmf(scene, self.light_sampler, p, n, l))(surf.p, surf.ns, lc)
+            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, pmf_hit * p_area), self.mis)
+            value = value + ls.F * (inv_pmf * w_light)[:, None] + bs.F * w_bsdf[:, None]
+        if ex is not None:
+            # a delta light (pdf_w 0) takes weight 1; the infinite light is weighed against BSDF sampling
+            w_x = jnp.where(xs.pdf_w > 0, mis_weight(pmf_x * xs.pdf_w, bsdf_pdf_towards(surf, xs.wi), self.mis), 1.0)
+            value = value + jnp.where(extra[:, None], xs.F * (w_x / pmf_x)[:, None], 0.0)
+            if bs.F_env is not None:
+                value = value + bs.F_env * mis_weight(bs.pdf_bsdf_env, pmf_x * bs.pdf_env, self.mis)[:, None]
+        return value
 
     def init(self, scene, pixels):
         """State: the `Moments` of each pixel's sample values (P,)."""

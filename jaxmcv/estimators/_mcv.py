@@ -423,6 +423,7 @@ class MCV(Estimator):
         (the cap's merge makes coarser clusters, each expecting the samples its fit needs), and a
         scene of the per-light regime whose N lights exceed it moves to the light-tree regime
         (``per_light_max`` = 0) with that cap."""
+        self._check_lights(scene)
         budget = None if spp is None else self.budget_clusters(int(spp))
         est = self
         if budget is not None and self.per_light(scene) and scene.num_lights > budget and self.max_clusters is None:
@@ -460,9 +461,18 @@ class MCV(Estimator):
                     f"clusters per pixel were fitted, the rest are estimated by their plain mean; {fix}"]
         return []
 
+    @staticmethod
+    def _check_lights(scene) -> None:
+        if scene.extra_lights is not None:
+            raise RenderError(f"{scene.info.source}: MCV models area lights only; this scene also has "
+                              f"{scene.extra_lights.count} infinite, distant, point or spot lights (not yet "
+                              "clusters of their own); render it with MC or RMC")
+
     def check(self, scene) -> None:
         """Refuse a render of another scene or resolution than the one `prepare` sized the cluster
-        cap for: its pixels could need more clusters and would merge them."""
+        cap for: its pixels could need more clusters and would merge them. Refuse lights beyond the
+        area lights (infinite, distant, point, spot): MCV has no clusters for them yet."""
+        self._check_lights(scene)
         if self.prepared_for is not None and self.prepared_for != _identity(scene):
             (W0, H0), N0, src0 = self.prepared_for
             W, H = scene.resolution

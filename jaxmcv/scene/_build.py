@@ -135,6 +135,47 @@ def _textures(raw: RawScene) -> m.Textures:
                       nearest=jnp.asarray(nearest, bool) if any(nearest) else None)
 
 
+def _extra_lights(raw: RawScene, has_area: bool):
+    """The scene's non-shape lights as `ExtraLights`, or None (jaxmcv.lights._infinite)."""
+    if not raw.lights:
+        return None
+    from ..lights._infinite import DISTANT, POINT, SPOT, ExtraLights, build_environment
+
+    fd = jnp.result_type(float)
+    kinds = {"distant": DISTANT, "point": POINT, "spot": SPOT}
+    envs = [x for x in raw.lights if x.kind == "infinite"]
+    delta = [x for x in raw.lights if x.kind != "infinite"]
+    if len(envs) > 1:
+        raise SceneError(envs[1].source or raw.source, f"{len(envs)} infinite lights; jaxmcv models at most one "
+                                                       "(merge them into one image)")
+    for x in raw.lights:
+        if x.kind != "infinite" and x.kind not in kinds:
+            raise SceneError(x.source or raw.source, f"light kind {x.kind!r}; expected infinite, distant, point or spot")
+        vals = np.asarray(x.L if x.kind != "infinite" else x.image, float)
+        if not (np.all(np.isfinite(vals)) and np.all(vals >= 0)):
+            raise SceneError(x.source or raw.source, f"{x.kind} light: radiance must be finite and non-negative")
+    env = None
+    if envs:
+        e = envs[0]
+        img = np.asarray(e.image, float)
+        if img.ndim != 3 or img.shape[0] != img.shape[1] or img.shape[2] != 3:
+            raise SceneError(e.source or raw.source, f"infinite light image of shape {img.shape}; expected a square "
+                                                     "(R, R, 3) image in the equal-area mapping")
+        if img.max() > 0:
+            env = build_environment(img, np.eye(3) if e.to_world is None else e.to_world, fd)
+    if env is None and not delta:
+        return None
+    D = len(delta)
+    count = D + (env is not None)
+    arr = lambda rows, shape: jnp.asarray(np.asarray(rows, float).reshape(shape), fd)  # noqa: E731
+    unit = lambda v: np.asarray(v, float) / max(np.linalg.norm(v), 1e-30)  # noqa: E731
+    return ExtraLights(kind=jnp.asarray([kinds[x.kind] for x in delta], jnp.int32).reshape(D),
+                       L=arr([x.L for x in delta], (D, 3)), p=arr([x.p for x in delta], (D, 3)),
+                       w=arr([unit(x.w) for x in delta], (D, 3)),
+                       cos_start=arr([x.cos_start for x in delta], (D,)), cos_end=arr([x.cos_end for x in delta], (D,)),
+                       p_extra=jnp.asarray(count / (count + 1) if has_area else 1.0, fd), environment=env)
+
+
 def _shapes(raw: RawScene):
     """Analytic shapes -> (Shapes, emission (A, 3), two_sided (A,), bounds lo/hi (A, 3))."""
     kind, center, normal, radius, material, L, two = [], [], [], [], [], [], []
@@ -321,7 +362,8 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     shapes, lo_s, hi_s = shape_data[0], shape_data[7], shape_data[8]
     lights, light_of = _lights(tri, L_tri, two_tri, shape_data)
     _check_radiance_range(np.asarray(lights.L), raw.source)
-    if lights.area.shape[0] == 0:
+    extra = _extra_lights(raw, lights.area.shape[0] > 0)
+    if lights.area.shape[0] == 0 and extra is None:
         n = dropped_emitters
         why = f" (dropped {n} zero-area emitter{'s' * (n != 1)})" if n else ""
         warnings.append(f"{raw.source}: the scene has no lights{why}; it loads, but rendering it is an error")
@@ -353,5 +395,5 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
                         tan_half_fov=jnp.asarray(math.tan(math.radians(cam.fov) / 2), fd),
                         resolution=tuple(cam.resolution)),
         bvh=build_bvh(tri32), tracer=tracer, info=info,
-        power_table=power_table(lights.power) if lights.area.shape[0] else None,
+        power_table=power_table(lights.power) if lights.area.shape[0] else None, extra_lights=extra,
         light_tree=build_light_tree(lights) if lights.area.shape[0] else None)

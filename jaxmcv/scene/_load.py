@@ -54,7 +54,29 @@ def load_raw(spec, **options):
     return load_builtin(name, **{**spec_options, **options})
 
 
-def load_scene(spec, *, camera=None, tracer: str = "jax", **options) -> Scene:
+def group_warnings(warnings) -> list[str]:
+    """The loader's warnings with repeats folded: the same message at several places of a file (the
+    "file:line: " prefix aside) is one line, naming how many more places there are."""
+    groups: dict[str, list[str]] = {}
+    for w in warnings:
+        head, _, msg = _split_where(str(w))
+        groups.setdefault(msg, []).append(head)
+    out = []
+    for msg, places in groups.items():
+        first = f"{places[0]}: {msg}" if places[0] else msg
+        out.append(first if len(places) == 1 else f"{first} (and {len(places) - 1} more places)")
+    return out
+
+
+def _split_where(w: str) -> tuple[str, str, str]:
+    """("file:line", ": ", message) of a warning that starts with a file:line, else ("", "", w)."""
+    head, sep, msg = w.partition(": ")
+    if sep and head.rpartition(":")[2].isdigit():
+        return head, sep, msg
+    return "", "", w
+
+
+def load_scene(spec, *, camera=None, tracer: str = "jax", strict: bool = False, **options) -> Scene:
     """Load a scene file or built-in and build the device `Scene`.
 
     Args:
@@ -65,9 +87,17 @@ def load_scene(spec, *, camera=None, tracer: str = "jax", **options) -> Scene:
       tracer: "jax" (default) or "embree" (needs `pip install 'jaxmcv[embree]'`).
       resolution: (W, H) override, accepted for every spec; other options go to the loader (an
         unknown one is a SceneError listing those accepted).
+      strict: every loader warning (something approximated, ignored or dropped: see the README's
+        scene policy) is an error instead.
 
     Raises SceneError (a ValueError) naming the file and line, or the option, on bad input.
     """
     resolution = options.get("resolution")
     raw = load_raw(spec, **options)
-    return build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)
+    scene = build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)
+    if strict and scene.info.warnings:
+        where, _, msg = _split_where(scene.info.warnings[0])
+        more = len(scene.info.warnings) - 1
+        raise SceneError(where or str(spec), f"{msg} (strict: every loader warning is an error"
+                                             + (f"; {more} more warnings" if more else "") + ")")
+    return scene

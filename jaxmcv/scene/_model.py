@@ -130,7 +130,9 @@ class Scene(eqx.Module):
     the file gave none); uvs (T, 3, 2); material (T,). ``light_of`` (T + A,) maps a primitive to its
     light index, -1 for none. ``bvh`` is the flattened BVH over the triangles (jaxmcv.geometry);
     ``power_table`` and ``light_tree`` drive power and light-tree selection (jaxmcv.lights).
-    ``tracer`` ("jax" or "embree") and ``info`` (name, warnings, bounds) are static.
+    ``extra_lights``: infinite, distant, point and spot lights (outside the light table, sampled
+    beside it), or None. ``tracer`` ("jax" or "embree") and ``info`` (name, warnings, bounds) are
+    static.
     """
 
     vertices: Float[Array, "T 3 3"]
@@ -146,6 +148,7 @@ class Scene(eqx.Module):
     bvh: eqx.Module
     power_table: eqx.Module | None = None  # jaxmcv.lights.PowerTable; None without lights
     light_tree: eqx.Module | None = None  # jaxmcv.lights.LightTree; None without lights
+    extra_lights: eqx.Module | None = None  # jaxmcv.lights._infinite.ExtraLights; None without
     tracer: str = eqx.field(static=True, default="jax")
     info: "SceneInfo" = eqx.field(static=True, default=None)
 
@@ -160,6 +163,11 @@ class Scene(eqx.Module):
     @property
     def num_lights(self) -> int:
         return self.lights.area.shape[0]
+
+    @property
+    def has_lights(self) -> bool:
+        """Area lights or any other light: something to render."""
+        return self.num_lights > 0 or self.extra_lights is not None
 
     @property
     def num_materials(self) -> int:

@@ -98,6 +98,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         self.film = ((1280, 720), None)
         self.default_material = None
         self.objects, self.object_def = {}, None  # ObjectBegin name -> shapes in world space
+        self.lights = []  # RawLight: infinite, distant, point, spot
         self.include_stack = []
         self.directives = 0
 
@@ -388,7 +389,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         name = folder.parent.name if folder.name.lower() in _GENERIC_FOLDERS else folder.name
         return RawScene(meshes=self.meshes, materials=self.materials, camera=camera,
                         spheres=self.spheres, disks=self.disks, textures=self.textures,
-                        warnings=self.warnings, name=name, source=str(self.path))
+                        warnings=self.warnings, name=name, source=str(self.path), lights=self.lights)
 
 
 # ============================================================================================

@@ -19,7 +19,7 @@ import numpy as np
 from jaxmcv.errors import SceneError
 from jaxmcv.scene._pbrt_files import read_image, substitute_image
 from jaxmcv.scene._pbrt_lexer import Params
-from jaxmcv.scene._raw import RawMaterial, RawTexture
+from jaxmcv.scene._raw import RawLight, RawMaterial, RawTexture
 
 MATERIALS = ("diffuse", "conductor", "coateddiffuse", "dielectric", "thindielectric", "diffusetransmission",
              "interface")
@@ -32,6 +32,22 @@ _METALS = {
     "Ag": ((0.155265, 0.116723, 0.138342), (4.828350, 3.122250, 2.146960)),
     "Al": ((1.657460, 0.880369, 0.521229), (9.223869, 6.269523, 4.837001)),
 }
+
+def upper_illuminance(img: np.ndarray, sub: int = 0) -> float:
+    """∫ Y(L(ω)) max(cos θ, 0) dω over an equal-area square image (R, R, 3) (θ from the light's
+    +z), by sub x sub points per texel (default: 4, 1 from R = 256 on), each of solid angle
+    4π / (R sub)²."""
+    from jaxmcv.lights._infinite import square_to_sphere
+
+    R = img.shape[0]
+    sub = sub or (4 if R < 256 else 1)
+    g = (np.arange(R * sub) + 0.5) / (R * sub)
+    x, y = np.meshgrid(g, g)
+    z = np.asarray(square_to_sphere(x.ravel(), y.ravel()))[2].reshape(R * sub, R * sub)
+    Y = img @ np.array([0.2126, 0.7152, 0.0722])
+    Yt = np.repeat(np.repeat(Y, sub, 0), sub, 1)
+    return float(np.sum(Yt * np.maximum(z, 0)) * 4 * math.pi / (R * sub) ** 2)
+
 
 # ============================================================================================
 # Colour: spectra the subset can turn into RGB
@@ -80,11 +96,77 @@ class MaterialDirectives:
     # -- lights ----------------------------------------------------------------------------
 
     def d_LightSource(self, lex, tok, where):
+        """infinite, distant, point and spot lights (`RawLight`); goniometric and projection are
+        dropped with a warning."""
         kind = self.string_arg(lex, tok, "a quoted light type")
-        self.params(lex, f'LightSource "{kind}"', "light")
+        owner = f'LightSource "{kind}"'
+        ps = self.params(lex, owner, "light")
         self.need_world("LightSource", where)
-        self.warn(where, f'LightSource "{kind}" is not supported and is dropped (jaxmcv renders '
-                         "area lights only)")
+        if kind not in ("infinite", "distant", "point", "spot"):
+            self.warn(where, f"{owner} is not supported and is dropped (jaxmcv renders infinite, "
+                             "distant, point, spot and area lights)")
+            return
+        ctm = self.state.ctm
+        scale = ps.one("scale", "float", 1.0)
+        if not (math.isfinite(scale) and scale >= 0):
+            raise SceneError(ps.at("scale"), f"{owner}: scale {scale}; expected a non-negative number")
+        point = lambda name, d: (ctm @ np.append(np.asarray(ps.array(name, "point3", 3)[0] if ps.has(name)  # noqa: E731
+                                                            else d, float), 1.0))[:3]
+        if kind == "infinite":
+            light = self.infinite_light(ps, owner, where, ctm, scale)
+        else:
+            key = "L" if kind == "distant" else "I"
+            rgb = np.asarray(self.spectrum(ps, key, (1.0, 1.0, 1.0), "illuminant"), float) * scale
+            if kind == "distant":
+                frm, to = point("from", (0, 0, 0)), point("to", (0, 0, 1))
+                if (E := ps.one("illuminance", "float", -1.0)) > 0:
+                    rgb = rgb * E
+                light = RawLight("distant", L=tuple(rgb), w=tuple(frm - to))
+            else:
+                frm = point("from", (0, 0, 0))
+                cos_s = cos_e = 1.0
+                w = (0.0, 0.0, 1.0)
+                if kind == "spot":
+                    to = point("to", (0, 0, 1))
+                    w = tuple(to - frm)
+                    cone, delta = ps.one("coneangle", "float", 30.0), ps.one("conedelta", "float", 5.0)
+                    cos_e, cos_s = math.cos(math.radians(cone)), math.cos(math.radians(cone - delta))
+                if (phi := ps.one("power", "float", -1.0)) > 0:  # pbrt-v4: I from the total power
+                    k_e = 4 * math.pi if kind == "point" else 2 * math.pi * ((1 - cos_s) + (cos_s - cos_e) / 2)
+                    rgb = rgb * phi / k_e
+                light = RawLight(kind, L=tuple(rgb), p=tuple(frm), w=w, cos_start=cos_s, cos_end=cos_e)
+            if not np.linalg.norm(np.asarray(light.w)) > 0:
+                raise SceneError(where, f'{owner}: "from" and "to" coincide; expected a direction')
+        self.unused(ps)
+        light.source = where
+        self.lights.append(light)
+
+    def infinite_light(self, ps: Params, owner, where, ctm, scale):
+        """A constant ("L") or image ("filename", pbrt-v4's equal-area square) infinite light;
+        "illuminance" rescales it to that illuminance on a surface facing the light's +z."""
+        fname = ps.one("filename", "string", None)
+        if ps.has("portal"):
+            self.warn(ps.at("portal"), f'{owner}: "portal" is ignored (the light is sampled whole)')
+            ps.ignore("portal")
+        if fname is not None:
+            if ps.has("L"):
+                raise SceneError(ps.at("L"), f'{owner}: give "L" or "filename", not both')
+            full, shown = self.resolve(fname, ps.at("filename"), "image file")
+            if not full.is_file():
+                raise SceneError(ps.at("filename"), f"{owner}: image file {shown} not found")
+            img = read_image(full, "sRGB", ps.at("filename")).astype(np.float64)
+            if img.shape[0] != img.shape[1]:
+                raise SceneError(ps.at("filename"), f"{owner}: image {shown} is {img.shape[1]}x{img.shape[0]}; "
+                                                    "expected a square image (pbrt-v4's equal-area mapping)")
+        else:
+            img = np.asarray(self.spectrum(ps, "L", (1.0, 1.0, 1.0), "illuminant"), float).reshape(1, 1, 3)
+        img = img * scale
+        if (E := ps.one("illuminance", "float", -1.0)) > 0:
+            have = upper_illuminance(img)
+            if have > 0:
+                img = img * (E / have)
+        u, _, vt = np.linalg.svd(ctm[:3, :3])
+        return RawLight("infinite", image=img, to_world=u @ vt)
 
     def d_AreaLightSource(self, lex, tok, where):
         kind = self.string_arg(lex, tok, "a quoted area light type")

@@ -136,6 +136,28 @@ class RawCamera:
 
 
 @dataclasses.dataclass
+class RawLight:
+    """A light that is not an emissive shape (jaxmcv.lights._infinite).
+
+    kind "distant": radiance ``L`` arriving from the unit direction ``w``; "point": intensity
+    ``L`` (W sr⁻¹ per channel) at ``p``; "spot": a point light with axis ``w`` and pbrt-v4's
+    falloff between ``cos_end`` (0) and ``cos_start`` (1); "infinite": ``image`` (R, R, 3) in
+    pbrt-v4's equal-area square mapping (a constant light is a 1 x 1 image) in the frame
+    ``to_world`` (3, 3).
+    """
+
+    kind: Literal["distant", "point", "spot", "infinite"]
+    L: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    p: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    w: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    cos_start: float = 1.0
+    cos_end: float = 1.0
+    image: np.ndarray | None = None
+    to_world: np.ndarray | None = None
+    source: str = ""
+
+
+@dataclasses.dataclass
 class RawScene:
     meshes: list[RawMesh]
     materials: list[RawMaterial]
@@ -146,6 +168,7 @@ class RawScene:
     warnings: list[str] = dataclasses.field(default_factory=list)
     name: str = ""
     source: str = ""  # the file or built-in spec it came from
+    lights: list[RawLight] = dataclasses.field(default_factory=list)
 
 
 def look_at(eye, target, up) -> np.ndarray:
