@@ -123,9 +123,11 @@ def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, "
     return Batch(u=u, t=t.astype(u.dtype), index=index, valid=valid)
 
 
-@_xla.jit(static_argnames=("spp", "tile"))
-def _render(scene: Scene, estimator, key, spp: int, tile: int) -> Estimate:
-    estimator = estimator.guarded()  # traced parameters: checked when the program runs
+@_xla.jit(static_argnames=("spp", "tile", "guard"))
+def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = True) -> Estimate:
+    # Traced parameters are checked when the program runs; concrete ones were checked on the host
+    # (`Estimator.needs_guard`), and the program then holds no host callback.
+    estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
     seed = stream_seed(key)
     index = jnp.arange(spp, dtype=jnp.int32)
@@ -178,7 +180,7 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
     warn_fits(scene, estimator, spp)
-    est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H))
+    est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard())
     warn_fits(scene, estimator, spp, est.stats)
     return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
 
@@ -194,7 +196,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     warn_fits(scene, estimator, spp)
     t0 = time.perf_counter()
     scene = _for_jit(scene)
-    compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile).compile()
+    compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile, estimator.needs_guard()).compile()
     seconds = time.perf_counter() - t0
 
     def run(key):

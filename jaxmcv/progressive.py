@@ -86,14 +86,14 @@ def _gb(b: float) -> str:
     return f"{b / 1e9:.3g} GB"
 
 
-def _init_image(scene, estimator, tile: int):
-    estimator = estimator.guarded()
+def _init_image(scene, estimator, tile: int, guard: bool = True):
+    estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
     return jax.lax.map(lambda pix: estimator.init(scene, pix), tile_pixels(num, tile))
 
 
-def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int):
-    estimator = estimator.guarded()
+def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int, guard: bool = True):
+    estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
     index = start + jnp.arange(spp, dtype=jnp.int32)
     valid = index < total
@@ -105,8 +105,8 @@ def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int
     return jax.lax.map(one_tile, (tile_pixels(num, tile), state))
 
 
-def _finalize_image(scene, estimator, state, tile: int):
-    estimator = estimator.guarded()
+def _finalize_image(scene, estimator, state, tile: int, guard: bool = True):
+    estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
     rgb, var, stats = jax.lax.map(lambda x: estimator.finalize(scene, x[1], x[0]), (tile_pixels(num, tile), state))
     img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
@@ -134,13 +134,15 @@ class Passes:
                 f"({self.state_bytes // (W * H)} B per pixel), more than {MEMORY_SHARE:.0%} of this machine's "
                 f"{_gb(machine_memory())}: lower the resolution (or for MCV max_clusters or the order)")
         t0 = time.perf_counter()
-        self._init = _xla.jit(_init_image, static_argnames=("tile",)).lower(self.scene, estimator, tile).compile()
+        guard = estimator.needs_guard()  # concrete parameters were checked by check_render_args
+        self._init = _xla.jit(_init_image, static_argnames=("tile", "guard")).lower(
+            self.scene, estimator, tile, guard).compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile"), donate_argnums=(2,)).lower(
-            self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile).compile()
-        self._final = _xla.jit(_finalize_image, static_argnames=("tile",)).lower(
-            self.scene, estimator, shape, tile).compile()
+        self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard"), donate_argnums=(2,)).lower(
+            self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile, guard).compile()
+        self._final = _xla.jit(_finalize_image, static_argnames=("tile", "guard")).lower(
+            self.scene, estimator, shape, tile, guard).compile()
         self.compile_seconds = time.perf_counter() - t0
         self.shape = shape
         # the pass's working set beside the state (XLA's temporaries; 0 where the backend gives none)

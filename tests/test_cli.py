@@ -215,8 +215,10 @@ def test_render_mcv_order_auto_runs_the_pilot(capsys, tmp_path):
 @pytest.mark.slow
 def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
     """A fresh process (JAX reads the cache setting at its first compile): --compile-cache DIR
-    fills DIR; --no-compile-cache leaves its folder empty. (How much a warm cache saves is measured
-    in benchmarks, not asserted here.)"""
+    fills DIR, MCV's pass program included (JAX skips programs with host callbacks; MCV's
+    parameter checks are host-side when its parameters are concrete, `Estimator.needs_guard`);
+    --no-compile-cache leaves its folder empty. (How much a warm cache saves is measured in
+    benchmarks, not asserted here.)"""
     import os
     import subprocess
     import sys
@@ -227,9 +229,10 @@ def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
                               capture_output=True, text=True, timeout=600)
 
     cache = tmp_path / "xla"
-    r = render("--compile-cache", str(cache))
+    r = render("--compile-cache", str(cache), "--estimator", "mcv")
     assert r.returncode == 0, r.stderr
-    assert any(cache.iterdir()), "nothing was cached"
+    names = [p.name for p in cache.iterdir()]
+    assert any(n.startswith("jit__pass_image") for n in names), names
     off = tmp_path / "off"
     r = subprocess.run([sys.executable, "-m", "jaxmcv", "render", "cornell-box", "--resolution", "2x2", "--spp", "2",
                         "--out", str(tmp_path / "b.exr"), "--quiet", "--no-compile-cache"], capture_output=True,

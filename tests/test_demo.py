@@ -46,8 +46,10 @@ def test_demo_prints_one_row_per_estimator(demo_run):
         half_pass = 0.5 * seconds / (spp // DEFAULT_PASS_SPP)
         assert 0.2 - half_pass - 0.01 <= seconds < 10, (label, seconds)
         assert 0 < relmse < 10 and eff > 0, (label, relmse, eff)
-        # seconds are printed to 0.01 s, so at 0.2 s up to 2.5% off; results.json is checked exactly below
-        assert eff == pytest.approx(1 / (relmse * seconds), rel=3e-2)
+        # the printed figures are rounded: seconds to 0.01 s (0.005 / seconds relative: 3.2% when the
+        # budget stopped half a pass early, at 0.155 s), relMSE and efficiency to 4 digits (5e-4 each);
+        # results.json is checked exactly below
+        assert eff == pytest.approx(1 / (relmse * seconds), rel=0.005 / seconds + 1e-3)
     assert float(rows[0][5]) == 1.0
     assert "reference: MC tree, 256 spp, rendered" in text
 

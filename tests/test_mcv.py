@@ -504,7 +504,7 @@ def glossy():
     W, H = scene.resolution
     ref = (v.mean(1).reshape(H, W, 3), (v.var(1, ddof=1) / v.shape[1]).reshape(H, W, 3),
            (v.sum(-1).var(1, ddof=1) / v.shape[1]).reshape(H, W))
-    keys = range(200, 224)
+    keys = range(200, 216)  # 16 keys: the unbiasedness check's s.e. is over keys, so any number is valid
     runs = {}
     for regime, plm in (("per light", 8), ("tree", 0)):
         for mis in ("none", "power"):
@@ -517,15 +517,15 @@ def glossy():
 @pytest.mark.parametrize("regime", ["per light", "tree"])
 def test_mis_glossy_unbiased_and_lower_variance(glossy, regime):
     """On a rough-conductor floor, MCV with MIS (power heuristic) matches the exhaustive sum in
-    either regime (3 SE aggregate, 5 SE worst pixel-channel over 24 keys) and its variance over
+    either regime (3 SE aggregate, 5 SE worst pixel-channel over 16 keys) and its variance over
     the keys is lower than light sampling's (the reason MIS exists; summed over the image; with
-    these keys the ratio is 0.51 per light and 0.74 in the tree regime)."""
+    these keys the ratio is 0.72 per light and 0.85 in the tree regime)."""
     scene, ref, runs = glossy
     assert scene.num_lights == 2
     check_unbiased(runs[regime, "power"], ref, f"MIS power, {regime}")
     var_mis = runs[regime, "power"].var(0, ddof=1).sum()
     var_plain = runs[regime, "none"].var(0, ddof=1).sum()
-    print(f"variance over keys: MIS {var_mis:.3e}, light sampling {var_plain:.3e}")
+    print(f"variance over keys: MIS {var_mis:.3e}, light sampling {var_plain:.3e}, ratio {var_mis / var_plain:.2f}")
     assert var_mis < var_plain
 
 

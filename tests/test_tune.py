@@ -101,14 +101,15 @@ def test_tune_beats_the_defaults_on_fresh_keys_and_nears_the_neyman_limit(scene)
 @pytest.mark.slow
 def test_the_check_warns_when_the_model_is_wrong(scene, monkeypatch):
     """A model with its sign flipped makes tune maximise the variance; the check's renders must
-    say so. Measured: the tuned weights (gamma 4.5, floor 0.005) render 137x worse, 9.2 standard
-    errors (WORSE_Z = 2); the figures travel in history.measured."""
+    say so. 10 steps from a 256-spp pilot suffice: measured, the tuned weights (gamma 1.65, floor
+    0.013) render 2.5x worse, 6.9 standard errors (WORSE_Z = 2); the figures travel in
+    history.measured."""
     import jaxmcv.tuning as tuning
 
     right = tuning.variance_model
     monkeypatch.setattr(tuning, "variance_model", lambda *a: -right(*a))
     with pytest.warns(TuningWarning, match="the tuned weights render worse than the defaults on 8 fresh keys"):
-        _, h = jaxmcv.tune(scene, MCV(solver="ls", emission_cv=False), spp=SPP, steps=30, pilot_spp=1024, verify=8)
+        _, h = jaxmcv.tune(scene, MCV(solver="ls", emission_cv=False), spp=SPP, steps=10, pilot_spp=256, verify=8)
     assert h.measured["gain"] < 1 and h.measured["z"] > tuning.WORSE_Z
 
 

@@ -89,6 +89,13 @@ class Estimator(eqx.Module):
                 raise RenderError(f"{msg}, got {np.asarray(v)!r}")
         return est
 
+    def needs_guard(self) -> bool:
+        """Whether a program must check this estimator's parameters when it runs: some are traced
+        (under the caller's jit or grad). Concrete ones are checked on the host by `guarded` before
+        a render, and a program without `eqx.error_if` holds no host callback, so JAX's persistent
+        compilation cache can keep it (it skips programs with callbacks)."""
+        return any(isinstance(getattr(self, n), jax.core.Tracer) for n in self.domains)
+
     @property
     def stream_block(self) -> int:
         """Passes must hold a multiple of this many samples (e.g. an SGD's batch size)."""
