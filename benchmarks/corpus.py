@@ -66,7 +66,8 @@ def main(argv=None):
         try:
             raw = load_raw(path, resolution=RES)
         except SceneError as e:
-            rows.append([name, "–", "–", "–", "refused: " + str(e).split(": ", 2)[-1][:60], "–", "–", "–", "–", "–"])
+            why = str(e).split(": ", 2)[-1].replace(str(path.parent) + "/", "")
+            rows.append([name, "–", "–", "–", why, "–", "–", "–", "–", "–"])
             print("  " + " | ".join(rows[-1]), flush=True)
             continue
         t_raw = time.perf_counter() - t0
