@@ -116,7 +116,8 @@ def _cmd_stats(args) -> int:
         _check_writable(args.out)
     scene = _load(args)
     if scene.num_lights == 0:
-        raise RenderError(f"{scene.info.source}: the scene has no lights, so it has no light cuts or CVs to report")
+        what = "no area lights (MCV's clusters are made of area lights)" if scene.has_lights else "no lights"
+        raise RenderError(f"{scene.info.source}: the scene has {what}, so it has no light cuts or CVs to report")
     mcv = MCV(rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold,
               per_light_max=args.per_light_max)
     from .estimators import cut_stats

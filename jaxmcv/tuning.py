@@ -243,7 +243,7 @@ class VarianceObjective:
 def measured_relvar(scene, estimators, *, spp: int, keys, tile: int | None = None) -> list[np.ndarray]:
     """Per estimator, each pixel's relative variance across renders with `keys` (P,): var_k Y /
     (mean_k Y² + ε) of the luminance Y, ddof 1 (needs ≥ 2 keys)."""
-    from .estimators._rmc import luminance
+    from .colour import luminance
     from ._rendering import render
 
     run = _xla.jit(lambda m, k: luminance(render(scene, m, spp=spp, key=k, tile=tile).rgb))

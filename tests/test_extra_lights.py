@@ -24,6 +24,7 @@ import pytest
 
 import jaxmcv
 from jaxmcv.errors import RenderError
+from jaxmcv.geometry import _embree
 from jaxmcv.lights._infinite import sphere_to_square, spot_falloff, square_to_sphere
 from jaxmcv.scene import RawCamera, RawLight, RawMaterial, RawMesh, RawScene, build_scene, look_at
 from jaxmcv.scene._camera import generate_ray
@@ -38,13 +39,13 @@ SPOT = RawLight("spot", L=(0.6, 0.6, 0.2), p=(0.0, 1.5, 0.0), w=(0.0, -1.0, 0.0)
                 cos_start=math.cos(math.radians(10)), cos_end=math.cos(math.radians(20)))
 
 
-def _scene(lights, quad=True):
+def _scene(lights, quad=True, tracer="jax"):
     plane = RawMesh(np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 4], [-4, 0, 4]], float),
                     np.array([[0, 2, 1], [0, 3, 2]]), 0, source="plane")
     meshes = [plane] + ([RawMesh(QUAD, np.array([[0, 1, 2], [0, 2, 3]]), 1, emission=L_QUAD, source="quad")] if quad else [])
     mats = [RawMaterial("diffuse", name="plane", reflectance=(RHO,) * 3), RawMaterial("diffuse", name="black", reflectance=(0, 0, 0))]
     cam = RawCamera(look_at((0, 0.5, 0), (0, 0, 0), (0, 0, 1)), 60.0, (8, 8))
-    return build_scene(RawScene(meshes, mats, cam, source="extra-lights-test", lights=lights))
+    return build_scene(RawScene(meshes, mats, cam, source="extra-lights-test", lights=lights), tracer=tracer)
 
 
 def _footprints(scene, sub=8):
@@ -129,6 +130,20 @@ def test_equal_area_map_round_trips_and_is_uniform():
     n = d.shape[0]
     for value, mean, var in ((d[:, 2], 0.0, 1 / 3), (d[:, 0] * d[:, 1], 0.0, 1 / 15), (d[:, 2] ** 2, 1 / 3, 4 / 45)):
         assert abs(value.mean() - mean) < 4 * math.sqrt(var / n), (value.mean(), mean)
+
+
+@pytest.mark.skipif(not _embree.available(), reason="embreex is not installed (pip install 'jaxmcv[embree]')")
+def test_embree_casts_the_same_shadow_rays_to_infinity(all_kinds):
+    """Shadow rays towards a distant light or the sky run to t = inf: the Embree backend gives the
+    JAX tracer's image for the same key (the same samples; a hit that differs by float rounding
+    would change a sample by its whole value, so a pixel-channel may differ in at most 2 of 192)."""
+    scene, _ = all_kinds
+    raw_lights = [DISTANT, POINT, SPOT, RawLight("infinite", image=np.asarray(L_ENV, float).reshape(1, 1, 3))]
+    embree = _scene(raw_lights, tracer="embree")
+    est = jaxmcv.MC(light_sampler="tree", mis="balance")
+    a, b = (np.asarray(jaxmcv.render(s, est, spp=16, key=jax.random.key(2)).rgb) for s in (scene, embree))
+    close = np.isclose(a, b, rtol=1e-4, atol=1e-6)
+    assert close.sum() >= close.size - 2, np.abs(a - b).max()
 
 
 def test_mcv_refuses_and_the_cli_names_the_lights(tmp_path, capsys):

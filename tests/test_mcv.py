@@ -31,7 +31,8 @@ from conftest import glossy_scene
 from jaxmcv.estimators._basis import features
 from jaxmcv.estimators._regression import sgd_fit, sgd_fit_centred
 from jaxmcv.estimators._mcv import MCV, allocate, clusters_of, selection_cdf
-from jaxmcv.estimators._rmc import RMC, luminance
+from jaxmcv.colour import luminance
+from jaxmcv.estimators._rmc import RMC
 from jaxmcv.integrand import light_contribution, primary, raster_positions
 from jaxmcv._rendering import render
 from jaxmcv.sampling import CLUSTER, DIM, allocation_uniforms, pixel_samples, stream_seed

@@ -18,7 +18,8 @@ import pytest
 import jaxmcv
 from conftest import glossy_scene
 from jaxmcv.errors import RenderError
-from jaxmcv.estimators._mc import MC, mis_weight
+from jaxmcv.estimators._mc import MC
+from jaxmcv.estimators._mis import mis_weight
 from jaxmcv.integrand import light_contribution, primary, raster_positions
 from jaxmcv._rendering import render
 from jaxmcv.sampling import DIM, pixel_samples, stream_seed

@@ -17,7 +17,7 @@ import pytest
 import jaxmcv
 from jaxmcv import MCV
 from jaxmcv.errors import RenderError, TuningWarning
-from jaxmcv.estimators._rmc import luminance
+from jaxmcv.colour import luminance
 from jaxmcv.tuning import VarianceObjective, _with
 
 SPP = 64

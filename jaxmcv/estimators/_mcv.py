@@ -142,12 +142,13 @@ from ._base import FINITE, NONNEGATIVE, POSITIVE, UNIT_INTERVAL, Estimator
 from ._basis import Basis, features
 from ._clusters import (max_clusters_bound, max_open, mixture_pmf, partition_from_opened, pixel_clusters,
                         rep_offsets)
-from ._mc import (MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, pixel_moments_init,
-                  pixel_moments_update)
+from ._mc import pixel_moments_init, pixel_moments_update
+from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
 from ._moments import Moments, moments_init, moments_merge, moments_update
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, sgd_guard, solve_ls,
                           stats_cv_estimate, stats_init, stats_residual_m2, stats_update)
-from ._rmc import BASIS_DIMS, SOLVERS, luminance
+from ..colour import luminance
+from ._rmc import BASIS_DIMS, SOLVERS
 
 ALLOCATIONS = ("stratified", "random")
 # The traced parameters' domains, checked by the constructor and by `Estimator.guarded`.

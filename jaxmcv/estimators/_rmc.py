@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..colour import luminance, rgb_from_luminance
 from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
 from ._base import FINITE, POSITIVE, Estimator
 from ._basis import Basis, features
@@ -32,20 +33,6 @@ BASIS_DIMS = {
     "full": (JITTER.start, JITTER.start + 1, LIGHT_CHOICE, LIGHT_POS.start, LIGHT_POS.start + 1),
 }
 SOLVERS = ("ls", "sgd")
-LUMINANCE = jnp.array([0.2126, 0.7152, 0.0722])  # linear Rec. 709
-
-
-def luminance(rgb: Float[Array, "... 3"]) -> Float[Array, "..."]:
-    return rgb @ LUMINANCE.astype(rgb.dtype)
-
-
-def rgb_from_luminance(mean_rgb, Y_est):
-    """Paper §6: scale the mean colour so its luminance is the CV estimate; where the mean's
-    luminance is 0 (or subnormal) the plain mean. The guard is relative to the float range, not an
-    absolute radiance, so the estimate is linear in the scene's radiance scale."""
-    Y = luminance(mean_rgb)
-    ok = jnp.abs(Y) > jnp.finfo(Y.dtype).tiny
-    return jnp.where(ok[..., None], mean_rgb * (Y_est / jnp.where(ok, Y, 1.0))[..., None], mean_rgb)
 
 
 class RMC(Estimator):

@@ -37,6 +37,7 @@ def upper_illuminance(img: np.ndarray, sub: int = 0) -> float:
     """∫ Y(L(ω)) max(cos θ, 0) dω over an equal-area square image (R, R, 3) (θ from the light's
     +z), by sub x sub points per texel (default: 4, 1 from R = 256 on), each of solid angle
     4π / (R sub)²."""
+    from jaxmcv.colour import LUMINANCE
     from jaxmcv.lights._infinite import square_to_sphere
 
     R = img.shape[0]
@@ -44,7 +45,7 @@ def upper_illuminance(img: np.ndarray, sub: int = 0) -> float:
     g = (np.arange(R * sub) + 0.5) / (R * sub)
     x, y = np.meshgrid(g, g)
     z = np.asarray(square_to_sphere(x.ravel(), y.ravel()))[2].reshape(R * sub, R * sub)
-    Y = img @ np.array([0.2126, 0.7152, 0.0722])
+    Y = img @ np.asarray(LUMINANCE)
     Yt = np.repeat(np.repeat(Y, sub, 0), sub, 1)
     return float(np.sum(Yt * np.maximum(z, 0)) * 4 * math.pi / (R * sub) ** 2)
 
