@@ -81,10 +81,8 @@ def main(argv=None):
         ex = scene.extra_lights
         kinds = [f"area {scene.num_lights}"] if scene.num_lights else []
         if ex is not None:
-            names = ("distant", "point", "spot")
-            counts = np.bincount(np.asarray(ex.kind), minlength=3) if ex.num_delta else [0] * 3
-            kinds += [f"{n} {c}" for n, c in zip(names, counts) if c]
-            kinds += [f"infinite ({ex.environment.resolution}²)"] if ex.environment is not None else []
+            kinds += [f"infinite ({ex.environment.resolution}²)" if n == "infinite" else f"{n} {c}"
+                      for n, c in ex.by_kind().items()]
         rows.append([name, f"{scene.num_triangles:,}", ", ".join(kinds) or "none", str(len(group_warnings(scene.info.warnings))),
                      "", f"{t_raw:.2f}", f"{t_build:.2f}", f"{t_bvh:.2f}",
                      _render_ms(scene, jaxmcv.MC(light_sampler="tree")), _render_ms(scene, jaxmcv.MCV())])

@@ -56,16 +56,11 @@ def scene_summary(scene) -> dict:
 
 def _other_lights(scene) -> dict:
     """Counts of the lights outside the area-light table, by kind (jaxmcv.lights._infinite)."""
-    import numpy as np
-
     ex = scene.extra_lights
     if ex is None:
         return {}
-    names = ("distant", "point", "spot")
-    kinds = np.bincount(np.asarray(ex.kind), minlength=3) if ex.num_delta else [0, 0, 0]
-    out = {n: int(c) for n, c in zip(names, kinds) if c}
+    out = ex.by_kind()
     if ex.environment is not None:
-        out["infinite"] = 1
         out["infinite_resolution"] = ex.environment.resolution
     return out
 

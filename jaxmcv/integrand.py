@@ -94,9 +94,8 @@ def primary(scene: Scene, raster: Float[Array, "N 2"]) -> Surface:
     ng, ns, wo, params, Le = jax.vmap(_shade_one, in_axes=(None, 0, 0, 0, 0, 0))(
         scene, d, hit.primitive, hit.barycentrics, hit.normal, hit.material)
     env = None if scene.extra_lights is None else scene.extra_lights.environment
-    if env is not None:  # a camera ray that leaves the scene sees the infinite light
-        d_unit = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-        Le = jnp.where(valid[:, None], Le, jax.vmap(lambda w: environment_lookup(env, w)[0])(d_unit))
+    if env is not None:  # a camera ray that leaves the scene sees the infinite light (d is unit)
+        Le = jnp.where(valid[:, None], Le, jax.vmap(lambda w: environment_lookup(env, w)[0])(d))
     return Surface(valid=valid, p=jnp.where(valid[:, None], p, 0.0), scale=scale, ng=ng, ns=ns, wo=wo,
                    params=params, Le=Le, primitive=hit.primitive)
 
@@ -121,8 +120,25 @@ class LightSample(eqx.Module):
     wi: Float[Array, "N 3"]
 
 
-def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N DIM"]) -> LightSample:
-    """F̂(x, l, y): one uniform-by-area point on light l and one shadow ray (see module docstring)."""
+class ShadowRay(eqx.Module):
+    """The shadow rays of a batch (N,): `occluded(scene, origin, direction, tmax)` decides each sample."""
+
+    origin: Float[Array, "N 3"]
+    direction: Float[Array, "N 3"]
+    tmax: Float[Array, " N"]
+
+
+def blocked_by(scene: Scene, ray: ShadowRay) -> Bool[Array, " N"]:
+    return occluded(scene, ray.origin, ray.direction, ray.tmax)
+
+
+def without(ls: LightSample, blocked: Bool[Array, " N"]) -> LightSample:
+    """`ls` with F zeroed where its shadow ray is blocked."""
+    return LightSample(F=jnp.where(blocked[:, None], 0.0, ls.F), pdf_w=ls.pdf_w, wi=ls.wi)
+
+
+def light_sample(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N DIM"]):
+    """(F̂(x, l, y) unoccluded, its shadow ray) for one uniform-by-area point y on light l."""
     y, ny, pdf_A = jax.vmap(sample_point, in_axes=(None, 0, 0))(scene.lights, light, u[:, LIGHT_POS])
     v = y - surf.p
     dist2 = jnp.sum(v * v, axis=-1)
@@ -136,10 +152,15 @@ def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: 
     live = surf.valid & (dist2 > 0) & jnp.any(F > 0, axis=-1)
     scale_y = jnp.max(jnp.abs(y), axis=-1) + scene.lights.radius[light]
     origin, direction, tmax = spawn_ray_to(surf.p, surf.ng, y, ny, surf.scale, scale_y)
-    blocked = occluded(scene, origin, direction, tmax)
-    F = jnp.where((live & ~blocked)[:, None], F, 0.0)
     pdf_w = pdf_A * dist2 / jnp.maximum(cos_y, 1e-30)
-    return LightSample(F=F, pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi)
+    return (LightSample(F=jnp.where(live[:, None], F, 0.0), pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi),
+            ShadowRay(origin=origin, direction=direction, tmax=tmax))
+
+
+def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N DIM"]) -> LightSample:
+    """F̂(x, l, y): one uniform-by-area point on light l and one shadow ray (see module docstring)."""
+    ls, ray = light_sample(scene, surf, light, u)
+    return without(ls, blocked_by(scene, ray))
 
 
 class BSDFSample(eqx.Module):
@@ -193,11 +214,12 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> 
                       F_env=F_env, pdf_env=pdf_env, pdf_bsdf_env=pdf_bsdf_env)
 
 
-def extra_contribution(scene: Scene, surf: Surface, k: Int[Array, " N"], u: Float[Array, "N DIM"]) -> LightSample:
-    """F̂ of light k of `scene.extra_lights` (delta lights 0..D−1, then the infinite light) with one
-    shadow ray: f |cos| Le / pdf(ω) for the infinite light (ω from its texel distribution, u[LIGHT_POS]),
-    f |cos| L for a distant light, f |cos| I / r² (times the spot falloff) for a point or spot light.
-    pdf_w is the infinite light's pdf of ω, 0 for a delta light (no BSDF sample reaches one)."""
+def extra_sample(scene: Scene, surf: Surface, k: Int[Array, " N"], u: Float[Array, "N DIM"]):
+    """(F̂ unoccluded, its shadow ray) of light k of `scene.extra_lights` (delta lights 0..D−1,
+    then the infinite light): f |cos| Le / pdf(ω) for the infinite light (ω from its texel
+    distribution, u[LIGHT_POS]), f |cos| L for a distant light, f |cos| I / r² (times the spot
+    falloff) for a point or spot light. pdf_w is the infinite light's pdf of ω, 0 for a delta light
+    (no BSDF sample reaches one). The ray of a distant light or the sky runs to t = inf."""
     ex = scene.extra_lights
     N, D = k.shape[0], ex.num_delta
     zeros3 = jnp.zeros((N, 3), surf.p.dtype)
@@ -229,9 +251,8 @@ def extra_contribution(scene: Scene, surf: Surface, k: Int[Array, " N"], u: Floa
     origin = jnp.where(finite[:, None], o_fin, o_inf)
     direction = jnp.where(finite[:, None], d_fin, wi)
     tmax = jnp.where(finite, t_fin, jnp.inf)
-    blocked = occluded(scene, origin, direction, tmax)
-    F = jnp.where((live & ~blocked)[:, None], F, 0.0)
-    return LightSample(F=F, pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi)
+    return (LightSample(F=jnp.where(live[:, None], F, 0.0), pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi),
+            ShadowRay(origin=origin, direction=direction, tmax=tmax))
 
 
 def raster_positions(pixels: Int[Array, " N"], u: Float[Array, "N DIM"], width: int) -> Float[Array, "N 2"]:

@@ -675,6 +675,7 @@ def test_diffuse_transmission_values_reciprocity_and_sides():
     p = mk_dt()
     R, T = np.array([0.3, 0.2, 0.1]), np.array([0.5, 0.4, 0.6])
     wo, wi = random_upper(30, NB), random_upper(31, NB)
+    # rtol: float32 rounding of R / π (1e-6) and of the pdf's p_R · cos θ / π (a few ulps, 1e-5)
     assert np.allclose(f_b(p, wo, wi), R / math.pi, rtol=1e-6)
     assert np.allclose(f_b(p, wo, wi * FLIP), T / math.pi, rtol=1e-6)
     assert np.allclose(f_b(p, wo * FLIP, wi), T / math.pi, rtol=1e-6)  # lit from below: the same

@@ -27,8 +27,7 @@ from jaxmcv.errors import RenderError
 from jaxmcv.geometry import _embree
 from jaxmcv.lights._infinite import sphere_to_square, spot_falloff, square_to_sphere
 from jaxmcv.scene import RawCamera, RawLight, RawMaterial, RawMesh, RawScene, build_scene, look_at
-from jaxmcv.scene._camera import generate_ray
-from test_render_mc import assert_matches, polygon_irradiance
+from test_render_mc import assert_matches, footprint_points, polygon_irradiance
 
 RHO, L_QUAD, L_ENV = 0.8, (5.0, 3.0, 1.0), (0.4, 0.5, 0.6)
 S, C = 0.05, np.array([0.3, 1.0, 0.1])
@@ -46,15 +45,6 @@ def _scene(lights, quad=True, tracer="jax"):
     mats = [RawMaterial("diffuse", name="plane", reflectance=(RHO,) * 3), RawMaterial("diffuse", name="black", reflectance=(0, 0, 0))]
     cam = RawCamera(look_at((0, 0.5, 0), (0, 0, 0), (0, 0, 1)), 60.0, (8, 8))
     return build_scene(RawScene(meshes, mats, cam, source="extra-lights-test", lights=lights), tracer=tracer)
-
-
-def _footprints(scene, sub=8):
-    W, H = scene.resolution
-    g = (np.arange(sub) + 0.5) / sub
-    j, i, a, b = np.meshgrid(np.arange(H), np.arange(W), g, g, indexing="ij")
-    raster = np.stack([i + a, j + b], axis=-1).reshape(-1, 2)
-    o, d = (np.asarray(x, float) for x in jax.vmap(generate_ray, in_axes=(None, 0))(scene.camera, raster))
-    return o + (-o[:, 1:2] / d[:, 1:2]) * d, (H, W, sub * sub)
 
 
 def _irradiance_all(x):
@@ -77,7 +67,7 @@ def _irradiance_all(x):
 def all_kinds():
     env = RawLight("infinite", image=np.asarray(L_ENV, float).reshape(1, 1, 3))
     scene = _scene([DISTANT, POINT, SPOT, env])
-    x, shape = _footprints(scene)
+    x, shape = footprint_points(scene)
     truth = (RHO / math.pi * _irradiance_all(x)).reshape(*shape, 3).mean(axis=2)
     return scene, truth
 

@@ -53,8 +53,9 @@ def polygon_irradiance(x: np.ndarray, n: np.ndarray, verts: np.ndarray) -> float
     return abs(total) / 2.0
 
 
-def oracle_image(scene, verts, sub=8):
-    """Pixel values: mean over a sub x sub grid of footprint points of ρ/π · L · E(x)."""
+def footprint_points(scene, sub=8):
+    """Where camera rays through a sub x sub grid of each pixel meet the plane y = 0: points
+    (H·W·sub², 3), pixel-major, and the shape (H, W, sub²) to average them per pixel."""
     from jaxmcv.scene._camera import generate_ray
 
     W, H = scene.resolution
@@ -62,8 +63,13 @@ def oracle_image(scene, verts, sub=8):
     j, i, a, b = np.meshgrid(np.arange(H), np.arange(W), g, g, indexing="ij")
     raster = np.stack([i + a, j + b], axis=-1).reshape(-1, 2)
     o, d = (np.asarray(x, float) for x in jax.vmap(generate_ray, in_axes=(None, 0))(scene.camera, jnp.asarray(raster)))
-    x = o + (-o[:, 1:2] / d[:, 1:2]) * d
-    E = np.array([polygon_irradiance(p, np.array([0.0, 1.0, 0.0]), verts) for p in x]).reshape(H, W, sub * sub)
+    return o + (-o[:, 1:2] / d[:, 1:2]) * d, (H, W, sub * sub)
+
+
+def oracle_image(scene, verts, sub=8):
+    """Pixel values: mean over a sub x sub grid of footprint points of ρ/π · L · E(x)."""
+    x, shape = footprint_points(scene, sub)
+    E = np.array([polygon_irradiance(p, np.array([0.0, 1.0, 0.0]), verts) for p in x]).reshape(shape)
     return RHO / math.pi * np.asarray(L_EMIT) * E.mean(axis=-1)[..., None]
 
 

@@ -19,8 +19,7 @@ import pytest
 import jaxmcv
 from jaxmcv._rendering import render
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
-from jaxmcv.scene._camera import generate_ray
-from test_render_mc import assert_matches, polygon_irradiance
+from test_render_mc import assert_matches, footprint_points, polygon_irradiance
 
 R, T, L = (0.3, 0.2, 0.1), (0.5, 0.4, 0.6), (5.0, 3.0, 1.0)
 S, CENTRE = 0.5, np.array([0.3, 0.0, 0.1])
@@ -39,15 +38,10 @@ def _scene(below: bool):
     return build_scene(RawScene([plane, light], mats, cam, source="transmission-test")), quad
 
 
-def _truth(scene, quad, albedo, sub=8):
-    W, H = scene.resolution
-    g = (np.arange(sub) + 0.5) / sub
-    j, i, a, b = np.meshgrid(np.arange(H), np.arange(W), g, g, indexing="ij")
-    raster = np.stack([i + a, j + b], axis=-1).reshape(-1, 2)
-    o, d = (np.asarray(x, float) for x in jax.vmap(generate_ray, in_axes=(None, 0))(scene.camera, raster))
-    x = o + (-o[:, 1:2] / d[:, 1:2]) * d
+def _truth(scene, quad, albedo):
+    x, shape = footprint_points(scene)
     n = np.sign(quad[0, 1]) * np.array([0.0, 1.0, 0.0])
-    E = np.array([polygon_irradiance(p, n, quad) for p in x]).reshape(H, W, sub * sub).mean(-1)
+    E = np.array([polygon_irradiance(p, n, quad) for p in x]).reshape(shape).mean(-1)
     return np.asarray(albedo) / math.pi * np.asarray(L) * E[..., None]
 
 

@@ -13,7 +13,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..integrand import bsdf_contribution, extra_contribution, light_contribution, primary, raster_positions
+from ..integrand import (blocked_by, bsdf_contribution, extra_sample, light_contribution, light_sample, primary,
+                         raster_positions, without)
 from ..lights._select import SELECTORS, select, selection_pmf
 from ..sampling import LIGHT_CHOICE, SAMPLERS, one_minus_epsilon
 from ._base import Estimator
@@ -66,7 +67,7 @@ class MC(Estimator):
             pe = ex.p_extra
             extra = uc < pe
             k = jnp.clip(jnp.floor(uc / pe * ex.count).astype(jnp.int32), 0, ex.count - 1)
-            xs = extra_contribution(scene, surf, k, u)
+            xs, ray = extra_sample(scene, surf, k, u)
             pmf_x = pe / ex.count
             uc = jnp.clip((uc - pe) / jnp.where(pe < 1, 1 - pe, 1.0), 0.0, one_minus_epsilon(uc.dtype))
             p_area = p_area * (1 - pe)
@@ -75,10 +76,18 @@ class MC(Estimator):
             sel = jax.vmap(lambda p, n, uc: select(scene, self.light_sampler, p, n, uc))
             light, pmf = sel(surf.p, surf.ns, uc)
             pmf = pmf * p_area
-            ls = light_contribution(scene, surf, light, u)
             inv_pmf = jnp.where(pmf > 0, 1.0 / jnp.where(pmf > 0, pmf, 1.0), 0.0)
-            if ex is not None:
+            if ex is None:
+                ls = light_contribution(scene, surf, light, u)
+            else:  # one shadow ray per sample: the chosen light's
+                ls, a_ray = light_sample(scene, surf, light, u)
                 inv_pmf = jnp.where(extra, 0.0, inv_pmf)
+                ray = jax.tree.map(lambda a, b: jnp.where(extra.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), a_ray, ray)
+        if ex is not None:
+            blocked = blocked_by(scene, ray)
+            xs = without(xs, blocked)
+            if scene.num_lights > 0:
+                ls = without(ls, blocked)
         if self.mis == "none":
             if scene.num_lights > 0:
                 value = value + ls.F * inv_pmf[:, None]

@@ -141,6 +141,12 @@ class ExtraLights(eqx.Module):
     def count(self) -> int:
         return self.num_delta + (self.environment is not None)
 
+    def by_kind(self) -> dict:
+        """{"distant" | "point" | "spot" | "infinite": how many} (kinds present only), on the host."""
+        counts = np.bincount(np.asarray(self.kind), minlength=3) if self.num_delta else [0, 0, 0]
+        out = {n: int(c) for n, c in zip(("distant", "point", "spot"), counts) if c}
+        return out | ({"infinite": 1} if self.environment is not None else {})
+
 
 def spot_falloff(cos_start, cos_end, cos_theta):
     """pbrt-v4's SpotLight falloff: smoothstep from cos_end (0) to cos_start (1)."""

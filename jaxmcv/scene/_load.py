@@ -59,7 +59,7 @@ def group_warnings(warnings) -> list[str]:
     "file:line: " prefix aside) is one line, naming how many more places there are."""
     groups: dict[str, list[str]] = {}
     for w in warnings:
-        head, _, msg = _split_where(str(w))
+        head, msg = _split_where(str(w))
         groups.setdefault(msg, []).append(head)
     out = []
     for msg, places in groups.items():
@@ -68,12 +68,12 @@ def group_warnings(warnings) -> list[str]:
     return out
 
 
-def _split_where(w: str) -> tuple[str, str, str]:
-    """("file:line", ": ", message) of a warning that starts with a file:line, else ("", "", w)."""
+def _split_where(w: str) -> tuple[str, str]:
+    """("file:line", message) of a warning that starts with a file:line, else ("", w)."""
     head, sep, msg = w.partition(": ")
     if sep and head.rpartition(":")[2].isdigit():
-        return head, sep, msg
-    return "", "", w
+        return head, msg
+    return "", w
 
 
 def load_scene(spec, *, camera=None, tracer: str = "jax", strict: bool = False, **options) -> Scene:
@@ -96,7 +96,7 @@ def load_scene(spec, *, camera=None, tracer: str = "jax", strict: bool = False, 
     raw = load_raw(spec, **options)
     scene = build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)
     if strict and scene.info.warnings:
-        where, _, msg = _split_where(scene.info.warnings[0])
+        where, msg = _split_where(scene.info.warnings[0])
         more = len(scene.info.warnings) - 1
         raise SceneError(where or str(spec), f"{msg} (strict: every loader warning is an error"
                                              + (f"; {more} more warnings" if more else "") + ")")

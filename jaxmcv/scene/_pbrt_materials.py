@@ -342,7 +342,7 @@ class MaterialDirectives:
         return ("constant", self.spectrum(ps, name, default, "texture") if spectral else
                 ps.one(name, "float", default))
 
-    def derived_image(self, images, fn, source, owner, where):
+    def derived_image(self, images, fn, owner, where):
         """("image", (index, uvmap)) of a new texture fn(*operands): each operand an RGB triple or
         a float (constants), or an (index, uvmap) of an image texture. The image operands must all
         be one texture, since only one uv mapping reaches a shape."""
@@ -355,7 +355,7 @@ class MaterialDirectives:
         args = [np.asarray(src.image) if k == "image" else np.broadcast_to(np.asarray(v, np.float32), (3,))
                 for k, v in images]
         img = np.maximum(np.asarray(fn(*args), np.float32), 0.0)
-        self.textures.append(RawTexture(image=img, source=source, nearest=src.nearest))
+        self.textures.append(RawTexture(image=img, source=owner, nearest=src.nearest))
         return ("image", True, (len(self.textures) - 1, uvmap))
 
     def texture_checkerboard(self, ps: Params, owner, spectral):
@@ -390,7 +390,7 @@ class MaterialDirectives:
             return ("constant", spectral, tuple(np.asarray(tex[1]) * scale[1]) if spectral else tex[1] * scale[1])
         if not spectral:
             return ("image", False, None)
-        return self.derived_image([tex, scale], lambda t, c: t * c[..., :1], owner, owner, ps.at("tex"))
+        return self.derived_image([tex, scale], lambda t, c: t * c[..., :1], owner, ps.at("tex"))
 
     def texture_mix(self, ps: Params, owner, spectral):
         """pbrt-v4's "mix": (1 − amount) · tex1 + amount · tex2."""
@@ -405,7 +405,7 @@ class MaterialDirectives:
         if not spectral:
             return ("image", False, None)
         return self.derived_image([t1, t2, amount], lambda x, y, a: (1 - a[..., :1]) * x + a[..., :1] * y,
-                                  owner, owner, ps.at("tex1") or ps.at("tex2"))
+                                  owner, ps.at("tex1") or ps.at("tex2"))
 
     def texture_ref(self, ref, spectral):
         _, tname, where = ref
