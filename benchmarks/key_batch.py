@@ -38,7 +38,8 @@ import _common as C  # noqa: E402
 import jaxmcv  # noqa: E402
 from jaxmcv._sweeping import _program as sweep_program  # noqa: E402  (jaxmcv.sweep is the function)
 from jaxmcv.geometry import _traverse  # noqa: E402
-from jaxmcv._rendering import _for_jit, _render, compile_render, default_tile  # noqa: E402
+from jaxmcv.model import for_jit as _for_jit
+from jaxmcv._rendering import _render, compile_render, default_tile  # noqa: E402
 
 SECTION = "## Batches of keys (benchmarks/key_batch.py)"
 ESTIMATORS = {"MC tree": lambda scene: jaxmcv.MC(light_sampler="tree"),

@@ -68,7 +68,7 @@ import _common as C  # noqa: E402  (puts the repository on sys.path)
 
 import jaxmcv  # noqa: E402
 from jaxmcv.lights import build_light_tree, light_cut, pmf, sample  # noqa: E402
-from jaxmcv.scene._model import TRIANGLE, Lights  # noqa: E402
+from jaxmcv.model import TRIANGLE, Lights  # noqa: E402
 
 SECTION = "## Light selection (benchmarks/light_tree.py)"
 TAILS = "### staircase2: heavy tails"

@@ -5,8 +5,8 @@ Question: does the error per sample of stratified-allocation MCV fall smoothly w
 22d00a5 the clusters lay in the allocation CDF in index order, so the Horvitz–Thompson clusters
 (fewer than 2 samples of the full net) were interleaved with the others and their pool's count
 noise made relMSE × spp on lit-plane:lights=64 about 14x worse at 32 and 48 spp than at 16 or
-128; the CDF now lays the clusters out by decreasing weight (`_mcv.allocation_order`) and the
-pool's variance is estimated as one (`_mcv._pool_variance`).
+128; the CDF now lays the clusters out by decreasing weight (`_allocation.allocation_order`) and the
+pool's variance is estimated as one (`_allocation._pool_variance`).
 
 Each revision runs in its own process through the public API (`jaxmcv.sweep` over keys, with the
 reference's noise floor removed); the reference is MC tree at 16384 spp (this revision).

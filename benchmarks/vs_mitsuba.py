@@ -264,7 +264,7 @@ def compare_scenes(mi_scene, jx_scene, raw, res):
 
 
 def _generate_ray(camera, raster):
-    from jaxmcv.scene._camera import generate_ray
+    from jaxmcv.model import generate_ray
 
     return generate_ray(camera, raster)
 
@@ -369,7 +369,7 @@ def stage_profile(scene, spp: int, n_pixels: int, runs: int = 5):
     """
     from jaxmcv.integrand import light_contribution, primary, raster_positions
     from jaxmcv.lights._select import select
-    from jaxmcv._rendering import _for_jit
+    from jaxmcv.model import for_jit as _for_jit
     from jaxmcv.sampling import LIGHT_CHOICE, pixel_samples, stream_seed
 
     sc = _for_jit(scene)

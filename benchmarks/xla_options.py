@@ -20,7 +20,8 @@ import jax
 import _common as C  # noqa: E402  (puts the repository on sys.path)
 
 import jaxmcv  # noqa: E402
-from jaxmcv._rendering import _for_jit, _render  # noqa: E402
+from jaxmcv.model import for_jit as _for_jit
+from jaxmcv._rendering import _render  # noqa: E402
 
 SECTION = "## XLA options against XLA's defaults (benchmarks/xla_options.py)"
 SCENES = {"cornell-box (pbrt-v4 file), tracer=embree": (str(C.SCENES_DIR / "cornell-box" / "pbrt-v4" / "scene-v4.pbrt"),

@@ -28,6 +28,7 @@ _WHERE = {
     "Scene": "scene", "load_scene": "scene",
     "SweepTable": "_sweeping", "sweep": "_sweeping",
     "compiler_options": "_xla",
+    "choose_order": "pilot",
     "TuneHistory": "tuning", "tune": "tuning",
 }
 

@@ -10,7 +10,6 @@ the pixel and the global sample index), so the image depends neither on the tile
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 
@@ -24,7 +23,7 @@ from . import _xla
 from .errors import RenderError, UnfittedWarning, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
-from .scene._model import Scene, SceneInfo
+from .model import Scene, for_jit as _for_jit
 
 # Samples per tile when `tile` is not given: large enough to amortise dispatch, small enough that
 # every per-sample array of a tile stays in the tens of MB.
@@ -141,16 +140,6 @@ def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = Tru
     rgb, var, stats = jax.lax.map(one_tile, tile_pixels(num, tile))
     img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
     return Estimate(rgb=img(rgb), variance=img(var), stats={k: img(v) for k, v in stats.items()})
-
-
-def _for_jit(scene: Scene) -> Scene:
-    """The scene with its static metadata reduced to what tracing needs (the tracer handle), so
-    scenes of equal sizes share one compilation."""
-    info = scene.info
-    if info is None or (not info.name and not info.source and not info.warnings):
-        return scene
-    return dataclasses.replace(scene, info=SceneInfo(name="", source="", warnings=(), bounds=((0.0,) * 3,) * 2,
-                                                     handle=info.handle))
 
 
 def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int | None = None) -> Estimate:

@@ -62,8 +62,12 @@ import numpy as np
 
 from . import _xla
 from .errors import RenderError
+from .estimators._mcv import MCV
+from .estimators._prepass import _identity, resolve_max_clusters
+from .estimators._rmc import RMC
 from .metrics import EPSILON, relmse
-from ._rendering import MIN_VARIANCE_SPP, _for_jit, _render, check_key, check_render_args, default_tile, warn_fits
+from .model import for_jit as _for_jit
+from ._rendering import MIN_VARIANCE_SPP, _render, check_key, check_render_args, default_tile, warn_fits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,9 +267,6 @@ def rebuild(estimator, **changes):
     """`estimator` rebuilt by its constructor with `changes` (and so re-validated): its other
     constructor arguments are read from its fields. An MCV cap set by `prepare` is dropped (the
     sweep resolves it again); RMC's alpha="optimal" is kept."""
-    from .estimators._mcv import MCV
-    from .estimators._rmc import RMC
-
     fields = {f.name for f in dataclasses.fields(estimator)}
     args = {n: getattr(estimator, n) for n in constructor_names(estimator) if n in fields}
     if isinstance(estimator, RMC) and estimator.alpha_mode == "optimal":
@@ -277,8 +278,6 @@ def rebuild(estimator, **changes):
 
 def _needed_clusters(scene, mcv, thresholds) -> int:
     """The largest cluster count of any pixel over `thresholds` (`resolve_max_clusters` at each)."""
-    from .estimators._mcv import resolve_max_clusters
-
     dt = mcv.threshold.dtype
     return max(resolve_max_clusters(scene, eqx.tree_at(lambda e: e.threshold, mcv, jnp.asarray(t, dt)))
                for t in thresholds)
@@ -286,8 +285,6 @@ def _needed_clusters(scene, mcv, thresholds) -> int:
 
 def _budget_capped(scene, mcv) -> bool:
     """Whether `prepare` capped this MCV below its need (``prepare(scene, spp=...)``)."""
-    from .estimators._mcv import MCV
-
     return (isinstance(mcv, MCV) and mcv.prepared_for is not None and not mcv.per_light(scene)
             and mcv.max_clusters < _needed_clusters(scene, mcv.with_max_clusters(None), [float(mcv.threshold)]))
 
@@ -298,8 +295,6 @@ def _resolve(scene, estimator, thresholds, spp: int, budget: bool):
     becomes the largest need over the thresholds (the grid's, else its own), so no pixel merges at
     any grid point, and with `budget` (the original was sized to the budget by ``prepare(scene,
     spp=)``) at most its `budget_clusters(spp)`."""
-    from .estimators._mcv import MCV, _identity
-
     if not isinstance(estimator, MCV) or estimator.per_light(scene):
         return estimator
     if estimator.max_clusters is not None and (estimator.prepared_for is None or thresholds is None):

@@ -9,6 +9,7 @@ import warnings
 from pathlib import Path
 
 from . import interrupt
+from ._argtypes import positive, seconds, seed
 from .errors import RenderError, SceneError
 
 
@@ -29,7 +30,7 @@ def scene_summary(scene) -> dict:
 
     cam = scene.camera
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
-    from .scene._model import MATERIAL_KINDS
+    from .model import MATERIAL_KINDS
 
     kinds = {v: k for k, v in MATERIAL_KINDS.items()}
     light_kinds = np.bincount(np.asarray(scene.lights.kind), minlength=3) if scene.num_lights else [0, 0, 0]
@@ -154,79 +155,11 @@ def parse_look_at(text: str):
     return dict(eye=v[0:3], target=v[3:6], up=v[6:9])
 
 
-def _positive(kind):
-    def parse(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
-        return value
-
-    return parse
-
-
-def _finite_positive(text: str) -> float:
-    import math
-
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not 0 < value < math.inf:
-        raise argparse.ArgumentTypeError(f"expected a positive, finite number of seconds, got {text!r}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer 0 .. 2^32 - 1, got {text!r}")
-    return value
-
-
-def _alpha(text: str):
-    if text == "optimal":
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'optimal', got {text!r}") from None
-
-
-def _order(text: str):
-    if text == "auto":
-        return text
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= 6:
-        raise argparse.ArgumentTypeError(f"expected an integer 0..6 or 'auto', got {text!r}")
-    return value
-
-
-# The estimator options each estimator takes (as argparse dests); another one given with it is an
-# error, not silently ignored. --lr, --passes and --sgd-init are for the SGD solver only.
-_TAKES = {
-    "mc": {"light_sampler", "sampler", "mis"},
-    "rmc": {"order", "solver", "lr", "passes", "alpha", "light_sampler", "sampler", "mis"},
-    "mcv": {"order", "solver", "lr", "alpha", "rep_points", "max_cut", "threshold", "max_clusters", "size_to_budget",
-            "allocation", "sgd_init", "cross_fit", "emission_cv", "sampler", "mis"},
-}
-_SGD_ONLY = {"lr", "passes", "sgd_init"}
-_WHY_NOT = {("mcv", "light_sampler"): "MCV picks a cluster by its weight and descends the light tree inside it"}
-
-
 def _given_options(argv: list[str]) -> set[str]:
     """The estimator options (dests) that `argv` gives explicitly (abbreviations resolved by argparse):
     the same parse with those options' defaults suppressed."""
     parser = build_parser()
-    dests = set().union(*_TAKES.values())
+    dests = set(_estimators().OPTIONS)
     subcommands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     for sub in (p for a in subcommands for p in a.choices.values()):
         for a in sub._actions:
@@ -235,44 +168,23 @@ def _given_options(argv: list[str]) -> set[str]:
     return set(vars(parser.parse_args(argv))) & dests
 
 
-def check_estimator_options(args, argv: list[str]) -> None:
-    """A SceneError naming the first estimator option in `argv` that the chosen estimator (or its
-    solver) does not take."""
-    est = args.estimator
-    flag = lambda d: "--" + d.replace("_", "-")  # noqa: E731
-    given = _given_options(argv)
-    for d in sorted(given - _TAKES[est]):
-        why = _WHY_NOT.get((est, d), f"--estimator {est} takes " + ", ".join(flag(x) for x in sorted(_TAKES[est])))
-        raise SceneError(flag(d), f"does not apply to --estimator {est} ({why})")
-    solver = args.solver or ("sgd" if est == "mcv" else "ls")
-    for d in sorted(given & _SGD_ONLY):
-        if solver != "sgd":
-            raise SceneError(flag(d), f"applies to --solver sgd only; this {est} solves by least squares (--solver ls)")
+def _estimators():
+    """The estimator registry (`jaxmcv.estimators._registry`), imported on first use: it loads JAX,
+    which a command should start doing only inside `main`'s interrupt handling."""
+    from .estimators import _registry
+
+    return _registry
 
 
 def make_estimator(args):
-    """The estimator named on the command line, with its options."""
-    from .estimators._mc import MC
-    from .estimators._mcv import MCV
-    from .estimators._rmc import RMC
+    """The estimator named on the command line, with its options (a registry lookup)."""
+    return _estimators().make_estimator(args)
 
-    if args.estimator == "mc":
-        return MC(light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
-    if args.estimator == "rmc":
-        if args.order == "auto":
-            raise SceneError("--order", "'auto' is only available with --estimator mcv")
-        return RMC(order=args.order, solver=args.solver or "ls", lr=args.lr, passes=args.passes,
-                   alpha=args.alpha,
-                   light_sampler=args.light_sampler, sampler=args.sampler, mis=args.mis)
-    if args.estimator == "mcv":
-        if args.alpha == "optimal":
-            raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
-        return MCV(order=1 if args.order == "auto" else args.order, solver=args.solver or "sgd", lr=args.lr,
-                   rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold, max_clusters=args.max_clusters,
-                   allocation=args.allocation, cross_fit=args.cross_fit, sampler=args.sampler,
-                   alpha=float(args.alpha), sgd_init=args.sgd_init, emission_cv=args.emission_cv,
-                   mis=args.mis)
-    raise SceneError("--estimator", f"unknown estimator {args.estimator!r}; expected one of: mc, rmc, mcv")
+
+def check_estimator_options(args, argv: list[str]) -> None:
+    """A SceneError naming the first estimator option in `argv` that the chosen estimator (or its
+    solver) does not take (`jaxmcv.estimators.registry`)."""
+    _estimators().check_given(args, _given_options(argv))
 
 
 def _prepared(estimator, scene, args=None):
@@ -284,7 +196,7 @@ def _prepared(estimator, scene, args=None):
     if args is not None and getattr(args, "order", None) == "auto":
         import jax
 
-        from .estimators._pilot import choose_order, with_order
+        from .pilot import choose_order, with_order
 
         spp = args.spp or 64
         order, rows = choose_order(scene, estimator, key=jax.random.key(args.seed + 0x9170), pilot_spp=spp)
@@ -292,9 +204,7 @@ def _prepared(estimator, scene, args=None):
             print(f"pilot order {r.order}: relative variance {r.relvar:.3e} x {r.seconds:.2f} s = {r.cost:.3e}"
                   + ("  <- chosen" if r.order == order else ""))
         estimator = with_order(estimator, order)
-    from .estimators._mcv import MCV
-
-    if args is not None and getattr(args, "size_to_budget", False) and isinstance(estimator, MCV):
+    if args is not None and getattr(args, "size_to_budget", False):   # only MCV takes it
         if not getattr(args, "spp", None):
             raise RenderError("--size-to-budget sizes the clusters to --spp; give --spp, not --time")
         return estimator.prepare(scene, spp=args.spp)
@@ -456,9 +366,40 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import run_cli
+    """`jaxmcv compare` (`jaxmcv.compare`): specs and outputs checked before anything is loaded or
+    rendered; the table on stdout, the folder written."""
+    from .compare import check_out_dir, compare, parse_specs, write
 
-    return run_cli(args)
+    specs = parse_specs(args.estimators)
+    labels = [s.label for s in specs]
+    if args.baseline is not None and args.baseline not in labels:
+        raise RenderError(f"--baseline {args.baseline!r}: not one of the labels of --estimators: "
+                          f"{', '.join(map(repr, labels))}")
+    out = check_out_dir(args.out)
+    progress = not args.quiet
+    if not args.no_compile_cache:
+        import jax
+
+        (out / "cache" / "xla").mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(out / "cache" / "xla"))
+    from .scene._load import group_warnings
+
+    scene = _load(args)
+    for w in group_warnings(scene.info.warnings):
+        print(f"jaxmcv: warning: {w}", file=sys.stderr)
+    estimators = {}
+    for s in specs:
+        s.namespace.seed = args.seed
+        estimators[s.label] = _prepared(s.estimator, scene, s.namespace)
+    result = compare(scene, estimators, budgets=args.budgets, reps=args.reps, seed=args.seed,
+                     reference=args.reference_spp, baseline=args.baseline, pass_spp=args.pass_spp, progress=progress,
+                     cache_dir=out)
+    result.scene = args.scene
+    write(result, out)
+    print(result.report(), flush=True)
+    print(f"\nwrote {out}/: results.csv, summary.csv, results.json, convergence.png, efficiency.png, images/, "
+          f"index.html (open it in a browser: it needs no network)", flush=True)
+    return 0
 
 
 def _add_compare_parser(sub) -> None:
@@ -477,14 +418,14 @@ def _add_compare_parser(sub) -> None:
     cmp.add_argument("--budgets", type=_cmp.parse_budgets, default=list(_cmp.DEFAULT_BUDGETS), metavar="S,S,...",
                      help="render-time budgets in seconds, compilation excluded (default "
                           + ",".join(f"{b:g}" for b in _cmp.DEFAULT_BUDGETS) + ")")
-    cmp.add_argument("--reps", type=_positive(int), default=_cmp.DEFAULT_REPS,
+    cmp.add_argument("--reps", type=positive(int), default=_cmp.DEFAULT_REPS,
                      help=f"independent renders per estimator and budget (default {_cmp.DEFAULT_REPS})")
     cmp.add_argument("--baseline", metavar="LABEL", help="the label efficiency ratios are relative to (default: the first)")
     cmp.add_argument("--reference-spp", type=_cmp.parse_reference_spp, default=_cmp.DEFAULT_REFERENCE_SPP,
                      help=f"samples per pixel of the MC-tree reference, two halves (default {_cmp.DEFAULT_REFERENCE_SPP})")
-    cmp.add_argument("--pass-spp", type=_positive(int), default=_cmp.DEFAULT_PASS_SPP,
+    cmp.add_argument("--pass-spp", type=positive(int), default=_cmp.DEFAULT_PASS_SPP,
                      help=f"samples per pixel of one pass (default {_cmp.DEFAULT_PASS_SPP})")
-    cmp.add_argument("--seed", type=_seed, default=0, help="the renders' keys derive from jax.random.key(SEED)")
+    cmp.add_argument("--seed", type=seed, default=0, help="the renders' keys derive from jax.random.key(SEED)")
     cmp.add_argument("--out", default=_cmp.DEFAULT_OUT, metavar="DIR",
                      help=f"output folder (default {_cmp.DEFAULT_OUT}); the reference is cached in DIR/cache")
     cmp.add_argument("--no-compile-cache", action="store_true",
@@ -503,50 +444,20 @@ def _add_scene_args(p, look_at: bool = True):
     if look_at:
         p.add_argument("--look-at", type=parse_look_at, metavar="ex,ey,ez,tx,ty,tz,ux,uy,uz",
                        help="camera for OBJ, PLY and glTF scenes (right-handed look-at)")
-        p.add_argument("--fov", type=_positive(float), help="field of view in degrees (shorter axis), with --look-at")
+        p.add_argument("--fov", type=positive(float), help="field of view in degrees (shorter axis), with --look-at")
 
 
 def _add_cluster_args(p):
-    """The light-cut knobs of MCV's many-light regime (render, reference and stats)."""
-    p.add_argument("--rep-points", type=_positive(int), default=16,
-                   help="mcv: representative points per pixel, a perfect square (default 16)")
-    p.add_argument("--max-cut", type=_positive(int), default=16, help="mcv: light-cut size cap (default 16)")
-    p.add_argument("--threshold", type=float, default=0.02,
-                   help="mcv: light-cut error threshold, relative to the cut's importance (default 0.02)")
+    """The light-cut knobs of MCV's many-light regime (for `stats`; render and reference take them
+    as MCV's options)."""
+    for dest in ("rep_points", "max_cut", "threshold"):
+        opt = _estimators().OPTIONS[dest]
+        p.add_argument(opt.flag, **dict(opt.kwargs, help="mcv: " + opt.kwargs["help"]))
 
 
 def _add_estimator_args(p):
-    p.add_argument("--estimator", default="mc", choices=("mc", "rmc", "mcv"),
-                   help="mc: plain Monte Carlo (default); rmc: regression MC (Salaün et al. 2022); "
-                        "mcv: adaptive multiple control variates (Xu & Wang 2025)")
-    p.add_argument("--order", type=_order, default=1,
-                   help="rmc, mcv: polynomial order (default 1); mcv also 'auto': the order of 0, 1, 2 with "
-                        "the lowest relative variance x time in a pilot render at the same spp")
-    p.add_argument("--solver", choices=("ls", "sgd"), default=None,
-                   help="rmc, mcv: direct least squares or one SGD pass (default: ls for rmc, sgd for mcv)")
-    p.add_argument("--lr", type=_positive(float), default=0.01, help="--solver sgd: learning rate (default 0.01)")
-    p.add_argument("--passes", type=_positive(int), default=1, help="rmc --solver sgd: passes over the samples")
-    p.add_argument("--alpha", type=_alpha, default=1.0, help="rmc: control-variate weight, a number or 'optimal'; mcv: a number")
-    _add_cluster_args(p)
-    p.add_argument("--max-clusters", type=_positive(int), default=None,
-                   help="mcv: cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
-    p.add_argument("--size-to-budget", action="store_true",
-                   help="mcv with --spp: at most spp / (3 K) clusters per pixel, so that each expects the samples "
-                        "its fit needs (MCV.prepare(scene, spp=...); benchmarks/RESULTS.md: whether it helps)")
-    p.add_argument("--allocation", choices=("stratified", "random"), default="stratified",
-                   help="mcv: samples per cluster, floor(V n) plus random remainder, or each drawn by V")
-    p.add_argument("--sgd-init", choices=("mean", "zero"), default="mean",
-                   help="mcv --solver sgd: start each cluster's fit at its mean (default) or at 0 (the paper)")
-    p.add_argument("--cross-fit", action="store_true",
-                   help="mcv: unbiased variant, fit on one half of each cluster's samples, evaluate on the other")
-    p.add_argument("--emission-cv", action=argparse.BooleanOptionalAction, default=True,
-                   help="mcv: the rep points' emission as a control variate for the emission the camera sees "
-                        "(default on; --no-emission-cv: the plain mean)")
-    p.add_argument("--light-sampler", choices=("uniform", "power", "tree"), default="power")
-    p.add_argument("--sampler", choices=("independent", "stratified"), default="independent")
-    p.add_argument("--mis", choices=("none", "balance", "power"), default="none",
-                   help="mc, mcv: combine light sampling with BSDF sampling (one BSDF ray per sample)")
-    p.add_argument("--seed", type=_seed, default=0, help="the render's key is jax.random.key(SEED) (0 .. 2^32 - 1)")
+    _estimators().add_arguments(p)
+    p.add_argument("--seed", type=seed, default=0, help="the render's key is jax.random.key(SEED) (0 .. 2^32 - 1)")
     p.add_argument("--out", required=True, help="output PATH.exr; PATH.png and PATH.json are written beside it")
     p.add_argument("--checkpoint", metavar="PATH.npz",
                    help="the resumable state (default PATH.exr.partial.npz): a killed render re-run with the same "
@@ -584,10 +495,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(rend)
     _add_estimator_args(rend)
     budget = rend.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--spp", type=_positive(int), help="samples per pixel")
-    budget.add_argument("--time", type=_finite_positive, metavar="SECONDS",
+    budget.add_argument("--spp", type=positive(int), help="samples per pixel")
+    budget.add_argument("--time", type=seconds, metavar="SECONDS",
                         help="render for this long (equal time; compilation excluded), every sample in the fits")
-    rend.add_argument("--pass-spp", type=_positive(int), default=32,
+    rend.add_argument("--pass-spp", type=positive(int), default=32,
                       help="samples per pixel of one pass (default 32); the fits see every sample whatever the passes")
     rend.add_argument("--checkpoint-every", type=float, default=10.0, metavar="SECONDS",
                       help="write the resumable state at most this often (default 10; 0: after every pass)")
@@ -597,7 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     ref = sub.add_parser("reference", help="a high-spp reference in chunks, resumable after an interruption")
     _add_scene_args(ref)
     _add_estimator_args(ref)
-    ref.add_argument("--spp", type=_positive(int), required=True)
+    ref.add_argument("--spp", type=positive(int), required=True)
     _add_compile_cache_args(ref)
     ref.set_defaults(run=_cmd_reference)
 
@@ -607,11 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
                                       "a relMSE/efficiency table, images and results.json")
     dem.add_argument("--out", default="jaxmcv-demo", metavar="DIR",
                      help="output folder (default jaxmcv-demo); the reference is cached in DIR/cache")
-    dem.add_argument("--seconds", type=_positive(float), default=_demo.DEFAULT_SECONDS,
+    dem.add_argument("--seconds", type=positive(float), default=_demo.DEFAULT_SECONDS,
                      help=f"render time per estimator, compilation excluded (default {_demo.DEFAULT_SECONDS:g})")
     dem.add_argument("--resolution", type=parse_resolution, default=_demo.DEFAULT_RESOLUTION,
                      help="WxH (default {}x{})".format(*_demo.DEFAULT_RESOLUTION))
-    dem.add_argument("--reference-spp", type=_positive(int), default=_demo.DEFAULT_REFERENCE_SPP,
+    dem.add_argument("--reference-spp", type=positive(int), default=_demo.DEFAULT_REFERENCE_SPP,
                      help=f"samples per pixel of the MC-tree reference (default {_demo.DEFAULT_REFERENCE_SPP})")
     dem.add_argument("--no-compile-cache", action="store_true",
                      help="do not keep compiled programs in DIR/cache/xla (JAX's persistent compilation cache)")

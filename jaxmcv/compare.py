@@ -35,7 +35,8 @@ comma-separated list of ``key=value`` (the `jaxmcv render` option of the same na
 (light_sampler=...), independent, stratified (sampler=...), ls, sgd (solver=...), cross_fit
 (cross_fit=true), no_emission_cv (emission_cv=false). ``mc:tree,stratified`` is
 ``mc:light_sampler=tree,sampler=stratified``. A label, when given, contains neither ":" nor "=";
-by default it is the spec itself. `ACCEPTED_KEYS` lists the keys of each kind.
+by default it is the spec itself. `accepted_keys` lists the keys of each kind
+(the registry's, `jaxmcv.estimators._registry`).
 """
 
 from __future__ import annotations
@@ -67,20 +68,33 @@ CV_CMAP = "viridis"
 # The relative-error maps share one colour scale, 0 .. this percentile of all their pixels.
 RELERR_PERCENTILE = 99.0
 
-KINDS = ("mc", "rmc", "mcv")
-ACCEPTED_KEYS = {
-    "mc": ("light_sampler", "sampler", "mis"),
-    "rmc": ("order", "solver", "lr", "passes", "alpha", "light_sampler", "sampler", "mis"),
-    "mcv": ("order", "solver", "lr", "alpha", "rep_points", "max_cut", "threshold", "max_clusters", "allocation",
-            "sgd_init", "cross_fit", "emission_cv", "sampler", "mis"),
-}
+# Options of `jaxmcv render` that a spec cannot take: compare renders to time budgets, and
+# --size-to-budget sizes MCV's clusters to a given spp.
+_NOT_IN_SPECS = ("size_to_budget",)
+
+
+def kinds() -> tuple[str, ...]:
+    """The estimator kinds a spec may name: the registered estimators."""
+    return tuple(_registry().ESTIMATORS)
+
+
+def accepted_keys(kind: str) -> tuple[str, ...]:
+    """The option keys a spec of `kind` accepts, in the registry's order."""
+    return tuple(d for d in _registry().ESTIMATORS[kind].takes if d not in _NOT_IN_SPECS)
+
+
+def _registry():
+    from .estimators import _registry   # loads JAX: on first use, not when the CLI starts
+
+    return _registry
+
+
 SHORTHANDS = {
     "uniform": ("light_sampler", "uniform"), "power": ("light_sampler", "power"), "tree": ("light_sampler", "tree"),
     "independent": ("sampler", "independent"), "stratified": ("sampler", "stratified"),
     "ls": ("solver", "ls"), "sgd": ("solver", "sgd"),
     "cross_fit": ("cross_fit", "true"), "no_emission_cv": ("emission_cv", "false"),
 }
-_FLAGS = ("cross_fit", "emission_cv")
 _TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
 
 
@@ -96,7 +110,7 @@ def _log(progress: bool, message: str) -> None:
 @dataclasses.dataclass(frozen=True)
 class Spec:
     """A parsed estimator spec: its label, the spec text, the kind, the options as given (key ->
-    text), the estimator, and the argparse namespace it was built from (`jaxmcv.cli.make_estimator`;
+    text), the estimator, and the argparse namespace it was built from (`jaxmcv.estimators._registry.make_estimator`;
     `cli._prepared` resolves ``order=auto`` from it once the scene is loaded)."""
 
     label: str
@@ -119,8 +133,9 @@ def _words(options: str) -> list[str]:
 def parse_spec(text: str, argument: str = "--estimators") -> Spec:
     """An estimator spec (module doc) -> `Spec`; a RenderError naming `argument`, the spec and
     what was expected (the kinds, or the accepted keys of the kind) otherwise."""
-    from .cli import _add_estimator_args, make_estimator
     from .errors import SceneError
+
+    registry = _registry()
 
     where = f"{argument} {text!r}" if argument else repr(text)
     head, _, rest = str(text).partition(":")
@@ -131,10 +146,10 @@ def parse_spec(text: str, argument: str = "--estimators") -> Spec:
         if not label:
             raise RenderError(f"{where}: empty label before '='; expected LABEL=KIND[:OPTIONS]")
     kind = head.strip().lower()
-    if kind not in KINDS:
+    if kind not in kinds():
         raise RenderError(f"{where}: unknown estimator kind {kind!r}; expected [LABEL=]KIND[:OPTIONS] with KIND one "
-                          f"of {', '.join(KINDS)}, e.g. 'mc:tree,stratified' or 'mcv:sampler=stratified'")
-    accepted = ACCEPTED_KEYS[kind]
+                          f"of {', '.join(kinds())}, e.g. 'mc:tree,stratified' or 'mcv:sampler=stratified'")
+    accepted = accepted_keys(kind)
     options: dict[str, str] = {}
     for word in _words(rest):
         if "=" in word:
@@ -156,7 +171,7 @@ def parse_spec(text: str, argument: str = "--estimators") -> Spec:
     argv = ["--estimator", kind, "--out", "unused.exr"]
     for key, value in options.items():
         flag = "--" + key.replace("_", "-")
-        if key in _FLAGS:
+        if registry.OPTIONS[key].boolean:
             if value.lower() not in _TRUE + _FALSE:
                 raise RenderError(f"{where}: {key}={value!r}; expected true or false")
             on = value.lower() in _TRUE
@@ -164,11 +179,12 @@ def parse_spec(text: str, argument: str = "--estimators") -> Spec:
         else:
             argv += [flag, value]
     parser = _SpecParser(prog=argument, add_help=False)
-    _add_estimator_args(parser)
+    registry.add_arguments(parser)
+    parser.add_argument("--out")
     try:
         ns = parser.parse_args(argv)
         ns.spp, ns.seed = None, 0
-        estimator = make_estimator(ns)
+        estimator = registry.make_estimator(ns)
     except (RenderError, SceneError, ValueError) as e:
         message = re.sub(r"argument --([a-z-]+)", lambda m: m.group(1).replace("-", "_"), str(e))
         raise RenderError(f"{where}: {message}") from None
@@ -821,44 +837,3 @@ def write(result: CompareResult, out_dir) -> dict:
         })
         files.commit(data)
     return data
-
-
-# --------------------------------------------------------------------------------------------
-# the command line
-
-
-def run_cli(args) -> int:
-    """`jaxmcv compare` (the parser is in `jaxmcv.cli`): specs and outputs checked before anything
-    is loaded or rendered; the table on stdout, the folder written."""
-    from .cli import _load, _prepared
-
-    specs = parse_specs(args.estimators)
-    labels = [s.label for s in specs]
-    if args.baseline is not None and args.baseline not in labels:
-        raise RenderError(f"--baseline {args.baseline!r}: not one of the labels of --estimators: "
-                          f"{', '.join(map(repr, labels))}")
-    out = check_out_dir(args.out)
-    progress = not args.quiet
-    if not args.no_compile_cache:
-        import jax
-
-        (out / "cache" / "xla").mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", str(out / "cache" / "xla"))
-    from .scene._load import group_warnings
-
-    scene = _load(args)
-    for w in group_warnings(scene.info.warnings):
-        print(f"jaxmcv: warning: {w}", file=sys.stderr)
-    estimators = {}
-    for s in specs:
-        s.namespace.seed = args.seed
-        estimators[s.label] = _prepared(s.estimator, scene, s.namespace)
-    result = compare(scene, estimators, budgets=args.budgets, reps=args.reps, seed=args.seed,
-                     reference=args.reference_spp, baseline=args.baseline, pass_spp=args.pass_spp, progress=progress,
-                     cache_dir=out)
-    result.scene = args.scene
-    write(result, out)
-    print(result.report(), flush=True)
-    print(f"\nwrote {out}/: results.csv, summary.csv, results.json, convergence.png, efficiency.png, images/, "
-          f"index.html (open it in a browser: it needs no network)", flush=True)
-    return 0

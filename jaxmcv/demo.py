@@ -17,7 +17,7 @@ Files under `out_dir`:
                                   reused when present (delete it to render it again)
     cache/xla/                    compiled programs, when `compile_cache` is set (as by the CLI)
 
-The table gives relMSE against the reference (DESIGN §2) and the efficiency 1 / (relMSE · s).
+The table gives relMSE against the reference (docs/design.md §2) and the efficiency 1 / (relMSE · s).
 The reference has noise of its own, which adds about its `noise_floor` (the mean over pixels
 and channels of Var(ref) / (ref² + ε), from its variance estimate) to every relMSE.
 """

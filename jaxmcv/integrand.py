@@ -1,4 +1,4 @@
-"""The integrand every estimator shares: primary sample u -> path value (DESIGN §1–2).
+"""The integrand every estimator shares: primary sample u -> path value (docs/design.md §1–2).
 
 A sample's path, stage by stage (each stage maps a batch of N samples to arrays, a wavefront):
 
@@ -30,9 +30,9 @@ from .geometry import occluded, offset_origin, spawn_ray_to, surface_point, trac
 from .lights._infinite import POINT, SPOT, environment_lookup, environment_sample, spot_falloff
 from .lights._points import emitted, sample_point
 from .sampling import BSDF_DIR, BSDF_LOBE, JITTER, LIGHT_POS
-from .scene._camera import generate_ray
-from .scene._model import DIELECTRIC, DIFFUSE_TRANSMISSION, Scene
-from .scene._texture import lookup
+from .model import generate_ray
+from .model import DIELECTRIC, DIFFUSE_TRANSMISSION, Scene
+from .model import lookup
 
 class Surface(eqx.Module):
     """Primary hits of a batch (N,): position, normals, outgoing direction, BSDF, direct emission."""

@@ -1,4 +1,4 @@
-"""Error metrics on linear HDR images (DESIGN §2).
+"""Error metrics on linear HDR images (docs/design.md §2).
 
 relMSE is the paper's metric (from its supplemental tools): the mean over pixels and channels of
 (test − ref)² / (ref² + ε) with ε = 1e-2.

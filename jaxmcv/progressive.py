@@ -34,7 +34,8 @@ import numpy as np
 
 from . import _xla, interrupt, io
 from .errors import RenderError
-from ._rendering import _for_jit, check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
+from .model import for_jit as _for_jit
+from ._rendering import check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
 from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).

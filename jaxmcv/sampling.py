@@ -1,4 +1,4 @@
-"""The primary sample space, and the samplers that fill it (DESIGN §1–2).
+"""The primary sample space, and the samplers that fill it (docs/design.md §1–2).
 
 Every estimator maps a point u of the unit cube to a path in the same way (jaxmcv.integrand). The
 dimensions of u, by name:

@@ -56,12 +56,14 @@ import numpy as np
 import optax
 
 from . import _xla
+from .colour import luminance
 from .errors import RenderError, TuningWarning
 from .estimators._mcv import MCV
 from .estimators._regression import _safe_div, stats_mean
 from .metrics import EPSILON
 from .progressive import _init_image, _pass_image
-from ._rendering import _for_jit, check_key, check_render_args, default_tile
+from .model import for_jit as _for_jit
+from ._rendering import check_key, check_render_args, default_tile, render
 from .sampling import stream_seed
 
 OBJECTIVES = ("relvar", "var")
@@ -243,9 +245,6 @@ class VarianceObjective:
 def measured_relvar(scene, estimators, *, spp: int, keys, tile: int | None = None) -> list[np.ndarray]:
     """Per estimator, each pixel's relative variance across renders with `keys` (P,): var_k Y /
     (mean_k Y² + ε) of the luminance Y, ddof 1 (needs ≥ 2 keys)."""
-    from .colour import luminance
-    from ._rendering import render
-
     run = _xla.jit(lambda m, k: luminance(render(scene, m, spp=spp, key=k, tile=tile).rgb))
     out = []
     for est in estimators:

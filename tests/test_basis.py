@@ -125,7 +125,7 @@ def test_conditioning_legendre_vs_monomials():
 
 
 def test_float32_integral_error_legendre_vs_monomials():
-    """DESIGN §4 in miniature: float32 normal equations at order 3, D = 3, 256 samples.
+    """docs/design.md §4 in miniature: float32 normal equations at order 3, D = 3, 256 samples.
 
     The integrand is a random cubic, so the exact fit has the exact integral. Observed: the Legendre
     fit's integral is off by 6e-8, the monomial fit's (same float32 Cholesky) by 2e-4, 3000× more.

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from jaxmcv import bsdf as B
-from jaxmcv.scene._model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, Materials
+from jaxmcv.model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, Materials
 
 
 def mk(kind, R=(0.8, 0.6, 0.4), alpha=(0.2, 0.2), eta=(1.5, 1.5, 1.5), k=(0.0, 0.0, 0.0)):

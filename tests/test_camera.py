@@ -11,7 +11,7 @@ import jaxmcv
 from conftest import shared_scene
 from jaxmcv.errors import SceneError
 from jaxmcv.scene import look_at
-from jaxmcv.scene._camera import generate_ray, screen_extent
+from jaxmcv.model import generate_ray, screen_extent
 
 
 def material_seen(scene, raster):

@@ -2,7 +2,7 @@
 cap on the cluster count, the weights V (Eqs. 25–26) and `resolve_max_clusters`.
 
 Oracles: every light covered exactly once (begin/end ranges), a NumPy common refinement ("for each
-light, the deepest chosen node that holds it", DESIGN §2) of random hand-made cuts, and the merge
+light, the deepest chosen node that holds it", docs/design.md §2) of random hand-made cuts, and the merge
 rule checked step by step on a hand-made case.
 """
 
@@ -17,7 +17,7 @@ import pytest
 
 import jaxmcv
 from jaxmcv.estimators import _clusters as cl
-from jaxmcv.estimators._mcv import MCV, resolve_max_clusters
+from jaxmcv.estimators import MCV, resolve_max_clusters
 from jaxmcv.integrand import primary
 from jaxmcv.lights._tree import pmf as tree_pmf
 

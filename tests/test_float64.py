@@ -1,4 +1,4 @@
-"""float64 end to end (DESIGN §4): every estimator renders under jax_enable_x64, in the per-light
+"""float64 end to end (docs/design.md §4): every estimator renders under jax_enable_x64, in the per-light
 regime (cornell-box: 2 lights) and the light-tree regime (cornell-box:lights=32), and agrees with
 its float32 render of the same key.
 
@@ -17,7 +17,7 @@ under x64 once more, for its d/d lr.)
 Tolerance. Both renders use the same samples up to the uniforms' resolution (float32 keeps 24 bits
 of each hash, float64 32: a difference below 2^-24), so where no discrete choice flips the
 difference is float32 rounding: ε32 ≈ 6e-8 per operation over a few hundred operations per
-sample, amplified by at most the basis' conditioning (cond ≈ 20, DESIGN §4) in the fits; measured
+sample, amplified by at most the basis' conditioning (cond ≈ 20, docs/design.md §4) in the fits; measured
 ≤ 6e-6 relative. A pixel-channel agrees when |x64 − x32| ≤ 1e-4 (|x32| + 1e-2 m), m the float32
 image's mean (the floor covers black pixels): 15× the worst measured difference, and 1e3× the
 rounding estimate. A discrete choice (a light or cluster choice within 2^-24 of a CDF boundary, a

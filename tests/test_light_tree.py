@@ -15,7 +15,7 @@ import pytest
 from jax.scipy.special import gammaincc
 
 from jaxmcv.lights import build_light_tree, importance, node_importance, pmf, sample
-from jaxmcv.scene._model import DISK, SPHERE, TRIANGLE, Lights
+from jaxmcv.model import SPHERE, TRIANGLE, Lights
 
 
 # ---------------------------------------------------------------- helpers (also used by test_light_select)
@@ -115,7 +115,7 @@ def sampled(tree, P, Nn, U, from_node=0):
 
 
 def check_tree(tree, lights):
-    """Structural invariants of a built tree (DESIGN §3 layout)."""
+    """Structural invariants of a built tree (docs/design.md §3 layout)."""
     t = {k: np.asarray(getattr(tree, k)) for k in ("lo", "hi", "w", "theta_o", "phi", "begin", "end",
                                                   "second_or_light", "parent", "depth", "right_turns", "perm",
                                                   "inv_perm", "leaf_of")}

@@ -30,7 +30,8 @@ import jaxmcv
 from conftest import glossy_scene
 from jaxmcv.estimators._basis import features
 from jaxmcv.estimators._regression import sgd_fit, sgd_fit_centred
-from jaxmcv.estimators._mcv import MCV, allocate, clusters_of, selection_cdf
+from jaxmcv.estimators._allocation import allocate, clusters_of, selection_cdf
+from jaxmcv.estimators._mcv import MCV
 from jaxmcv.colour import luminance
 from jaxmcv.estimators._rmc import RMC
 from jaxmcv.integrand import light_contribution, primary, raster_positions
@@ -51,7 +52,8 @@ import json, jax
 jax.config.update("jax_enable_x64", True)
 import equinox as eqx, jax.numpy as jnp
 from jaxmcv.estimators._basis import features
-from jaxmcv.estimators._mcv import MCV, clusters_of
+from jaxmcv.estimators._allocation import clusters_of
+from jaxmcv.estimators._mcv import MCV
 from jaxmcv.sampling import DIM, allocation_uniforms, stream_seed
 out = {}
 m = MCV(solver="sgd", lr=0.05, min_samples_factor=1)
@@ -296,7 +298,7 @@ def test_emission_cv_unbiased_and_reduces_variance():
     plain mean's by more than 2× (measured 2.3–2.5×: the edge crosses 5 of the 16 cells, and the
     rep points miss the disc)."""
     from jaxmcv.estimators._clusters import rep_offsets
-    from jaxmcv.estimators._mcv import emission_cv, emission_estimate
+    from jaxmcv.estimators._emission import emission_cv, emission_estimate
     from jaxmcv.estimators._moments import moments_init, moments_update
 
     exact = (2 * 0.47 + 5 * math.pi / 400) * np.array([1.0, 0.5, 0.25])

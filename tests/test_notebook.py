@@ -70,7 +70,7 @@ def test_tuning_runs(monkeypatch):
     # Renders at 64 spp, mean relMSE over 8 fresh keys against a 4096-spp reference whose floor
     # (7.6e-8) is under 1% of either. Measured 1.911e-5 -> 1.289e-5 (0.67x) while the stratified
     # allocation interleaved its Horvitz-Thompson clusters with the others; the tuned weights then
-    # mostly escaped that count noise. With the clusters laid out by weight (_mcv.allocation_order)
+    # mostly escaped that count noise. With the clusters laid out by weight (_allocation.allocation_order)
     # the defaults render 1.325e-5 and the tuned weights 1.222e-5 (0.92x; a ratio's standard error
     # is about 7%), as the model predicts a small gain. So: the tuned renders must beat the defaults
     # (this was 0.85x before the layout fix; the defaults' gain is why it is lowered).

@@ -512,7 +512,7 @@ def test_checkerboard_is_exact_at_pbrt_cells(tmp_path):
     import jax.numpy as jnp
 
     from jaxmcv.scene import build_scene
-    from jaxmcv.scene._texture import lookup
+    from jaxmcv.model import lookup
 
     quad = QUAD + ' "point2 uv" [0 0 1 0 1 1 0 1]'
     raw = load(tmp_path, world('Texture "c" "spectrum" "checkerboard" "rgb tex1" [0.1 0.2 0.3] '

@@ -8,7 +8,7 @@ import jax
 import pytest
 
 import jaxmcv
-from jaxmcv.estimators._pilot import PilotRow, choose_order, pick
+from jaxmcv.pilot import PilotRow, choose_order, pick
 
 
 def test_pick_lowest_cost_and_ties_go_to_the_lower_order():

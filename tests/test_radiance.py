@@ -22,7 +22,8 @@ import jaxmcv
 from jaxmcv.cli import main
 from jaxmcv.errors import SceneError, VarianceUnavailableWarning
 from jaxmcv.progressive import render_passes
-from jaxmcv._rendering import _for_jit, compile_render
+from jaxmcv.model import for_jit as _for_jit
+from jaxmcv._rendering import compile_render
 from jaxmcv.scene._build import radiance_range
 
 SPEC = "cornell-box:lights=32"
@@ -156,7 +157,7 @@ def test_cli_prints_the_spp_1_warning_as_one_line(capsys, tmp_path):
 
 
 def test_order_pilot_refuses_one_sample(small):
-    from jaxmcv.estimators._pilot import choose_order
+    from jaxmcv.pilot import choose_order
 
     with pytest.raises(ValueError, match="pilot_spp=1; the pilot compares variance estimates"):
         choose_order(small, jaxmcv.MCV(), key=KEY, pilot_spp=1)

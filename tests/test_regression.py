@@ -129,7 +129,7 @@ def test_polynomial_exactness(dim, order):
 
 
 def test_scale_invariance_no_rescaling_needed():
-    """Radiance 1e-8 … 1e8 (DESIGN §4): the solve is linear in y, so c(s·y) = s·c(y) in float32."""
+    """Radiance 1e-8 … 1e8 (docs/design.md §4): the solve is linear in y, so c(s·y) = s·c(y) in float32."""
     _, X, cl = _samples(B23, N, 3, C=C3)
     y = jnp.exp(3 * X[:, 1] / np.sqrt(3)) * (1 + 0.1 * X[:, 5])
     ref = _std(X, y, cl)

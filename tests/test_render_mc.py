@@ -56,7 +56,7 @@ def polygon_irradiance(x: np.ndarray, n: np.ndarray, verts: np.ndarray) -> float
 def footprint_points(scene, sub=8):
     """Where camera rays through a sub x sub grid of each pixel meet the plane y = 0: points
     (H·W·sub², 3), pixel-major, and the shape (H, W, sub²) to average them per pixel."""
-    from jaxmcv.scene._camera import generate_ray
+    from jaxmcv.model import generate_ray
 
     W, H = scene.resolution
     g = (np.arange(sub) + 0.5) / sub

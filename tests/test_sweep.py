@@ -78,7 +78,7 @@ def test_traced_grid_rows_equal_separate_renders(scene, reference, tmp_path):
     """MCV over a traced grid of floor × threshold (one program): the rows equal separate renders
     of MCV built by its constructor with each grid point's values, fitted fraction included; the
     cluster cap covers every threshold of the grid."""
-    from jaxmcv.estimators._mcv import resolve_max_clusters
+    from jaxmcv.estimators import resolve_max_clusters
 
     spp, keys = 8, _keys(2)
     # order 0 (3 samples fit a cluster) and few clusters (4 rep points, cuts of <= 4): CVs fit at 8 spp

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ..scene._model import DIELECTRIC, DIFFUSE, Materials
+from ..model import DIELECTRIC, DIFFUSE, Materials
 from ._coated import coated_f, coated_pdf, coated_sample
 from ._conductor import conductor_f, conductor_pdf, conductor_sample
 from ._diffuse import diffuse_f, diffuse_pdf, diffuse_sample

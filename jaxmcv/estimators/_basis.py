@@ -2,7 +2,7 @@
 
 The control variate of one pixel (RMC) or one cluster (MCV) is ``g(u) = c · φ(u)`` (paper Eq. 8),
 a polynomial over the primary sample space ``u ∈ [0, 1]^D``. Salaün et al. write it in monomials;
-we use tensor products of *shifted Legendre* polynomials instead (DESIGN §4: order-3 monomials in
+we use tensor products of *shifted Legendre* polynomials instead (docs/design.md §4: order-3 monomials in
 float32 give cond(XᵀX) ≈ 1e8 and integrals wrong by orders of magnitude).
 
 Each 1-D factor is normalised to unit L2 norm under the uniform measure on [0, 1]::

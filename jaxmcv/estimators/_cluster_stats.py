@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._clusters import max_clusters_bound
-from ._mcv import cluster_maps
+from ._prepass import cluster_maps
 
 
 def cut_stats(scene, mcv) -> dict:

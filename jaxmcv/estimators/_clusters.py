@@ -1,4 +1,4 @@
-"""Per-pixel light clusters for MCV (paper §5.3.2; DESIGN §2): representative points, the merge of
+"""Per-pixel light clusters for MCV (paper §5.3.2; docs/design.md §2): representative points, the merge of
 their light cuts into a partition of the lights, the cap on the cluster count, and the weights V_i.
 
 Every kernel here is for ONE pixel (vmap it outside), with fixed shapes:

@@ -20,6 +20,7 @@ from ..sampling import LIGHT_CHOICE, SAMPLERS, one_minus_epsilon
 from ._base import Estimator
 from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
 from ._moments import moments_init, moments_update
+from ._registry import register
 
 def pixel_moments_init(P: int, D: int = 3, dtype=None):
     """Empty `Moments` of D-vectors for P pixels (leading axis P)."""
@@ -118,3 +119,7 @@ class MC(Estimator):
 
     def finalize(self, scene, state, pixels):
         return state.mean, jax.vmap(type(state).variance_of_mean)(state), {}
+
+
+register("mc", help="plain Monte Carlo (default)", takes=("light_sampler", "sampler", "mis"),
+         build=lambda a: MC(light_sampler=a.light_sampler, sampler=a.sampler, mis=a.mis))

@@ -1,4 +1,4 @@
-"""Adaptive multiple control variates (Xu & Wang 2025, §4–5; DESIGN §2): one polynomial CV per
+"""Adaptive multiple control variates (Xu & Wang 2025, §4–5; docs/design.md §2): one polynomial CV per
 light cluster of each pixel, fitted on all of the pixel's samples.
 
 The estimator protocol (`_base`): `init` does the key-independent work once per render (items 1,
@@ -18,24 +18,18 @@ the per-pixel kernels are vmapped):
    V ← (1 − floor) V + floor / C. A pixel whose rep points all miss (or see no importance) gets
    the root as its one cluster, i.e. plain light-tree MC for any of its samples that do hit, so
    it stays unbiased even where a sub-pixel object slips between the rep points.
-3. Allocation: "random": c_s = inverse CDF of V at u_s[CLUSTER] (the paper); "stratified": at
-   t_s, an Owen-scrambled base-2 radical inverse of the sample's global index
-   (`sampling.allocation_uniforms`), so the first 2^m samples of the stream put exactly one t in
-   each interval [j/2^m, (j+1)/2^m) and cluster c gets about V_c n samples at every n, in passes
-   of any size (each t_s is exactly uniform, so P(c_s = c) = V_c). V is used as the widths of the
-   float CDF that is actually inverted (`selection_cdf`: exact selection probabilities). The CDF
-   lays the clusters out by decreasing V (`allocation_order`), so the Horvitz–Thompson clusters of
-   item 5, the lightest at any spp, form one interval at its end: their pool's count is then
-   ⌊S V_G⌋ or ⌈S V_G⌉, not a sum of each one's rounding. Interleaved with the others (index order),
-   the pool's count noise made the error per sample rise between 16 and 128 spp
-   (benchmarks/stratified_layout.py; tests/test_mcv.py).
+3. Allocation (`_allocation`): c_s is the inverse of the weights' CDF at u_s[CLUSTER] ("random",
+   the paper) or at the sample's scrambled radical inverse t_s ("stratified": cluster c gets about
+   V_c n samples at every n, in passes of any size; each t_s is exactly uniform, so
+   P(c_s = c) = V_c). The CDF lays the clusters out by decreasing V, so the Horvitz–Thompson
+   clusters of item 5 form one interval at its end.
 4. Light: l_s = tree `sample` from the cluster's node with u[LIGHT_CHOICE] at the sample's own
    shading point, pmf p(l | c); F̂ from `light_contribution`; y_s = Y(F̂_s) / p(l_s | c_s) estimates
    F_c (Eq. 22). Primary misses give y = 0 and keep their place in the cluster counts; direct
    emission Le is estimated over all S samples separately (item 8).
 5. Per-cluster CV (Eqs. 13–14, G = ∫g = c[0]) over ``basis_dims``, by SGD (below; the paper) or
    by `solve_ls` on the statistics of all samples, used only for clusters with at least
-   ``min_samples_factor`` · K samples in the fit (DESIGN §2; with cross_fit each half needs that
+   ``min_samples_factor`` · K samples in the fit (docs/design.md §2; with cross_fit each half needs that
    many), else the cluster's plain mean. The estimate and residual variance follow from the same
    statistics (`stats_cv_estimate`, `stats_residual_m2`), so no sample is kept.
    cross_fit: fit on one half, evaluate the residual on the other, swap; a sample's half is the
@@ -71,17 +65,10 @@ the per-pixel kernels are vmapped):
    random allocation, where n_c ≥ 1, (⟨CV_c⟩² (1 − P_c)/P_c + s²_c / n_c) / P_c (the binomial count
    included; weighted by 1/P_c as the estimate is). RGB variance: Var(L̂) · (plain / Y(plain))²
    + Var(Le)/S (the colour ratio treated as fixed).
-8. Emission seen by the camera (``emission_cv``, beyond the paper): the rep points already trace
-   the centres of the M = k × k sub-pixel cells, so their emission is a piecewise-constant control
-   variate in the pixel-jitter dimensions, g(u) = Le(rep point of the cell holding u[JITTER]), with
-   the exact integral G = mean_m Le(rep point m) (equal cells, box filter). The estimate
-   α G + mean_s (Le_s − α g(u_s)) (`emission_estimate`; α from the samples, Eq. 5) is unbiased
-   for any fixed α and any sample distribution uniform over the pixel (both samplers); where
-   emitters are larger than a cell its residual is nonzero only in the cells an emitter's edge
-   crosses. It attacks the emitter-footprint noise that no light selection touches (38% of the
-   pixels of cornell-box:lights=1494). Var(Le) is the residual's sample variance / S. The
-   per-light regime traces the M rep points for it too (M primary rays per pixel);
-   ``emission_cv=False`` is the plain mean.
+8. Emission seen by the camera (``emission_cv``, beyond the paper; `_emission`): the rep points'
+   emission as a piecewise-constant CV over the pixel's sub-pixel cells, with its exact integral
+   and α from the samples (Eq. 5); Var(Le) is the residual's sample variance / S. The per-light
+   regime traces the M rep points for it too; ``emission_cv=False`` is the plain mean.
 
 9. MIS with BSDF sampling (``mis`` "balance" or "power", beyond the paper; "none", the paper's
    light sampling only, is the default): each sample also casts one BSDF-sampled ray (u[BSDF_LOBE],
@@ -100,16 +87,10 @@ fitted clusters, those whose SGD fit diverged and fell back to the plain mean: `
 0 for LS).
 
 Cluster cap and memory. The coefficient state is C × K per pixel (C = cluster slots). With
-``max_clusters=None``, `MCV.prepare(scene)` (or `resolve_max_clusters`) runs the rep-point merge
-over every pixel of the scene's image (a jitted, tiled pass: rep points and cuts only) and sets C to
-the largest count found, so no pixel of that image ever merges. An estimator that is still
-unresolved when `estimate` runs uses the worst case min(M (max_cut − 1) + 1, N) (241 slots at the
-defaults with N ≥ 241): correct, just larger. Measured (float32, K = 4 coefficients at order 1):
-cornell-box with 1494 lights at 32×32 resolves to 34 slots against the bound 241 (the paper's
-Table 1 reports 4–33 clusters), i.e. 544 B instead of 3.9 kB of coefficients per pixel, 36 MB
-instead of 253 MB for a 256² image at that count; cornell-box with 40 lights at 6×6 resolves to 26 against 40 (printed
-by tests/test_clusters.py). ``max_clusters`` set explicitly below the need
-merges (a stat counts where).
+``max_clusters=None``, `MCV.prepare(scene)` sizes C by the cluster pre-pass (`_prepass`) to the
+largest count of any pixel of the image, so no pixel merges; an unresolved estimator uses the
+worst case min(M (max_cut − 1) + 1, N). ``max_clusters`` set below the need merges (a stat counts
+where).
 
 Differentiable: ``lr`` (SGD), ``alpha``, ``floor`` and ``importance_power`` (w ↦ w^γ in Eq. 25)
 are traced leaves. Gradients flow through the fits and through V's HT / P(n ≥ 1) factors and the
@@ -124,38 +105,39 @@ traced, by `eqx.error_if` when the program runs, also after `eqx.tree_at`.
 
 from __future__ import annotations
 
+import argparse
 import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
-from .. import _xla
-from ..errors import RenderError
+from ..colour import luminance
+from ..errors import RenderError, SceneError
 from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
+from ._allocation import ALLOCATIONS, _pool_variance, _prob_any, allocate, allocation_layout
 from ._base import FINITE, NONNEGATIVE, POSITIVE, UNIT_INTERVAL, Estimator
 from ._basis import Basis, features
-from ._clusters import (max_clusters_bound, max_open, mixture_pmf, partition_from_opened, pixel_clusters,
-                        rep_offsets)
+from ._clusters import max_clusters_bound, mixture_pmf, pixel_clusters, rep_offsets
+from ._emission import emission_cv, emission_estimate
 from ._mc import pixel_moments_init, pixel_moments_update
 from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
-from ._moments import Moments, moments_init, moments_merge, moments_update
+from ._moments import moments_init, moments_merge, moments_update
+from ._prepass import _identity, mean_cut_size, resolve_max_clusters
+from ._registry import option, positive, register
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, sgd_guard, solve_ls,
                           stats_cv_estimate, stats_init, stats_residual_m2, stats_update)
-from ..colour import luminance
 from ._rmc import BASIS_DIMS, SOLVERS
 
-ALLOCATIONS = ("stratified", "random")
 # The traced parameters' domains, checked by the constructor and by `Estimator.guarded`.
 DOMAINS = {"lr": POSITIVE, "threshold": NONNEGATIVE, "floor": UNIT_INTERVAL, "alpha": FINITE,
            "importance_power": NONNEGATIVE}
 SGD_INITS = ("mean", "zero")
-RESOLVE_TILE = 1024  # pixels per tile of the resolve pass
 
 
 def _is_int(v) -> bool:
@@ -172,107 +154,6 @@ def _concrete(v) -> float | None:
 
 def _traced(v):
     return jnp.asarray(v, jnp.result_type(float))
-
-
-def selection_cdf(V: Float[Array, " C"]) -> tuple[Float[Array, " C"], Float[Array, " C"]]:
-    """The CDF that allocation inverts (C,) and its widths V_eff (C,), the selection probabilities
-    actually used (Σ = 1 exactly at the CDF's end; trailing padding has width 0)."""
-    cs = jnp.cumsum(V)
-    total = jnp.where(cs[-1] > 0, cs[-1], 1.0)
-    cdf = jnp.where(cs >= total, 1.0, cs / total)   # exactly 1 from the last positive weight on,
-    return cdf, jnp.diff(jnp.concatenate([jnp.zeros((1,), cdf.dtype), cdf]))   # however XLA divides
-
-
-def allocate(cdf: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
-    """Each sample's position in the CDF: its inverse at the allocation uniform t (module doc, 3)."""
-    c = jnp.searchsorted(jax.lax.stop_gradient(cdf), t, side="right")
-    return jnp.clip(c, 0, cdf.shape[0] - 1).astype(jnp.int32)
-
-
-def allocation_order(V: Float[Array, " C"]) -> Int[Array, " C"]:
-    """The clusters in the order the allocation CDF lays them out (C,): by decreasing weight (ties
-    in index order), so that at every spp the Horvitz–Thompson clusters (the lightest) form one
-    interval at the CDF's end and their pool gets a nearly fixed count (module doc, 3)."""
-    return jnp.argsort(-jax.lax.stop_gradient(V), stable=True).astype(jnp.int32)
-
-
-def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y2, N):
-    """(pooled, Var): the variance estimate of the stratified allocation's Horvitz–Thompson clusters
-    ``ht`` (C,) with samples, as one pool (module doc, 7): their estimate is (1/N) Σ_{s∈G} z_s with
-    z = y / V_c, of variance n_G s_z² / N² given the pool's count n_G, plus that count's, about
-    f (1 − f) (z̄ / N)² with f the fractional part of N V_G (the pool is one interval at the CDF's
-    end, so n_G is ⌊N V_G⌋ or ⌈N V_G⌉). pooled: n_G ≥ 2, else s_z² is unknown and each cluster
-    keeps its Poisson estimate."""
-    inv = _safe_div(jnp.ones_like(V), jnp.where(ht, V, 0.0))
-    n_G = jnp.sum(jnp.where(ht, n, 0))
-    Z1, Z2 = jnp.sum(sum_y * inv), jnp.sum(sum_y2 * inv * inv)
-    zbar = _safe_div(Z1, n_G)
-    s2z = jnp.maximum(_safe_div(Z2 - Z1 * zbar, n_G - 1), 0.0)
-    NV = N * jnp.sum(jnp.where(ht, V, 0.0))
-    f = NV - jnp.floor(jax.lax.stop_gradient(NV))
-    pooled = n_G >= 2
-    return pooled, jnp.where(pooled, (n_G * s2z + f * (1 - f) * zbar * zbar) / (N * N), 0.0)
-
-
-def allocation_layout(V: Float[Array, " C"]) -> tuple[Int[Array, " C"], Float[Array, " C"], Float[Array, " C"]]:
-    """(order, cdf, V_eff): the clusters as the CDF lays them out (`allocation_order`), the CDF over
-    them in that order (`selection_cdf`), and each cluster's selection probability in index order."""
-    order = allocation_order(V)
-    cdf, V_sorted = selection_cdf(V[order])
-    return order, cdf, jnp.zeros_like(V).at[order].set(V_sorted)
-
-
-def clusters_of(V: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
-    """The cluster of each allocation uniform t (S,) under weights V (C,), as a render allocates
-    (`allocation_layout`, `allocate`; the render keeps the layout per pixel)."""
-    order, cdf, _ = allocation_layout(V)
-    return order[allocate(cdf, t)]
-
-
-def _prob_any(V, S: int):
-    """P(n_c ≥ 1) = 1 − (1 − V)^S under random allocation, stable for small V, 1 at V = 1."""
-    full = V >= 1
-    Vs = jnp.where(full, 0.5, jnp.clip(V, 0.0, 1.0))
-    return jnp.where(full, 1.0, -jnp.expm1(S * jnp.log1p(-Vs)))
-
-
-def emission_cv(Le_rep: Float[Array, "M 3"], jitter: Float[Array, "S 2"]
-                ) -> tuple[Float[Array, "S 3"], Float[Array, " 3"]]:
-    """One pixel's emission control variate (module doc, 8): g(u_s) = Le of the rep point whose
-    sub-pixel cell holds u_s[JITTER] (S, 3), and its exact integral over the pixel (3,)."""
-    M = Le_rep.shape[0]
-    k = int(round(M ** 0.5))
-    ij = jnp.clip(jnp.floor(jitter * k).astype(jnp.int32), 0, k - 1)
-    return Le_rep[ij[:, 1] * k + ij[:, 0]], jnp.mean(Le_rep, axis=0)   # `rep_offsets` order
-
-
-def emission_estimate(em: Moments, Le_G: Float[Array, " 3"]) -> tuple[Float[Array, " 3"], Float[Array, " 3"]]:
-    """(α G + mean(Le − α g), its variance estimate: the residual's sample variance / N) from the
-    moments (H,) of x = [Le (3), g (3)] of H = 1 or 2 halves of the samples.
-
-    α = Cov(Le, g) / Var(g) (Eq. 5, all channels pooled), clipped to [0, 1], 0 where g does not
-    vary. It matters: where emitters are smaller than a sub-pixel cell, the cell centres' emission
-    is a poor predictor and α = 1 added noise (measured on cornell-box:lights=1494). With one half
-    α is the same-sample estimate (biased by O(1/N)); with two (cross_fit) each half is evaluated
-    with the other half's α, which is unbiased for independent samples. g = 0 gives the plain mean."""
-    M2 = em.M2
-    ch = jnp.arange(3)
-    cov, var_g, var_l = M2[:, ch, ch + 3], M2[:, ch + 3, ch + 3], M2[:, ch, ch]          # (H, 3)
-    alpha = jnp.clip(_safe_div(jnp.sum(cov, -1), jnp.sum(var_g, -1)), 0.0, 1.0)          # (H,)
-    a = alpha[::-1]                                               # half h uses the other half's α
-    r_h = em.mean[:, :3] - a[:, None] * em.mean[:, 3:]                                   # (H, 3)
-    m2_h = var_l - 2 * a[:, None] * cov + a[:, None] ** 2 * var_g
-    N = jnp.sum(em.n)
-    w = _safe_div(em.n, N)
-    mean_r = jnp.sum(w[:, None] * r_h, 0)
-    m2 = jnp.maximum(jnp.sum(m2_h, 0) + jnp.sum(em.n[:, None] * (r_h - mean_r) ** 2, 0), 0)
-    return jnp.sum(w * a) * Le_G + mean_r, _safe_div(m2, N * (N - 1))
-
-
-def _mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> Float[Array, " P"]:
-    """Each pixel's mean cut size over its rep points that hit (0 where none did)."""
-    nh = jnp.sum(hit, axis=1).astype(dtype)
-    return _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(dtype), nh)
 
 
 class MCV(Estimator):
@@ -504,7 +385,7 @@ class MCV(Estimator):
         nodes, opened, hit, p, n, size = self.rep_cuts(scene, rs)
         cl = pixel_clusters(scene.light_tree, nodes, hit, p, n, self.num_slots(scene),
                             self.importance_power, self.floor, opened=opened)
-        return cl, _mean_cut_size(hit, size, p.dtype)
+        return cl, mean_cut_size(hit, size, p.dtype)
 
     # -------------------------------------------------------------------------------- protocol
     def num_halves(self) -> int:
@@ -737,52 +618,36 @@ class MCV(Estimator):
         return light + Le_mean, var_Y * ratio ** 2 + var_Le, counts
 
 
-@_xla.jit(static_argnames=("tile",))
-def _counts(scene, mcv: MCV, pixels, tile: int):
-    """Per pixel: the cluster count before any cap (P,), the mean cut size over the rep points
-    with a hit (P,), and how many rep points hit (P,)."""
-    N, M, L = scene.num_lights, mcv.rep_points, mcv.max_cut
-    osz, bound = max_open(N, M, L), max_clusters_bound(N, M, L)
-
-    def one_tile(pix):
-        _, opened, hit, _, _, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
-        _, _, count = jax.vmap(lambda o, h: partition_from_opened(scene.light_tree, o, h, osz, bound))(opened, hit)
-        return count, _mean_cut_size(hit, size, jnp.float32), jnp.sum(hit, axis=1)
-
-    return tuple(a.reshape(-1) for a in jax.lax.map(one_tile, pixels.reshape(-1, tile)))
 
 
-def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
-    """Host-side maps (H, W) of the many-light regime's clusters for every pixel of `scene`'s image,
-    by a jitted, tiled pass over the rep points and their cuts only (no samples):
-
-    ``num_clusters`` (before any ``max_clusters`` cap: the number of CVs the pixel would get),
-    ``mean_cut_size`` (over the rep points with a hit) and ``rep_hits`` (rep points that hit).
-    In the per-light regime every pixel has N clusters and no cuts (mean_cut_size 0).
-    """
-    W, H = scene.resolution
-    num = W * H
-    if mcv.per_light(scene):
-        return {"num_clusters": np.full((H, W), scene.num_lights, np.int32),
-                "mean_cut_size": np.zeros((H, W), np.float32),
-                "rep_hits": np.full((H, W), mcv.rep_points, np.int32)}
-    from .._rendering import _for_jit
-
-    tile = min(RESOLVE_TILE, num)
-    pixels = jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1)
-    out = _counts(_for_jit(scene), mcv.with_max_clusters(None), pixels, tile)
-    names = ("num_clusters", "mean_cut_size", "rep_hits")
-    return {k: np.asarray(v)[:num].reshape(H, W) for k, v in zip(names, out)}
+def _from_args(a) -> MCV:
+    if a.alpha == "optimal":
+        raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
+    return MCV(order=1 if a.order == "auto" else a.order, solver=a.solver or "sgd", lr=a.lr,
+               rep_points=a.rep_points, max_cut=a.max_cut, threshold=a.threshold, max_clusters=a.max_clusters,
+               allocation=a.allocation, cross_fit=a.cross_fit, sampler=a.sampler, alpha=float(a.alpha),
+               sgd_init=a.sgd_init, emission_cv=a.emission_cv, mis=a.mis)
 
 
-def _identity(scene) -> tuple:
-    """What `MCV.prepare` sizes the cluster cap for: resolution, light count and source."""
-    return (tuple(scene.resolution), int(scene.num_lights), scene.info.source)
-
-
-def resolve_max_clusters(scene, mcv: MCV) -> int:
-    """The largest cluster count of any pixel of `scene`'s image (before any cap), by
-    `cluster_maps`; N in the per-light regime."""
-    if mcv.per_light(scene):
-        return scene.num_lights
-    return int(np.max(cluster_maps(scene, mcv)["num_clusters"]))
+option("rep_points", type=positive(int), default=16, help="representative points per pixel, a perfect square (default 16)")
+option("max_cut", type=positive(int), default=16, help="light-cut size cap (default 16)")
+option("threshold", type=float, default=0.02, help="light-cut error threshold, relative to the cut's importance (default 0.02)")
+option("max_clusters", type=positive(int), default=None,
+       help="cluster slots per pixel (default: the largest the image needs, found by a pre-pass)")
+option("size_to_budget", action="store_true",
+       help="with --spp: at most spp / (3 K) clusters per pixel, so that each expects the samples its fit needs "
+            "(MCV.prepare(scene, spp=...); benchmarks/RESULTS.md: whether it helps)")
+option("allocation", choices=ALLOCATIONS, default="stratified",
+       help="samples per cluster: floor(V n) plus a random remainder (stratified, default), or each drawn by V")
+option("sgd_init", only_with=("solver", "sgd"), choices=SGD_INITS, default="mean",
+       help="--solver sgd: start each cluster's fit at its mean (default) or at 0 (the paper)")
+option("cross_fit", action="store_true",
+       help="unbiased variant: fit on one half of each cluster's samples, evaluate on the other")
+option("emission_cv", action=argparse.BooleanOptionalAction, default=True,
+       help="the rep points' emission as a control variate for the emission the camera sees (default on; "
+            "--no-emission-cv: the plain mean)")
+register("mcv", help="adaptive multiple control variates (Xu & Wang 2025)", build=_from_args,
+         defaults={"solver": "sgd"},
+         takes=("order", "solver", "lr", "alpha", "rep_points", "max_cut", "threshold", "max_clusters",
+                "size_to_budget", "allocation", "sgd_init", "cross_fit", "emission_cv", "sampler", "mis"),
+         why_not={"light_sampler": "MCV picks a cluster by its weight and descends the light tree inside it"})

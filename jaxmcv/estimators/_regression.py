@@ -252,7 +252,7 @@ def solve_ls(stats: Stats, ridge: float = DEFAULT_RIDGE, refine: int = 2) -> Flo
 
 
 def fit_mask(stats: Stats, min_samples: float) -> Bool[Array, " C"]:
-    """Which clusters may be fitted: n_c ≥ min_samples (DESIGN §2: about 3K); others use the mean."""
+    """Which clusters may be fitted: n_c ≥ min_samples (docs/design.md §2: about 3K); others use the mean."""
     return stats.n >= min_samples
 
 

@@ -19,10 +19,12 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..colour import luminance, rgb_from_luminance
+from ..errors import SceneError
 from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
 from ._base import FINITE, POSITIVE, Estimator
 from ._basis import Basis, features
 from ._mc import MC
+from ._registry import option, positive, register
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_guard, solve_ls, stats_cv_estimate, stats_init,
                           stats_optimal_alpha, stats_residual_m2, stats_update)
 
@@ -145,3 +147,16 @@ class RMC(Estimator):
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
         ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), jnp.finfo(mean_rgb.dtype).tiny)
         return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, diverged[0]
+
+
+def _from_args(a) -> RMC:
+    if a.order == "auto":
+        raise SceneError("--order", "'auto' is only available with --estimator mcv")
+    return RMC(order=a.order, solver=a.solver or "ls", lr=a.lr, passes=a.passes, alpha=a.alpha,
+               light_sampler=a.light_sampler, sampler=a.sampler, mis=a.mis)
+
+
+option("passes", only_with=("solver", "sgd"), type=positive(int), default=1,
+       help="--solver sgd: passes over the samples (default 1)")
+register("rmc", help="regression MC (Salaün et al. 2022)", build=_from_args, defaults={"solver": "ls"},
+         takes=("order", "solver", "lr", "passes", "alpha", "light_sampler", "sampler", "mis"))

@@ -1,4 +1,4 @@
-"""Embree ray casting behind `jax.pure_callback`: the CPU backend of `tracer="embree"` (DESIGN §5).
+"""Embree ray casting behind `jax.pure_callback`: the CPU backend of `tracer="embree"` (docs/design.md §5).
 
 Two traceable queries over the triangles of a `Scene` (analytic shapes are merged by `_trace`):
 

@@ -23,6 +23,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..model import SPHERE
+
 OFFSET_REL = 2.0 ** -18
 OFFSET_ABS = 2.0 ** -32
 SHADOW_EPS = 1e-4
@@ -80,8 +82,6 @@ def surface_point(scene, hit, origins, directions):
         p = jnp.where(tri[..., None], pt, p)
         scale = jnp.where(tri, jnp.max(jnp.abs(v), axis=(-1, -2)), scale)
     if scene.num_shapes > 0:
-        from ..scene._model import SPHERE
-
         s = scene.shapes
         j = jnp.clip(prim - T, 0, scene.num_shapes - 1)
         c, r, n = s.center[j], s.radius[j][..., None], s.normal[j]

@@ -6,7 +6,7 @@ by brute force and merged: the nearer hit wins, a triangle on a tie (lower primi
 
 Precision. The BVH and Embree are float32 structures (their conservative margins are float32's,
 see `_shapes`), so triangle hits are FOUND in float32: rays are rounded to float32 for the search.
-Everything else follows the rays' dtype (under ``jax_enable_x64`` the scene is float64, DESIGN §4):
+Everything else follows the rays' dtype (under ``jax_enable_x64`` the scene is float64, docs/design.md §4):
 the analytic shapes are tested in it, and for a ray wider than float32 the found triangle's t and
 barycentrics are recomputed in that dtype by the same watertight test (`_refine`), from the scene's
 own (float64) vertices. Only which primitive is hit is a float32 decision; a float32 render is
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ..scene._model import SPHERE
+from ..model import SPHERE
 from ._bvh import NO_PRIM
 from ._hit import Hit
 from ._shapes import disks, spheres

@@ -1,11 +1,11 @@
-"""Points on a light, uniform by area: triangles, spheres and disks (DESIGN §1)."""
+"""Points on a light, uniform by area: triangles, spheres and disks (docs/design.md §1)."""
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ..scene._model import DISK, SPHERE, Lights
+from ..model import DISK, SPHERE, Lights
 
 
 def _frame(n: Float[Array, "3"]):

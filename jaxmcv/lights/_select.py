@@ -1,4 +1,4 @@
-"""One interface over the light selectors: uniform, power and light tree (DESIGN §3).
+"""One interface over the light selectors: uniform, power and light tree (docs/design.md §3).
 
 `select(scene, name, p, n, u) -> (light, pmf)` and `selection_pmf(scene, name, p, n, light)` are
 separate pure functions that agree: the MC estimator uses the first, MIS the second.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from jaxtyping import Array, Float, Int
 
-from ..scene._model import Scene
+from ..model import Scene
 from . import _simple, _tree
 
 SELECTORS = ("uniform", "power", "tree")

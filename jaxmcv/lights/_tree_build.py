@@ -20,7 +20,7 @@ Two-sided flat emitters (triangles, disks), which the light table gives θ_o = �
 θ_o = 0 with the two-sided flag (|cos θ_w| in the importance), as pbrt-v4 does; their axes are
 first flipped into one common hemisphere so that mirrored normals merge into a tight cone.
 
-Layout (DESIGN §3): nodes in depth-first order, first child at index + 1; ``second_or_light``
+Layout (docs/design.md §3): nodes in depth-first order, first child at index + 1; ``second_or_light``
 holds the second child's index (interior) or the light's original index (leaf).
 
 Measured (2-core shared CPU, NumPy 2.4): 10^5 lights (lit-plane or random triangles) build in
@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ..scene._model import DISK, TRIANGLE, Lights
+from ..model import DISK, TRIANGLE, Lights
 
 NUM_BUCKETS = 12
 

@@ -2,7 +2,7 @@
 
 from ._build import build_scene
 from ._load import load_raw, load_scene
-from ._model import Camera, Lights, Materials, Scene, SceneInfo, Shapes, Textures
+from ..model import Camera, Lights, Materials, Scene, SceneInfo, Shapes, Textures
 from ._raw import RawCamera, RawDisk, RawLight, RawMaterial, RawMesh, RawScene, RawSphere, RawTexture, look_at
 
 __all__ = ["Camera", "Lights", "Materials", "RawCamera", "RawDisk", "RawLight", "RawMaterial", "RawMesh", "RawScene",

@@ -3,7 +3,7 @@
 This is the one place that checks a scene, whatever loader produced it:
 - NaN or infinite vertices, and indices out of range, are errors naming the source and the row;
 - zero-area triangles are dropped, with a warning that gives their count;
-- materials, textures, analytic shapes and the light table (DESIGN §1: one light per emissive
+- materials, textures, analytic shapes and the light table (docs/design.md §1: one light per emissive
   triangle, sphere or disk) are packed into fixed-size arrays;
 - the BVH is built over the surviving triangles.
 """
@@ -15,8 +15,12 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from .. import model as m
 from ..errors import SceneError
-from . import _model as m
+from ..geometry import build_bvh
+from ..lights._infinite import DISTANT, POINT, SPOT, ExtraLights, build_environment
+from ..lights._simple import power_table
+from ..lights._tree_build import build_light_tree
 from ._raw import RawCamera, RawScene, look_at, look_at_rh
 
 _DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
@@ -139,8 +143,6 @@ def _extra_lights(raw: RawScene, has_area: bool):
     """The scene's non-shape lights as `ExtraLights`, or None (jaxmcv.lights._infinite)."""
     if not raw.lights:
         return None
-    from ..lights._infinite import DISTANT, POINT, SPOT, ExtraLights, build_environment
-
     fd = jnp.result_type(float)
     kinds = {"distant": DISTANT, "point": POINT, "spot": SPOT}
     envs = [x for x in raw.lights if x.kind == "infinite"]
@@ -217,7 +219,7 @@ def _shapes(raw: RawScene):
 
 
 def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
-    """The light table (DESIGN §1) and light_of (P,): primitive id -> light index or -1."""
+    """The light table (docs/design.md §1) and light_of (P,): primitive id -> light index or -1."""
     _, L_s, two_s, center, normal, radius, kind, lo_s, hi_s = shape_data
     T, A = len(tri), len(kind)
     emit_t = np.flatnonzero((L_tri > 0).any(axis=1))
@@ -374,15 +376,11 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
                          left_handed=str(raw.source).lower().endswith(".pbrt"))
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
 
-    from ..geometry import build_bvh  # local imports: geometry and lights depend on the model only
-    from ..lights._simple import power_table
-    from ..lights._tree_build import build_light_tree
-
     tri32 = tri.astype(np.float32)  # the BVH and Embree are float32 structures (jaxmcv.geometry)
     fd = jnp.result_type(float)  # the enabled default float: float64 under jax_enable_x64
     handle = -1
     if tracer == "embree":
-        from ..geometry import _embree
+        from ..geometry import _embree  # optional dependency (embreex): imported only when asked for
 
         handle = _embree.register(tri32)
     info = m.SceneInfo(name=raw.name, source=str(raw.source), warnings=tuple(warnings),

@@ -1,7 +1,7 @@
 """Built-in scenes, generated from numbers (no files are read at run time).
 
 - ``cornell-box`` (lights=N, default 1): the classic box of Bitterli's ``cornell-box/pbrt-v4``.
-  lights=1 is the classic quad light, which is 2 lights (one per triangle, DESIGN §1). lights=N>1
+  lights=1 is the classic quad light, which is 2 lights (one per triangle, docs/design.md §1). lights=N>1
   replaces it with N single-triangle emitters scattered over the ceiling and the upper halves of
   the side and back walls (the paper's many-light Cornell box uses N = 1494).
 - ``veach-mis``: the classic 5-light Veach MIS scene (Mitsuba ``veach_mi``, 5 sphere lights).

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..errors import SceneError
 from ._build import build_scene
-from ._model import Scene
+from ..model import Scene
 
 MESH_SUFFIXES = (".obj", ".ply", ".gltf", ".glb")
 SUFFIXES = (".pbrt",) + MESH_SUFFIXES

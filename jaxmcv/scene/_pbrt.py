@@ -1,4 +1,4 @@
-"""pbrt-v4 scene files (a subset, DESIGN §7) → `RawScene`.
+"""pbrt-v4 scene files (a subset, docs/design.md §7) → `RawScene`.
 
 `load_pbrt(path, resolution=None)` reads a ``.pbrt`` file and the files it includes. What the subset
 holds, and how each part maps to the raw scene:
@@ -398,7 +398,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
 
 
 def load_pbrt(path, **options) -> RawScene:
-    """Load a pbrt-v4 scene file (the subset of DESIGN §7) into a `RawScene`.
+    """Load a pbrt-v4 scene file (the subset of docs/design.md §7) into a `RawScene`.
 
     options: ``resolution=(W, H)`` replaces the Film resolution (the fov still spans the shorter
     axis); there are no others (`load_scene` applies camera overrides).

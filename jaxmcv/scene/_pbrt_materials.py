@@ -16,7 +16,9 @@ import re
 
 import numpy as np
 
+from jaxmcv.colour import LUMINANCE
 from jaxmcv.errors import SceneError
+from jaxmcv.lights._infinite import square_to_sphere
 from jaxmcv.scene._pbrt_files import read_image, substitute_image
 from jaxmcv.scene._pbrt_lexer import Params
 from jaxmcv.scene._raw import RawLight, RawMaterial, RawTexture
@@ -37,9 +39,6 @@ def upper_illuminance(img: np.ndarray, sub: int = 0) -> float:
     """∫ Y(L(ω)) max(cos θ, 0) dω over an equal-area square image (R, R, 3) (θ from the light's
     +z), by sub x sub points per texel (default: 4, 1 from R = 256 on), each of solid angle
     4π / (R sub)²."""
-    from jaxmcv.colour import LUMINANCE
-    from jaxmcv.lights._infinite import square_to_sphere
-
     R = img.shape[0]
     sub = sub or (4 if R < 256 else 1)
     g = (np.arange(R * sub) + 0.5) / (R * sub)

@@ -8,7 +8,7 @@ once, whatever the file format.
 Units and conventions
 - Positions are world space, float64 on the host (on the device, JAX's default float dtype:
   float32, or float64 under x64).
-- A light is what pbrt-v4 makes a light (DESIGN §1): every triangle of an emissive mesh, and every
+- A light is what pbrt-v4 makes a light (docs/design.md §1): every triangle of an emissive mesh, and every
   emissive sphere or disk.
 - Emission ``L`` is linear RGB radiance (W sr⁻¹ m⁻² per channel, unitless scale). One-sided area
   lights emit on the side their geometric normal points to (pbrt's convention: the side of the

@@ -4,7 +4,7 @@ Files are loaded with ``trimesh.load(..., force="scene", process=False)``: verti
 stay as written, and a multi-material OBJ or a multi-primitive glTF keeps one geometry per material.
 Every geometry instance of the scene graph becomes one world-space `RawMesh`.
 
-Materials (all become "diffuse"; DESIGN §7)
+Materials (all become "diffuse"; docs/design.md §7)
 - OBJ+MTL: reflectance = ``Kd`` as floats (``material.kwargs['kd']``, not trimesh's 8-bit
   ``diffuse``); emission = ``Ke``: a material with a non-zero ``Ke`` makes each of its triangles a
   light. ``map_Kd`` becomes a `RawTexture` (sRGB-decoded to linear) that replaces ``Kd``. A

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._model import Camera
+from ._scene import Camera
 
 
 def screen_extent(resolution: tuple[int, int]) -> tuple[float, float]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._model import Textures
+from ._scene import Textures
 
 
 def lookup(textures: Textures, tex: Int[Array, ""], uv: Float[Array, "2"]) -> Float[Array, "3"]:

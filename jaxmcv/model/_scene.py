@@ -9,6 +9,8 @@ Primitive ids: triangles are ``0 .. T-1``; analytic shapes (spheres, disks) foll
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
@@ -98,7 +100,7 @@ class Shapes(eqx.Module):
 
 
 class Lights(eqx.Module):
-    """The light table: one row per light (DESIGN §1), struct of arrays.
+    """The light table: one row per light (docs/design.md §1), struct of arrays.
 
     kind: TRIANGLE, SPHERE or DISK. For triangles p (N, 3, 3) holds the vertices; for spheres and
     disks p[:, 0] is the centre, p[:, 1] the normal (disk) and ``radius`` the radius.
@@ -190,3 +192,13 @@ class SceneInfo(eqx.Module):
 
 def empty_i(n: int = 0):
     return jnp.zeros((n,), jnp.int32)
+
+
+def for_jit(scene: Scene) -> Scene:
+    """The scene with its static metadata reduced to what tracing needs (the tracer handle), so
+    scenes of equal sizes share one compilation."""
+    info = scene.info
+    if info is None or (not info.name and not info.source and not info.warnings):
+        return scene
+    return dataclasses.replace(scene, info=SceneInfo(name="", source="", warnings=(), bounds=((0.0,) * 3,) * 2,
+                                                     handle=info.handle))

@@ -10,7 +10,7 @@ over-fitting, which the same-sample residuals are, more so the more coefficients
 
 with Var̂ the render's variance estimate, L̂ its pixel estimate, ε = 1e-2 (the relMSE metric's),
 and t_k the wall time of the compiled render (compilation excluded). relvar · t is the inverse of
-the Monte Carlo efficiency (DESIGN §5), so the chosen order is the one expected to reach the lowest
+the Monte Carlo efficiency (docs/design.md §5), so the chosen order is the one expected to reach the lowest
 error at equal time. Ties (within ``tolerance``) go to the lower order: fewer coefficients,
 smaller state, less compilation.
 
@@ -28,7 +28,8 @@ import time
 import jax
 import numpy as np
 
-from ..metrics import EPSILON
+from ._rendering import compile_render
+from .metrics import EPSILON
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,8 +47,6 @@ def choose_order(scene, mcv, *, key, pilot_spp: int = 64, orders=(0, 1, 2), tole
     mcv: an `MCV` whose other settings are kept; key: the pilot's PRNG key (use one independent of
     the final render's). Returns (order, rows). Raises ValueError for an empty or invalid list.
     """
-    from .._rendering import compile_render
-
     orders = tuple(orders)
     if not orders or any(not isinstance(k, int) or isinstance(k, bool) or not 0 <= k <= 6 for k in orders):
         raise ValueError(f"choose_order: orders={orders!r}; expected a non-empty list of integers 0..6")

@@ -1,0 +1,67 @@
+"""argparse value types shared by the command line and the estimator registry (no JAX: the parser
+is built before anything heavy loads). Each raises `argparse.ArgumentTypeError` saying what was
+expected."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def positive(kind):
+    """An argparse type: a `kind` (int or float) > 0."""
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            v = None
+        if v is None or not v > 0:
+            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
+        return v
+
+    return parse
+
+
+def seconds(text: str) -> float:
+    """A positive, finite number of seconds."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0 < v < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a positive, finite number of seconds, got {text!r}")
+    return v
+
+
+def seed(text: str) -> int:
+    """A PRNG seed 0 .. 2^32 - 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"expected an integer 0 .. 2^32 - 1, got {text!r}")
+    return v
+
+
+def order(text: str):
+    """A polynomial order 0..6, or 'auto'."""
+    if text == "auto":
+        return text
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 6:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..6 or 'auto', got {text!r}")
+    return v
+
+
+def alpha(text: str):
+    """A CV weight: a number, or 'optimal'."""
+    if text == "optimal":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'optimal', got {text!r}") from None
