@@ -426,7 +426,21 @@ def test_material_errors(tmp_path):
           "emission only")
     fails(tmp_path, world('Material "diffuse" "texture reflectance" "nope"'), 3,
           'texture "nope" is not defined')
-    fails(tmp_path, world('Material "diffuse" "string normalmap" "n.png"'), 3, "normalmap")
+
+
+def test_bump_and_normal_maps_are_ignored_with_one_warning_each(tmp_path):
+    """pbrt-v4's material "displacement" and "normalmap" perturb only the shading normal: the scene
+    loads, each material says once that its map is ignored, and --strict refuses it."""
+    text = world('Texture "bumps" "float" "constant" "float value" 0.5\n'
+                 f'Material "diffuse" "texture displacement" "bumps"\n{TRI}\n'
+                 f'Material "coateddiffuse" "string normalmap" "n.png"\n{TRI}')
+    s = load(tmp_path, text)
+    assert len(s.meshes) == 2
+    ignored = [w for w in s.warnings if "are not modelled" in w]
+    assert len(ignored) == 2 and '"displacement" is ignored' in ignored[0] and "scene.pbrt:4" in ignored[0]
+    assert '"normalmap" is ignored' in ignored[1] and "scene.pbrt:6" in ignored[1]
+    with pytest.raises(SceneError, match="normal"):
+        load(tmp_path, text, strict=True)
 
 
 def test_interface_material_drops_shapes(tmp_path):

@@ -457,9 +457,10 @@ class MaterialDirectives:
 
     def make_material(self, mtype, ps: Params, where, name=""):
         """A material directive → (index into materials or INTERFACE, uv mapping or None)."""
-        for n in ("displacement", "normalmap"):
-            if ps.has(n):
-                raise SceneError(ps.at(n), f'{ps.owner}: "{n}" is not supported')
+        # Bump and normal maps perturb the shading normal only (not the geometry nor what shadows):
+        # ignored, the surface shaded with its interpolated normal (README, scene policy).
+        self.warn_ignored(ps, ("displacement", "normalmap"), ps.owner,
+                          "bump and normal maps are not modelled; the surface is shaded with its unperturbed normal")
         uvmap, mat = None, None
         if mtype == "diffusetransmission":
             rgb, tex, uvmap = self.reflectance(ps, "reflectance", (0.25,) * 3)
