@@ -101,6 +101,28 @@ def load(spec, res, tracer):
     return jaxmcv.load_scene(spec, resolution=tuple(res), tracer=tracer)
 
 
+def scenes_with_references(specs, resolution, tracer, ref_spp: int, seed: int, *, floors: dict, notes: list,
+                            reuse_stale: bool = False, progress: bool = True):
+    """The benchmarks' scene loop: for each spec that loads at ``resolution(spec)`` (W, H), yield
+    (spec, label, scene, free, ref, res) with its cached `reference` and the mask `free` of pixels
+    that see no emitter; record its floors in `floors` and a line for it (or for its absence) in
+    `notes`."""
+    for spec in specs:
+        res = resolution(spec)
+        scene = load(spec, res, tracer)
+        label = scene_label(spec)
+        if scene is None:
+            notes.append(f"- {label}: skipped, {spec} is not there")
+            continue
+        free = ~emitter_pixels(scene)
+        ref = reference(spec, scene, ref_spp, seed, reuse_stale=reuse_stale, progress=progress)
+        floors[label] = (ref.floor, ref.floor_on(free))
+        notes.append(ref.describe(f"{label} at {res[0]}x{res[1]} ({scene.num_lights} lights, {scene.num_triangles} "
+                                  f"triangles; {1 - free.mean():.0%} of the pixels see an emitter)"))
+        print(notes[-1], flush=True)
+        yield spec, label, scene, free, ref, res
+
+
 def source_hash() -> str:
     """A hash of the jaxmcv sources an MC reference depends on."""
     h = hashlib.sha256()

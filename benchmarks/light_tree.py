@@ -461,21 +461,9 @@ def main(argv=None):
     if "error" in parts:
         rows, floors, refs = [], {}, []
         ests = {f"MC {n}": jaxmcv.MC(**cfg) for n, cfg in ESTIMATORS.items()}
-        for spec in args.scenes:
-            scene = C.load(spec, res, args.tracer)
-            label = C.scene_label(spec)
-            if scene is None:
-                refs.append(f"- {label}: skipped, {spec} is not there")
-                continue
-            free = ~C.emitter_pixels(scene)
-            print(f"{label} at {res[0]}x{res[1]}: {scene.num_lights} lights, {scene.num_triangles} triangles; "
-                  f"{1 - free.mean():.0%} of the pixels see an emitter", flush=True)
-            ref = C.reference(spec, scene, args.ref_spp, args.seed, reuse_stale=args.reuse_stale_reference,
-                              progress=not args.quick)
-            floors[label] = (ref.floor, ref.floor_on(free))
-            refs.append(ref.describe(f"{label} ({scene.num_lights} lights; {1 - free.mean():.0%} of the pixels "
-                                     "see an emitter)"))
-            print(refs[-1], flush=True)
+        for spec, label, scene, free, ref, _ in C.scenes_with_references(
+                args.scenes, lambda spec: res, args.tracer, args.ref_spp, args.seed, floors=floors, notes=refs,
+                reuse_stale=args.reuse_stale_reference, progress=not args.quick):
             rows += C.compare(label, scene, ests, ref, spps=args.spp, reps=args.reps, seconds=args.seconds,
                               time_reps=args.time_reps, seed=args.seed, free=free)
         spp_tab, time_tab = C.error_tables(rows, floors, ("MC uniform", "MC tree"))

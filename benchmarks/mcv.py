@@ -117,20 +117,10 @@ def main(argv=None):
                      f"(+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), {ref_spp} spp, key({args.seed})"])
     print("\n".join(head), flush=True)
     rows, floors, refs, clusters = [], {}, [], []
-    for spec in args.scenes.split(","):
-        res = (16, 16) if args.quick else SCENES.get(spec, (48, 48))
-        scene = C.load(spec, res, args.tracer)
-        label = C.scene_label(spec)
-        if scene is None:
-            refs.append(f"- {label}: skipped, {spec} is not there")
-            continue
-        free = ~C.emitter_pixels(scene)
-        ref = C.reference(spec, scene, ref_spp, args.seed, reuse_stale=args.reuse_stale_reference,
-                          progress=not args.quick)
-        floors[label] = (ref.floor, ref.floor_on(free))
-        refs.append(ref.describe(f"{label} at {res[0]}x{res[1]} ({scene.num_lights} lights; "
-                                 f"{1 - free.mean():.0%} of the pixels see an emitter)"))
-        print(refs[-1], flush=True)
+    for spec, label, scene, free, ref, res in C.scenes_with_references(
+            args.scenes.split(","), lambda spec: (16, 16) if args.quick else SCENES.get(spec, (48, 48)), args.tracer,
+            ref_spp, args.seed, floors=floors, notes=refs, reuse_stale=args.reuse_stale_reference,
+            progress=not args.quick):
         ests = {}
         for n in names:
             if n in MIS_ONLY and label not in C.MIS_REFERENCE:

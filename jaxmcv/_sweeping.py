@@ -64,7 +64,6 @@ from . import _xla
 from .errors import RenderError
 from .estimators._mcv import MCV
 from .estimators._prepass import _identity, resolve_max_clusters
-from .estimators._rmc import RMC
 from .metrics import EPSILON, relmse
 from .model import for_jit as _for_jit
 from ._rendering import MIN_VARIANCE_SPP, _render, check_key, check_render_args, default_tile, warn_fits
@@ -264,16 +263,11 @@ def _reference(reference, reference_floor, shape):
 
 
 def rebuild(estimator, **changes):
-    """`estimator` rebuilt by its constructor with `changes` (and so re-validated): its other
-    constructor arguments are read from its fields. An MCV cap set by `prepare` is dropped (the
-    sweep resolves it again); RMC's alpha="optimal" is kept."""
-    fields = {f.name for f in dataclasses.fields(estimator)}
-    args = {n: getattr(estimator, n) for n in constructor_names(estimator) if n in fields}
-    if isinstance(estimator, RMC) and estimator.alpha_mode == "optimal":
-        args["alpha"] = "optimal"
+    """`estimator` rebuilt by its constructor with `changes` (`Estimator.replace`, so re-validated).
+    An MCV cap set by `prepare` is dropped (the sweep resolves it again)."""
     if isinstance(estimator, MCV) and estimator.prepared_for is not None:
-        args["max_clusters"] = None
-    return type(estimator)(**{**args, **changes})
+        return estimator.replace(**{"max_clusters": None, "prepared_for": None, **changes})
+    return estimator.replace(**changes)
 
 
 def _needed_clusters(scene, mcv, thresholds) -> int:
@@ -303,9 +297,7 @@ def _resolve(scene, estimator, thresholds, spp: int, budget: bool):
                                                                               [estimator.threshold]}))
     if budget and hasattr(estimator, "budget_clusters"):
         cap = min(cap, estimator.budget_clusters(spp))
-    new = estimator.with_max_clusters(cap)
-    object.__setattr__(new, "prepared_for", _identity(scene))
-    return new
+    return estimator.replace(max_clusters=cap, prepared_for=_identity(scene))
 
 
 def _with_values(estimator, names, v):

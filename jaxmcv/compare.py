@@ -265,15 +265,7 @@ def check_out_dir(out, argument: str = "--out") -> Path:
     """The output folder, created; a RenderError naming `argument` if it is a file or cannot be made."""
     from . import io
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise RenderError(f"{argument} {out}: exists and is not a folder; expected the folder compare writes into")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise RenderError(f"{argument} {out}: cannot create the output folder: {e.strerror}") from None
-    io.check_writable(out / "results.json")
-    return out
+    return io.output_folder(out, f"{argument} {out}", "compare")
 
 
 # --------------------------------------------------------------------------------------------

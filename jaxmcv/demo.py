@@ -200,14 +200,7 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
     W, H = (int(v) for v in resolution)
     if W < 1 or H < 1:
         raise RenderError(f"resolution must be positive, got {W}x{H}")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise RenderError(f"{out}: exists and is not a folder; --out names the folder the demo writes into")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise RenderError(f"{out}: cannot create the output folder: {e.strerror}") from None
-    io.check_writable(out / "results.json")
+    out = io.output_folder(out_dir, str(out_dir), "the demo")
 
     t_start = time.perf_counter()
     import jax

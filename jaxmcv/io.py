@@ -53,6 +53,21 @@ def temp_path(path, suffix: str = "") -> str:
     return tmp
 
 
+def output_folder(out, name: str, writer: str) -> Path:
+    """The folder `out`, created if missing, checked to take a file (results.json): a RenderError
+    starting with `name` (e.g. "--out DIR") if it is a file or cannot be made; `writer` says what
+    writes into it."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RenderError(f"{name}: exists and is not a folder; expected the folder {writer} writes into")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RenderError(f"{name}: cannot create the output folder: {e.strerror}") from None
+    check_writable(out / "results.json")
+    return out
+
+
 def check_writable(path) -> None:
     """Raise RenderError naming `path` unless a file can be created beside it (tried and removed)."""
     os.unlink(temp_path(path))

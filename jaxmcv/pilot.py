@@ -78,9 +78,5 @@ def pick(rows: list[PilotRow], tolerance: float = 0.05) -> int:
 
 
 def with_order(mcv, order: int, **changes):
-    """`mcv` rebuilt (and so re-validated) with another ``order`` and any other ``changes``: its
-    fields are its constructor's arguments (all but ``prepared_for``, which the copy keeps)."""
-    args = {f.name: getattr(mcv, f.name) for f in dataclasses.fields(mcv) if f.name != "prepared_for"}
-    new = type(mcv)(**{**args, "order": order, **changes})
-    object.__setattr__(new, "prepared_for", mcv.prepared_for)
-    return new
+    """`mcv` with another ``order`` and any other ``changes`` (`Estimator.replace`: re-validated)."""
+    return mcv.replace(order=order, **changes)

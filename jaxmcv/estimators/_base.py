@@ -18,6 +18,7 @@ arguments, traced under `jit` (`render` runs all three in one program; `render_p
 from __future__ import annotations
 
 import abc
+import inspect
 
 import equinox as eqx
 import jax
@@ -59,6 +60,17 @@ class Estimator(eqx.Module):
 
     def prepare(self, scene) -> "Estimator":
         return self
+
+    def constructor_args(self) -> dict:
+        """The constructor's arguments that rebuild this estimator, read from its fields of the same
+        names (a subclass whose field holds an argument in another form overrides this)."""
+        names = [n for n in inspect.signature(type(self)).parameters if n != "self"]
+        return {n: getattr(self, n) for n in names if n in self.__dataclass_fields__}
+
+    def replace(self, **changes) -> "Estimator":
+        """A copy with `changes`, rebuilt by the constructor from `constructor_args`, so every value
+        is validated as a new estimator's are: the one way jaxmcv copies an estimator with a change."""
+        return type(self)(**{**self.constructor_args(), **changes})
 
     def check(self, scene) -> None:
         """Host-side checks of this estimator against `scene` before a render (default: none)."""

@@ -282,13 +282,16 @@ class MCV(Estimator):
         bound = max_clusters_bound(N, self.rep_points, self.max_cut)
         return bound if self.max_clusters is None else min(self.max_clusters, bound)
 
-    def with_max_clusters(self, max_clusters: int | None) -> "MCV":
-        """A copy with another cluster cap (None: unresolved), without re-validating the knobs."""
-        new = object.__new__(MCV)
-        for f in self.__dataclass_fields__:
-            object.__setattr__(new, f, getattr(self, f))
-        object.__setattr__(new, "max_clusters", max_clusters)
+    def replace(self, *, prepared_for=..., **changes) -> "MCV":
+        """`Estimator.replace`; the copy keeps ``prepared_for`` (which scene `prepare` sized the
+        cluster cap for; not a constructor argument) unless given."""
+        new = super().replace(**changes)
+        object.__setattr__(new, "prepared_for", self.prepared_for if prepared_for is ... else prepared_for)
         return new
+
+    def with_max_clusters(self, max_clusters: int | None) -> "MCV":
+        """A copy with another cluster cap (None: unresolved)."""
+        return self.replace(max_clusters=max_clusters)
 
     def budget_clusters(self, spp: int) -> int | None:
         """The most clusters whose CVs can all be fitted from `spp` samples per pixel at equal
@@ -309,14 +312,11 @@ class MCV(Estimator):
         budget = None if spp is None else self.budget_clusters(int(spp))
         est = self
         if budget is not None and self.per_light(scene) and scene.num_lights > budget and self.max_clusters is None:
-            est = self.with_max_clusters(None)
-            object.__setattr__(est, "per_light_max", 0)
+            est = self.replace(per_light_max=0)
         if est.max_clusters is not None or est.per_light(scene):
             return est
         cap = resolve_max_clusters(scene, est)
-        new = est.with_max_clusters(cap if budget is None else min(cap, budget))
-        object.__setattr__(new, "prepared_for", _identity(scene))
-        return new
+        return est.replace(max_clusters=cap if budget is None else min(cap, budget), prepared_for=_identity(scene))
 
     def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
         """Before a render: a warning when no cluster can be fitted at `spp` (a half's fit needs

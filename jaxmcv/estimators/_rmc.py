@@ -88,6 +88,10 @@ class RMC(Estimator):
         self.lr = jnp.asarray(lr, fd)
         self.light_sampler, self.sampler, self.mis = light_sampler, sampler, mis
 
+
+    def constructor_args(self) -> dict:
+        args = super().constructor_args()
+        return {**args, "alpha": "optimal"} if self.alpha_mode == "optimal" else args
     @property
     def basis(self) -> Basis:
         return Basis(len(BASIS_DIMS[self.basis_dims]), self.order)

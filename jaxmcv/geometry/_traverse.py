@@ -13,10 +13,8 @@ One node visit (`_visit`) is shared by two drivers with identical results:
   the branches and keeping the stack out of `lax.switch` (which would copy it every iteration)
   are what keep the body under that limit; tests/test_trace.py checks that it still is. One loop
   for all rays (rather than ``lax.map`` of a per-ray loop) also removes the per-ray thunk overhead
-  of an outer loop, which is not small. Measured (2-core dev box, CPU time, one core): 0.9e6
-  closest-hit and 1.1e6 any-hit rays/s on an 82k-triangle icosphere (Embree: 2.8-3.4e6 and
-  3.6-4.4e6), 4.3e5 / 4.4e5 on 1.3M triangles (Embree 0.9-1.2e6 / 1.2-1.4e6);
-  benchmarks/_traverse_dev.py.
+  of an outer loop, which is not small. Rays/s against Embree: benchmarks/raycast.py and
+  benchmarks/_traverse_dev.py (benchmarks/RESULTS.md, "Ray casting").
 - ``"vmap"`` (the GPU default): a per-ray while loop, vmapped; lanes step together.
 
 Vmapped (e.g. a render vmapped over keys), the loop driver does not batch its while loop: vmap's

@@ -23,8 +23,7 @@ first flipped into one common hemisphere so that mirrored normals merge into a t
 Layout (docs/design.md §3): nodes in depth-first order, first child at index + 1; ``second_or_light``
 holds the second child's index (interior) or the light's original index (leaf).
 
-Measured (2-core shared CPU, NumPy 2.4): 10^5 lights (lit-plane or random triangles) build in
-about 3 s of CPU time (4–6 s wall under load), 10^4 in about 0.3 s; see benchmarks/light_tree.py.
+Build times up to 10^5 lights: benchmarks/light_tree.py (benchmarks/RESULTS.md, "Light selection").
 """
 
 from __future__ import annotations
