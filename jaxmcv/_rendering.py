@@ -103,10 +103,43 @@ def check_key(key) -> None:
         raise RenderError(f"key must be a jax.random key such as jax.random.key(0), got {key!r}")
 
 
-def tile_pixels(num: int, tile: int) -> Int[Array, "T tile"]:
-    """Pixel ids in tiles of `tile` (T, tile); the last tile is padded by repeating the last pixel."""
-    T = -(-num // tile)
+def tile_pixels(num: int, tile: int, devices: int = 1) -> Int[Array, "T tile"]:
+    """Pixel ids in tiles of `tile` (T, tile), T a multiple of `devices`; the last tiles are padded
+    by repeating the last pixel."""
+    T = devices * -(-num // (tile * devices))
     return jnp.minimum(jnp.arange(T * tile, dtype=jnp.int32), num - 1).reshape(T, tile)
+
+
+def resolve_devices(devices) -> int:
+    """How many local devices a render splits its tiles over: all of them for None, else 1 ..
+    their number (a RenderError otherwise)."""
+    have = len(jax.local_devices())
+    if devices is None:
+        return have
+    if not _is_count(devices) or not 1 <= devices <= have:
+        raise RenderError(f"devices must be an integer 1 .. {have} (this process has {have} local "
+                          f"{jax.default_backend()} device{'s' * (have != 1)}), got {devices!r}")
+    return int(devices)
+
+
+def tile_sharding(devices: int):
+    """The sharding of per-tile arrays (T, ...) over `devices` local devices (None for one)."""
+    if devices == 1:
+        return None
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), ("tiles",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tiles"))
+
+
+def map_tiles(fn, xs, devices: int = 1):
+    """``lax.map(fn, xs)`` over the leading (tile) axis of the pytree `xs`. With devices > 1 the
+    tiles are split evenly over that many local devices (`jax.shard_map` over a 1-D mesh), each
+    mapping its share with the same per-tile program, so the image is that of one device; `fn`'s
+    closed-over values (the scene, the estimator) are replicated."""
+    if devices == 1:
+        return jax.lax.map(fn, xs)
+    sharding = tile_sharding(devices)
+    return jax.shard_map(lambda x: jax.lax.map(fn, x), mesh=sharding.mesh, in_specs=sharding.spec,
+                         out_specs=sharding.spec, check_vma=False)(xs)
 
 
 def untile(a, num: int, resolution):
@@ -122,8 +155,8 @@ def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, "
     return Batch(u=u, t=t.astype(u.dtype), index=index, valid=valid)
 
 
-@_xla.jit(static_argnames=("spp", "tile", "guard"))
-def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = True) -> Estimate:
+@_xla.jit(static_argnames=("spp", "tile", "guard", "devices"))
+def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = True, devices: int = 1) -> Estimate:
     # Traced parameters are checked when the program runs; concrete ones were checked on the host
     # (`Estimator.needs_guard`), and the program then holds no host callback.
     estimator = estimator.guarded() if guard else estimator
@@ -137,12 +170,13 @@ def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = Tru
         state = estimator.accumulate(scene, state, pix, draw(seed, pix, index, valid, estimator.sampler))
         return estimator.finalize(scene, state, pix)
 
-    rgb, var, stats = jax.lax.map(one_tile, tile_pixels(num, tile))
+    rgb, var, stats = map_tiles(one_tile, tile_pixels(num, tile, devices), devices)
     img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
     return Estimate(rgb=img(rgb), variance=img(var), stats={k: img(v) for k, v in stats.items()})
 
 
-def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int | None = None) -> Estimate:
+def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int | None = None,
+           devices: int | None = None) -> Estimate:
     """Render `scene` with `estimator` at `spp` samples per pixel, every CV fitted on all of them.
 
     Args:
@@ -152,6 +186,8 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
       key: a `jax.random` key; the same key gives the same image.
       tile: pixels per wavefront (static); default ≈ 32k samples per tile. The result does not
         depend on it.
+      devices: how many local devices the tiles are split over (static; default all of
+        `jax.local_devices()`). The result does not depend on it either.
 
     Returns an `Estimate` with rgb (H, W, 3), variance (H, W, 3) (of the pixel estimate) and stats.
     At spp = 1 the variance is NaN, with a `VarianceUnavailableWarning` (it needs 2 samples). An
@@ -168,13 +204,14 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     check_key(key)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
+    devices = resolve_devices(devices)
     warn_fits(scene, estimator, spp)
-    est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard())
+    est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard(), devices)
     warn_fits(scene, estimator, spp, est.stats)
     return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
 
 
-def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None):
+def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None, devices: int | None = None):
     """Ahead-of-time compile a render: returns (fn(key) -> Estimate, compile seconds).
 
     The returned function runs the compiled executable only, so timing it measures rendering alone.
@@ -185,7 +222,8 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     warn_fits(scene, estimator, spp)
     t0 = time.perf_counter()
     scene = _for_jit(scene)
-    compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile, estimator.needs_guard()).compile()
+    compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile, estimator.needs_guard(),
+                             resolve_devices(devices)).compile()
     seconds = time.perf_counter() - t0
 
     def run(key):

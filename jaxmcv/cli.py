@@ -255,7 +255,8 @@ def _checkpoint_path(args) -> Path:
 def _render_config(args, scene) -> dict:
     """What identifies a render in its checkpoint (the estimator, key and budget are added by
     `render_passes`)."""
-    return {"scene": args.scene, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer}
+    return {"scene": args.scene, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer,
+            "devices": args.devices}
 
 
 def _sidecar(args, scene, estimator, report) -> dict:
@@ -330,7 +331,16 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
     interrupt.check()
     estimator = _prepared(make_estimator(args), scene, args)
-    report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds,
+    from ._rendering import resolve_devices
+
+    try:
+        devices = resolve_devices(args.devices)
+    except RenderError as e:
+        raise SceneError("--devices", str(e).removeprefix("devices ")) from None
+    if devices > 1 or jax.default_backend() != "cpu":
+        print(f"jaxmcv: rendering on {devices} {jax.default_backend()} device{'s' * (devices != 1)} "
+              f"with the {scene.tracer} tracer", file=sys.stderr)
+    report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds, devices=devices,
                            pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
                            config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
@@ -462,6 +472,9 @@ def _add_estimator_args(p):
     p.add_argument("--checkpoint", metavar="PATH.npz",
                    help="the resumable state (default PATH.exr.partial.npz): a killed render re-run with the same "
                         "command resumes from it; deleted once the outputs are written")
+    p.add_argument("--devices", type=positive(int), default=None, metavar="N",
+                   help="split the image's tiles over N local devices (default: all of them; the image does "
+                        "not depend on it)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

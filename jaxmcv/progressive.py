@@ -35,7 +35,8 @@ import numpy as np
 from . import _xla, interrupt, io
 from .errors import RenderError
 from .model import for_jit as _for_jit
-from ._rendering import check_key, check_render_args, default_tile, draw, tile_pixels, untile, variance_or_nan, warn_fits
+from ._rendering import (check_key, check_render_args, default_tile, draw, map_tiles, resolve_devices, tile_pixels,
+                         tile_sharding, untile, variance_or_nan, warn_fits)
 from .sampling import stream_seed
 
 # Show a progress bar when a render is expected to take longer than this (seconds).
@@ -87,13 +88,14 @@ def _gb(b: float) -> str:
     return f"{b / 1e9:.3g} GB"
 
 
-def _init_image(scene, estimator, tile: int, guard: bool = True):
+def _init_image(scene, estimator, tile: int, guard: bool = True, devices: int = 1):
     estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
-    return jax.lax.map(lambda pix: estimator.init(scene, pix), tile_pixels(num, tile))
+    return map_tiles(lambda pix: estimator.init(scene, pix), tile_pixels(num, tile, devices), devices)
 
 
-def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int, guard: bool = True):
+def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int, guard: bool = True,
+                devices: int = 1):
     estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
     index = start + jnp.arange(spp, dtype=jnp.int32)
@@ -103,13 +105,14 @@ def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int
         pix, st = x
         return estimator.accumulate(scene, st, pix, draw(seed, pix, index, valid, estimator.sampler))
 
-    return jax.lax.map(one_tile, (tile_pixels(num, tile), state))
+    return map_tiles(one_tile, (tile_pixels(num, tile, devices), state), devices)
 
 
-def _finalize_image(scene, estimator, state, tile: int, guard: bool = True):
+def _finalize_image(scene, estimator, state, tile: int, guard: bool = True, devices: int = 1):
     estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
-    rgb, var, stats = jax.lax.map(lambda x: estimator.finalize(scene, x[1], x[0]), (tile_pixels(num, tile), state))
+    rgb, var, stats = map_tiles(lambda x: estimator.finalize(scene, x[1], x[0]),
+                                (tile_pixels(num, tile, devices), state), devices)
     img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
     return img(rgb), img(var), {k: img(v) for k, v in stats.items()}
 
@@ -121,12 +124,16 @@ class Passes:
     anything is compiled; `work_bytes` a program's largest working set (XLA's temporaries), checked
     with the state once compiled."""
 
-    def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None):
+    def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None, devices: int | None = None):
         check_render_args(scene, pass_spp, tile, estimator)
         W, H = scene.resolution
         tile = min(int(tile or default_tile(W * H, pass_spp)), W * H)
+        devices = resolve_devices(devices)
         self.scene, self.estimator, self.pass_spp, self.tile = _for_jit(scene), estimator, int(pass_spp), tile
-        shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile), self.scene, estimator)
+        self.devices, self.sharding = devices, tile_sharding(devices)
+        shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile, False, devices), self.scene, estimator)
+        if self.sharding is not None:   # the state lives split over the devices between passes
+            shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), shape)
         self.state_bytes = tree_nbytes(shape)
         limit = MEMORY_SHARE * machine_memory()
         if limit and self.state_bytes > limit:
@@ -136,14 +143,15 @@ class Passes:
                 f"{_gb(machine_memory())}: lower the resolution (or for MCV max_clusters or the order)")
         t0 = time.perf_counter()
         guard = estimator.needs_guard()  # concrete parameters were checked by check_render_args
-        self._init = _xla.jit(_init_image, static_argnames=("tile", "guard")).lower(
-            self.scene, estimator, tile, guard).compile()
+        self._init = _xla.jit(_init_image, static_argnames=("tile", "guard", "devices")).lower(
+            self.scene, estimator, tile, guard, devices).compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard"), donate_argnums=(2,)).lower(
-            self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile, guard).compile()
-        self._final = _xla.jit(_finalize_image, static_argnames=("tile", "guard")).lower(
-            self.scene, estimator, shape, tile, guard).compile()
+        self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard", "devices"),
+                              donate_argnums=(2,)).lower(
+            self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile, guard, devices).compile()
+        self._final = _xla.jit(_finalize_image, static_argnames=("tile", "guard", "devices")).lower(
+            self.scene, estimator, shape, tile, guard, devices).compile()
         self.compile_seconds = time.perf_counter() - t0
         self.shape = shape
         # the pass's working set beside the state (XLA's temporaries; 0 where the backend gives none)
@@ -199,7 +207,7 @@ def load_checkpoint(path: Path, like, fp: str) -> tuple[object, dict]:
                           "corrupt: delete it to start the render over") from None
     if meta.get("fingerprint") != fp:
         raise RenderError(what + "this checkpoint belongs to another render (scene, resolution, estimator, seed, "
-                          "sample count or pass size differ): delete it, or use another --out, to start over")
+                          "sample count, pass size or devices differ): delete it, or use another --out, to start over")
     for a, b in zip(leaves, jax.tree_util.tree_leaves(like)):
         if a.shape != tuple(b.shape) or a.dtype != b.dtype:
             raise RenderError(what + f"the checkpoint's arrays do not match this render ({a.shape} {a.dtype} against "
@@ -217,7 +225,7 @@ def _key_words(key) -> list:
 def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: float | None = None,
                   pass_spp: int = DEFAULT_PASS_SPP, progress: bool = True, checkpoint: str | Path | None = None,
                   config: dict | None = None, checkpoint_every: float = 10.0, tile: int | None = None,
-                  log=None, programs: Passes | None = None) -> RenderReport:
+                  log=None, programs: Passes | None = None, devices: int | None = None) -> RenderReport:
     """Render `spp` samples per pixel, or as many passes as fit in `seconds` (module doc).
 
     Exactly one of spp and seconds. With `seconds`, passes are rendered while the time spent plus
@@ -229,6 +237,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     log: a function for one-line notices (a long render's expected time); default print.
     programs: the compiled `Passes` of an earlier call with the same scene, estimator and pass
     size, to skip tracing them again (renders over many keys).
+    devices: how many local devices the tiles and their state are split over (default all); the
+    image does not depend on it.
     """
     if (spp is None) == (seconds is None):
         raise RenderError("give exactly one of spp (samples per pixel) and seconds (a time budget)")
@@ -251,7 +261,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         raise RenderError("programs: compiled for another estimator or pass size")
     if spp is not None:
         warn_fits(scene, estimator, spp)   # before any compile: a budget that fits no CV
-    prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile)
+    prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile, devices=devices)
     interrupt.check()   # a Ctrl-C while compiling that Python dropped
     need = prog.state_bytes + prog.work_bytes
     if need > MEMORY_NOTE:
@@ -266,6 +276,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         io.remove_stale_temps(ckpt)  # what a writer killed mid-checkpoint left
     if ckpt is not None and ckpt.exists():
         state, meta = load_checkpoint(ckpt, prog.shape, fp)
+        if prog.sharding is not None:
+            state = jax.device_put(state, prog.sharding)
         done, elapsed = int(meta["samples"]), float(meta["seconds"])
     else:
         t = time.perf_counter()
