@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt32
 
-from . import _xla
+from . import _xla, distributed
 from .errors import RenderError, UnfittedWarning, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
@@ -111,8 +111,14 @@ def tile_pixels(num: int, tile: int, devices: int = 1) -> Int[Array, "T tile"]:
 
 
 def resolve_devices(devices) -> int:
-    """How many local devices a render splits its tiles over: all of them for None, else 1 ..
-    their number (a RenderError otherwise)."""
+    """How many devices a render splits its tiles over: all local ones for None, else 1 .. their
+    number (a RenderError otherwise); after `jaxmcv.distributed.initialize`, every process's."""
+    if distributed.multiprocess():
+        have = jax.device_count()
+        if devices not in (None, have):
+            raise RenderError(f"devices must be all {have} devices of the {jax.process_count()} processes "
+                              f"(or None) in a distributed render, got {devices!r}")
+        return have
     have = len(jax.local_devices())
     if devices is None:
         return have
@@ -126,7 +132,8 @@ def tile_sharding(devices: int):
     """The sharding of per-tile arrays (T, ...) over `devices` local devices (None for one)."""
     if devices == 1:
         return None
-    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), ("tiles",))
+    pool = jax.devices() if distributed.multiprocess() else jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(pool[:devices]), ("tiles",))
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("tiles"))
 
 
@@ -207,6 +214,8 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     devices = resolve_devices(devices)
     warn_fits(scene, estimator, spp)
     est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard(), devices)
+    if distributed.multiprocess():   # the image spans the processes: every one gets all of it
+        est = Estimate(*distributed.gather((est.rgb, est.variance, est.stats)))
     warn_fits(scene, estimator, spp, est.stats)
     return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
 

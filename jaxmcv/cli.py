@@ -313,6 +313,15 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
 
     ckpt = _checkpoint_path(args)
     _check_writable(args.out, ckpt)  # fail before rendering, not after
+    if args.distributed:   # first: JAX's runtime must start before anything runs on a device
+        if args.order == "auto":
+            raise SceneError("--order", "'auto' times a pilot render on each process, which may then choose "
+                                        "differently; give the order with --distributed")
+        from . import distributed
+
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    elif args.coordinator or args.num_processes is not None or args.process_id is not None:
+        raise SceneError("--coordinator", "--coordinator, --num-processes and --process-id need --distributed")
     if not args.no_compile_cache:  # before anything is compiled (jaxmcv.compile_cache)
         from . import compile_cache
 
@@ -337,8 +346,10 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
         devices = resolve_devices(args.devices)
     except RenderError as e:
         raise SceneError("--devices", str(e).removeprefix("devices ")) from None
-    if devices > 1 or jax.default_backend() != "cpu":
-        print(f"jaxmcv: rendering on {devices} {jax.default_backend()} device{'s' * (devices != 1)} "
+    main_process = jax.process_index() == 0
+    if main_process and (devices > 1 or jax.default_backend() != "cpu"):
+        procs = f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""
+        print(f"jaxmcv: rendering on {devices} {jax.default_backend()} device{'s' * (devices != 1)}{procs} "
               f"with the {scene.tracer} tracer", file=sys.stderr)
     report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds, devices=devices,
                            pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
@@ -351,8 +362,9 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
     elif merged:
         print(f"jaxmcv: warning: {merged} pixels had more clusters than --max-clusters {estimator.max_clusters} and "
               "merged some (their CVs are coarser; the stats.merged layer shows where)", file=sys.stderr)
-    _write_outputs(args, scene, estimator, report)
-    ckpt.unlink(missing_ok=True)  # the outputs are written: the checkpoint is done with
+    if main_process:   # a distributed render: every process has the image, process 0 writes it
+        _write_outputs(args, scene, estimator, report)
+        ckpt.unlink(missing_ok=True)  # the outputs are written: the checkpoint is done with
     return 0
 
 
@@ -475,6 +487,14 @@ def _add_estimator_args(p):
     p.add_argument("--devices", type=positive(int), default=None, metavar="N",
                    help="split the image's tiles over N local devices (default: all of them; the image does "
                         "not depend on it)")
+    p.add_argument("--distributed", action="store_true",
+                   help="one of several processes of one render (jax.distributed; process 0 writes the outputs)")
+    p.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="--distributed: process 0's address (default: JAX_COORDINATOR_ADDRESS or the cluster's)")
+    p.add_argument("--num-processes", type=positive(int), default=None, metavar="N",
+                   help="--distributed: how many processes (default: JAX_NUM_PROCESSES or the cluster's)")
+    p.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="--distributed: this process's index 0 .. N-1 (default: JAX_PROCESS_ID or the cluster's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

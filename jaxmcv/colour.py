@@ -4,13 +4,16 @@ a luminance estimate (the paper's §6: the CVs estimate luminance, the colour co
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-LUMINANCE = jnp.array([0.2126, 0.7152, 0.0722])  # linear Rec. 709
+# linear Rec. 709; a NumPy constant, so that importing jaxmcv starts no JAX backend (which
+# `jax.distributed.initialize` must precede)
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def luminance(rgb: Float[Array, "... 3"]) -> Float[Array, "..."]:
-    return rgb @ LUMINANCE.astype(rgb.dtype)
+    return rgb @ jnp.asarray(LUMINANCE, rgb.dtype)
 
 
 def rgb_from_luminance(mean_rgb, Y_est):

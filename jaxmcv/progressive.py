@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _xla, interrupt, io
+from . import _xla, distributed, interrupt, io
 from .errors import RenderError
 from .model import for_jit as _for_jit
 from ._rendering import (check_key, check_render_args, default_tile, draw, map_tiles, resolve_devices, tile_pixels,
@@ -172,8 +172,13 @@ class Passes:
         return self._pass(self.scene, self.estimator, state, seed, jnp.int32(start), jnp.int32(total))
 
     def finalize(self, state):
-        rgb, var, stats = self._final(self.scene, self.estimator, state)
-        return (np.asarray(rgb), np.asarray(var), {k: np.asarray(v) for k, v in stats.items()})
+        return distributed.gather(self._final(self.scene, self.estimator, state))
+
+    def place(self, state):
+        """A state read from a checkpoint (host arrays), laid out as the pass program expects."""
+        if self.sharding is None:
+            return state
+        return jax.tree.map(lambda a: jax.make_array_from_callback(a.shape, self.sharding, lambda i: a[i]), state)
 
 
 def _progress(total, unit, enabled):
@@ -276,8 +281,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         io.remove_stale_temps(ckpt)  # what a writer killed mid-checkpoint left
     if ckpt is not None and ckpt.exists():
         state, meta = load_checkpoint(ckpt, prog.shape, fp)
-        if prog.sharding is not None:
-            state = jax.device_put(state, prog.sharding)
+        state = prog.place(state)
         done, elapsed = int(meta["samples"]), float(meta["seconds"])
     else:
         t = time.perf_counter()
@@ -287,10 +291,10 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     total = spp if spp is not None else np.iinfo(np.int32).max
     bar, last_write, dt = None, time.perf_counter(), 0.0
 
-    def more():
+    def more():   # process 0's clock decides for every process (jaxmcv.distributed)
         if spp is not None:
             return done < spp
-        return done == 0 or elapsed + 0.5 * elapsed / -(-done // pass_spp) < seconds
+        return distributed.agree(done == 0 or elapsed + 0.5 * elapsed / -(-done // pass_spp) < seconds)
 
     try:
         while more():
@@ -307,14 +311,17 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
                         f"({dt:.3g} s per pass of {pass_spp} spp); Ctrl-C stops it"
                         + (f", and re-running the same command resumes it from {ckpt}" if ckpt else ""))
                 units = n_passes if spp is not None else None
-                bar = _progress(units, "pass", progress and expected > PROGRESS_AFTER)
+                bar = _progress(units, "pass", progress and expected > PROGRESS_AFTER and distributed.is_main())
                 bar.update(done // pass_spp)
             else:
                 bar.update(1)
             bar.set_postfix(spp=done)
             stop = interrupt.requested()   # Ctrl-C that Python dropped (jaxmcv.interrupt)
-            if ckpt is not None and more() and (stop or time.perf_counter() - last_write >= checkpoint_every):
-                save_checkpoint(ckpt, state, {"fingerprint": fp, "samples": done, "seconds": elapsed})
+            if ckpt is not None and more() and distributed.agree(stop or time.perf_counter() - last_write
+                                                                 >= checkpoint_every):
+                host = distributed.gather(state)   # every process takes part; process 0 writes
+                if distributed.is_main():
+                    save_checkpoint(ckpt, host, {"fingerprint": fp, "samples": done, "seconds": elapsed})
                 last_write = time.perf_counter()
             interrupt.check()
     finally:
