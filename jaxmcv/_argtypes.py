@@ -65,3 +65,21 @@ def alpha(text: str):
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number or 'optimal', got {text!r}") from None
+
+
+_UNITS = {"": 1, "B": 1, "K": 2**10, "KB": 2**10, "M": 2**20, "MB": 2**20, "G": 2**30, "GB": 2**30, "T": 2**40, "TB": 2**40}
+
+
+def size(text: str) -> int:
+    """A memory size in bytes: a number with an optional unit B, KB, MB, GB, TB (powers of 1024),
+    e.g. 4GB, 512MB, 1.5G."""
+    t = text.strip().upper().replace("IB", "B")
+    num = t.rstrip("KMGTB")
+    unit = t[len(num):]
+    try:
+        v = float(num) * _UNITS[unit]
+    except (ValueError, KeyError):
+        v = math.nan
+    if not 1 <= v < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a size such as 4GB, 512MB or a number of bytes, got {text!r}")
+    return int(v)

@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 
 from . import interrupt
-from ._argtypes import positive, seconds, seed
+from ._argtypes import positive, seconds, seed, size
 from .errors import RenderError, SceneError
 
 
@@ -189,8 +189,13 @@ def check_estimator_options(args, argv: list[str]) -> None:
 
 def _prepared(estimator, scene, args=None):
     """The estimator resolved for the scene (MCV: its cluster slots from a pre-pass, and with
-    ``--order auto`` its order from a pilot render, `jaxmcv.estimators._pilot`)."""
+    ``--order auto`` its order from a pilot render, `jaxmcv.pilot`); a state that cannot fit the
+    memory budget even at one cluster per pixel is refused before the pre-pass."""
     prepare = getattr(estimator, "prepare", None)
+    if args is not None and hasattr(estimator, "with_max_clusters") and not estimator.per_light(scene):
+        from .progressive import check_state_fits   # before the pre-pass, which is long on a large image
+
+        check_state_fits(scene, estimator.with_max_clusters(1), getattr(args, "memory", None), least=True)
     if prepare is None:
         return estimator
     if args is not None and getattr(args, "order", None) == "auto":
@@ -352,6 +357,7 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
         print(f"jaxmcv: rendering on {devices} {jax.default_backend()} device{'s' * (devices != 1)}{procs} "
               f"with the {scene.tracer} tracer", file=sys.stderr)
     report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds, devices=devices,
+                           memory=args.memory,
                            pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
                            config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
@@ -487,6 +493,9 @@ def _add_estimator_args(p):
     p.add_argument("--devices", type=positive(int), default=None, metavar="N",
                    help="split the image's tiles over N local devices (default: all of them; the image does "
                         "not depend on it)")
+    p.add_argument("--memory", type=size, default=None, metavar="SIZE",
+                   help="memory budget, e.g. 4GB: the tile is sized to it, and a render whose state alone does "
+                        "not fit is refused with its estimate (default: half the machine's memory)")
     p.add_argument("--distributed", action="store_true",
                    help="one of several processes of one render (jax.distributed; process 0 writes the outputs)")
     p.add_argument("--coordinator", metavar="HOST:PORT", default=None,

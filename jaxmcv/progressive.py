@@ -45,6 +45,8 @@ PROGRESS_AFTER = 2.0
 DEFAULT_PASS_SPP = 32
 # The render state may take at most this share of the machine's memory.
 MEMORY_SHARE = 0.5
+# How many times a tile may be shrunk to fit a memory budget (each time compiles the programs again).
+SHRINKS = 4
 # Say how much memory a render needs when it needs more than this (bytes).
 MEMORY_NOTE = 2**30
 # Warn before a render expected to take longer than this (seconds).
@@ -117,52 +119,95 @@ def _finalize_image(scene, estimator, state, tile: int, guard: bool = True, devi
     return img(rgb), img(var), {k: img(v) for k, v in stats.items()}
 
 
+def memory_budget(memory: int | None) -> tuple[float, str]:
+    """(bytes, how to name it): `memory`, else half the machine's memory (0: unknown, no check)."""
+    if memory:
+        return memory, f"--memory {_gb(memory)}"
+    return MEMORY_SHARE * machine_memory(), f"{MEMORY_SHARE:.0%} of this machine's {_gb(machine_memory())}"
+
+
+def _check_state(state_bytes: int, name: str, resolution, limit: float, budget: str, least: bool = False) -> None:
+    W, H = resolution
+    if limit and state_bytes > limit:
+        raise RenderError(
+            f"the render state of {name} at {W}x{H} needs {'at least ' * least}{_gb(state_bytes)} "
+            f"({state_bytes // (W * H)} B per pixel{', with one cluster per pixel' * least}), more than {budget}: "
+            "lower the resolution (or for MCV max_clusters or the order)")
+
+
+def check_state_fits(scene, estimator, memory: int | None = None, least: bool = False) -> None:
+    """A RenderError unless the state of `estimator` over `scene`'s image fits the budget
+    (`memory_budget`), from its shape alone (nothing compiled): for a check before a long
+    pre-pass (MCV's `prepare`) with ``least`` saying the estimate is a lower bound."""
+    W, H = scene.resolution
+    shape = jax.eval_shape(lambda s, e: _init_image(s, e, W * H, False, 1), _for_jit(scene), estimator)
+    _check_state(tree_nbytes(shape), type(estimator).__name__, scene.resolution, *memory_budget(memory), least)
+
+
 class Passes:
     """The compiled programs of a render in passes of `pass_spp` (init, one pass, finalize).
 
-    `state_bytes` is the size of the image's state, checked against the machine's memory before
+    `state_bytes` is the size of the image's state, checked against the memory budget before
     anything is compiled; `work_bytes` a program's largest working set (XLA's temporaries), checked
-    with the state once compiled."""
+    with the state once compiled. The budget is `memory` bytes if given, else half the machine's
+    memory. With `memory` and no `tile`, a tile whose working set does not fit is shrunk (in
+    proportion, at least halved, up to `SHRINKS` times: part of the working set is fixed) and
+    compiled again."""
 
-    def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None, devices: int | None = None):
+    def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None, devices: int | None = None,
+                 memory: int | None = None):
         check_render_args(scene, pass_spp, tile, estimator)
+        if memory is not None and not (isinstance(memory, (int, np.integer)) and memory > 0):
+            raise RenderError(f"memory must be a positive number of bytes, got {memory!r}")
         W, H = scene.resolution
-        tile = min(int(tile or default_tile(W * H, pass_spp)), W * H)
         devices = resolve_devices(devices)
-        self.scene, self.estimator, self.pass_spp, self.tile = _for_jit(scene), estimator, int(pass_spp), tile
+        self.scene, self.estimator, self.pass_spp = _for_jit(scene), estimator, int(pass_spp)
         self.devices, self.sharding = devices, tile_sharding(devices)
-        shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile, False, devices), self.scene, estimator)
+        limit, budget = memory_budget(memory)
+        name = type(estimator).__name__
+        t0 = time.perf_counter()
+        self._layout(min(int(tile or default_tile(W * H, pass_spp)), W * H))
+        _check_state(self.state_bytes, name, scene.resolution, limit, budget)
+        self._programs()
+        for _ in range(SHRINKS if memory and tile is None else 0):   # part of the working set is fixed
+            if self.state_bytes + self.work_bytes <= limit or self.tile == 1:
+                break
+            share = (limit - self.state_bytes) / self.work_bytes
+            self._layout(max(1, min(self.tile // 2, int(self.tile * share))))
+            self._programs()
+        self.compile_seconds = time.perf_counter() - t0
+        if limit and self.state_bytes + self.work_bytes > limit:
+            raise RenderError(
+                f"the render of {name} at {W}x{H} needs {_gb(self.state_bytes + self.work_bytes)} "
+                f"(state {_gb(self.state_bytes)}, a pass's working set {_gb(self.work_bytes)} for tiles of "
+                f"{self.tile} pixels), more than {budget}: lower the resolution, the pass's spp or the tile "
+                "(or for MCV max_clusters or the order)")
+
+    def _layout(self, tile: int) -> None:
+        """The state's shape for tiles of `tile` pixels (no compilation yet)."""
+        self.tile = tile
+        shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile, False, self.devices), self.scene,
+                               self.estimator)
         if self.sharding is not None:   # the state lives split over the devices between passes
             shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), shape)
-        self.state_bytes = tree_nbytes(shape)
-        limit = MEMORY_SHARE * machine_memory()
-        if limit and self.state_bytes > limit:
-            raise RenderError(
-                f"the render state of {type(estimator).__name__} at {W}x{H} needs {_gb(self.state_bytes)} "
-                f"({self.state_bytes // (W * H)} B per pixel), more than {MEMORY_SHARE:.0%} of this machine's "
-                f"{_gb(machine_memory())}: lower the resolution (or for MCV max_clusters or the order)")
-        t0 = time.perf_counter()
-        guard = estimator.needs_guard()  # concrete parameters were checked by check_render_args
+        self.shape, self.state_bytes = shape, tree_nbytes(shape)
+
+    def _programs(self) -> None:
+        """Compile init, pass and finalize for the current tile; `work_bytes` from XLA's analysis."""
+        est, tile, devices, shape = self.estimator, self.tile, self.devices, self.shape
+        guard = est.needs_guard()  # concrete parameters were checked by check_render_args
         self._init = _xla.jit(_init_image, static_argnames=("tile", "guard", "devices")).lower(
-            self.scene, estimator, tile, guard, devices).compile()
+            self.scene, est, tile, guard, devices).compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
         self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard", "devices"),
                               donate_argnums=(2,)).lower(
-            self.scene, estimator, shape, seed, i32, i32, self.pass_spp, tile, guard, devices).compile()
+            self.scene, est, shape, seed, i32, i32, self.pass_spp, tile, guard, devices).compile()
         self._final = _xla.jit(_finalize_image, static_argnames=("tile", "guard", "devices")).lower(
-            self.scene, estimator, shape, tile, guard, devices).compile()
-        self.compile_seconds = time.perf_counter() - t0
-        self.shape = shape
+            self.scene, est, shape, tile, guard, devices).compile()
         # the pass's working set beside the state (XLA's temporaries; 0 where the backend gives none)
         stats = [p.memory_analysis() for p in (self._init, self._pass, self._final)]
         self.work_bytes = max((int(getattr(m, "temp_size_in_bytes", 0) or 0) for m in stats if m is not None), default=0)
-        if limit and self.state_bytes + self.work_bytes > limit:
-            raise RenderError(
-                f"the render of {type(estimator).__name__} at {W}x{H} needs {_gb(self.state_bytes + self.work_bytes)} "
-                f"(state {_gb(self.state_bytes)}, a pass's working set {_gb(self.work_bytes)} for tiles of {tile} "
-                f"pixels), more than {MEMORY_SHARE:.0%} of this machine's {_gb(machine_memory())}: lower the "
-                "resolution or the pass's spp (or for MCV max_clusters or the order)")
 
     def init(self):
         return self._init(self.scene, self.estimator)
@@ -230,7 +275,8 @@ def _key_words(key) -> list:
 def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: float | None = None,
                   pass_spp: int = DEFAULT_PASS_SPP, progress: bool = True, checkpoint: str | Path | None = None,
                   config: dict | None = None, checkpoint_every: float = 10.0, tile: int | None = None,
-                  log=None, programs: Passes | None = None, devices: int | None = None) -> RenderReport:
+                  log=None, programs: Passes | None = None, devices: int | None = None,
+                  memory: int | None = None) -> RenderReport:
     """Render `spp` samples per pixel, or as many passes as fit in `seconds` (module doc).
 
     Exactly one of spp and seconds. With `seconds`, passes are rendered while the time spent plus
@@ -243,7 +289,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     programs: the compiled `Passes` of an earlier call with the same scene, estimator and pass
     size, to skip tracing them again (renders over many keys).
     devices: how many local devices the tiles and their state are split over (default all); the
-    image does not depend on it.
+    image does not depend on it. memory: the render's memory budget in bytes (`Passes`), which
+    sizes the tile when `tile` is not given.
     """
     if (spp is None) == (seconds is None):
         raise RenderError("give exactly one of spp (samples per pixel) and seconds (a time budget)")
@@ -266,7 +313,7 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         raise RenderError("programs: compiled for another estimator or pass size")
     if spp is not None:
         warn_fits(scene, estimator, spp)   # before any compile: a budget that fits no CV
-    prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile, devices=devices)
+    prog = programs or Passes(scene, estimator, pass_spp=pass_spp, tile=tile, devices=devices, memory=memory)
     interrupt.check()   # a Ctrl-C while compiling that Python dropped
     need = prog.state_bytes + prog.work_bytes
     if need > MEMORY_NOTE:

@@ -113,6 +113,33 @@ def test_memory_is_checked_before_compiling(few, monkeypatch):
         Passes(few, jaxmcv.MCV(), pass_spp=8)
 
 
+def test_a_memory_budget_sizes_the_tile_or_refuses_with_the_estimate(capsys, tmp_path):
+    """`memory`: a budget under the default tile's state + working set shrinks the tile (the same
+    image: tiles do not change it), one under the state alone is refused naming the budget and the
+    bytes per pixel, on the API and through the CLI's --memory."""
+    scene = jaxmcv.load_scene("cornell-box", resolution=(16, 16))
+    est = jaxmcv.MC(light_sampler="tree")
+    full = Passes(scene, est, pass_spp=16)
+    assert full.tile == 256 and full.work_bytes > 0
+    budget = full.state_bytes + full.work_bytes // 2
+    small = Passes(scene, est, pass_spp=16, memory=budget)
+    assert small.tile < full.tile and small.state_bytes + small.work_bytes <= budget
+    key = jax.random.key(4)
+    a = render_passes(scene, est, key=key, spp=16, pass_spp=16, progress=False, programs=full)
+    b = render_passes(scene, est, key=key, spp=16, pass_spp=16, progress=False, programs=small)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    with pytest.raises(RenderError, match=r"state of MC at 16x16 needs .* B per pixel\), more than --memory"):
+        Passes(scene, est, pass_spp=16, memory=full.state_bytes // 2)
+    code = main(["render", "cornell-box", "--resolution", "16x16", "--spp", "16", "--memory", "1KB",
+                 "--out", str(tmp_path / "x.exr"), "--quiet"])
+    assert code == 2 and "more than --memory" in capsys.readouterr().err
+    # MCV: refused before its cluster pre-pass, from a lower bound (one cluster per pixel)
+    code = main(["render", "cornell-box:lights=40", "--resolution", "16x16", "--spp", "16", "--estimator", "mcv",
+                 "--memory", "1KB", "--out", str(tmp_path / "x.exr"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "needs at least" in err and "with one cluster per pixel), more than --memory" in err
+
+
 def test_large_and_long_renders_say_so_before_committing(few, monkeypatch):
     """A render that needs much memory prints its estimate (state and a pass's working set) before
     the first pass, and one expected to take long prints its expected time after it, with how to
