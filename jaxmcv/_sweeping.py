@@ -294,7 +294,7 @@ def _resolve(scene, estimator, thresholds, spp: int, budget: bool):
     ``max_clusters`` is kept; an unresolved cap, or one from `prepare` while thresholds are swept,
     becomes the largest need over the thresholds (the grid's, else its own), so no pixel merges at
     any grid point, and with `budget` (the original was sized to the budget by ``prepare(scene,
-    spp=)``) at most its `budget_clusters(spp)`."""
+    spp=)``) at most its `budget_clusters(spp, scene)`."""
     if not isinstance(estimator, MCV) or estimator.per_light(scene):
         return estimator
     if estimator.max_clusters is not None and (estimator.prepared_for is None or thresholds is None):
@@ -302,7 +302,7 @@ def _resolve(scene, estimator, thresholds, spp: int, budget: bool):
     cap = _needed_clusters(scene, estimator.with_max_clusters(None), sorted({float(t) for t in thresholds or
                                                                               [estimator.threshold]}))
     if budget and hasattr(estimator, "budget_clusters"):
-        cap = min(cap, estimator.budget_clusters(spp))
+        cap = min(cap, estimator.budget_clusters(spp, scene))
     new = estimator.with_max_clusters(cap)
     object.__setattr__(new, "prepared_for", _identity(scene))
     return new

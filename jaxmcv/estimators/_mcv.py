@@ -116,7 +116,8 @@ from jaxtyping import Array, Float, Int
 
 from ..colour import luminance
 from ..errors import RenderError, SceneError
-from ..integrand import bsdf_contribution, light_contribution, primary, raster_positions
+from ..integrand import (blocked_by, bsdf_contribution, extra_sample, light_contribution, light_sample, primary,
+                         raster_positions, without)
 from ..lights._cut import light_cut
 from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
@@ -274,13 +275,25 @@ class MCV(Estimator):
         """Whether `scene` is in the one-cluster-per-light regime (static)."""
         return scene.num_lights <= self.per_light_max
 
-    def num_slots(self, scene) -> int:
-        """Cluster slots C per pixel (static): N per light; else the cap or the worst-case bound."""
+    @staticmethod
+    def num_extra(scene) -> int:
+        """E (static): the lights outside the area-light table (`Scene.extra_lights`), one cluster
+        each (module doc, 10)."""
+        return 0 if scene.extra_lights is None else scene.extra_lights.count
+
+    def num_area_slots(self, scene) -> int:
+        """The area lights' cluster slots per pixel (static): N per light; else the cap
+        ``max_clusters`` or the worst-case bound."""
         N = scene.num_lights
         if self.per_light(scene):
             return N
         bound = max_clusters_bound(N, self.rep_points, self.max_cut)
         return bound if self.max_clusters is None else min(self.max_clusters, bound)
+
+    def num_slots(self, scene) -> int:
+        """Cluster slots C per pixel (static): the area lights' (`num_area_slots`), then one per
+        extra light (`num_extra`)."""
+        return self.num_area_slots(scene) + self.num_extra(scene)
 
     def with_max_clusters(self, max_clusters: int | None) -> "MCV":
         """A copy with another cluster cap (None: unresolved), without re-validating the knobs."""
@@ -290,23 +303,29 @@ class MCV(Estimator):
         object.__setattr__(new, "max_clusters", max_clusters)
         return new
 
-    def budget_clusters(self, spp: int) -> int | None:
+    def budget_clusters(self, spp: int, scene=None) -> int | None:
         """The most clusters whose CVs can all be fitted from `spp` samples per pixel at equal
-        shares: ⌊spp / (min_samples · halves)⌋, at least 1 (None: min_samples_factor 0, no limit)."""
+        shares: ⌊spp / (min_samples · halves)⌋, at least 1 (None: min_samples_factor 0, no limit).
+        With `scene`'s extra lights, the area clusters share only 1 − p_extra of the samples (module
+        doc, 10), so this is the area clusters' budget at spp (1 − p_extra); the E extra lights'
+        clusters come on top."""
         need = self.min_samples * self.num_halves()
-        return None if need <= 0 else max(1, int(spp // need))
+        if need <= 0:
+            return None
+        if scene is not None and scene.extra_lights is not None:
+            spp = spp * (1.0 - float(scene.extra_lights.p_extra))
+        return max(1, int(spp // need))
 
     def prepare(self, scene, spp: int | None = None) -> "MCV":
         """This estimator with ``max_clusters`` resolved for `scene` by `resolve_max_clusters`
         (unchanged if already set). Call it before `render`; an unresolved estimator still works,
         with the worst-case number of cluster slots.
 
-        spp: size the model to the budget too. The cap becomes at most `budget_clusters(spp)`
+        spp: size the model to the budget too. The cap becomes at most `budget_clusters(spp, scene)`
         (the cap's merge makes coarser clusters, each expecting the samples its fit needs), and a
         scene of the per-light regime whose N lights exceed it moves to the light-tree regime
-        (``per_light_max`` = 0) with that cap."""
-        self._check_lights(scene)
-        budget = None if spp is None else self.budget_clusters(int(spp))
+        (``per_light_max`` = 0) with that cap. The cap is the area lights' (module doc, 10)."""
+        budget = None if spp is None else self.budget_clusters(int(spp), scene)
         est = self
         if budget is not None and self.per_light(scene) and scene.num_lights > budget and self.max_clusters is None:
             est = self.with_max_clusters(None)
@@ -343,18 +362,9 @@ class MCV(Estimator):
                     f"clusters per pixel were fitted, the rest are estimated by their plain mean; {fix}"]
         return []
 
-    @staticmethod
-    def _check_lights(scene) -> None:
-        if scene.extra_lights is not None:
-            raise RenderError(f"{scene.info.source}: MCV models area lights only; this scene also has "
-                              f"{scene.extra_lights.count} infinite, distant, point or spot lights (not yet "
-                              "clusters of their own); render it with MC or RMC")
-
     def check(self, scene) -> None:
         """Refuse a render of another scene or resolution than the one `prepare` sized the cluster
-        cap for: its pixels could need more clusters and would merge them. Refuse lights beyond the
-        area lights (infinite, distant, point, spot): MCV has no clusters for them yet."""
-        self._check_lights(scene)
+        cap for: its pixels could need more clusters and would merge them."""
         if self.prepared_for is not None and self.prepared_for != _identity(scene):
             (W0, H0), N0, src0 = self.prepared_for
             W, H = scene.resolution
@@ -394,12 +404,12 @@ class MCV(Estimator):
     def init(self, scene, pixels):
         """Per pixel: the clusters (key-independent: rep-point cuts, merge, weights, once per
         render), their selection CDF, the rep points' emission, and empty statistics (module doc)."""
-        P, C = pixels.shape[0], self.num_slots(scene)
+        P, C = pixels.shape[0], self.num_area_slots(scene)
         dtype = jnp.result_type(float)
         rep = self.rep_raster(scene, pixels).astype(dtype)
         state = {}
         if self.per_light(scene):   # paper §5.2 case 1: V_i = 1/N, the light is the cluster
-            V = jnp.full((P, C), 1.0 / C, dtype)
+            V = jnp.full((P, C), 1.0 / max(C, 1), dtype)
             state.update(num_clusters=jnp.full((P,), C, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
                          mean_cut_size=jnp.zeros((P,), dtype))
             if self.emission_cv:    # the rep points only for the emission CV
@@ -412,6 +422,11 @@ class MCV(Estimator):
                          mean_cut_size=cut_size)
             if self.emission_cv:
                 state["Le_rep"] = rs.Le.reshape(P, self.rep_points, 3)
+        ex = scene.extra_lights
+        if ex is not None:   # module doc, 10: E more clusters of p_extra / E each, the area's scaled by 1 − p_extra
+            pe = ex.p_extra.astype(dtype)
+            V = jnp.concatenate([V * (1 - pe), jnp.broadcast_to(pe / ex.count, (P, ex.count))], axis=1)
+            state["num_clusters"] = state["num_clusters"] + ex.count
         state.update(jax.vmap(self._empty_pixel)(V))
         if self.mis != "none":
             state["bsdf"] = pixel_moments_init(P)
@@ -458,28 +473,20 @@ class MCV(Estimator):
         t = batch.t if self.allocation == "stratified" else u[:, :, CLUSTER]
         c = jnp.take_along_axis(state["order"], jax.vmap(allocate)(state["cdf"], t), axis=1)   # (P, S)
         V_eff = state["V_eff"]
-        if self.per_light(scene):
-            light, pmf = c.reshape(-1), jnp.ones((P * S,), uf.dtype)
-        else:
-            node = jnp.take_along_axis(state["nodes"], c, axis=1).reshape(-1)
-            light, pmf = jax.vmap(lambda p, n, ul, k: tree_sample(scene.light_tree, p, n, ul, k))(
-                surf.p, surf.ns, uf[:, LIGHT_CHOICE], jnp.maximum(node, 0))
-        ls = light_contribution(scene, surf, light, uf)
-        inv = _safe_div(jnp.ones_like(pmf), pmf)
         state = dict(state)
-        if self.mis != "none":   # module doc, 9
-            V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
-            inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
-            bs = bsdf_contribution(scene, surf, uf)
-            lb, pix = jnp.maximum(bs.light, 0), jnp.repeat(jnp.arange(P), S)
-            if self.per_light(scene):
-                p_hit = V_eff[pix, lb]
-            else:
-                p_hit = jax.vmap(functools.partial(mixture_pmf, scene.light_tree))(
-                    state["nodes"][pix], V_eff[pix], surf.p, surf.ns, lb)
-            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), self.mis)
-            state["bsdf"] = pixel_moments_update(state["bsdf"], bs.F * w_bsdf[:, None], batch.valid)
-        rgb = ls.F * inv[:, None]
+        if scene.extra_lights is not None:   # module doc, 10
+            rgb = self._extra_values(scene, state, surf, c, uf, batch.valid)
+        else:
+            light, pmf = self._area_choice(scene, state, surf, c, uf)
+            ls = light_contribution(scene, surf, light, uf)
+            inv = _safe_div(jnp.ones_like(pmf), pmf)
+            if self.mis != "none":   # module doc, 9
+                V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
+                inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
+                bs = bsdf_contribution(scene, surf, uf)
+                state["bsdf"] = pixel_moments_update(state["bsdf"], self._bsdf_area(scene, state, V_eff, surf, bs),
+                                                     batch.valid)
+            rgb = ls.F * inv[:, None]
         y = luminance(rgb)
         x = uf[:, jnp.asarray(BASIS_DIMS[self.basis_dims])]
         phi = jax.vmap(features, in_axes=(None, 0))(self.basis, x)
@@ -494,6 +501,68 @@ class MCV(Estimator):
             sub, c, shp(y), shp(rgb), shp(phi), em, batch.index, batch.valid)
         state.update(sub)
         return state
+
+    def _area_choice(self, scene, state, surf, c, uf):
+        """Each sample's area light and its pmf p(l | c) in its area cluster c (P, S) (module doc, 4):
+        (P*S,) each."""
+        P, S = c.shape
+        if self.per_light(scene):
+            return c.reshape(-1), jnp.ones((P * S,), uf.dtype)
+        node = jnp.take_along_axis(state["nodes"], c, axis=1).reshape(-1)
+        return jax.vmap(lambda p, n, ul, k: tree_sample(scene.light_tree, p, n, ul, k))(
+            surf.p, surf.ns, uf[:, LIGHT_CHOICE], jnp.maximum(node, 0))
+
+    def _bsdf_area(self, scene, state, V_area, surf, bs):
+        """The BSDF samples' area-light emission (P*S, 3), MIS-weighted against the light strategy:
+        the pixel's cluster mixture V_c p(l | c) over its area clusters ``V_area`` (P, C) (module doc, 9)."""
+        P = V_area.shape[0]
+        S = bs.light.shape[0] // P
+        lb, pix = jnp.maximum(bs.light, 0), jnp.repeat(jnp.arange(P), S)
+        if self.per_light(scene):
+            p_hit = V_area[pix, lb]
+        else:
+            p_hit = jax.vmap(functools.partial(mixture_pmf, scene.light_tree))(
+                state["nodes"][pix], V_area[pix], surf.p, surf.ns, lb)
+        w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), self.mis)
+        return bs.F * w_bsdf[:, None]
+
+    def _extra_values(self, scene, state, surf, c, uf, valid):
+        """The samples' values F̂ / p(l | c) (P*S, 3), MIS-weighted, in a scene with extra lights
+        (module doc, 10): a sample of cluster c ≥ C_area takes extra light c − C_area (p(l | c) = 1),
+        the others an area light as before; one shadow ray each, the chosen light's, as in `MC`.
+        With MIS, adds the weighted BSDF samples to ``state["bsdf"]``."""
+        ex, CA = scene.extra_lights, self.num_area_slots(scene)
+        P, S = c.shape
+        V_eff = state["V_eff"]
+        cf = c.reshape(-1)
+        is_x = cf >= CA
+        xs, ray = extra_sample(scene, surf, jnp.clip(cf - CA, 0, ex.count - 1), uf)
+        pmf, wi, pdf_l = jnp.ones((P * S,), uf.dtype), xs.wi, xs.pdf_w
+        if CA > 0:
+            light, pmf_a = self._area_choice(scene, state, surf, jnp.minimum(c, CA - 1), uf)
+            ls, a_ray = light_sample(scene, surf, light, uf)
+            ray = jax.tree.map(lambda a, b: jnp.where(is_x.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), a_ray, ray)
+        blocked = blocked_by(scene, ray)
+        F = without(xs, blocked).F
+        if CA > 0:
+            F = jnp.where(is_x[:, None], F, without(ls, blocked).F)
+            pmf = jnp.where(is_x, 1.0, pmf_a)
+            wi = jnp.where(is_x[:, None], xs.wi, ls.wi)
+            pdf_l = jnp.where(is_x, xs.pdf_w, pmf_a * ls.pdf_w)
+        inv = _safe_div(jnp.ones_like(pmf), pmf)
+        if self.mis != "none":
+            # the light strategy's pdf of wi: V_c p(l | c) pdf_w (V_env pdf_env for the sky); a delta
+            # light (pdf_w 0, no BSDF sample reaches it) takes weight 1
+            V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
+            w = mis_weight(V_s * pdf_l, bsdf_pdf_towards(surf, wi), self.mis)
+            inv = inv * jnp.where(is_x & (xs.pdf_w <= 0), 1.0, w)
+            bs = bsdf_contribution(scene, surf, uf)
+            value = self._bsdf_area(scene, state, V_eff[:, :CA], surf, bs) if CA > 0 else jnp.zeros_like(bs.F)
+            if bs.F_env is not None:   # the sky is the last extra light, slot C − 1
+                V_env = jnp.repeat(V_eff[:, -1], S)
+                value = value + bs.F_env * mis_weight(bs.pdf_bsdf_env, V_env * bs.pdf_env, self.mis)[:, None]
+            state["bsdf"] = pixel_moments_update(state["bsdf"], value, valid)
+        return F * inv[:, None]
 
     def _accumulated_keys(self) -> tuple[str, ...]:
         """The state entries `_accumulate_pixel` updates."""

@@ -48,10 +48,18 @@ def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
     """Host-side maps (H, W) of the many-light regime's clusters for every pixel of `scene`'s image,
     by a jitted, tiled pass over the rep points and their cuts only (no samples):
 
-    ``num_clusters`` (before any ``max_clusters`` cap: the number of CVs the pixel would get),
-    ``mean_cut_size`` (over the rep points with a hit) and ``rep_hits`` (rep points that hit).
-    In the per-light regime every pixel has N clusters and no cuts (mean_cut_size 0).
+    ``num_clusters`` (before any ``max_clusters`` cap: the number of CVs the pixel would get, the
+    E extra lights' clusters included), ``mean_cut_size`` (over the rep points with a hit) and
+    ``rep_hits`` (rep points that hit). In the per-light regime every pixel has N + E clusters and
+    no cuts (mean_cut_size 0; a scene with only extra lights has N = 0).
     """
+    maps = _area_maps(scene, mcv)
+    maps["num_clusters"] = maps["num_clusters"] + np.int32(mcv.num_extra(scene))
+    return maps
+
+
+def _area_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
+    """`cluster_maps` with the area lights' clusters only in ``num_clusters``."""
     W, H = scene.resolution
     num = W * H
     if mcv.per_light(scene):
@@ -71,8 +79,9 @@ def _identity(scene) -> tuple:
 
 
 def resolve_max_clusters(scene, mcv: MCV) -> int:
-    """The largest cluster count of any pixel of `scene`'s image (before any cap), by
-    `cluster_maps`; N in the per-light regime."""
+    """The largest area-cluster count of any pixel of `scene`'s image (before any cap), by
+    `cluster_maps` (the cap ``max_clusters`` is the area lights'; the E extra lights' clusters
+    come on top); N in the per-light regime."""
     if mcv.per_light(scene):
         return scene.num_lights
-    return int(np.max(cluster_maps(scene, mcv)["num_clusters"]))
+    return int(np.max(_area_maps(scene, mcv)["num_clusters"]))
