@@ -79,7 +79,7 @@ def _print_summary(s: dict) -> None:
         o = dict(s["other_lights"])
         res = o.pop("infinite_resolution", None)
         print("lights     " + ", ".join(f"{n} {c}" for n, c in o.items()) + (f" (image {res}x{res})" if res else "")
-              + "  (MCV renders area lights only; use MC or RMC)")
+              + "  (MCV: one cluster each)")
     print(f"materials  {len(s['materials'])}  " + ", ".join(f"{m['name'] or '?'}:{m['kind']}" for m in s["materials"]))
     b = s["bounds"]
     print("bounds     min (" + ", ".join(f"{v:.4g}" for v in b["min"]) + ")  max ("
@@ -111,9 +111,8 @@ def _cmd_stats(args) -> int:
     if args.out:
         _check_writable(args.out)
     scene = _load(args)
-    if scene.num_lights == 0:
-        what = "no area lights (MCV's clusters are made of area lights)" if scene.has_lights else "no lights"
-        raise RenderError(f"{scene.info.source}: the scene has {what}, so it has no light cuts or CVs to report")
+    if not scene.has_lights:
+        raise RenderError(f"{scene.info.source}: the scene has no lights, so it has no light cuts or CVs to report")
     mcv = MCV(rep_points=args.rep_points, max_cut=args.max_cut, threshold=args.threshold,
               per_light_max=args.per_light_max)
     from .estimators import cut_stats
@@ -131,6 +130,9 @@ def _cmd_stats(args) -> int:
     W, H = scene.resolution
     print(f"{args.scene} at {W}x{H}: {st['lights']} lights, {st['regime']} regime "
           f"(rep points {mcv.rep_points}, max_cut {mcv.max_cut}, threshold {float(mcv.threshold):g})")
+    if st["extra_lights"]:
+        print(f"  + {st['extra_lights']} infinite, distant, point or spot lights, one cluster each in every pixel "
+              "(counted in the CVs per pixel)")
     print(f"  pixels whose rep points hit: {st['pixels_with_a_hit']} of {st['pixels']}")
     print(f"  mean cut size: {st['mean_cut_size']:.2f} (range {st['cut_size_range'][0]:.2f}–{st['cut_size_range'][1]:.2f})")
     print(f"  CVs per pixel: mean {st['mean_cvs']:.2f}, range {st['cv_range'][0]}–{st['cv_range'][1]}")

@@ -3,8 +3,8 @@ at 4 spp with MC, RMC and MCV to finite images, with the lights its file defines
 
 The light count is checked against the file's own text: each AreaLightSource block makes at least
 one area light, and each infinite, distant, point or spot LightSource one light of
-`Scene.extra_lights`. MCV has no clusters for those yet, so it must refuse such a scene, naming
-why. MISSING_FILES.txt lists the files of a scene too large to ship: each stand-in it names must be
+`Scene.extra_lights`; MCV makes each of those a cluster of its own (the sky/sun-lit scenes
+dining-room, material-testball and teapot; the last two have no area light). MISSING_FILES.txt lists the files of a scene too large to ship: each stand-in it names must be
 there, and a scene that needs a file listed as absent must be refused naming that file.
 """
 
@@ -19,7 +19,7 @@ import pytest
 
 import jaxmcv
 from conftest import SHARED_SCENES
-from jaxmcv.errors import RenderError, SceneError
+from jaxmcv.errors import SceneError
 
 CORPUS = SHARED_SCENES / "corpus"
 SCENES = sorted(p.parent.parent.name for p in CORPUS.glob("*/pbrt-v4/scene-v4.pbrt")) if CORPUS.is_dir() else []
@@ -68,10 +68,6 @@ def test_corpus_scene_loads_and_renders(name):
     extra = scene.extra_lights
     assert (extra.count if extra is not None else 0) == len(others), (others, extra)
     for est_name, est in ESTIMATORS.items():
-        if est_name == "MCV" and extra is not None:
-            with pytest.raises(RenderError, match="MCV models area lights only"):
-                est.prepare(scene)
-            continue
         est = est.prepare(scene)
         out = jaxmcv.render(scene, est, spp=4, key=jax.random.key(1))
         rgb = np.asarray(out.rgb)
@@ -79,3 +75,6 @@ def test_corpus_scene_loads_and_renders(name):
         assert np.all(np.isfinite(np.asarray(out.variance))), (name, est_name)
         if est_name == "MC tree":  # the CV estimators' pixels may be negative at 4 spp (unbiased, not positive)
             assert np.all(rgb >= 0), name
+        if est_name == "MCV":  # every pixel has a cluster for each extra light
+            E = extra.count if extra is not None else 0
+            assert np.all(np.asarray(out.stats["num_clusters"]) >= E + (scene.num_lights > 0)), name

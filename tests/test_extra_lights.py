@@ -9,7 +9,8 @@ a pixel is the mean over its footprint of ρ/π · (radiance-weighted cosine int
 - the quad itself: L_quad · E_quad(x).
 An image infinite light is checked alone, against quadrature of its texels over the hemisphere.
 MC (light sampling alone, and with MIS) and RMC (without MIS) are compared in standard errors as in test_render_mc (fixed
-keys, spp 256: aggregate within 3, every pixel within 5); MCV refuses such scenes, naming them.
+keys, spp 256: aggregate within 3, every pixel within 5). MCV, where each of these lights is a cluster
+of its own (estimators._mcv, module doc 10), is compared by the mean over keys (`_mean_matches`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import numpy as np
 import pytest
 
 import jaxmcv
-from jaxmcv.errors import RenderError
+from jaxmcv.cli import main
+from jaxmcv.estimators import cluster_maps, cut_stats
 from jaxmcv.geometry import _embree
 from jaxmcv.lights._infinite import sphere_to_square, spot_falloff, square_to_sphere
 from jaxmcv.scene import RawCamera, RawLight, RawMaterial, RawMesh, RawScene, build_scene, look_at
@@ -87,7 +89,8 @@ def test_every_light_kind_with_an_area_light_matches_the_closed_forms(all_kinds,
     assert_matches(got, truth, type(est).__name__)
 
 
-def test_image_infinite_light_matches_quadrature():
+@pytest.fixture(scope="module")
+def image_sky():
     """A 4x4 equal-area image (one bright texel, the rest dim and coloured), rotated; no area light
     (p_extra = 1). The truth integrates each texel's radiance times max(n·ω, 0) over 64² points per
     texel, each of solid angle 4π / (4 · 64)² (the map preserves area)."""
@@ -104,6 +107,11 @@ def test_image_infinite_light_matches_quadrature():
     L = np.repeat(np.repeat(img, sub, 0), sub, 1).reshape(-1, 3)
     E = (L * np.maximum(dirs[:, 1], 0)[:, None]).sum(0) * 4 * math.pi / (4 * sub) ** 2  # the same at every point
     truth = np.broadcast_to(RHO / math.pi * E, (8, 8, 3))
+    return scene, truth
+
+
+def test_image_infinite_light_matches_quadrature(image_sky):
+    scene, truth = image_sky
     for i, est in enumerate([jaxmcv.MC(light_sampler="uniform"), jaxmcv.MC(light_sampler="power", mis="power")]):
         assert_matches(jaxmcv.render(scene, est, spp=256, key=jax.random.key(9 + i)), truth, f"image sky {i}")
 
@@ -136,10 +144,81 @@ def test_embree_casts_the_same_shadow_rays_to_infinity(all_kinds):
     assert close.sum() >= close.size - 2, np.abs(a - b).max()
 
 
-def test_mcv_refuses_and_the_cli_names_the_lights(tmp_path, capsys):
-    scene = _scene([DISTANT])
-    with pytest.raises(RenderError, match="MCV models area lights only; this scene also has 1 infinite, distant"):
-        jaxmcv.render(scene, jaxmcv.MCV(), spp=4, key=jax.random.key(0))
+# ----------------------------------------------------------------------------- MCV
+
+MCV_KEYS = range(300, 332)
+
+
+def _mean_matches(scene, est, truth, what, spp=256):
+    """MCV rendered with the 32 keys MCV_KEYS (one compile) against the exact truth (H, W, 3): the
+    mean image's error in standard errors of the mean over the keys, aggregate (each key's image
+    sum) within 3 and every pixel-channel within 5, as test_mcv.check_unbiased. Judged over keys,
+    not by MCV's own variance estimate: that is an approximation (estimators._mcv, module doc 7),
+    optimistic on these scenes (variance over keys / estimate, mean over the pixel-channels: 1.15
+    with mis="power", 1.6 without MIS, on the scene with every kind), as every cluster is fitted on
+    26–51 samples and the colour ratio of lights of very different colours is taken as fixed; with
+    32 keys a 5-SE pixel (t with 31 dof) among the 192 happens by chance with probability < 1%.
+    Returns the first key's Estimate."""
+    fn, _ = jaxmcv.compile_render(scene, est, spp=spp)
+    out = [fn(jax.random.key(k)) for k in MCV_KEYS]
+    rgb = np.stack([np.asarray(e.rgb, np.float64) for e in out])
+    R = rgb.shape[0]
+    z = (rgb.mean(0) - truth) / np.sqrt(np.maximum(rgb.var(0, ddof=1) / R, 1e-30))
+    agg = rgb.sum(axis=(1, 2, 3))
+    z_agg = (agg.mean() - truth.sum()) / math.sqrt(agg.var(ddof=1) / R)
+    assert abs(z_agg) < 3, f"{what}: aggregate error {z_agg:.2f} standard errors"
+    assert np.abs(z).max() < 5, f"{what}: worst pixel {np.abs(z).max():.2f} standard errors"
+    assert np.all(np.isfinite(np.asarray(out[0].variance)))
+    return out[0]
+
+
+@pytest.mark.parametrize("est", [jaxmcv.MCV(), jaxmcv.MCV(mis="power", per_light_max=0)],
+                         ids=["MCV default (per light)", "MCV power MIS (light tree)"])
+def test_mcv_every_light_kind_with_an_area_light_matches_the_closed_forms(all_kinds, est):
+    """Each of the 4 extra lights is a cluster beside the quad's (2 triangles): per light, 2 + 4
+    clusters; in the light-tree regime (per_light_max=0) the cut's clusters + 4. With MIS, the
+    sky's samples are weighed against BSDF sampling and the delta lights' take weight 1: a slip in
+    V_sky or in the BSDF rays that escape biases the blue channel most (the sky is bluish)."""
+    scene, truth = all_kinds
+    est = est.prepare(scene)
+    first = _mean_matches(scene, est, truth, f"MCV mis={est.mis}, per light {est.per_light(scene)}")
+    n = np.asarray(first.stats["num_clusters"])
+    assert np.array_equal(n, cluster_maps(scene, est)["num_clusters"])
+    if est.per_light(scene):
+        assert est.num_slots(scene) == 6 and np.all(n == 6)
+    else:
+        assert np.all(n == est.max_clusters + 4) and est.num_slots(scene) == est.max_clusters + 4
+    assert np.asarray(first.stats["fitted_clusters"]).min() >= 4   # the extra lights' CVs are fitted
+
+
+def test_mcv_with_the_sky_alone_matches_quadrature(image_sky):
+    """No area light (N = 0, no light tree): the sky is the pixel's one cluster (V = 1), its CV over
+    the light dimensions; with MIS (power), BSDF rays that leave the scene take the rest of the
+    weight. (Without MIS the same code runs minus the BSDF rays; one program here, for time: each
+    MCV program costs 10-20 s to compile.)"""
+    scene, truth = image_sky
+    assert scene.num_lights == 0 and scene.light_tree is None
+    est = jaxmcv.MCV(mis="power").prepare(scene)
+    first = _mean_matches(scene, est, truth, "MCV sky alone, mis=power")
+    assert np.all(np.asarray(first.stats["num_clusters"]) == 1)
+
+
+def test_mcv_stats_of_a_scene_with_extra_lights_only(tmp_path, capsys):
+    """`cut_stats` / `jaxmcv stats` on a scene lit by a point light alone: one cluster per pixel
+    (it used to refuse: MCV's clusters were made of area lights)."""
     only = _scene([POINT], quad=False)
     assert only.num_lights == 0 and only.has_lights  # a point light alone is something to render
     assert float(only.extra_lights.p_extra) == 1.0
+    st = cut_stats(only, jaxmcv.MCV())
+    assert (st["lights"], st["extra_lights"], st["regime"], st["cv_range"]) == (0, 1, "per-light", [1, 1])
+    assert st["coefficient_bytes_per_pixel"] == 1 * 4 * 4
+    path = tmp_path / "point.pbrt"
+    path.write_text('LookAt 0 1 0  0 0 0  0 0 1\nCamera "perspective" "float fov" 60\n'
+                    'Film "rgb" "integer xresolution" 4 "integer yresolution" 4\nWorldBegin\n'
+                    'LightSource "point" "rgb I" [1 1 1] "point3 from" [0 1 0]\n'
+                    'Shape "trianglemesh" "point3 P" [-1 0 -1 1 0 -1 1 0 1 -1 0 1] "integer indices" [0 1 2 0 2 3]\n')
+    code = main(["stats", str(path)])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "0 lights, per-light regime" in out.out and "+ 1 infinite, distant, point or spot lights" in out.out
+    assert "CVs per pixel: mean 1.00, range 1–1" in out.out

@@ -1,5 +1,6 @@
 """Adaptive multiple control variates (Xu & Wang 2025, §4–5; docs/design.md §2): one polynomial CV per
-light cluster of each pixel, fitted on all of the pixel's samples.
+light cluster of each pixel, fitted on all of the pixel's samples; lights beyond the area lights
+(infinite, distant, point, spot) are a cluster each (item 10).
 
 The estimator protocol (`_base`): `init` does the key-independent work once per render (items 1,
 2: the clusters, their weights, the rep points' emission); `accumulate` draws each sample's
@@ -80,7 +81,21 @@ the per-pixel kernels are vmapped):
    HT / stratified forms estimate unbiasedly as before, and the weighted BSDF samples are added as
    a plain per-pixel mean (its variance: sample variance / S).
 
-Stats per pixel: ``num_clusters``, ``merged`` (1 where the cap had to merge), ``mean_cut_size``
+10. Extra lights (`Scene.extra_lights`: E infinite, distant, point, spot lights, beyond the paper):
+   each is one more cluster of every pixel, in slots C_area … C_area + E − 1 (the sky last), in
+   either regime, with its own CV over the same ``basis_dims`` (a delta light's value does not
+   depend on them: its CV is the mean plus fitted noise). Weights as `MC`'s pbrt-v4 split
+   (`ExtraLights.p_extra` = E / (E + 1)): V = p_extra / E for each, the area clusters' weights of
+   items 1–2 (floored) times 1 − p_extra, so Σ V = 1, every cluster that can hold light keeps
+   V > 0 and items 3 and 5 hold unchanged. A sample of extra cluster k takes `extra_sample` of
+   light k (p(l | c) = 1); one shadow ray per sample, the chosen light's. MIS (item 9): the light
+   strategy's pdf toward the sky is V_sky pdf_sky(ω); a delta light's sample takes weight 1; a
+   BSDF ray that leaves the scene gets F_env weighed against V_sky pdf_sky. A scene with only
+   extra lights (N = 0) is in the per-light regime with E clusters of 1 / E. ``max_clusters``
+   caps the area clusters; the E extra clusters come on top (and `budget_clusters` gives the area
+   clusters the budget of their share S (1 − p_extra)).
+
+Stats per pixel: ``num_clusters`` (the E extra clusters included), ``merged`` (1 where the cap had to merge), ``mean_cut_size``
 (over the rep points with a hit; 0 in the per-light regime), ``fitted_clusters`` (clusters whose CV
 was fitted) and ``empty_clusters`` (clusters with V > 0 that got no sample), ``diverged`` (of the
 fitted clusters, those whose SGD fit diverged and fell back to the plain mean: `_regression.sgd_guard`;
