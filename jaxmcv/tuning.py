@@ -308,8 +308,12 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
     check_render_args(scene, spp, tile, estimator)
     check_render_args(scene, pilot_spp, tile, estimator)
     if estimator.per_light(scene) and set(params) & {"importance_power", "floor"}:
-        raise RenderError(f"tune: {scene.info.source} has {scene.num_lights} lights, MCV's per-light regime, "
-                          "where every light is a cluster of weight 1/N: importance_power and floor do nothing")
+        if scene.extra_lights is None:
+            raise RenderError(f"tune: {scene.info.source} has {scene.num_lights} lights, MCV's per-light regime, "
+                              "where every light is a cluster of weight 1/N: importance_power and floor do nothing")
+        raise RenderError(f"tune: {scene.info.source} has {scene.num_lights} area lights, MCV's per-light regime, and "
+                          f"{scene.extra_lights.count} infinite, distant, point or spot lights: every light is a cluster "
+                          "of fixed weight (module doc of estimators._mcv, 10), so importance_power and floor do nothing")
     split = jax.random.split(jax.random.key(0x7E57), 4)
     keys = list(split[:2]) if keys is None else list(keys)
     held_out = list(split[2:]) if held_out is None else list(held_out)

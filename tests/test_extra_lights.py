@@ -154,10 +154,13 @@ def _mean_matches(scene, est, truth, what, spp=256):
     mean image's error in standard errors of the mean over the keys, aggregate (each key's image
     sum) within 3 and every pixel-channel within 5, as test_mcv.check_unbiased. Judged over keys,
     not by MCV's own variance estimate: that is an approximation (estimators._mcv, module doc 7),
-    optimistic on these scenes (variance over keys / estimate, mean over the pixel-channels: 1.15
-    with mis="power", 1.6 without MIS, on the scene with every kind), as every cluster is fitted on
-    26–51 samples and the colour ratio of lights of very different colours is taken as fixed; with
-    32 keys a 5-SE pixel (t with 31 dof) among the 192 happens by chance with probability < 1%.
+    optimistic on these scenes (variance over keys / estimate, mean over the pixel-channels, per
+    light, 64 keys: 1.15 with mis="power", 1.5-1.6 without MIS; 2.0 with balance MIS in the tree
+    regime), as every cluster is fitted on 26–51 samples and the colour ratio of lights of very
+    different colours is taken as fixed. With 32 keys a 5-SE pixel-channel among the 192 happens by
+    chance with probability < 1% under a normal model (t, 31 dof); the tails are heavier (keys
+    7000-7031 put one pixel at 5.2 SE with balance MIS in either regime, a fluctuation of those
+    keys' samples: 96 other keys gave z 0.5 there), hence fixed keys.
     Returns the first key's Estimate."""
     fn, _ = jaxmcv.compile_render(scene, est, spp=spp)
     out = [fn(jax.random.key(k)) for k in MCV_KEYS]

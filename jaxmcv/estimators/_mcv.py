@@ -95,11 +95,11 @@ the per-pixel kernels are vmapped):
    caps the area clusters; the E extra clusters come on top (and `budget_clusters` gives the area
    clusters the budget of their share S (1 − p_extra)).
 
-Stats per pixel: ``num_clusters`` (the E extra clusters included), ``merged`` (1 where the cap had to merge), ``mean_cut_size``
-(over the rep points with a hit; 0 in the per-light regime), ``fitted_clusters`` (clusters whose CV
-was fitted) and ``empty_clusters`` (clusters with V > 0 that got no sample), ``diverged`` (of the
-fitted clusters, those whose SGD fit diverged and fell back to the plain mean: `_regression.sgd_guard`;
-0 for LS).
+Stats per pixel: ``num_clusters`` (the E extra clusters included), ``merged`` (1 where the cap had
+to merge), ``mean_cut_size`` (over the rep points with a hit; 0 in the per-light regime),
+``fitted_clusters`` (clusters whose CV was fitted) and ``empty_clusters`` (clusters with V > 0 that
+got no sample), ``diverged`` (of the fitted clusters, those whose SGD fit diverged and fell back to
+the plain mean: `_regression.sgd_guard`; 0 for LS).
 
 Cluster cap and memory. The coefficient state is C × K per pixel (C = cluster slots). With
 ``max_clusters=None``, `MCV.prepare(scene)` sizes C by the cluster pre-pass (`_prepass`) to the
