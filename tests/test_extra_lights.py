@@ -206,9 +206,12 @@ def test_mcv_with_the_sky_alone_matches_quadrature(image_sky):
     assert np.all(np.asarray(first.stats["num_clusters"]) == 1)
 
 
-def test_mcv_stats_of_a_scene_with_extra_lights_only(tmp_path, capsys):
+def test_mcv_stats_of_a_scene_with_extra_lights_only(all_kinds, tmp_path, capsys):
     """`cut_stats` / `jaxmcv stats` on a scene lit by a point light alone: one cluster per pixel
-    (it used to refuse: MCV's clusters were made of area lights)."""
+    (it used to refuse: MCV's clusters were made of area lights). And the area clusters' budget
+    (`prepare(scene, spp=...)`) is that of their share 1 − p_extra of the samples."""
+    mcv = jaxmcv.MCV()   # order 1 over 3 dims: K = 4, 12 samples per fit
+    assert mcv.budget_clusters(256) == 21 and mcv.budget_clusters(256, all_kinds[0]) == 51 // 12
     only = _scene([POINT], quad=False)
     assert only.num_lights == 0 and only.has_lights  # a point light alone is something to render
     assert float(only.extra_lights.p_extra) == 1.0
