@@ -5,8 +5,8 @@ Per scene: triangles, lights by kind, loader warnings (folded as `jaxmcv info` p
 time of `jaxmcv.scene.load_raw` (parsing, PLY and image reading), of `build_scene` (validation,
 the light tree and the BVH) and of the BVH build alone, and the render time of MC tree and MCV at
 64x64, 64 spp (`jaxmcv.compile_render`, the program `jaxmcv.render` runs; median of 3 runs after
-compiling; tracer embree). MCV refuses scenes with infinite, distant, point or spot lights, and a
-scene whose file names an image that is not shipped is refused; the table says so.
+compiling; tracer embree). MCV gives each infinite, distant, point or spot light a cluster of its
+own. A scene whose file names an image that is not shipped is refused; the table says so.
 
     python benchmarks/corpus.py            # the run in RESULTS.md
     python benchmarks/corpus.py --quick    # one scene, nothing written
@@ -39,7 +39,7 @@ def _render_ms(scene, est) -> str:
         est = est.prepare(scene)
         fn, _ = jaxmcv.compile_render(scene, est, spp=SPP)
     except RenderError as e:
-        return "refused" if "MCV models area lights only" in str(e) else f"error: {e}"
+        return f"error: {e}"
     times = []
     for i in range(3):
         t0 = time.perf_counter()
