@@ -148,6 +148,15 @@ def _to_unit(x: UInt32[Array, "..."], dtype) -> Float[Array, "..."]:
     return jnp.minimum(u, one_minus_epsilon(dtype))
 
 
+def hash_unit(words: UInt32[Array, "... K"], tag: int, dtype=jnp.float32) -> Float[Array, "..."]:
+    """A uniform in [0, 1) that is a hash of the K words of the last axis and a static ``tag``: a
+    deterministic decision per input (e.g. per ray: pbrt-v4's alpha test, `jaxmcv.geometry._alpha`)."""
+    h = jnp.full(words.shape[:-1], _u32(_fmix32_host(tag)), jnp.uint32)
+    for k in range(words.shape[-1]):
+        h = _mix(h, words[..., k])
+    return _to_unit(h, dtype)
+
+
 def _shuffled(r: UInt32[Array, " S"], key: UInt32[Array, ""], tag: int) -> UInt32[Array, " S"]:
     """i' = owen(i) with the seed of (key, tag), from r = reverse_bits(i)."""
     return _owen_reversed(r, _mix_tag(key, tag))

@@ -11,6 +11,10 @@ the analytic shapes are tested in it, and for a ray wider than float32 the found
 barycentrics are recomputed in that dtype by the same watertight test (`_refine`), from the scene's
 own (float64) vertices. Only which primitive is hit is a float32 decision; a float32 render is
 unchanged.
+
+Alpha cut-outs. In a scene with ``scene.alpha`` (some primitive has alpha < 1), both queries keep
+or ignore each hit by pbrt-v4's stochastic alpha test and cast past the ignored ones (`_alpha`),
+with either backend; a scene without alpha runs exactly the program it ran before alpha existed.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ..model import SPHERE
+from . import _alpha
 from ._bvh import NO_PRIM
 from ._hit import Hit
 from ._shapes import disks, spheres
@@ -73,6 +78,15 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
     the same hits. See `Hit` for the fields; ties in t go to the lower primitive id.
     """
     shape, o, d = _flat(origins, directions)
+    if scene.alpha is None:
+        hit = _trace_flat(scene, o, d, batching)
+    else:  # pbrt-v4's alpha test, around the same query (_alpha)
+        hit = _alpha.trace(scene, o, d, lambda o, d: _trace_flat(scene, o, d, batching))
+    return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), hit)
+
+
+def _trace_flat(scene, o, d, batching) -> Hit:
+    """`trace` of flat rays (N, 3), every primitive opaque."""
     N, T, A = o.shape[0], scene.num_triangles, scene.num_shapes
     dt = o.dtype
     t = jnp.full((N,), jnp.inf, dt)
@@ -111,9 +125,8 @@ def trace(scene, origins: Float[Array, "... 3"], directions: Float[Array, "... 3
         b1, b2 = jnp.where(take, 0.0, b1), jnp.where(take, 0.0, b2)
         normal = jnp.where(take[:, None], ns / jnp.linalg.norm(ns, axis=-1, keepdims=True), normal)
         material = jnp.where(take, s.material[j], material)
-    hit = Hit(t=t, primitive=prim, barycentrics=jnp.stack([b1, b2], -1), normal=normal,
-              material=material.astype(jnp.int32))
-    return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), hit)
+    return Hit(t=t, primitive=prim, barycentrics=jnp.stack([b1, b2], -1), normal=normal,
+               material=material.astype(jnp.int32))
 
 
 def _refine(vertices, o, d, prim, t):
@@ -136,6 +149,16 @@ def occluded(scene, origins: Float[Array, "... 3"], directions: Float[Array, "..
         raise ValueError(f"occluded: tmax has shape {tm.shape}; expected {shape} (the batch shape of "
                          "origins) or one that broadcasts to it")
     tm = jnp.broadcast_to(tm, shape).reshape(-1)
+    if scene.alpha is None:
+        occ = _occluded_flat(scene, o, d, tm, batching)
+    else:  # pbrt-v4's alpha test: closest hits until one is kept (_alpha)
+        occ = _alpha.occluded(scene, o, d, tm, lambda o, d: _trace_flat(scene, o, d, batching),
+                              lambda o, d, tm: _occluded_flat(scene, o, d, tm, batching))
+    return occ.reshape(shape)
+
+
+def _occluded_flat(scene, o, d, tm, batching):
+    """`occluded` of flat rays (N, 3), every primitive opaque."""
     N, T, A = o.shape[0], scene.num_triangles, scene.num_shapes
     occ = jnp.zeros((N,), bool)
     if T > 0 and N > 0:
@@ -147,4 +170,4 @@ def occluded(scene, origins: Float[Array, "... 3"], directions: Float[Array, "..
             occ = traverse(scene.bvh, o, d, tm, any_hit=True, batching=batching)
     if A > 0 and N > 0:
         occ = occ | jnp.any(_shape_t(scene, o, d) < tm[:, None], axis=1)
-    return occ.reshape(shape)
+    return occ

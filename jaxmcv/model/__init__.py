@@ -9,10 +9,10 @@ Layers, bottom up: ``model`` → ``bsdf``, ``geometry``, ``lights`` (device kern
 
 from ._camera import generate_ray, screen_extent
 from ._scene import (COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, DISK, MATERIAL_KINDS,
-                     SPHERE, TRIANGLE, Camera, Lights, Materials, Scene, SceneInfo, Shapes, Textures, empty_i,
-                     for_jit)
+                     SPHERE, TRIANGLE, Alpha, Camera, Lights, Materials, Scene, SceneInfo, Shapes, Textures,
+                     empty_i, for_jit)
 from ._texture import lookup
 
 __all__ = ["COATED_DIFFUSE", "CONDUCTOR", "DIELECTRIC", "DIFFUSE", "DIFFUSE_TRANSMISSION", "DISK", "MATERIAL_KINDS",
-           "SPHERE", "TRIANGLE", "Camera", "Lights", "Materials", "Scene", "SceneInfo", "Shapes", "Textures",
-           "empty_i", "for_jit", "generate_ray", "lookup", "screen_extent"]
+           "SPHERE", "TRIANGLE", "Alpha", "Camera", "Lights", "Materials", "Scene", "SceneInfo", "Shapes",
+           "Textures", "empty_i", "for_jit", "generate_ray", "lookup", "screen_extent"]

@@ -99,6 +99,22 @@ class Shapes(eqx.Module):
     material: Int[Array, " A"]
 
 
+class Alpha(eqx.Module):
+    """Alpha cut-outs (pbrt-v4's shape parameter "alpha"), one row per primitive (triangles, then
+    analytic shapes); a `Scene` holds one only when some primitive has alpha < 1.
+
+    texture (P,): the float texture giving a primitive's alpha at its uv (channel 0 of the
+    `Textures` entry), or -1 for the constant ``value`` (P,) (1 for an opaque primitive). ``uvs``
+    (T, 3, 2): the triangles' uvs for the alpha texture, where its uv mapping differs from the
+    material's; None to read `Scene.uvs`. A hit is kept by pbrt-v4's stochastic test
+    (`jaxmcv.geometry._alpha`).
+    """
+
+    texture: Int[Array, " P"]
+    value: Float[Array, " P"]
+    uvs: Float[Array, "T 3 2"] | None = None
+
+
 class Lights(eqx.Module):
     """The light table: one row per light (docs/design.md §1), struct of arrays.
 
@@ -133,7 +149,8 @@ class Scene(eqx.Module):
     light index, -1 for none. ``bvh`` is the flattened BVH over the triangles (jaxmcv.geometry);
     ``power_table`` and ``light_tree`` drive power and light-tree selection (jaxmcv.lights).
     ``extra_lights``: infinite, distant, point and spot lights (outside the light table, sampled
-    beside it), or None. ``tracer`` ("jax" or "embree") and ``info`` (name, warnings, bounds) are
+    beside it), or None. ``alpha``: the cut-outs (`Alpha`), None when every primitive is opaque, so
+    that such a scene compiles no alpha test. ``tracer`` ("jax" or "embree") and ``info`` (name, warnings, bounds) are
     static.
     """
 
@@ -151,6 +168,7 @@ class Scene(eqx.Module):
     power_table: eqx.Module | None = None  # jaxmcv.lights.PowerTable; None without lights
     light_tree: eqx.Module | None = None  # jaxmcv.lights.LightTree; None without lights
     extra_lights: eqx.Module | None = None  # jaxmcv.lights._infinite.ExtraLights; None without
+    alpha: Alpha | None = None  # None: every primitive is opaque
     tracer: str = eqx.field(static=True, default="jax")
     info: "SceneInfo" = eqx.field(static=True, default=None)
 

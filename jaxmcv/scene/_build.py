@@ -5,6 +5,7 @@ This is the one place that checks a scene, whatever loader produced it:
 - zero-area triangles are dropped, with a warning that gives their count;
 - materials, textures, analytic shapes and the light table (docs/design.md §1: one light per emissive
   triangle, sphere or disk) are packed into fixed-size arrays;
+- alpha cut-outs become one row per primitive (`model.Alpha`), and only when some primitive has one;
 - the BVH is built over the surviving triangles.
 """
 
@@ -75,6 +76,68 @@ def _mesh_arrays(raw: RawScene):
         z = np.zeros
         return z((0, 3, 3)), z((0, 3, 3)), z((0, 3, 2)), z(0, int), z((0, 3)), z(0, bool)
     return tuple(np.concatenate(a) for a in (verts, normals, uvs, mats, emission, two_sided))
+
+
+def _emits(L) -> bool:
+    return L is not None and max(L) > 0
+
+
+def _mesh_alpha(raw: RawScene, uv: np.ndarray):
+    """Per-triangle alpha, in `_mesh_arrays`' order: (value (T,), texture (T,), alpha uvs (T, 3, 2) or
+    None where every alpha texture reads the material's uvs ``uv``)."""
+    X = len(raw.textures)
+    value, texture, own = [], [], []
+    for mesh in raw.meshes:
+        F = np.asarray(mesh.indices)
+        if F.size == 0:
+            continue
+        where = mesh.source or raw.source or "<mesh>"
+        a, tex = float(mesh.alpha), int(mesh.alpha_texture)
+        if not math.isfinite(a):
+            raise SceneError(where, f"alpha {mesh.alpha}; expected a finite number")
+        if not -1 <= tex < X:
+            raise SceneError(where, f"alpha refers to texture {tex}, but there are {X}")
+        if (a < 1 or tex >= 0) and _emits(mesh.emission):
+            raise SceneError(where, "an alpha cut-out on an area light is not supported (pbrt-v4 would also "
+                                    "mask its emission point by point); expected alpha 1 on emitters")
+        value.append(np.full(len(F), a))
+        texture.append(np.full(len(F), tex))
+        if mesh.alpha_uvs is not None:
+            UV = np.asarray(mesh.alpha_uvs, dtype=np.float64)
+            n = len(mesh.positions)
+            if UV.shape != (n, 2) or not np.isfinite(UV).all():
+                raise SceneError(where, f"alpha uvs must be finite with shape ({n}, 2), got {UV.shape}")
+            own.append(UV[F])
+        else:
+            own.append(None)
+    if not value:
+        return np.ones(0), np.full(0, -1), None
+    auv = None
+    if any(x is not None for x in own):
+        parts, lo = [], 0
+        for x, v in zip(own, value):
+            parts.append(uv[lo:lo + len(v)] if x is None else x)
+            lo += len(v)
+        auv = np.concatenate(parts)
+    return np.concatenate(value), np.concatenate(texture), auv
+
+
+def _alpha(value, texture, auv, raw: RawScene) -> m.Alpha | None:
+    """The device `Alpha` over every primitive (triangles, then spheres and disks), or None when all
+    are opaque (alpha >= 1, no texture)."""
+    for d in raw.disks:
+        if not math.isfinite(d.alpha):
+            raise SceneError(d.source or raw.source, f"disk alpha {d.alpha}; expected a finite number")
+        if d.alpha < 1 and _emits(d.emission):
+            raise SceneError(d.source or raw.source, "an alpha cut-out on an area light is not supported; "
+                                                     "expected alpha 1 on emitters")
+    value = np.concatenate([value, np.ones(len(raw.spheres)), [float(d.alpha) for d in raw.disks]])
+    texture = np.concatenate([texture, np.full(len(raw.spheres) + len(raw.disks), -1)])
+    if not ((value < 1) | (texture >= 0)).any():
+        return None
+    fd = jnp.result_type(float)
+    return m.Alpha(texture=jnp.asarray(texture, jnp.int32), value=jnp.asarray(value, fd),
+                   uvs=None if auv is None else jnp.asarray(auv, fd))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -349,6 +412,7 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
         raise SceneError(raw.source, f"tracer={tracer!r}; expected 'jax' or 'embree'")
     warnings = list(raw.warnings)
     tri, ns, uv, mat, L_tri, two_tri = _mesh_arrays(raw)
+    a_val, a_tex, a_uv = _mesh_alpha(raw, uv)
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     keep = area2 > 0
     dropped_emitters = int((~keep & (L_tri > 0).any(axis=1)).sum())
@@ -356,6 +420,8 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
         of_them = f" ({dropped_emitters} of them emitters)" if dropped_emitters else ""
         warnings.append(f"{raw.source}: dropped {int((~keep).sum())} zero-area triangles{of_them}")
         tri, ns, uv, mat, L_tri, two_tri = (a[keep] for a in (tri, ns, uv, mat, L_tri, two_tri))
+        a_val, a_tex = a_val[keep], a_tex[keep]
+        a_uv = None if a_uv is None else a_uv[keep]
     # Shading normals: unit length, and the geometric normal where the file gave a zero normal.
     ng = np.repeat(_unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))[:, None], 3, axis=1)
     ns = _unit(ns)
@@ -394,4 +460,5 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
                         resolution=tuple(cam.resolution)),
         bvh=build_bvh(tri32), tracer=tracer, info=info,
         power_table=power_table(lights.power) if lights.area.shape[0] else None, extra_lights=extra,
+        alpha=_alpha(a_val, a_tex, a_uv, raw),
         light_tree=build_light_tree(lights) if lights.area.shape[0] else None)

@@ -82,6 +82,11 @@ class RawMesh:
     positions (V, 3), indices (F, 3) int. ``normals`` (V, 3) and ``uvs`` (V, 2) are optional
     per-vertex attributes. ``emission`` is the RGB radiance of a diffuse area light attached to
     every triangle, or None. ``source`` names the file and line for error messages.
+
+    Alpha cut-outs (pbrt-v4's "alpha"): ``alpha_texture`` indexes the float texture (channel 0 of
+    `RawScene.textures`) that gives the alpha at each point, or is -1 for the constant ``alpha``
+    (1: opaque). ``alpha_uvs`` (V, 2): the uvs the alpha texture reads where its uv mapping differs
+    from the material's (None: ``uvs``).
     """
 
     positions: np.ndarray
@@ -92,6 +97,9 @@ class RawMesh:
     emission: tuple[float, float, float] | None = None
     two_sided: bool = False
     source: str = ""
+    alpha: float = 1.0
+    alpha_texture: int = -1
+    alpha_uvs: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -109,7 +117,8 @@ class RawSphere:
 
 @dataclasses.dataclass
 class RawDisk:
-    """A flat disk: world-space centre, unit normal (the emitting side) and radius."""
+    """A flat disk: world-space centre, unit normal (the emitting side) and radius; ``alpha`` a
+    constant cut-out (`RawMesh`; 1: opaque)."""
 
     center: tuple[float, float, float]
     normal: tuple[float, float, float]
@@ -118,6 +127,7 @@ class RawDisk:
     emission: tuple[float, float, float] | None = None
     two_sided: bool = False
     source: str = ""
+    alpha: float = 1.0
 
 
 @dataclasses.dataclass
