@@ -11,6 +11,7 @@ It is a mixin of the loader in `_pbrt`, whose state and helpers (``state``, ``ma
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 
@@ -305,17 +306,28 @@ class MaterialDirectives:
         encoding = ps.one("encoding", "string", "sRGB") if png else "sRGB"
         ps.ignore("filter", "maxanisotropy", "encoding")
         self.unused(ps)
-        if not spectral:  # float image textures (roughness maps, ...) cannot be used: no pixels
-            self.named_textures[name] = ("image", False, None, where)
+        fwhere = ps.at("filename")
+        if not spectral:  # a float image (roughness map, alpha mask): its pixels load when an alpha reads it
+            self.named_textures[name] = ("image", False, lambda: (self.image_index(full, encoding, scale, invert,
+                                                                                    fwhere, True), uvmap), where)
             return
-        key = (full, encoding, scale, invert)
+        self.named_textures[name] = ("image", True, (self.image_index(full, encoding, scale, invert, fwhere),
+                                                     uvmap), where)
+
+    def image_index(self, full, encoding, scale, invert, where, float_=False):
+        """Index in ``textures`` of an image file's texture, read once: linear RGB, or for a float
+        texture its channel 0 in all three (pbrt-v4's float image textures read channel 0)."""
+        key = (full, encoding, scale, invert, float_)
         if key not in self.image_cache:
-            img = read_image(full, encoding, ps.at("filename")) * np.float32(scale)
+            img = read_image(full, encoding, where)
+            if float_:
+                img = np.repeat(img[:, :, :1], 3, axis=2)
+            img = img * np.float32(scale)
             if invert:
                 img = np.maximum(1.0 - img, 0.0).astype(np.float32)
             self.textures.append(RawTexture(image=img, source=str(full)))
             self.image_cache[key] = len(self.textures) - 1
-        self.named_textures[name] = ("image", True, (self.image_cache[key], uvmap), where)
+        return self.image_cache[key]
 
     def uv_mapping(self, ps: Params, owner):
         """(uscale, vscale, udelta, vdelta) of a texture's "uv" mapping (the only one supported)."""
@@ -328,13 +340,13 @@ class MaterialDirectives:
 
     def texture_operand(self, ps: Params, name, default, spectral):
         """A texture's input: ("constant", rgb or float) or ("image", (index, uvmap)), from a value
-        or a named texture. Float inputs must be constant (float images have no pixels here)."""
+        or a named texture. Float inputs must be constant (float images are read by alpha only)."""
         p = ps.find(name, (("rgb", "spectrum", "blackbody") if spectral else ("float",)) + ("texture",))
         if p is None:
             return ("constant", default)
         if p.type == "texture":
             kind, _, value, _ = self.texture_ref(("texture", p.values[0], p.where), spectral)
-            if kind == "image" and value is None:
+            if kind == "image" and not spectral:
                 raise SceneError(p.where, f'{ps.owner}: "{name}" names a float image texture; '
                                           "expected a float or a constant texture")
             return (kind, value)
@@ -372,13 +384,19 @@ class MaterialDirectives:
         if t1[0] != "constant" or t2[0] != "constant":
             raise SceneError(ps.at("tex1") if t1[0] != "constant" else ps.at("tex2"),
                              f"{owner}: textured tex1/tex2 are not supported; expected constants")
-        if not spectral:  # no float texture reaches a material here (module doc)
-            return ("image", False, None)
-        a, b = np.asarray(t1[1], np.float32), np.asarray(t2[1], np.float32)
-        # Row 0 is v' in [1/2, 1) (the image top): cell ⌊t⌋ odd; column 0 is ⌊s⌋ even.
-        self.textures.append(RawTexture(image=np.stack([np.stack([b, a]), np.stack([a, b])]),
-                                        source=owner, nearest=True))
-        return ("image", True, (len(self.textures) - 1, (su / 2, sv / 2, du / 2, dv / 2)))
+        uvmap = (su / 2, sv / 2, du / 2, dv / 2)
+        a, b = (np.broadcast_to(np.asarray(t[1], np.float32), (3,)) for t in (t1, t2))
+
+        @functools.cache
+        def index():  # once, however many shapes read it
+            # Row 0 is v' in [1/2, 1) (the image top): cell ⌊t⌋ odd; column 0 is ⌊s⌋ even.
+            self.textures.append(RawTexture(image=np.stack([np.stack([b, a]), np.stack([a, b])]),
+                                            source=owner, nearest=True))
+            return len(self.textures) - 1
+
+        if not spectral:  # a float checkerboard: its texture is made when an alpha reads it
+            return ("image", False, lambda: (index(), uvmap))
+        return ("image", True, (index(), uvmap))
 
     def texture_scale(self, ps: Params, owner, spectral):
         """pbrt-v4's "scale": tex · scale."""
@@ -430,6 +448,30 @@ class MaterialDirectives:
             raise SceneError(p.where, f'{ps.owner}: a textured "{name}" is not supported; '
                                       "expected a float or a constant texture")
         return value
+
+    def alpha_param(self, ps: Params):
+        """A shape's "alpha" (pbrt-v4): (constant, texture index or -1, the texture's uv mapping or
+        None). A "float alpha" or a constant float texture must lie in [0, 1]; a "texture alpha"
+        names a float imagemap (its channel 0) or checkerboard of constants. 1 means opaque."""
+        p = ps.find("alpha", ("float", "texture"))
+        if p is None:
+            return 1.0, -1, None
+        if p.type == "float":
+            a, what = ps.one("alpha", "float", 1.0), '"float alpha"'
+        else:
+            if len(p.values) != 1:
+                raise SceneError(p.where, f"{ps.owner}: parameter {p.decl} takes 1 texture name")
+            kind, _, value, _ = self.texture_ref(("texture", p.values[0], p.where), spectral=False)
+            if kind == "image":
+                if value is None:
+                    raise SceneError(p.where, f'{ps.owner}: alpha texture "{p.values[0]}" is not supported; '
+                                              "expected a float imagemap, checkerboard or constant")
+                index, uvmap = value()
+                return 1.0, index, uvmap
+            a, what = value, f'alpha texture "{p.values[0]}"'
+        if not 0 <= a <= 1:
+            raise SceneError(p.where, f"{ps.owner}: {what} is {a}; expected a value in [0, 1]")
+        return float(a), -1, None
 
     def roughness(self, ps: Params):
         r = self.float_param(ps, "roughness", 0.0)

@@ -2,12 +2,12 @@
 
 `ShapeDirectives` holds the directives that change the current transform (Translate, Rotate,
 LookAt, Transform, CoordSysTransform, ReverseOrientation, ...) and those that place geometry:
-Shape (trianglemesh, plymesh, full spheres and disks) and ObjectBegin/End/ObjectInstance. Every
-shape is taken to world space here, re-wound so that ``cross(p1 - p0, p2 - p0)`` is pbrt-v4's
-normal (see `_pbrt`). It is a mixin of the loader in `_pbrt`, whose state and helpers
-(``state``, ``stack``, ``named_cs``, ``materials``, ``objects``, ``object_def``, ``ply_cache``;
-``numbers``, ``string_arg``, ``params``, ``need_world``, ``resolve``, ``pop``, ``warn``,
-``unused``, ``float_param``) it uses.
+Shape (trianglemesh, plymesh, full spheres and disks; pbrt-v4's "alpha" cut-outs on meshes and
+disks) and ObjectBegin/End/ObjectInstance. Every shape is taken to world space here, re-wound so
+that ``cross(p1 - p0, p2 - p0)`` is pbrt-v4's normal (see `_pbrt`). It is a mixin of the loader in
+`_pbrt`, whose state and helpers (``state``, ``stack``, ``named_cs``, ``materials``, ``objects``,
+``object_def``, ``ply_cache``; ``numbers``, ``string_arg``, ``params``, ``need_world``,
+``resolve``, ``pop``, ``warn``, ``unused``, ``alpha_param``) it uses.
 """
 
 from __future__ import annotations
@@ -133,10 +133,7 @@ class ShapeDirectives:
                 self.default_material = len(self.materials) - 1
             st.material = (self.default_material, None)
         material, uvmap = st.material
-        alpha = self.float_param(ps, "alpha", 1.0)
-        if alpha != 1.0:
-            raise SceneError(ps.at("alpha"), f'Shape "{kind}": alpha cut-outs are not '
-                                             "supported; expected alpha 1")
+        alpha = self.alpha_param(ps)
         emission, two_sided = None, False
         if st.area_light is not None:
             emission, two_sided, _ = st.area_light
@@ -146,12 +143,19 @@ class ShapeDirectives:
                 emission, two_sided = None, False
         textured = material >= 0 and max(self.materials[material].reflectance_texture,
                                           self.materials[material].transmittance_texture) >= 0
+        if alpha[:2] != (1.0, -1) and emission is not None and max(emission) > 0:
+            raise SceneError(ps.at("alpha"), f'Shape "{kind}": an alpha cut-out on an area light is not '
+                                             "supported (pbrt-v4 would also mask its emission point by "
+                                             "point); expected alpha 1 on emitters")
         shape = getattr(self, "shape_" + kind)(ps, where, st.ctm, st.reverse, material, uvmap,
-                                               emission, two_sided, textured)
+                                               emission, two_sided, textured, alpha)
         self.unused(ps)
         if material == INTERFACE:
             self.warn(where, f'Shape "{kind}" has the "interface" material and is dropped (it is '
                              "invisible)")
+            return
+        if alpha[:2] == (0.0, -1):  # pbrt-v4 ignores every hit on it: no ray sees or is blocked by it
+            self.warn(ps.at("alpha"), f'Shape "{kind}" has alpha 0 and is dropped (it is invisible)')
             return
         if self.object_def is not None:
             self.objects[self.object_def[0]].append(shape)
@@ -199,7 +203,7 @@ class ShapeDirectives:
         return self.mesh(P, F, N, uv, where, f'Shape "plymesh" ({shown})', *rest)
 
     def mesh(self, P, idx, N, uv, where, owner, ctm, reverse, material, uvmap, emission,
-             two_sided, textured):
+             two_sided, textured, alpha):
         nv = len(P)
         if idx.size == 0:
             raise SceneError(where, f"{owner}: has no triangles")
@@ -211,24 +215,30 @@ class ShapeDirectives:
                 raise SceneError(where, f"{owner}: {what} has {len(arr)} entries; expected one "
                                         f"per vertex ({nv})")
         idx = idx.copy()
-        if textured and uv is None:  # pbrt's default triangle uvs (0,0), (1,0), (1,1)
+        a, atex, amap = alpha
+        if (textured or atex >= 0) and uv is None:  # pbrt's default triangle uvs (0,0), (1,0), (1,1)
             P, N = P[idx.reshape(-1)], None if N is None else N[idx.reshape(-1)]
             idx = np.arange(idx.size).reshape(-1, 3)
             uv = np.tile([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]], (len(idx), 1))
-        if uv is not None and uvmap is not None and uvmap != (1.0, 1.0, 0.0, 0.0):
+        ident = (1.0, 1.0, 0.0, 0.0)
+        auv = None  # the alpha texture's own uvs, where its mapping is not the material's
+        if atex >= 0 and (amap or ident) != (uvmap or ident):
+            auv = uv * np.array(amap[:2]) + np.array(amap[2:])
+        if uv is not None and uvmap is not None and uvmap != ident:
             uv = uv * np.array(uvmap[:2]) + np.array(uvmap[2:])
         if reverse and N is not None and emission is not None:
             self.warn(where, f"{owner}: ReverseOrientation has no effect on a mesh with normals "
                              "N (pbrt-v4 orients it by N)")
-        out = _transform_mesh(RawMesh(P, idx, material, N, uv, emission, two_sided, where), ctm,
-                              reverse)
+        out = _transform_mesh(RawMesh(P, idx, material, N, uv, emission, two_sided, where, alpha=a,
+                                      alpha_texture=atex, alpha_uvs=auv), ctm, reverse)
         if (i := first_bad_vertex(out.positions)) >= 0:
             raise SceneError(where, f"{owner}: vertex {i} {P[i].tolist()} becomes "
                                     f"{out.positions[i].tolist()} under the current transform; "
                                     "expected world coordinates within float32 range (|x| <= 3.4e38)")
         return out
 
-    def shape_sphere(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured):
+    def shape_sphere(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured,
+                     alpha):
         r = ps.one("radius", "float", 1.0)
         for n, d in (("zmin", -r), ("zmax", r), ("phimax", 360.0)):
             v = ps.one(n, "float", d)
@@ -239,10 +249,15 @@ class ShapeDirectives:
         if not r > 0:
             raise SceneError(where, f'Shape "sphere": radius {r}; expected a positive radius')
         self.no_texture(textured, "sphere", where)
+        if alpha[:2] != (1.0, -1):
+            raise SceneError(ps.at("alpha"), 'Shape "sphere": alpha cut-outs are supported on triangle '
+                                             "meshes and disks only (a ray through a sphere's cut-out hits "
+                                             "its far side, which pbrt-v4 tests with another hash)")
         s = RawSphere((0.0, 0.0, 0.0), r, material, emission, two_sided, reverse, where)
         return _transform_sphere(s, ctm, where)
 
-    def shape_disk(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured):
+    def shape_disk(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured,
+                   alpha):
         r, h = ps.one("radius", "float", 1.0), ps.one("height", "float", 0.0)
         if ps.one("innerradius", "float", 0.0) != 0:
             raise SceneError(ps.at("innerradius"), 'Shape "disk": "innerradius" must be 0 '
@@ -253,8 +268,11 @@ class ShapeDirectives:
         if not r > 0:
             raise SceneError(where, f'Shape "disk": radius {r}; expected a positive radius')
         self.no_texture(textured, "disk", where)
+        if alpha[1] >= 0:
+            raise SceneError(ps.at("alpha"), 'Shape "disk": a textured alpha is supported on triangle '
+                                             "meshes only (disks carry no uvs); expected a constant alpha")
         d = RawDisk((0.0, 0.0, h), (0.0, 0.0, -1.0 if reverse else 1.0), r, material, emission,
-                    two_sided, where)
+                    two_sided, where, alpha=alpha[0])
         return _transform_disk(d, ctm, where)
 
     def no_texture(self, textured, kind, where):
@@ -327,7 +345,8 @@ def _transform_mesh(m: RawMesh, ctm, reverse, where=None) -> RawMesh:
         flip = np.full(len(idx), bool(reverse) != bool(np.linalg.det(L) < 0))
     idx[flip] = idx[flip][:, [0, 2, 1]]
     uv = None if m.uvs is None else np.array(m.uvs, dtype=np.float64)
-    return RawMesh(P, idx, m.material, N, uv, m.emission, m.two_sided, m.source)
+    return RawMesh(P, idx, m.material, N, uv, m.emission, m.two_sided, m.source, alpha=m.alpha,
+                   alpha_texture=m.alpha_texture, alpha_uvs=m.alpha_uvs)
 
 
 def _transform_sphere(s: RawSphere, ctm, where) -> RawSphere:
@@ -357,4 +376,4 @@ def _transform_disk(d: RawDisk, ctm, where) -> RawDisk:
     n /= np.linalg.norm(n)
     c = L @ np.asarray(d.center) + ctm[:3, 3]
     return RawDisk(tuple(float(v) for v in c), tuple(float(v) for v in n), float(d.radius * scale),
-                   d.material, d.emission, d.two_sided, d.source)
+                   d.material, d.emission, d.two_sided, d.source, alpha=d.alpha)
