@@ -227,7 +227,7 @@ def test_trianglemesh_errors(tmp_path):
     fails(tmp_path, world('Shape "trianglemesh" "integer indices" [0 1 2]'), 3, 'needs "point3 P"')
     fails(tmp_path, world(QUAD.replace("0 2 3]", "0 2 4]")), 3, "index 4 is out of range")
     fails(tmp_path, world(TRI + ' "normal N" [0 0 1]'), 3, "expected one per vertex")
-    fails(tmp_path, world(TRI + ' "float alpha" 0.5'), 3, "alpha")
+    fails(tmp_path, world(TRI + ' "float alpha" 1.5'), 3, '"float alpha" is 1.5; expected a value in [0, 1]')
 
 
 def test_unsupported_shape(tmp_path):
