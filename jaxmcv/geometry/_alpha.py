@@ -19,9 +19,12 @@ missed: exact, whatever the number of cut-out layers a ray crosses. Each rejecti
 one primitive, so it runs at most P + 1 times (P the primitives), which bounds the loop; a ray still
 unresolved then (only a ray that keeps re-hitting a surface, which the offset prevents) reports a
 miss. Rays that are done are recast, until the last one is, as one ray far outside the scene that
-points away from it, so they cost the traversal one node each. `occluded` first runs the any-hit
-query (a ray with nothing in (0, tmax) is not occluded whatever the alpha), then the same loop on
-the others, stopping at the first kept hit before tmax.
+points away from it, so they cost the traversal one node each. `occluded` runs the same loop and
+stops a ray at its first kept hit before tmax, or at its first hit past tmax. (Running the any-hit
+query first, to settle the rays with nothing before tmax, was slower: 66 vs 54 ms and 125 vs 108 ms
+on two sets of 100k shadow rays from the floor of tests/test_alpha.py's scene to its light, 35% and
+22% of them blocked by the cut-out plane; shared 2-core box, noisy. The opaque any-hit query takes
+about 17 ms on either set: with alpha a shadow ray costs about three times as much.)
 
 Analytic shapes: a disk has a constant alpha (no uvs); spheres are opaque (a rejected sphere is hit
 again on its far side, which pbrt-v4 tests with the hash of the re-spawned ray: not modelled, the
@@ -124,13 +127,13 @@ def trace(scene, o, d, cast) -> Hit:
     return s[4]
 
 
-def occluded(scene, o, d, tmax, cast, any_hit):
-    """Whether each flat ray keeps a hit at t in (0, tmax): ``any_hit(o, d, tmax)`` first, then the
-    closest-hit loop of `trace` on the rays it finds blocked, up to the first kept hit."""
+def occluded(scene, o, d, tmax, cast):
+    """Whether each flat ray keeps a hit at t in (0, tmax): the closest-hit loop of `trace`, up to
+    the first kept hit or past tmax."""
     u = ray_uniform(o, d)
-    done = ~any_hit(o, d, tmax)  # nothing in (0, tmax): not occluded, whatever the alpha
+    done = jnp.zeros(o.shape[0], bool)
     if o.shape[0] == 0:
-        return ~done
+        return done
 
     def body(s):
         k, oc, rem, done, occ = s

@@ -152,8 +152,7 @@ def occluded(scene, origins: Float[Array, "... 3"], directions: Float[Array, "..
     if scene.alpha is None:
         occ = _occluded_flat(scene, o, d, tm, batching)
     else:  # pbrt-v4's alpha test: closest hits until one is kept (_alpha)
-        occ = _alpha.occluded(scene, o, d, tm, lambda o, d: _trace_flat(scene, o, d, batching),
-                              lambda o, d, tm: _occluded_flat(scene, o, d, tm, batching))
+        occ = _alpha.occluded(scene, o, d, tm, lambda o, d: _trace_flat(scene, o, d, batching))
     return occ.reshape(shape)
 
 
