@@ -8,7 +8,11 @@ every surface of alpha >= u and passes through the others: deterministic per ray
 (each camera jitter, light sample or BSDF direction gives another u) a surface of alpha a stops a
 fraction a of them. pbrt-v4 applies it to every ray (camera, BSDF and shadow rays), and so does
 this module, through `trace` and `occluded`. The hash is not pbrt-v4's own (its rays live in its
-render space anyway), so images agree with pbrt-v4's in distribution, not sample by sample.
+render space anyway), so images agree with pbrt-v4's in distribution, not sample by sample. Nor
+are they bit-stable across programs that round a ray differently (another tracer wrapped around
+the integrand, say): a 1-ulp change of a ray changes its u. Tiles and passes do not change the
+rays (measured on tests/test_alpha.py's scene: another tile size gives the same image, 32 spp in 4
+passes the one-call image to 6e-8).
 
 How. The traversal (`_traverse`, or Embree) is left as it is: ``cast`` finds the closest hit, the
 test runs here on that one hit (with `jaxmcv.model.lookup`, the texture code materials use), and a
