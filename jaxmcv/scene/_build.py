@@ -98,8 +98,9 @@ def _mesh_alpha(raw: RawScene, uv: np.ndarray):
         if not -1 <= tex < X:
             raise SceneError(where, f"alpha refers to texture {tex}, but there are {X}")
         if (a < 1 or tex >= 0) and _emits(mesh.emission):
-            raise SceneError(where, "an alpha cut-out on an area light is not supported (pbrt-v4 would also "
-                                    "mask its emission point by point); expected alpha 1 on emitters")
+            raise SceneError(where, "an alpha cut-out on an area light is not supported (pbrt-v4 also masks its "
+                                    "emission by a hash of the point, so its light samples see a L and its BSDF "
+                                    "rays a² L: no one image to match); expected alpha 1 on emitters")
         value.append(np.full(len(F), a))
         texture.append(np.full(len(F), tex))
         if mesh.alpha_uvs is not None:

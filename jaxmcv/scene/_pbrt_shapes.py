@@ -145,8 +145,9 @@ class ShapeDirectives:
                                           self.materials[material].transmittance_texture) >= 0
         if alpha[:2] != (1.0, -1) and emission is not None and max(emission) > 0:
             raise SceneError(ps.at("alpha"), f'Shape "{kind}": an alpha cut-out on an area light is not '
-                                             "supported (pbrt-v4 would also mask its emission point by "
-                                             "point); expected alpha 1 on emitters")
+                                             "supported (pbrt-v4 also masks its emission by a hash of "
+                                             "the point, so its light samples see a L and its BSDF rays "
+                                             "a² L: no one image to match); expected alpha 1 on emitters")
         shape = getattr(self, "shape_" + kind)(ps, where, st.ctm, st.reverse, material, uvmap,
                                                emission, two_sided, textured, alpha)
         self.unused(ps)
