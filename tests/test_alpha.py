@@ -283,3 +283,20 @@ def test_scene_without_alpha_renders_as_before():
     assert scene.alpha is None
     e = jaxmcv.render(scene, jaxmcv.MC(), spp=4, key=jax.random.key(7))
     assert hashlib.sha256(np.asarray(e.rgb, np.float32).tobytes()).hexdigest() == GOLDEN[2]
+
+
+def test_disk_alpha(tmp_path):
+    """A disk's constant alpha (pbrt-v4 file): rays straight down through it stop on it in a share
+    0.5 of cases, within 4 binomial standard errors, and reach the floor otherwise."""
+    p = tmp_path / "disk.pbrt"
+    p.write_text("WorldBegin\n" + _GOOD.replace("[0 0 0 1 0 0 0 1 0]", "[-2 -2 0 2 -2 0 0 2 0]")
+                 + '\nTranslate 0 0 1\nShape "disk" "float radius" 0.5 "float alpha" 0.5\n')
+    s = jaxmcv.load_scene(p)
+    np.testing.assert_array_equal(np.asarray(s.alpha.value), [1, 0.5])
+    rng = np.random.default_rng(4)
+    n = 4000
+    r, phi = 0.45 * np.sqrt(rng.random(n)), 2 * np.pi * rng.random(n)
+    o = jnp.asarray(np.c_[r * np.cos(phi), r * np.sin(phi), np.full(n, 3.0)], jnp.float32)
+    prim = np.asarray(_trace(s, o, jnp.broadcast_to(jnp.array([0, 0, -1.0]), o.shape)).primitive)
+    assert set(np.unique(prim)) == {0, 1}
+    assert abs((prim == 1).mean() - 0.5) < 4 * np.sqrt(0.25 / n)
