@@ -260,11 +260,15 @@ def test_bad_alpha_names_file_and_line(tmp_path, body, message):
 
 
 def test_alpha_zero_drops_the_shape(tmp_path):
+    """pbrt-v4 ignores every hit on a shape of alpha 0 and masks all of an emitter's points: dropped,
+    a sphere and an area light too."""
     p = tmp_path / "zero.pbrt"
-    p.write_text("WorldBegin\n" + _GOOD + '"float alpha" 0\n' + _GOOD.replace("0 1 0]", "0 2 0]") + "\n")
+    p.write_text("WorldBegin\n" + _GOOD + '"float alpha" 0\n' + _GOOD.replace("0 1 0]", "0 2 0]") + "\n"
+                 + 'Shape "sphere" "float alpha" 0\nAttributeBegin\nAreaLightSource "diffuse"\n' + _GOOD
+                 + '"float alpha" 0\nAttributeEnd\n')
     s = jaxmcv.load_scene(p)
-    assert s.num_triangles == 1 and s.alpha is None
-    assert any("alpha 0 and is dropped" in w for w in s.info.warnings)
+    assert s.num_triangles == 1 and s.num_shapes == 0 and s.num_lights == 0 and s.alpha is None
+    assert sum("alpha 0 and is dropped" in w for w in s.info.warnings) == 3
 
 
 # ------------------------------------------------------------------ scenes without alpha

@@ -143,20 +143,22 @@ class ShapeDirectives:
                 emission, two_sided = None, False
         textured = material >= 0 and max(self.materials[material].reflectance_texture,
                                           self.materials[material].transmittance_texture) >= 0
-        if alpha[:2] != (1.0, -1) and emission is not None and max(emission) > 0:
+        cutout = alpha[:2] not in ((1.0, -1), (0.0, -1))  # alpha 0: dropped below, lights included
+        if cutout and emission is not None and max(emission) > 0:
             raise SceneError(ps.at("alpha"), f'Shape "{kind}": an alpha cut-out on an area light is not '
                                              "supported (pbrt-v4 also masks its emission by a hash of "
                                              "the point, so its light samples see a L and its BSDF rays "
                                              "a² L: no one image to match); expected alpha 1 on emitters")
-        shape = getattr(self, "shape_" + kind)(ps, where, st.ctm, st.reverse, material, uvmap,
-                                               emission, two_sided, textured, alpha)
+        shape = getattr(self, "shape_" + kind)(ps, where, st.ctm, st.reverse, material, uvmap, emission,
+                                               two_sided, textured, alpha if cutout else (1.0, -1, None))
         self.unused(ps)
         if material == INTERFACE:
             self.warn(where, f'Shape "{kind}" has the "interface" material and is dropped (it is '
                              "invisible)")
             return
-        if alpha[:2] == (0.0, -1):  # pbrt-v4 ignores every hit on it: no ray sees or is blocked by it
-            self.warn(ps.at("alpha"), f'Shape "{kind}" has alpha 0 and is dropped (it is invisible)')
+        if alpha[:2] == (0.0, -1):  # pbrt-v4 ignores every hit on it and masks all its emission
+            self.warn(ps.at("alpha"), f'Shape "{kind}" has alpha 0 and is dropped (it is invisible, and '
+                                      "emits nothing)")
             return
         if self.object_def is not None:
             self.objects[self.object_def[0]].append(shape)
