@@ -250,7 +250,7 @@ _GOOD = 'Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 0 1 0] "integer indices" [
     ('Shape "sphere" "float alpha" 0.5', 'Shape "sphere": alpha cut-outs are supported on triangle meshes'),
     ('Texture "c" "float" "checkerboard"\nShape "disk" "texture alpha" "c"', 'Shape "disk": a textured alpha'),
     ('AreaLightSource "diffuse"\n' + _GOOD + '"float alpha" 0.5', "an alpha cut-out on an area light"),
-])
+], ids=["undefined", "above-1", "below-0", "spectrum-texture", "constant-2", "sphere", "disk-texture", "area-light"])
 def test_bad_alpha_names_file_and_line(tmp_path, body, message):
     p = tmp_path / "bad.pbrt"
     p.write_text("WorldBegin\n" + body + "\n")
