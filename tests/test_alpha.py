@@ -304,3 +304,19 @@ def test_disk_alpha(tmp_path):
     prim = np.asarray(_trace(s, o, jnp.broadcast_to(jnp.array([0, 0, -1.0]), o.shape)).primitive)
     assert set(np.unique(prim)) == {0, 1}
     assert abs((prim == 1).mean() - 0.5) < 4 * np.sqrt(0.25 / n)
+
+
+def test_float_imagemap_alpha_reads_channel_0(tmp_path):
+    """A "texture alpha" naming a float imagemap: its pixels load (only then), channel 0 in all three
+    (pbrt-v4's float textures read channel 0), with the texture's scale and invert."""
+    from PIL import Image
+
+    rgb = np.array([[[255, 0, 9], [128, 50, 9]], [[0, 255, 9], [64, 7, 9]]], np.uint8)
+    Image.fromarray(rgb, "RGB").save(tmp_path / "mask.png")
+    p = tmp_path / "mask.pbrt"
+    p.write_text('WorldBegin\nTexture "m" "float" "imagemap" "string filename" "mask.png" "string encoding" "linear"'
+                 ' "float scale" 0.5 "bool invert" true\n' + _GOOD + '"point2 uv" [0 0 1 0 0 1] "texture alpha" "m"\n')
+    s = jaxmcv.load_scene(p)
+    assert list(np.asarray(s.alpha.texture)) == [0]
+    texel = np.asarray(s.textures.texel).reshape(2, 2, 3)
+    np.testing.assert_allclose(texel, np.repeat(1 - 0.5 * rgb[..., :1] / 255.0, 3, -1), rtol=1e-6)
