@@ -58,6 +58,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="64² and 256², nothing written")
     ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None)
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per configuration (default 600)")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     sizes = (64, 256) if args.quick else (256, 1024, 4096)
@@ -68,8 +69,14 @@ def main(argv=None) -> None:
     rows = []
     for label, src in ESTIMATORS.items():
         for n in sizes:
-            r = subprocess.run([sys.executable, "-c", child, src, str(n)], capture_output=True, text=True,
-                               timeout=3600)
+            try:
+                r = subprocess.run([sys.executable, "-c", child, src, str(n)], capture_output=True, text=True,
+                                   timeout=args.timeout)
+            except subprocess.TimeoutExpired:
+                rows.append([label, f"{n}²", f"stopped after {args.timeout:.0f} s (MCV: in its cluster pre-pass)"]
+                            + [""] * 6)
+                print(rows[-1], flush=True)
+                continue
             line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
             if not line:
                 rows.append([label, f"{n}²", "failed: " + r.stderr.strip().splitlines()[-1][:120]] + [""] * 6)
