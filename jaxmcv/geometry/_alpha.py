@@ -11,8 +11,7 @@ this module, through `trace` and `occluded`. The hash is not pbrt-v4's own (its 
 render space anyway), so images agree with pbrt-v4's in distribution, not sample by sample. Nor
 are they bit-stable across programs that round a ray differently (another tracer wrapped around
 the integrand, say): a 1-ulp change of a ray changes its u. Tiles and passes do not change the
-rays (measured on tests/test_alpha.py's scene: another tile size gives the same image, 32 spp in 4
-passes the one-call image to 6e-8).
+rays.
 
 How. The traversal (`_traverse`, or Embree) is left as it is: ``cast`` finds the closest hit, the
 test runs here on that one hit (with `jaxmcv.model.lookup`, the texture code materials use), and a
@@ -25,10 +24,8 @@ unresolved then (only a ray that keeps re-hitting a surface, which the offset pr
 miss. Rays that are done are recast, until the last one is, as one ray far outside the scene that
 points away from it, so they cost the traversal one node each. `occluded` runs the same loop and
 stops a ray at its first kept hit before tmax, or at its first hit past tmax. (Running the any-hit
-query first, to settle the rays with nothing before tmax, was slower: 66 vs 54 ms and 125 vs 108 ms
-on two sets of 100k shadow rays from the floor of tests/test_alpha.py's scene to its light, 35% and
-22% of them blocked by the cut-out plane; shared 2-core box, noisy. The opaque any-hit query takes
-about 17 ms on either set: with alpha a shadow ray costs about three times as much.)
+query first, to settle the rays with nothing before tmax, measured slower: benchmarks/RESULTS.md,
+"Alpha cut-outs".)
 
 Analytic shapes: a disk has a constant alpha (no uvs); spheres are opaque (a rejected sphere is hit
 again on its far side, which pbrt-v4 tests with the hash of the re-spawned ray: not modelled, the
