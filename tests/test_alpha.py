@@ -306,6 +306,39 @@ def test_disk_alpha(tmp_path):
     assert abs((prim == 1).mean() - 0.5) < 4 * np.sqrt(0.25 / n)
 
 
+def test_a_ray_through_two_cut_outs_hits_where_it_should(tmp_path):
+    """Slanted rays through an alpha-0.5 plane and then an alpha-0.5 disk below it: every kept hit
+    lies on the original ray (the hit point from its triangle's barycentrics, or on the disk,
+    against o + t d), so a ray recast past a rejected disk starts where it left it (a recast from
+    the summed distance once shifted the floor hits sideways by the first layer's tangential run),
+    and each layer stops its share of the rays that reach it."""
+    p = tmp_path / "two.pbrt"
+    plane = 'Shape "trianglemesh" "point3 P" [{0} {0} {1} {2} {0} {1} {0} {2} {1} {2} {2} {1}] ' \
+            '"integer indices" [0 1 2 2 1 3] '
+    p.write_text("WorldBegin\n" + plane.format(-9, 0, 9) + "\n" + plane.format(-9, 2, 9) + '"float alpha" 0.5\n'
+                 'AttributeBegin\nTranslate 0 0 1\nShape "disk" "float radius" 3 "float alpha" 0.5\nAttributeEnd\n')
+    s = jaxmcv.load_scene(p)
+    rng = np.random.default_rng(8)
+    n = 2000
+    o = jnp.asarray(np.c_[rng.uniform(-1, 0, n), rng.uniform(-0.5, 0.5, n), np.full(n, 3.0)], jnp.float32)
+    d = jnp.broadcast_to(jnp.asarray([0.6, 0.0, -0.8], jnp.float32), o.shape)
+    h = _trace(s, o, d)
+    prim, t = np.asarray(h.primitive), np.asarray(h.t)
+    expect = np.asarray(o) + t[:, None] * np.asarray(d)
+    floor = prim < 2
+    v = np.asarray(s.vertices)[np.minimum(prim, 3)]
+    b = np.asarray(h.barycentrics)
+    got = (1 - b[:, :1] - b[:, 1:]) * v[:, 0] + b[:, :1] * v[:, 1] + b[:, 1:] * v[:, 2]
+    np.testing.assert_allclose(got[floor], expect[floor], atol=1e-4)
+    disk = prim == 4
+    np.testing.assert_allclose(expect[disk, 2], 1.0, atol=1e-4)
+    # Each layer tests its own spawned ray's hash (pbrt-v4): the plane stops 1/2 of the rays, the disk
+    # 1/2 of the rest, the floor gets 1/4; binomial, within 4 standard errors (n = 2000). One hash for
+    # the whole ray would let the disk stop none.
+    for share, sel in ((0.5, (prim == 2) | (prim == 3)), (0.25, disk), (0.25, floor)):
+        assert abs(sel.mean() - share) < 4 * np.sqrt(share * (1 - share) / n), (share, sel.mean())
+
+
 def test_float_imagemap_alpha_reads_channel_0(tmp_path):
     """A "texture alpha" naming a float imagemap: its pixels load (only then), channel 0 in all three
     (pbrt-v4's float textures read channel 0), with the texture's scale and invert."""

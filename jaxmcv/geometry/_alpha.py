@@ -17,7 +17,9 @@ How. The traversal (`_traverse`, or Embree) is left as it is: ``cast`` finds the
 test runs here on that one hit (with `jaxmcv.model.lookup`, the texture code materials use), and a
 ray whose hit is ignored is cast again from just past it (`offset_origin` of the hit point, the
 side the ray goes to, as pbrt-v4's ``SpawnRay``), with the same direction, the distances summed,
-and u still the ORIGINAL ray's. A `lax.while_loop` repeats this until every ray has kept a hit or
+and its next hit tested with the new ray's own u, as pbrt-v4 recurses with the spawned ray (so two
+stacked layers of alpha a1 and a2 let about (1 - a1)(1 - a2) of the rays through; one u for the
+whole ray would let 1 - max(a1, a2) through). A `lax.while_loop` repeats this until every ray has kept a hit or
 missed: exact, whatever the number of cut-out layers a ray crosses. Each rejection moves a ray past
 one primitive, so it runs at most P + 1 times (P the primitives), which bounds the loop; a ray still
 unresolved then (only a ray that keeps re-hitting a surface, which the offset prevents) reports a
@@ -27,9 +29,8 @@ stops a ray at its first kept hit before tmax, or at its first hit past tmax. (R
 query first, to settle the rays with nothing before tmax, measured slower: benchmarks/RESULTS.md,
 "Alpha cut-outs".)
 
-Analytic shapes: a disk has a constant alpha (no uvs); spheres are opaque (a rejected sphere is hit
-again on its far side, which pbrt-v4 tests with the hash of the re-spawned ray: not modelled, the
-loader refuses it).
+Analytic shapes: a disk has a constant alpha (no uvs); spheres are opaque (the loader refuses alpha
+on them).
 """
 
 from __future__ import annotations
@@ -103,9 +104,8 @@ def trace(scene, o, d, cast) -> Hit:
     """The closest kept hit of each flat ray (N, 3): ``cast(o, d)`` is the closest-hit query (a flat
     `Hit`), repeated past the ignored hits (module doc). t is along the original ray."""
     N = o.shape[0]
-    u = ray_uniform(o, d)
     init = cast(o, d)  # the first cast outside the loop: its structure (dtypes) seeds the carry
-    ok0 = (init.primitive < 0) | kept(scene, init, u)
+    ok0 = (init.primitive < 0) | kept(scene, init, ray_uniform(o, d))
     best = jax.tree.map(lambda x, m: jnp.where(_col(ok0, x), x, m.astype(x.dtype)), init, miss((N,), init.t.dtype))
     oc = jnp.where(ok0[:, None], o, _past(scene, init, o, d, d))
     tacc = jnp.where(ok0, 0.0, init.t).astype(init.t.dtype)
@@ -113,12 +113,12 @@ def trace(scene, o, d, cast) -> Hit:
     def body(s):
         k, oc, tacc, done, best = s
         h, oq, dq = _recast(scene, cast, oc, d, done)
-        ok = ~done & ((h.primitive < 0) | kept(scene, h, u))
+        ok = ~done & ((h.primitive < 0) | kept(scene, h, ray_uniform(oc, d)))   # the spawned ray's hash
+        rej = ~done & ~ok
+        oc = jnp.where(rej[:, None], _past(scene, h, oq, dq, d), oc)   # from this cast's own t
         h = Hit(t=tacc + h.t, primitive=h.primitive, barycentrics=h.barycentrics, normal=h.normal,
                 material=h.material)
         best = jax.tree.map(lambda b, x: jnp.where(_col(ok, x), x, b), best, h)
-        rej = ~done & ~ok
-        oc = jnp.where(rej[:, None], _past(scene, h, oq, dq, d), oc)
         tacc = jnp.where(rej, h.t, tacc)
         return k + 1, oc, tacc, done | ok, best
 
@@ -131,7 +131,6 @@ def trace(scene, o, d, cast) -> Hit:
 def occluded(scene, o, d, tmax, cast):
     """Whether each flat ray keeps a hit at t in (0, tmax): the closest-hit loop of `trace`, up to
     the first kept hit or past tmax."""
-    u = ray_uniform(o, d)
     done = jnp.zeros(o.shape[0], bool)
     if o.shape[0] == 0:
         return done
@@ -140,7 +139,7 @@ def occluded(scene, o, d, tmax, cast):
         k, oc, rem, done, occ = s
         h, oq, dq = _recast(scene, cast, oc, d, done)
         inside = ~done & (h.t < rem)
-        hit = inside & kept(scene, h, u)
+        hit = inside & kept(scene, h, ray_uniform(oc, d))   # the spawned ray's hash, as pbrt-v4
         occ = occ | hit
         done = done | ~inside | hit
         oc = jnp.where(done[:, None], oc, _past(scene, h, oq, dq, d))

@@ -254,8 +254,7 @@ class ShapeDirectives:
         self.no_texture(textured, "sphere", where)
         if alpha[:2] != (1.0, -1):
             raise SceneError(ps.at("alpha"), 'Shape "sphere": alpha cut-outs are supported on triangle '
-                                             "meshes and disks only (a ray through a sphere's cut-out hits "
-                                             "its far side, which pbrt-v4 tests with another hash)")
+                                             "meshes and disks only (not modelled on spheres)")
         s = RawSphere((0.0, 0.0, 0.0), r, material, emission, two_sided, reverse, where)
         return _transform_sphere(s, ctm, where)
 
