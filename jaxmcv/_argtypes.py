@@ -67,14 +67,15 @@ def alpha(text: str):
         raise argparse.ArgumentTypeError(f"expected a number or 'optimal', got {text!r}") from None
 
 
-_UNITS = {"": 1, "B": 1, "K": 2**10, "KB": 2**10, "M": 2**20, "MB": 2**20, "G": 2**30, "GB": 2**30, "T": 2**40, "TB": 2**40}
+_UNITS = {"": 1, "B": 1, "K": 10**3, "KB": 10**3, "M": 10**6, "MB": 10**6, "G": 10**9, "GB": 10**9,
+          "T": 10**12, "TB": 10**12, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
 
 
 def size(text: str) -> int:
-    """A memory size in bytes: a number with an optional unit B, KB, MB, GB, TB (powers of 1024),
-    e.g. 4GB, 512MB, 1.5G."""
-    t = text.strip().upper().replace("IB", "B")
-    num = t.rstrip("KMGTB")
+    """A memory size in bytes: a number with an optional unit, KB, MB, GB, TB (powers of 1000, as
+    jaxmcv prints sizes) or KiB, MiB, GiB, TiB (powers of 1024), e.g. 4GB, 512MB, 1.5GiB."""
+    t = text.strip().upper()
+    num = t.rstrip("KMGTIB")
     unit = t[len(num):]
     try:
         v = float(num) * _UNITS[unit]

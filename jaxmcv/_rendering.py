@@ -224,6 +224,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     """Ahead-of-time compile a render: returns (fn(key) -> Estimate, compile seconds).
 
     The returned function runs the compiled executable only, so timing it measures rendering alone.
+    devices: as `render`'s.
     """
     check_render_args(scene, spp, tile, estimator)
     W, H = scene.resolution
@@ -237,5 +238,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
 
     def run(key):
         est = compiled(scene, estimator, key)
+        if distributed.multiprocess():
+            est = Estimate(*distributed.gather((est.rgb, est.variance, est.stats)))
         return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
     return run, seconds

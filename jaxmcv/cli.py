@@ -262,8 +262,7 @@ def _checkpoint_path(args) -> Path:
 def _render_config(args, scene) -> dict:
     """What identifies a render in its checkpoint (the estimator, key and budget are added by
     `render_passes`)."""
-    return {"scene": args.scene, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer,
-            "devices": args.devices}
+    return {"scene": args.scene, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer}
 
 
 def _sidecar(args, scene, estimator, report) -> dict:
@@ -361,7 +360,7 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
     report = render_passes(scene, estimator, key=jax.random.key(args.seed), spp=spp, seconds=seconds, devices=devices,
                            memory=args.memory,
                            pass_spp=64 if reference else args.pass_spp, progress=not args.quiet, checkpoint=ckpt,
-                           config=_render_config(args, scene), checkpoint_every=0.0 if reference else args.checkpoint_every,
+                           config={**_render_config(args, scene), "devices": devices}, checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
     merged = int(np.count_nonzero(report.stats.get("merged", 0)))
     if merged and getattr(args, "size_to_budget", False):

@@ -175,7 +175,8 @@ def parse_spec(text: str, argument: str = "--estimators") -> Spec:
             if value.lower() not in _TRUE + _FALSE:
                 raise RenderError(f"{where}: {key}={value!r}; expected true or false")
             on = value.lower() in _TRUE
-            argv += [flag] if on else ([] if key == "cross_fit" else ["--no-" + flag[2:]])
+            store_true = registry.OPTIONS[key].kwargs.get("action") == "store_true"
+            argv += [flag] if on else ([] if store_true else ["--no-" + flag[2:]])
         else:
             argv += [flag, value]
     parser = _SpecParser(prog=argument, add_help=False)
@@ -184,6 +185,7 @@ def parse_spec(text: str, argument: str = "--estimators") -> Spec:
     try:
         ns = parser.parse_args(argv)
         ns.spp, ns.seed = None, 0
+        registry.check_given(ns, set(options))   # e.g. lr with solver=ls: an error, as on the CLI
         estimator = registry.make_estimator(ns)
     except (RenderError, SceneError, ValueError) as e:
         message = re.sub(r"argument --([a-z-]+)", lambda m: m.group(1).replace("-", "_"), str(e))

@@ -4,8 +4,11 @@ After `initialize`, `jax.devices()` holds every process's devices, and a render 
 over all of them (`jaxmcv._rendering.map_tiles`): each process runs the same program on its share,
 the collectives (gloo on CPU) bring the image together, and every process gets the whole image
 (`gather`), of which process 0 writes the outputs (`jaxmcv render --distributed`). Decisions that
-a process takes from its own clock (a time budget's next pass, when to write a checkpoint, a
-Ctrl-C) are process 0's, broadcast to the others (`agree`), so every process runs the same passes.
+a process takes from its own clock or files (a time budget's next pass, when to write a
+checkpoint, whether to resume from one, stopping after a Ctrl-C) are process 0's, broadcast to the
+others (`agree`), so every process runs the same passes and collectives. Outputs and checkpoints
+need a filesystem all processes share. A checkpoint gathers the whole state onto every process
+(process 0 writes it), so each needs memory for all of it then.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     """`jax.distributed.initialize`, with CPU collectives by gloo. Arguments left None are read by
     JAX from its environment (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID, or a
     cluster's own variables such as SLURM's)."""
+    if process_id is not None and (process_id < 0 or (num_processes is not None and process_id >= num_processes)):
+        raise RenderError(f"--process-id {process_id}: expected 0 .. {'N' if num_processes is None else num_processes} - 1")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     try:
         jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,

@@ -180,8 +180,8 @@ class Passes:
             raise RenderError(
                 f"the render of {name} at {W}x{H} needs {_gb(self.state_bytes + self.work_bytes)} "
                 f"(state {_gb(self.state_bytes)}, a pass's working set {_gb(self.work_bytes)} for tiles of "
-                f"{self.tile} pixels), more than {budget}: lower the resolution, the pass's spp or the tile "
-                "(or for MCV max_clusters or the order)")
+                f"{self.tile} pixels), more than {budget}: lower the resolution or the pass's spp, or give "
+                "render_passes a smaller tile (or for MCV max_clusters or the order)")
 
     def _layout(self, tile: int) -> None:
         """The state's shape for tiles of `tile` pixels (no compilation yet)."""
@@ -326,7 +326,10 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     done, elapsed = 0, 0.0
     if ckpt is not None:
         io.remove_stale_temps(ckpt)  # what a writer killed mid-checkpoint left
-    if ckpt is not None and ckpt.exists():
+    if ckpt is not None and distributed.agree(ckpt.exists()):   # process 0's file decides for all
+        if not ckpt.exists():
+            raise RenderError(f"{ckpt}: process 0 resumes from this checkpoint, which this process cannot see; "
+                              "a distributed render needs its --out (and --checkpoint) on a shared filesystem")
         state, meta = load_checkpoint(ckpt, prog.shape, fp)
         state = prog.place(state)
         done, elapsed = int(meta["samples"]), float(meta["seconds"])
@@ -370,7 +373,11 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
                 if distributed.is_main():
                     save_checkpoint(ckpt, host, {"fingerprint": fp, "samples": done, "seconds": elapsed})
                 last_write = time.perf_counter()
-            interrupt.check()
+            if distributed.multiprocess():   # all stop together, or none: a lone exit would strand the rest
+                if distributed.agree(stop):
+                    raise KeyboardInterrupt
+            else:
+                interrupt.check()
     finally:
         if bar is not None:
             bar.close()   # before any message, so that it does not share the bar's line

@@ -81,6 +81,8 @@ def test_spec_grammar_shorthands_and_labels():
     ("mcv:cross_fit=maybe", "cross_fit='maybe'; expected true or false"),
     ("mcv:alpha=optimal", "mcv takes a numeric --alpha"),
     ("rmc:solver=sgd,passes=3", "cannot render to a time budget in passes"),
+    ("rmc:lr=0.5", "--lr: applies to --solver sgd only; this rmc uses --solver ls"),
+    ("mcv:solver=ls,sgd_init=zero", "--sgd-init: applies to --solver sgd only; this mcv uses --solver ls"),
     ("=mc", "empty label"),
 ])
 def test_bad_specs_name_the_argument_and_what_is_accepted(capsys, spec, message):

@@ -14,15 +14,19 @@ pytestmark = pytest.mark.skipif(not ACCELERATOR, reason="no accelerator: jax.def
 
 def test_gpu_render_agrees_with_the_cpu():
     """MC tree on cornell-box:lights=40, 8x8 at 256 spp on the accelerator and on the CPU with
-    independent keys: the per-pixel difference over its standard error (from both variance
-    estimates) has mean ≈ 0 and spread ≈ 1 (|mean z| < 4/sqrt(n), the z's are independent across
-    pixels and channels; spread within 25%: loose, as n = 192)."""
+    independent keys: the per-pixel difference of the green channel over its standard error (from
+    both variance estimates) has mean ≈ 0 and spread ≈ 1 (one channel: the pixels' z's are
+    independent, the channels of one pixel are not; |mean z| < 4/sqrt(n); spread within 25%: loose,
+    as n = 64)."""
     scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(8, 8))
     est = jaxmcv.MC(light_sampler="tree")
-    gpu = jaxmcv.render(scene, est, spp=256, key=jax.random.key(1))
+    gpu = jaxmcv.render(scene, est, spp=256, key=jax.random.key(1), devices=1)
     with jax.default_device(jax.devices("cpu")[0]):
-        cpu = jaxmcv.render(jax.device_put(scene, jax.devices("cpu")[0]), est, spp=256, key=jax.random.key(2))
-    z = (np.asarray(gpu.rgb) - np.asarray(cpu.rgb)) / np.sqrt(np.asarray(gpu.variance) + np.asarray(cpu.variance))
+        cpu = jaxmcv.render(jax.device_put(scene, jax.devices("cpu")[0]), est, spp=256, key=jax.random.key(2),
+                            devices=1)
+    g = 1
+    z = (np.asarray(gpu.rgb)[..., g] - np.asarray(cpu.rgb)[..., g]) / np.sqrt(
+        np.asarray(gpu.variance)[..., g] + np.asarray(cpu.variance)[..., g])
     z = z[np.isfinite(z)]
     assert abs(z.mean()) < 4 / np.sqrt(z.size) and 0.75 < z.std() < 1.25
 
