@@ -28,14 +28,14 @@ ESTIMATORS = {"MC tree": "jaxmcv.MC(light_sampler='tree')", "RMC": "jaxmcv.RMC(o
 _CHILD = r"""
 import json, resource, sys, time
 import jax, jaxmcv
-from jaxmcv.progressive import Passes, check_state_fits
+from jaxmcv.cli import refuse_early
+from jaxmcv.progressive import Passes
 est_src, n = sys.argv[1], int(sys.argv[2])
 t0 = time.perf_counter()
 scene = jaxmcv.load_scene({scene!r}, resolution=(n, n))
 est = eval(est_src)
 try:
-    if hasattr(est, "with_max_clusters"):   # as the CLI does: refused before the long pre-pass if it cannot fit
-        check_state_fits(scene, est.with_max_clusters(1), least=True)
+    refuse_early(est, scene)   # as the CLI does: refused before the long pre-pass if it cannot fit
     est = est.prepare(scene) if hasattr(est, "prepare") else est
     prog = Passes(scene, est, pass_spp={spp})
     rep = jaxmcv.render_passes(scene, est, key=jax.random.key(0), spp={spp}, pass_spp={spp}, progress=False,

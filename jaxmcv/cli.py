@@ -189,15 +189,34 @@ def check_estimator_options(args, argv: list[str]) -> None:
     _estimators().check_given(args, _given_options(argv))
 
 
+# Pixels whose clusters are counted to refuse, before MCV's full pre-pass, a render that cannot fit.
+SAMPLED_PIXELS = 8192
+
+
+def refuse_early(estimator, scene, memory=None) -> None:
+    """MCV's state checked against the memory budget before its cluster pre-pass, which is long on
+    a large image: at one cluster per pixel, then (on an image larger than the sample) at the most
+    clusters a random sample of its pixels needs. Both are lower bounds of the prepared state."""
+    if not hasattr(estimator, "with_max_clusters") or estimator.per_light(scene):
+        return
+    from .estimators._prepass import sampled_max_clusters
+    from .progressive import check_state_fits
+
+    check_state_fits(scene, estimator.with_max_clusters(1), memory, least="with one cluster per pixel")
+    W, H = scene.resolution
+    if W * H > SAMPLED_PIXELS and estimator.max_clusters is None:
+        k = sampled_max_clusters(scene, estimator, SAMPLED_PIXELS)
+        check_state_fits(scene, estimator.with_max_clusters(k), memory,
+                         least=f"with the {k} clusters a pixel of {SAMPLED_PIXELS} sampled ones needs")
+
+
 def _prepared(estimator, scene, args=None):
     """The estimator resolved for the scene (MCV: its cluster slots from a pre-pass, and with
     ``--order auto`` its order from a pilot render, `jaxmcv.pilot`); a state that cannot fit the
     memory budget even at one cluster per pixel is refused before the pre-pass."""
     prepare = getattr(estimator, "prepare", None)
-    if args is not None and hasattr(estimator, "with_max_clusters") and not estimator.per_light(scene):
-        from .progressive import check_state_fits   # before the pre-pass, which is long on a large image
-
-        check_state_fits(scene, estimator.with_max_clusters(1), getattr(args, "memory", None), least=True)
+    if args is not None:
+        refuse_early(estimator, scene, getattr(args, "memory", None))
     if prepare is None:
         return estimator
     if args is not None and getattr(args, "order", None) == "auto":

@@ -126,22 +126,27 @@ def memory_budget(memory: int | None) -> tuple[float, str]:
     return MEMORY_SHARE * machine_memory(), f"{MEMORY_SHARE:.0%} of this machine's {_gb(machine_memory())}"
 
 
-def _check_state(state_bytes: int, name: str, resolution, limit: float, budget: str, least: bool = False) -> None:
+def _check_state(state_bytes: int, name: str, resolution, limit: float, budget: str, least: str = "") -> None:
     W, H = resolution
     if limit and state_bytes > limit:
         raise RenderError(
-            f"the render state of {name} at {W}x{H} needs {'at least ' * least}{_gb(state_bytes)} "
-            f"({state_bytes // (W * H)} B per pixel{', with one cluster per pixel' * least}), more than {budget}: "
+            f"the render state of {name} at {W}x{H} needs {'at least ' * bool(least)}{_gb(state_bytes)} "
+            f"({state_bytes // (W * H)} B per pixel{least and ', ' + least}), more than {budget}: "
             "lower the resolution (or for MCV max_clusters or the order)")
 
 
-def check_state_fits(scene, estimator, memory: int | None = None, least: bool = False) -> None:
+def check_state_fits(scene, estimator, memory: int | None = None, least: str = "") -> None:
     """A RenderError unless the state of `estimator` over `scene`'s image fits the budget
     (`memory_budget`), from its shape alone (nothing compiled): for a check before a long
-    pre-pass (MCV's `prepare`) with ``least`` saying the estimate is a lower bound."""
+    pre-pass (MCV's `prepare`), with ``least`` saying why the estimate is a lower bound."""
+    _check_state(state_bytes(scene, estimator), type(estimator).__name__, scene.resolution, *memory_budget(memory),
+                 least)
+
+
+def state_bytes(scene, estimator) -> int:
+    """The bytes of `estimator`'s state over `scene`'s image, from its shape alone (one tile)."""
     W, H = scene.resolution
-    shape = jax.eval_shape(lambda s, e: _init_image(s, e, W * H, False, 1), _for_jit(scene), estimator)
-    _check_state(tree_nbytes(shape), type(estimator).__name__, scene.resolution, *memory_budget(memory), least)
+    return tree_nbytes(jax.eval_shape(lambda s, e: _init_image(s, e, W * H, False, 1), _for_jit(scene), estimator))
 
 
 class Passes:

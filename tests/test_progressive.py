@@ -140,6 +140,26 @@ def test_a_memory_budget_sizes_the_tile_or_refuses_with_the_estimate(capsys, tmp
     assert code == 2 and "needs at least" in err and "with one cluster per pixel), more than --memory" in err
 
 
+def test_mcv_is_refused_from_a_sample_of_its_pixels_before_its_pre_pass():
+    """On an image larger than the sample (96x96 > 8192 pixels) MCV's state is bounded from below by
+    the most clusters any of 8192 random pixels needs (a lower bound of the full pre-pass's cap), and
+    a budget under that bound is refused before the pre-pass; one over it goes on."""
+    from jaxmcv.cli import SAMPLED_PIXELS, refuse_early
+    from jaxmcv.estimators import resolve_max_clusters
+    from jaxmcv.estimators._prepass import sampled_max_clusters
+    from jaxmcv.progressive import state_bytes
+
+    scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(96, 96))
+    mcv = jaxmcv.MCV()
+    k = sampled_max_clusters(scene, mcv, SAMPLED_PIXELS)
+    one, many = state_bytes(scene, mcv.with_max_clusters(1)), state_bytes(scene, mcv.with_max_clusters(k))
+    assert 1 < k <= resolve_max_clusters(scene, mcv) and one < many
+    with pytest.raises(RenderError, match=f"needs at least .* with the {k} clusters a pixel of {SAMPLED_PIXELS} "
+                                          "sampled ones needs\\), more than --memory"):
+        refuse_early(mcv, scene, memory=(one + many) // 2)
+    refuse_early(mcv, scene, memory=many + 1)
+
+
 def test_large_and_long_renders_say_so_before_committing(few, monkeypatch):
     """A render that needs much memory prints its estimate (state and a pass's working set) before
     the first pass, and one expected to take long prints its expected time after it, with how to

@@ -73,6 +73,21 @@ def _area_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
     return {k: np.asarray(v)[:num].reshape(H, W) for k, v in zip(names, out)}
 
 
+def sampled_max_clusters(scene, mcv: MCV, pixels: int = 8192, seed: int = 0) -> int:
+    """The largest area-cluster count among `pixels` pixels of the image drawn at random (all of them
+    if the image has fewer): a lower bound of `resolve_max_clusters`, at a small share of its cost
+    on a large image (to refuse a render that cannot fit before the full pre-pass)."""
+    W, H = scene.resolution
+    if mcv.per_light(scene):
+        return scene.num_lights
+    num = W * H
+    pick = np.sort(np.random.default_rng(seed).choice(num, size=min(pixels, num), replace=False))
+    tile = min(RESOLVE_TILE, pick.size)
+    padded = np.resize(pick, -(-pick.size // tile) * tile).astype(np.int32)   # repeats fill the last tile
+    count, _, _ = _counts(for_jit(scene), mcv.with_max_clusters(None), jnp.asarray(padded), tile)
+    return int(np.max(np.asarray(count)))
+
+
 def _identity(scene) -> tuple:
     """What `MCV.prepare` sizes the cluster cap for: resolution, light count and source."""
     return (tuple(scene.resolution), int(scene.num_lights), scene.info.source)
