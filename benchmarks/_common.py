@@ -308,6 +308,20 @@ def finish(script: str, argv, section: str, head: list[str], out: list[str], t_s
         write_section(section, lines)
 
 
+def render_seconds(scene, est, *, spp: int, reps: int) -> tuple[float, float]:
+    """(median seconds of `reps` renders, compile seconds) of `est` on `scene` through the call users
+    make, `jaxmcv.compile_render` then its compiled function: one untimed render (key 0), then keys
+    1..reps."""
+    run, compile_s = jaxmcv.compile_render(scene, est, spp=spp)
+    jax.block_until_ready(run(jax.random.key(0)).rgb)
+    times = []
+    for r in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(run(jax.random.key(r + 1)).rgb)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), compile_s
+
+
 def rotations(items: list, rounds: int):
     """Round r yields the items rotated by r, so that each goes first equally often."""
     for r in range(rounds):

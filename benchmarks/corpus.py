@@ -5,8 +5,8 @@ Per scene: triangles, lights by kind, loader warnings (folded as `jaxmcv info` p
 time of `jaxmcv.scene.load_raw` (parsing, PLY and image reading), of `build_scene` (validation,
 the light tree and the BVH) and of the BVH build alone, and the render time of MC tree and MCV at
 64x64, 64 spp (`jaxmcv.compile_render`, the program `jaxmcv.render` runs; median of 3 runs after
-compiling; tracer embree). MCV gives each infinite, distant, point or spot light a cluster of its
-own. A scene whose file names an image that is not shipped is refused; the table says so.
+compiling and one untimed run; tracer embree). MCV gives each infinite, distant, point or spot
+light a cluster of its own. A scene whose file names an image that is not shipped is refused; the table says so.
 
     python benchmarks/corpus.py            # the run in RESULTS.md
     python benchmarks/corpus.py --quick    # one scene, nothing written
@@ -15,10 +15,8 @@ own. A scene whose file names an image that is not shipped is refused; the table
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
-import jax
 import numpy as np
 
 import _common as C  # noqa: E402  (puts the repository on sys.path)
@@ -36,16 +34,10 @@ RES, SPP = (64, 64), 64
 
 def _render_ms(scene, est) -> str:
     try:
-        est = est.prepare(scene)
-        fn, _ = jaxmcv.compile_render(scene, est, spp=SPP)
+        seconds, _ = C.render_seconds(scene, est.prepare(scene), spp=SPP, reps=3)
     except RenderError as e:
         return f"error: {e}"
-    times = []
-    for i in range(3):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(jax.random.key(i)).rgb)
-        times.append(time.perf_counter() - t0)
-    return f"{1e3 * statistics.median(times):.0f}"
+    return f"{1e3 * seconds:.0f}"
 
 
 def main(argv=None):
@@ -90,7 +82,7 @@ def main(argv=None):
         C.release()
     out = ["### Corpus scenes", "",
            "load: `load_raw` (s); build: `build_scene` (s, BVH included); BVH: `build_bvh` alone (s); "
-           "renders: ms per render after compiling (median of 3).", ""] + \
+           "renders: ms per render after compiling and one untimed run (median of 3).", ""] + \
         C.markdown_table(["scene", "triangles", "lights", "warnings", "refused", "load (s)", "build (s)", "BVH (s)",
                           f"MC tree {SPP} spp (ms)", f"MCV {SPP} spp (ms)"], rows) + [""]
     C.finish("corpus.py", argv, SECTION, head, out, t_start, write)

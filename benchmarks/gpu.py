@@ -13,7 +13,6 @@ of MCV, stratified, on cornell-box:lights=1494 at 256x256, 64 spp, through `jaxm
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 
@@ -47,14 +46,8 @@ def main(argv=None) -> int:
             "MCV strat.": jaxmcv.MCV(sampler="stratified").prepare(scene)}
     rows, ms = [], {}
     for label, est in ests.items():
-        run, compile_s = jaxmcv.compile_render(scene, est, spp=SPP)
-        jax.block_until_ready(run(jax.random.key(0)).rgb)
-        times = []
-        for r in range(REPS):
-            t = time.perf_counter()
-            jax.block_until_ready(run(jax.random.key(r + 1)).rgb)
-            times.append(time.perf_counter() - t)
-        ms[label] = statistics.median(times) * 1e3
+        seconds, compile_s = C.render_seconds(scene, est, spp=SPP, reps=REPS)
+        ms[label] = seconds * 1e3
         rows.append([label, f"{compile_s:.1f}", f"{ms[label]:.1f}", f"{res[0] * res[1] * SPP / ms[label] / 1e3:.2f}"])
         print(rows[-1], flush=True)
     out = C.markdown_table(["estimator", "compile (s)", "ms per render", "M samples/s"], rows)

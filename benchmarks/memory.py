@@ -28,8 +28,7 @@ ESTIMATORS = {"MC tree": "jaxmcv.MC(light_sampler='tree')", "RMC": "jaxmcv.RMC(o
 _CHILD = r"""
 import json, resource, sys, time
 import jax, jaxmcv
-from jaxmcv.cli import refuse_early
-from jaxmcv.progressive import Passes
+from jaxmcv.progressive import Passes, refuse_early
 est_src, n = sys.argv[1], int(sys.argv[2])
 t0 = time.perf_counter()
 scene = jaxmcv.load_scene({scene!r}, resolution=(n, n))

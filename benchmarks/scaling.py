@@ -14,10 +14,8 @@ timed apart. Strong scaling over devices: benchmarks/devices.py.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
-import jax
 import numpy as np
 import trimesh
 
@@ -32,14 +30,8 @@ RES, SPP, REPS = (32, 32), 32, 3
 
 def _ns_per_sample(scene, est) -> tuple[float, float]:
     """(ns per sample, compile seconds) of `est` on `scene`."""
-    run, compile_s = jaxmcv.compile_render(scene, est, spp=SPP)
-    jax.block_until_ready(run(jax.random.key(0)).rgb)
-    times = []
-    for r in range(REPS):
-        t = time.perf_counter()
-        jax.block_until_ready(run(jax.random.key(r + 1)).rgb)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) / (RES[0] * RES[1] * SPP) * 1e9, compile_s
+    seconds, compile_s = C.render_seconds(scene, est, spp=SPP, reps=REPS)
+    return seconds / (RES[0] * RES[1] * SPP) * 1e9, compile_s
 
 
 def with_sphere(k: int):

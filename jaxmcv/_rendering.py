@@ -182,6 +182,13 @@ def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = Tru
     return Estimate(rgb=img(rgb), variance=img(var), stats={k: img(v) for k, v in stats.items()})
 
 
+def _whole(est: Estimate) -> Estimate:
+    """`est` itself, or in a distributed render (where the image spans the processes) all of it."""
+    if not distributed.multiprocess():
+        return est
+    return Estimate(*distributed.gather((est.rgb, est.variance, est.stats)))
+
+
 def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int | None = None,
            devices: int | None = None) -> Estimate:
     """Render `scene` with `estimator` at `spp` samples per pixel, every CV fitted on all of them.
@@ -214,8 +221,7 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     devices = resolve_devices(devices)
     warn_fits(scene, estimator, spp)
     est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard(), devices)
-    if distributed.multiprocess():   # the image spans the processes: every one gets all of it
-        est = Estimate(*distributed.gather((est.rgb, est.variance, est.stats)))
+    est = _whole(est)
     warn_fits(scene, estimator, spp, est.stats)
     return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
 
@@ -238,7 +244,6 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
 
     def run(key):
         est = compiled(scene, estimator, key)
-        if distributed.multiprocess():
-            est = Estimate(*distributed.gather((est.rgb, est.variance, est.stats)))
+        est = _whole(est)
         return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
     return run, seconds

@@ -189,33 +189,14 @@ def check_estimator_options(args, argv: list[str]) -> None:
     _estimators().check_given(args, _given_options(argv))
 
 
-# Pixels whose clusters are counted to refuse, before MCV's full pre-pass, a render that cannot fit.
-SAMPLED_PIXELS = 8192
-
-
-def refuse_early(estimator, scene, memory=None) -> None:
-    """MCV's state checked against the memory budget before its cluster pre-pass, which is long on
-    a large image: at one cluster per pixel, then (on an image larger than the sample) at the most
-    clusters a random sample of its pixels needs. Both are lower bounds of the prepared state."""
-    if not hasattr(estimator, "with_max_clusters") or estimator.per_light(scene):
-        return
-    from .estimators._prepass import sampled_max_clusters
-    from .progressive import check_state_fits
-
-    check_state_fits(scene, estimator.with_max_clusters(1), memory, least="with one cluster per pixel")
-    W, H = scene.resolution
-    if W * H > SAMPLED_PIXELS and estimator.max_clusters is None:
-        k = sampled_max_clusters(scene, estimator, SAMPLED_PIXELS)
-        check_state_fits(scene, estimator.with_max_clusters(k), memory,
-                         least=f"with the {k} clusters a pixel of {SAMPLED_PIXELS} sampled ones needs")
-
-
 def _prepared(estimator, scene, args=None):
     """The estimator resolved for the scene (MCV: its cluster slots from a pre-pass, and with
     ``--order auto`` its order from a pilot render, `jaxmcv.pilot`); a state that cannot fit the
-    memory budget even at one cluster per pixel is refused before the pre-pass."""
+    memory budget is refused before the pre-pass (`progressive.refuse_early`)."""
     prepare = getattr(estimator, "prepare", None)
     if args is not None:
+        from .progressive import refuse_early
+
         refuse_early(estimator, scene, getattr(args, "memory", None))
     if prepare is None:
         return estimator
@@ -338,12 +319,12 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
 
     ckpt = _checkpoint_path(args)
     _check_writable(args.out, ckpt)  # fail before rendering, not after
+    from . import distributed
+
     if args.distributed:   # first: JAX's runtime must start before anything runs on a device
         if args.order == "auto":
             raise SceneError("--order", "'auto' times a pilot render on each process, which may then choose "
                                         "differently; give the order with --distributed")
-        from . import distributed
-
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     elif args.coordinator or args.num_processes is not None or args.process_id is not None:
         raise SceneError("--coordinator", "--coordinator, --num-processes and --process-id need --distributed")
@@ -371,7 +352,7 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
         devices = resolve_devices(args.devices)
     except RenderError as e:
         raise SceneError("--devices", str(e).removeprefix("devices ")) from None
-    main_process = jax.process_index() == 0
+    main_process = distributed.is_main()
     if main_process and (devices > 1 or jax.default_backend() != "cpu"):
         procs = f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""
         print(f"jaxmcv: rendering on {devices} {jax.default_backend()} device{'s' * (devices != 1)}{procs} "

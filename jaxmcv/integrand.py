@@ -30,9 +30,7 @@ from .geometry import occluded, offset_origin, spawn_ray_to, surface_point, trac
 from .lights._infinite import POINT, SPOT, environment_lookup, environment_sample, spot_falloff
 from .lights._points import emitted, sample_point
 from .sampling import BSDF_DIR, BSDF_LOBE, JITTER, LIGHT_POS
-from .model import generate_ray
-from .model import DIELECTRIC, DIFFUSE_TRANSMISSION, Scene
-from .model import lookup
+from .model import DIELECTRIC, DIFFUSE_TRANSMISSION, Scene, generate_ray, lookup
 
 class Surface(eqx.Module):
     """Primary hits of a batch (N,): position, normals, outgoing direction, BSDF, direct emission."""

@@ -34,6 +34,7 @@ import numpy as np
 
 from . import _xla, distributed, interrupt, io
 from .errors import RenderError
+from .estimators._prepass import sampled_max_clusters
 from .model import for_jit as _for_jit
 from ._rendering import (check_key, check_render_args, default_tile, draw, map_tiles, resolve_devices, tile_pixels,
                          tile_sharding, untile, variance_or_nan, warn_fits)
@@ -141,6 +142,24 @@ def check_state_fits(scene, estimator, memory: int | None = None, least: str = "
     pre-pass (MCV's `prepare`), with ``least`` saying why the estimate is a lower bound."""
     _check_state(state_bytes(scene, estimator), type(estimator).__name__, scene.resolution, *memory_budget(memory),
                  least)
+
+
+# Pixels whose clusters are counted to refuse, before MCV's full pre-pass, a render that cannot fit.
+SAMPLED_PIXELS = 8192
+
+
+def refuse_early(estimator, scene, memory=None) -> None:
+    """MCV's state checked against the memory budget before its cluster pre-pass, which is long on
+    a large image: at one cluster per pixel, then (on an image larger than the sample) at the most
+    clusters a random sample of its pixels needs. Both are lower bounds of the prepared state."""
+    if not hasattr(estimator, "with_max_clusters") or estimator.per_light(scene):
+        return
+    check_state_fits(scene, estimator.with_max_clusters(1), memory, least="with one cluster per pixel")
+    W, H = scene.resolution
+    if W * H > SAMPLED_PIXELS and estimator.max_clusters is None:
+        k = sampled_max_clusters(scene, estimator, SAMPLED_PIXELS)
+        check_state_fits(scene, estimator.with_max_clusters(k), memory,
+                         least=f"with the {k} clusters a pixel of {SAMPLED_PIXELS} sampled ones needs")
 
 
 def state_bytes(scene, estimator) -> int:

@@ -206,6 +206,7 @@ def test_jax_and_embree_give_the_same_hits(scene, path):
     for o, d in ((oc, dc), (os, ds)):
         h, he = _trace(scene, o, d), _trace(se, o, d)
         np.testing.assert_array_equal(np.asarray(he.primitive), np.asarray(h.primitive))
+        # the two tracers compute t by different float32 formulas (Embree's, ours): a few ulp apart
         np.testing.assert_allclose(np.asarray(he.t), np.asarray(h.t), rtol=1e-5)
         np.testing.assert_allclose(np.asarray(he.barycentrics), np.asarray(h.barycentrics), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(_occluded(se, os, ds, tm)), np.asarray(_occluded(scene, os, ds, tm)))
@@ -352,4 +353,5 @@ def test_float_imagemap_alpha_reads_channel_0(tmp_path):
     s = jaxmcv.load_scene(p)
     assert list(np.asarray(s.alpha.texture)) == [0]
     texel = np.asarray(s.textures.texel).reshape(2, 2, 3)
+    # the texels are float32, the expectation float64: the tolerance is float32 rounding (ulp ≈ 6e-8)
     np.testing.assert_allclose(texel, np.repeat(1 - 0.5 * rgb[..., :1] / 255.0, 3, -1), rtol=1e-6)

@@ -144,7 +144,7 @@ def test_mcv_is_refused_from_a_sample_of_its_pixels_before_its_pre_pass():
     """On an image larger than the sample (96x96 > 8192 pixels) MCV's state is bounded from below by
     the most clusters any of 8192 random pixels needs (a lower bound of the full pre-pass's cap), and
     a budget under that bound is refused before the pre-pass; one over it goes on."""
-    from jaxmcv.cli import SAMPLED_PIXELS, refuse_early
+    from jaxmcv.progressive import SAMPLED_PIXELS, refuse_early
     from jaxmcv.estimators import resolve_max_clusters
     from jaxmcv.estimators._prepass import sampled_max_clusters
     from jaxmcv.progressive import state_bytes

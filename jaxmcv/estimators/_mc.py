@@ -13,6 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..geometry import choose
 from ..integrand import (blocked_by, bsdf_contribution, extra_sample, light_contribution, light_sample, primary,
                          raster_positions, without)
 from ..lights._select import SELECTORS, select, selection_pmf
@@ -83,7 +84,7 @@ class MC(Estimator):
             else:  # one shadow ray per sample: the chosen light's
                 ls, a_ray = light_sample(scene, surf, light, u)
                 inv_pmf = jnp.where(extra, 0.0, inv_pmf)
-                ray = jax.tree.map(lambda a, b: jnp.where(extra.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), a_ray, ray)
+                ray = choose(extra, ray, a_ray)
         if ex is not None:
             blocked = blocked_by(scene, ray)
             xs = without(xs, blocked)

@@ -131,6 +131,7 @@ from jaxtyping import Array, Float, Int
 
 from ..colour import luminance
 from ..errors import RenderError, SceneError
+from ..geometry import choose
 from ..integrand import (blocked_by, bsdf_contribution, extra_sample, light_contribution, light_sample, primary,
                          raster_positions, without)
 from ..lights._cut import light_cut
@@ -145,7 +146,7 @@ from ._mc import pixel_moments_init, pixel_moments_update
 from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
 from ._moments import moments_init, moments_merge, moments_update
 from ._prepass import _identity, mean_cut_size, resolve_max_clusters
-from ._registry import option, positive, register
+from ._registry import option, positive, register, value
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, sgd_guard, solve_ls,
                           stats_cv_estimate, stats_init, stats_residual_m2, stats_update)
 from ._rmc import BASIS_DIMS, SOLVERS
@@ -556,7 +557,7 @@ class MCV(Estimator):
         if CA > 0:
             light, pmf_a = self._area_choice(scene, state, surf, jnp.minimum(c, CA - 1), uf)
             ls, a_ray = light_sample(scene, surf, light, uf)
-            ray = jax.tree.map(lambda a, b: jnp.where(is_x.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), a_ray, ray)
+            ray = choose(is_x, ray, a_ray)
         blocked = blocked_by(scene, ray)
         F = without(xs, blocked).F
         if CA > 0:
@@ -707,7 +708,7 @@ class MCV(Estimator):
 def _from_args(a) -> MCV:
     if a.alpha == "optimal":
         raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
-    return MCV(order=1 if a.order == "auto" else a.order, solver=a.solver or "sgd", lr=a.lr,
+    return MCV(order=1 if a.order == "auto" else a.order, solver=value(a, "solver"), lr=a.lr,
                rep_points=a.rep_points, max_cut=a.max_cut, threshold=a.threshold, max_clusters=a.max_clusters,
                allocation=a.allocation, cross_fit=a.cross_fit, sampler=a.sampler, alpha=float(a.alpha),
                sgd_init=a.sgd_init, emission_cv=a.emission_cv, mis=a.mis)

@@ -24,7 +24,7 @@ from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
 from ._base import FINITE, POSITIVE, Estimator
 from ._basis import Basis, features
 from ._mc import MC
-from ._registry import option, positive, register
+from ._registry import option, positive, register, value
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_guard, solve_ls, stats_cv_estimate, stats_init,
                           stats_optimal_alpha, stats_residual_m2, stats_update)
 
@@ -156,7 +156,7 @@ class RMC(Estimator):
 def _from_args(a) -> RMC:
     if a.order == "auto":
         raise SceneError("--order", "'auto' is only available with --estimator mcv")
-    return RMC(order=a.order, solver=a.solver or "ls", lr=a.lr, passes=a.passes, alpha=a.alpha,
+    return RMC(order=a.order, solver=value(a, "solver"), lr=a.lr, passes=a.passes, alpha=a.alpha,
                light_sampler=a.light_sampler, sampler=a.sampler, mis=a.mis)
 
 

@@ -6,9 +6,9 @@ brute_trace, brute_occluded, surface_point.
 
 from ._brute import brute_occluded, brute_trace
 from ._bvh import BVH, build_bvh
-from ._hit import Hit, miss
+from ._hit import Hit, choose, miss
 from ._offset import offset_origin, spawn_ray, spawn_ray_to, surface_point
 from ._trace import occluded, trace
 
-__all__ = ["BVH", "Hit", "brute_occluded", "brute_trace", "build_bvh", "miss", "occluded",
+__all__ = ["BVH", "Hit", "brute_occluded", "brute_trace", "build_bvh", "choose", "miss", "occluded",
            "offset_origin", "spawn_ray", "spawn_ray_to", "surface_point", "trace"]

@@ -35,13 +35,15 @@ on them).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from jax import lax
 
 from ..model import lookup
 from ..sampling import hash_unit
-from ._hit import Hit, miss
+from ._hit import Hit, choose, miss
 from ._offset import offset_origin, surface_point
 
 _TAG = 0x616C7068  # "alph": the hash's own stream
@@ -106,7 +108,7 @@ def trace(scene, o, d, cast) -> Hit:
     N = o.shape[0]
     init = cast(o, d)  # the first cast outside the loop: its structure (dtypes) seeds the carry
     ok0 = (init.primitive < 0) | kept(scene, init, ray_uniform(o, d))
-    best = jax.tree.map(lambda x, m: jnp.where(_col(ok0, x), x, m.astype(x.dtype)), init, miss((N,), init.t.dtype))
+    best = choose(ok0, init, miss((N,), init.t.dtype))
     oc = jnp.where(ok0[:, None], o, _past(scene, init, o, d, d))
     tacc = jnp.where(ok0, 0.0, init.t).astype(init.t.dtype)
 
@@ -116,9 +118,8 @@ def trace(scene, o, d, cast) -> Hit:
         ok = ~done & ((h.primitive < 0) | kept(scene, h, ray_uniform(oc, d)))   # the spawned ray's hash
         rej = ~done & ~ok
         oc = jnp.where(rej[:, None], _past(scene, h, oq, dq, d), oc)   # from this cast's own t
-        h = Hit(t=tacc + h.t, primitive=h.primitive, barycentrics=h.barycentrics, normal=h.normal,
-                material=h.material)
-        best = jax.tree.map(lambda b, x: jnp.where(_col(ok, x), x, b), best, h)
+        h = dataclasses.replace(h, t=tacc + h.t)
+        best = choose(ok, h, best)
         tacc = jnp.where(rej, h.t, tacc)
         return k + 1, oc, tacc, done | ok, best
 
@@ -150,6 +151,3 @@ def occluded(scene, o, d, tmax, cast):
     s = lax.while_loop(lambda s: (s[0] < _bound(scene)) & ~jnp.all(s[3]), body, s)
     return s[4]
 
-
-def _col(mask, x):
-    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
@@ -28,6 +29,16 @@ class Hit(eqx.Module):
     @property
     def valid(self):
         return self.primitive >= 0
+
+
+def choose(mask, if_true, if_false):
+    """Per ray, `if_true`'s values where `mask` (N,) holds and `if_false`'s elsewhere: two pytrees
+    (hits, shadow rays, ...) of the same structure whose leaves have the rays' axis first; the
+    result has `if_true`'s dtypes."""
+    def one(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b.astype(a.dtype))
+
+    return jax.tree.map(one, if_true, if_false)
 
 
 def miss(shape=(), dtype=None) -> Hit:
