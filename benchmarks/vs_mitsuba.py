@@ -73,31 +73,57 @@ MIS_DEFAULT = '<integrator type="direct"/>'
 # Mitsuba
 
 
+def _libllvm_candidates() -> list[str | None]:
+    """None (Dr.Jit's own search), then the system's libLLVM shared libraries, newest first, when
+    DRJIT_LIBLLVM_PATH is not set already. Dr.Jit 1.5 emits llvm.minimum, which LLVM 15's x86
+    backend cannot select ("Cannot select: fminimum"); Debian's libllvm19 can."""
+    if os.environ.get("DRJIT_LIBLLVM_PATH"):
+        return [None]
+    found = {}
+    for d in ("/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"):
+        for f in Path(d).glob("libLLVM-*.so") if Path(d).is_dir() else ():
+            m = re.fullmatch(r"libLLVM-(\d+)\.so", f.name)
+            if m:
+                found.setdefault(int(m.group(1)), str(f))
+    return [None] + [found[k] for k in sorted(found, reverse=True)]
+
+
 def pick_variant(preferred=("llvm_ad_rgb", "scalar_rgb")):
     """The first Mitsuba variant that renders a 4x4 test image, and why the others did not. Each is
     tried in a subprocess first: Dr.Jit's LLVM backend can abort the process (LLVM 15 on an AMD EPYC
-    here: "LLVM ERROR: Cannot select: fminimum"), which no except clause catches."""
+    here: "LLVM ERROR: Cannot select: fminimum"), which no except clause catches. An llvm variant is
+    tried with each libLLVM of `_libllvm_candidates` in turn; the one that works is exported as
+    DRJIT_LIBLLVM_PATH for this process (before Dr.Jit starts its LLVM backend) and named in the
+    notes."""
     import subprocess
-
-    import mitsuba as mi
 
     notes = []
     probe = ("import mitsuba as mi, numpy as np; mi.set_variant({v!r}); "
              "np.asarray(mi.render(mi.load_dict(mi.cornell_box()), spp=1))")
     for v in preferred:
-        r = subprocess.run([sys.executable, "-c", probe.format(v=v)], capture_output=True, text=True)
-        if r.returncode:
-            lines = [x for x in (r.stderr or "").splitlines() if x.strip()]
-            why = next((x for x in lines if "ERROR" in x or "Error" in x), lines[-1] if lines else "")
-            notes.append(f"{v} unavailable (exit {r.returncode}): {why.strip()[:160]}")
-            continue
-        try:
-            mi.set_variant(v)
-            img = mi.render(mi.load_dict(mi.cornell_box()), spp=1)
-            np.asarray(img)
-            return v, notes
-        except Exception as e:  # e.g. no libLLVM for the llvm variant
-            notes.append(f"{v} unavailable: {type(e).__name__}: {e}")
+        for lib in _libllvm_candidates() if v.startswith("llvm") else [None]:
+            env = dict(os.environ, **({"DRJIT_LIBLLVM_PATH": lib} if lib else {}))
+            r = subprocess.run([sys.executable, "-c", probe.format(v=v)], capture_output=True, text=True, env=env)
+            if r.returncode:
+                lines = [x for x in (r.stderr or "").splitlines() if x.strip()]
+                why = next((x for x in lines if "ERROR" in x or "Error" in x), lines[-1] if lines else "")
+                notes.append(f"{v} with {lib or 'the default libLLVM'} unavailable (exit {r.returncode}): "
+                             f"{why.strip()[:160]}")
+                continue
+            if lib:
+                os.environ["DRJIT_LIBLLVM_PATH"] = lib
+            import mitsuba as mi
+
+            try:
+                mi.set_variant(v)
+                img = mi.render(mi.load_dict(mi.cornell_box()), spp=1)
+                np.asarray(img)
+                if lib:
+                    notes.append(f"{v} runs with DRJIT_LIBLLVM_PATH={lib}")
+                return v, notes
+            except Exception as e:  # e.g. no libLLVM for the llvm variant
+                notes.append(f"{v} unavailable: {type(e).__name__}: {e}")
+                break
     raise SystemExit("no Mitsuba variant works:\n" + "\n".join(notes))
 
 
@@ -527,7 +553,7 @@ def main(argv=None):
         raise SystemExit("Mitsuba 3 is not installed: pip install 'jaxmcv[peers]'")
     variant, notes = pick_variant((args.variant,) if args.variant else ("llvm_ad_rgb", "scalar_rgb"))
     if notes:
-        notes = [f"fell back to {variant}: " + "; ".join(notes)]
+        notes = [("" if variant.startswith("llvm") else f"fell back to {variant}: ") + "; ".join(notes)]
     res = (args.res, args.res)
 
     head = header(args, variant, notes)

@@ -88,10 +88,10 @@ def main(argv=None):
     write = args.write if args.write is not None else not args.quick
     res, seconds, rounds = (16, 2.0, 1) if args.quick else (args.resolution, args.seconds, args.rounds)
     ref_spp = 512 if args.quick else 8192
+    variant, notes = V.pick_variant()  # before Dr.Jit starts: it may set DRJIT_LIBLLVM_PATH
     import drjit as dr
     import mitsuba as mi
 
-    variant, notes = V.pick_variant()
     head = C.header([f"- Mitsuba {mi.__version__} (Dr.Jit {dr.__version__}), variant **{variant}**, "
                      f"{dr.thread_count() if variant.startswith('llvm') else 'n/a'} Dr.Jit threads" + "".join(f"; {x}" for x in notes),
                      f"- {SPEC} at {res}x{res}, {seconds:g} s per render, {rounds} rounds, tracer=embree, light samples only"])

@@ -110,21 +110,41 @@ def tile_pixels(num: int, tile: int, devices: int = 1) -> Int[Array, "T tile"]:
     return jnp.minimum(jnp.arange(T * tile, dtype=jnp.int32), num - 1).reshape(T, tile)
 
 
-def resolve_devices(devices) -> int:
+def _callbacks_share_a_device(tracer: str | None) -> bool:
+    """Whether this process's tiles would call `tracer`'s host callbacks from several CPU devices.
+    JAX's pure_callback first moves every operand onto the first CPU device; a device that calls
+    back while that one is also inside a callback then waits for it forever (seen with
+    ``--xla_force_host_platform_device_count=2``, JAX 0.10, a tile's worth of rays)."""
+    return tracer == "embree" and jax.default_backend() == "cpu" and len(jax.local_devices()) > 1
+
+
+def resolve_devices(devices, tracer: str | None = None) -> int:
     """How many devices a render splits its tiles over: all local ones for None, else 1 .. their
-    number (a RenderError otherwise); after `jaxmcv.distributed.initialize`, every process's."""
+    number (a RenderError otherwise); after `jaxmcv.distributed.initialize`, every process's.
+
+    ``tracer`` is the scene's: the Embree tracer (a host callback) renders on one CPU device
+    (`_callbacks_share_a_device`): None then means 1, and more is refused rather than left to hang."""
+    one_host_device = _callbacks_share_a_device(tracer)
     if distributed.multiprocess():
         have = jax.device_count()
         if devices not in (None, have):
             raise RenderError(f"devices must be all {have} devices of the {jax.process_count()} processes "
                               f"(or None) in a distributed render, got {devices!r}")
+        if one_host_device:
+            raise RenderError(f"the embree tracer cannot render on {len(jax.local_devices())} CPU devices per process "
+                              "(JAX's host callbacks deadlock there): start each process with one CPU device, "
+                              "or load the scene with tracer='jax'")
         return have
     have = len(jax.local_devices())
     if devices is None:
-        return have
+        return 1 if one_host_device else have
     if not _is_count(devices) or not 1 <= devices <= have:
         raise RenderError(f"devices must be an integer 1 .. {have} (this process has {have} local "
                           f"{jax.default_backend()} device{'s' * (have != 1)}), got {devices!r}")
+    if one_host_device and devices > 1:
+        raise RenderError(f"devices={devices}: the embree tracer renders on one CPU device (JAX's host callbacks, "
+                          "called from several CPU devices, deadlock); use devices=1, or load the scene with "
+                          "tracer='jax' to split the tiles over the devices")
     return int(devices)
 
 
@@ -218,7 +238,7 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     check_key(key)
     W, H = scene.resolution
     tile = tile or default_tile(W * H, spp)
-    devices = resolve_devices(devices)
+    devices = resolve_devices(devices, scene.tracer)
     warn_fits(scene, estimator, spp)
     est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard(), devices)
     est = _whole(est)
@@ -239,7 +259,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     t0 = time.perf_counter()
     scene = _for_jit(scene)
     compiled = _render.lower(scene, estimator, jax.random.key(0), int(spp), tile, estimator.needs_guard(),
-                             resolve_devices(devices)).compile()
+                             resolve_devices(devices, scene.tracer)).compile()
     seconds = time.perf_counter() - t0
 
     def run(key):

@@ -349,7 +349,7 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
     from ._rendering import resolve_devices
 
     try:
-        devices = resolve_devices(args.devices)
+        devices = resolve_devices(args.devices, scene.tracer)
     except RenderError as e:
         raise SceneError("--devices", str(e).removeprefix("devices ")) from None
     main_process = distributed.is_main()

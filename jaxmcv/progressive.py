@@ -184,7 +184,7 @@ class Passes:
         if memory is not None and not (isinstance(memory, (int, np.integer)) and memory > 0):
             raise RenderError(f"memory must be a positive number of bytes, got {memory!r}")
         W, H = scene.resolution
-        devices = resolve_devices(devices)
+        devices = resolve_devices(devices, scene.tracer)
         self.scene, self.estimator, self.pass_spp = _for_jit(scene), estimator, int(pass_spp)
         self.devices, self.sharding = devices, tile_sharding(devices)
         limit, budget = memory_budget(memory)

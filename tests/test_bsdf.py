@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxmcv
 from jaxmcv import bsdf as B
 from jaxmcv.model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, Materials
 
@@ -608,10 +609,46 @@ def test_params_from_table_and_batched_mixed_kinds():
         assert jnp.allclose(got[ids == m], want[ids == m], rtol=1e-6)
 
 
+def test_dispatch_on_the_kinds_present_only():
+    """A table that lists its kinds (`Materials.kinds`, as the scene builder sets it) compiles
+    branches for those alone: one kind means no switch at all, and every value (f, pdf, sample)
+    equals the all-kinds dispatch's for mixed batches of the kinds listed. Within a few float32
+    ulps (rtol 1e-6), not bit for bit: the two programs differ, so XLA may fuse and round the same
+    arithmetic differently (seen: 2.4e-7 relative)."""
+    import dataclasses
+
+    mats = _table()
+    wo, wi = random_upper(17, NB), random_upper(18, NB)
+    u = jax.random.uniform(jax.random.key(19), (NB, 3))
+
+    def run(table, ids):
+        def one(i, a, b, uu):
+            p = B.params_from_table(table, i)
+            return (B.f(p, a, b), B.pdf(p, a, b)) + B.sample(p, a, uu)
+        return jax.jit(jax.vmap(one))(ids, wo, wi, u)
+
+    for kinds, rows in [((DIFFUSE,), [0]), ((CONDUCTOR, COATED_DIFFUSE), [1, 2]),
+                        ((DIFFUSE, CONDUCTOR, COATED_DIFFUSE, DIELECTRIC), [0, 1, 2, 3])]:
+        ids = jnp.asarray(np.asarray(rows)[np.arange(NB) % len(rows)], jnp.int32)
+        got = run(dataclasses.replace(mats, kinds=kinds), ids)
+        want = run(mats, ids)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-30)
+    one_kind = dataclasses.replace(mats, kinds=(DIFFUSE,))
+    jaxpr = jax.make_jaxpr(lambda a, b: B.f(B.params_from_table(one_kind, jnp.int32(0)), a, b))(wo[0], wi[0])
+    assert "cond" not in str(jaxpr), "a one-kind table still switches"
+    assert "cond" in str(jax.make_jaxpr(lambda a, b: B.f(B.params_from_table(mats, jnp.int32(0)), a, b))(wo[0], wi[0]))
+
+
+def test_built_scenes_list_their_material_kinds():
+    assert jaxmcv.load_scene("cornell-box", resolution=(4, 4)).materials.kinds == (DIFFUSE,)
+
+
 _X64_SCRIPT = r"""
 import json, sys, jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
+import jaxmcv
 from jaxmcv import bsdf as B
 c = {k: jnp.asarray(v) for k, v in json.loads(sys.argv[1]).items()}
 p = B.BSDFParams(kind=c["kind"].astype(jnp.int32), reflectance=c["R"], alpha=c["alpha"], eta=c["eta"], k=c["k"])

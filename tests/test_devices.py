@@ -43,6 +43,15 @@ try:
     render(load_scene("cornell-box", resolution=(4, 4)), MC(), spp=2, key=jax.random.key(0), devices=3)
 except jaxmcv.RenderError as e:
     out["refusal"] = str(e)
+from jaxmcv.geometry import _embree
+if _embree.available():   # host callbacks on 2 CPU devices deadlock in JAX: one device, or a refusal
+    sc = load_scene("cornell-box", resolution=(16, 16), tracer="embree")
+    try:
+        render(sc, MC(), spp=64, key=jax.random.key(0), devices=2)
+    except jaxmcv.RenderError as e:
+        out["embree_refusal"] = str(e)
+    img = render(sc, MC(), spp=64, key=jax.random.key(0), tile=256)   # 16384 rays a callback: hung on 2 devices
+    out["embree_default_finite"] = bool(np.isfinite(np.asarray(img.rgb)).all())
 print("RESULT " + json.dumps(out))
 """
 
@@ -67,6 +76,17 @@ def test_two_devices_give_the_one_device_image(two_devices, name):
 
 def test_more_devices_than_there_are_is_refused(two_devices):
     assert "devices must be an integer 1 .. 2" in two_devices["refusal"] and "got 3" in two_devices["refusal"]
+
+
+def test_embree_renders_on_one_of_several_cpu_devices(two_devices):
+    """JAX's pure_callback moves each device's operands to the first CPU device, so two devices in
+    Embree callbacks at once wait for each other forever: the default is one device, and asking for
+    two is refused with the reason (`_rendering.resolve_devices`)."""
+    if "embree_default_finite" not in two_devices:
+        pytest.skip("embreex is not installed (pip install 'jaxmcv[embree]')")
+    assert two_devices["embree_default_finite"]
+    assert "embree tracer renders on one CPU device" in two_devices["embree_refusal"]
+    assert "tracer='jax'" in two_devices["embree_refusal"]
 
 
 def test_one_device_here_and_its_errors(capsys):

@@ -34,7 +34,8 @@ class BSDFParams(eqx.Module):
     reflectance (3,): the diffuse / base albedo in [0, 1]. alpha (2,): GGX (α_u, α_v) along the
     frame's (s, t). eta (3,), k (3,): the conductor's complex IOR η + iκ per RGB channel; the coat's
     IOR is eta[0]. transmittance (3,) in [0, 1]: DIFFUSE_TRANSMISSION's T; None means 0 (a scene
-    without transmissive materials carries none).
+    without transmissive materials carries none). kinds (static): the kinds ``kind`` can take
+    (`Materials.kinds`), None for any; the dispatch compiles only their branches.
     """
 
     kind: Int[Array, ""]
@@ -43,6 +44,7 @@ class BSDFParams(eqx.Module):
     eta: Float[Array, "3"]
     k: Float[Array, "3"]
     transmittance: Float[Array, "3"] | None = None
+    kinds: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
     @property
     def T(self) -> Float[Array, "3"]:
@@ -62,13 +64,8 @@ def params_from_table(materials: Materials, material_id: Int[Array, ""],
     if materials.transmissive:
         T = materials.transmittance[i] if transmittance_override is None else jnp.asarray(transmittance_override)
     return BSDFParams(kind=jnp.asarray(materials.kind[i], jnp.int32), reflectance=R,
-                      alpha=materials.alpha[i], eta=materials.eta[i], k=materials.k[i], transmittance=T)
-
-
-def _branch(kind: Int[Array, ""], n: int) -> Int[Array, ""]:
-    """The switch index of `kind` among `n` branches; unknown kinds take DIELECTRIC's (black)."""
-    known = (kind >= DIFFUSE) & (kind < n)
-    return jnp.where(known, kind, DIELECTRIC).astype(jnp.int32)
+                      alpha=materials.alpha[i], eta=materials.eta[i], k=materials.k[i], transmittance=T,
+                      kinds=materials.kinds)
 
 
 def _upper(wo: Float[Array, "3"]):
@@ -78,18 +75,29 @@ def _upper(wo: Float[Array, "3"]):
 
 
 def _switch(params, branches, transmission, *like):
-    """lax.switch over the material kinds with every branch's outputs in one float dtype (that of
-    ``like``'s arrays and the parameters promoted): under jax_enable_x64 float32 scene parameters
-    meet float64 directions, and the branches would otherwise disagree (a no-op in float32).
+    """The branch of ``params.kind`` among ``branches`` (indexed by kind: DIFFUSE, CONDUCTOR,
+    COATED_DIFFUSE, DIELECTRIC, then `transmission` for DIFFUSE_TRANSMISSION when the parameters
+    carry a transmittance), with every branch's outputs in one float dtype (that of ``like``'s
+    arrays and the parameters promoted): under jax_enable_x64 float32 scene parameters meet
+    float64 directions, and the branches would otherwise disagree (a no-op in float32).
 
-    The DIFFUSE_TRANSMISSION branch `transmission` is there only when the parameters carry a
-    transmittance: vmapped, a switch evaluates every branch, so a scene without such a material
-    does not pay for it."""
+    Vmapped, a switch evaluates every branch it has, so only the kinds the parameters can take
+    (``params.kinds``) get one, and a single kind is called without a switch. Unknown kinds take
+    DIELECTRIC's branch (black) where ``kinds`` is None."""
     if params.transmittance is not None:
         branches = [*branches, transmission]
     dtype = jnp.result_type(*like)
     cast = lambda fn: (lambda: jax.tree_util.tree_map(lambda x: x.astype(dtype), fn()))  # noqa: E731
-    return jax.lax.switch(_branch(params.kind, len(branches)), [cast(b) for b in branches])
+    kinds = range(len(branches)) if params.kinds is None else [k for k in params.kinds if k < len(branches)]
+    kinds = list(kinds) or [DIELECTRIC]
+    if len(kinds) == 1:
+        return cast(branches[kinds[0]])()
+    if params.kinds is None:
+        known = (params.kind >= DIFFUSE) & (params.kind < len(branches))
+        index = jnp.where(known, params.kind, DIELECTRIC)
+    else:   # the position of kind in kinds (every kind of the table is listed: `Materials.kinds`)
+        index = sum(jnp.where(params.kind == k, j, 0) for j, k in enumerate(kinds) if j)
+    return jax.lax.switch(jnp.asarray(index, jnp.int32), [cast(branches[k]) for k in kinds])
 
 
 def f(params: BSDFParams, wo: Float[Array, "3"], wi: Float[Array, "3"]) -> Float[Array, "3"]:

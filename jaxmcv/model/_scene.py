@@ -53,6 +53,10 @@ class Materials(eqx.Module):
     complex IOR; eta[:, 0] is the coat's / dielectric's IOR. transmittance (M, 3) and
     transmittance_texture (M,) likewise for DIFFUSE_TRANSMISSION's T; both None when no material
     transmits (`transmissive`), so that such scenes compile no transmission code.
+
+    kinds (static): the kinds the table holds, sorted, or None for "any kind". The BSDF dispatch
+    compiles a branch only for these (vmapped, a switch evaluates every branch it has), so an
+    all-diffuse scene evaluates no microfacet code. It must list every kind in ``kind``.
     """
 
     kind: Int[Array, " M"]
@@ -64,6 +68,7 @@ class Materials(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
     transmittance: Float[Array, "M 3"] | None = None
     transmittance_texture: Int[Array, " M"] | None = None
+    kinds: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
     @property
     def transmissive(self) -> bool:

@@ -183,7 +183,8 @@ def _materials(raw: RawScene) -> m.Materials:
     return m.Materials(kind=jnp.asarray(kind, jnp.int32), reflectance=fd(refl), texture=jnp.asarray(tex, jnp.int32),
                        alpha=fd(alpha), eta=fd(eta), k=fd(k), names=tuple(x.name for x in raw.materials),
                        transmittance=fd(trans) if transmissive else None,
-                       transmittance_texture=jnp.asarray(trans_tex, jnp.int32) if transmissive else None)
+                       transmittance_texture=jnp.asarray(trans_tex, jnp.int32) if transmissive else None,
+                       kinds=tuple(sorted(set(kind))))
 
 
 def _textures(raw: RawScene) -> m.Textures:
