@@ -234,3 +234,24 @@ def test_error_bound_matches_the_angle_formula():
     got = np.asarray(jax.jit(error_from_geometry)(g, f(np.cos(t_o)), f(np.sin(t_o)), jnp.ones(n, jnp.float32)))
     # 1e-5: float32 inputs against float64 angles (measured max 1.1e-6; a wrong clamp is off by O(1))
     np.testing.assert_allclose(got, _error_bound_np(t_w, t_b, t_i, t_o, d2, r2, has_n), rtol=0, atol=1e-5)
+
+
+def test_points_on_the_light_kinds_present_only():
+    """`Lights.kinds` (set by the scene builder) makes `sample_point` compute only the kinds the
+    table holds; the points and normals equal those of the all-kinds code (kinds=None) exactly,
+    on a triangle-only scene and on one lit by spheres."""
+    import dataclasses
+
+    from jaxmcv import load_scene
+    from jaxmcv.lights._points import sample_point
+    from jaxmcv.model import SPHERE, TRIANGLE
+
+    for lights, want in [(load_scene("cornell-box:lights=40", resolution=(4, 4)).lights, (TRIANGLE,)),
+                         (load_scene("veach-mis", resolution=(4, 4)).lights, (SPHERE,))]:
+        assert lights.kinds == want
+        u = jax.random.uniform(jax.random.key(3), (512, 2))
+        idx = jnp.arange(512, dtype=jnp.int32) % lights.kind.shape[0]
+        run = jax.jit(jax.vmap(sample_point, in_axes=(None, 0, 0)))
+        got, ref = run(lights, idx, u), run(dataclasses.replace(lights, kinds=None), idx, u)
+        for g, r in zip(got, ref):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(r))

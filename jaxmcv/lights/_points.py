@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ..model import DISK, SPHERE, Lights
+from ..model import DISK, SPHERE, TRIANGLE, Lights
 
 
 def _frame(n: Float[Array, "3"]):
@@ -26,29 +26,35 @@ def sample_point(lights: Lights, l: Int[Array, ""], u: Float[Array, "2"]):
     the sphere z = 1 − 2 u0, φ = 2π u1; the disk the concentric map (Shirley & Chiu 1997).
     """
     kind, p, r = lights.kind[l], lights.p[l], lights.radius[l]
-    # Triangle.
-    su = jnp.sqrt(u[0])
-    b0, b1 = 1.0 - su, u[1] * su
-    y_tri = b0 * p[0] + b1 * p[1] + (1.0 - b0 - b1) * p[2]
-    n_tri = lights.axis[l]
-    # Sphere (p[1, 0] = +1 outward, -1 for a reversed orientation).
-    z = 1.0 - 2.0 * u[0]
-    rho = jnp.sqrt(jnp.maximum(0.0, 1.0 - z * z))
-    phi = 2.0 * jnp.pi * u[1]
-    w_sph = jnp.stack([rho * jnp.cos(phi), rho * jnp.sin(phi), z])
-    y_sph = p[0] + r * w_sph
-    n_sph = w_sph * p[1, 0]
-    # Disk: concentric square-to-disk map.
-    a, b = 2.0 * u[0] - 1.0, 2.0 * u[1] - 1.0
-    use_a = jnp.abs(a) > jnp.abs(b)
-    rad = jnp.where(use_a, a, b)
-    theta = jnp.where(use_a, (jnp.pi / 4) * b / jnp.where(a == 0, 1.0, a),
-                      jnp.pi / 2 - (jnp.pi / 4) * a / jnp.where(b == 0, 1.0, b))
-    n_disk = p[1]
-    t, bt = _frame(n_disk)
-    y_disk = p[0] + r * rad * (jnp.cos(theta) * t + jnp.sin(theta) * bt)
-    y = jnp.where(kind == SPHERE, y_sph, jnp.where(kind == DISK, y_disk, y_tri))
-    n = jnp.where(kind == SPHERE, n_sph, jnp.where(kind == DISK, n_disk, n_tri))
+
+    def triangle():   # the square-root warp
+        su = jnp.sqrt(u[0])
+        b0, b1 = 1.0 - su, u[1] * su
+        return b0 * p[0] + b1 * p[1] + (1.0 - b0 - b1) * p[2], lights.axis[l]
+
+    def sphere():     # p[1, 0] = +1 outward, -1 for a reversed orientation
+        z = 1.0 - 2.0 * u[0]
+        rho = jnp.sqrt(jnp.maximum(0.0, 1.0 - z * z))
+        phi = 2.0 * jnp.pi * u[1]
+        w = jnp.stack([rho * jnp.cos(phi), rho * jnp.sin(phi), z])
+        return p[0] + r * w, w * p[1, 0]
+
+    def disk():       # the concentric square-to-disk map
+        a, b = 2.0 * u[0] - 1.0, 2.0 * u[1] - 1.0
+        use_a = jnp.abs(a) > jnp.abs(b)
+        rad = jnp.where(use_a, a, b)
+        theta = jnp.where(use_a, (jnp.pi / 4) * b / jnp.where(a == 0, 1.0, a),
+                          jnp.pi / 2 - (jnp.pi / 4) * a / jnp.where(b == 0, 1.0, b))
+        t, bt = _frame(p[1])
+        return p[0] + r * rad * (jnp.cos(theta) * t + jnp.sin(theta) * bt), p[1]
+
+    # Only the kinds the table holds (`Lights.kinds`): vmapped, each is computed for every sample.
+    present = (TRIANGLE, SPHERE, DISK) if lights.kinds is None else lights.kinds
+    y, n = triangle() if TRIANGLE in present or len(present) == 0 else (None, None)
+    for k, fn in ((SPHERE, sphere), (DISK, disk)):
+        if k in present:
+            yk, nk = fn()
+            y, n = (yk, nk) if y is None else (jnp.where(kind == k, yk, y), jnp.where(kind == k, nk, n))
     return y, n, 1.0 / lights.area[l]
 
 

@@ -129,6 +129,8 @@ class Lights(eqx.Module):
     (· 2 when two-sided), pbrt's PowerLightSampler convention. Normal cone: axis (N, 3),
     theta_o, theta_e (radians; Conty Estevez & Kulla 2018). lo, hi (N, 3): bounds.
     primitive (N,): the primitive id the light is attached to.
+    kinds (static): the kinds the table holds, sorted, or None for any; light sampling computes
+    points only for these. It must list every kind in ``kind``.
     """
 
     kind: Int[Array, " N"]
@@ -144,6 +146,7 @@ class Lights(eqx.Module):
     lo: Float[Array, "N 3"]
     hi: Float[Array, "N 3"]
     primitive: Int[Array, " N"]
+    kinds: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
 
 class Scene(eqx.Module):

@@ -315,10 +315,12 @@ def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
     light_of = np.full(T + A, -1, np.int32)
     light_of[prim] = np.arange(N, dtype=np.int32)
     fd = lambda x: jnp.asarray(x, jnp.result_type(float))  # noqa: E731
-    lights = m.Lights(kind=jnp.asarray(np.concatenate([np.full(n_t, m.TRIANGLE), ks]).astype(np.int32)),
+    kinds = np.concatenate([np.full(n_t, m.TRIANGLE), ks]).astype(np.int32)
+    lights = m.Lights(kind=jnp.asarray(kinds),
                       p=fd(p), radius=fd(r), area=fd(area), L=fd(L), power=fd(power), axis=fd(axis),
                       theta_o=fd(theta_o), theta_e=fd(np.full(N, np.pi / 2)), two_sided=jnp.asarray(two),
-                      lo=fd(lo), hi=fd(hi), primitive=jnp.asarray(prim))
+                      lo=fd(lo), hi=fd(hi), primitive=jnp.asarray(prim),
+                      kinds=tuple(int(k) for k in np.unique(kinds)))
     return lights, light_of
 
 
