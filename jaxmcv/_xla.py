@@ -58,6 +58,9 @@ class _Jit:
     def lower(self, *args, **kwargs):
         return self._get().lower(*args, **kwargs)
 
+    def trace(self, *args, **kwargs):
+        return self._get().trace(*args, **kwargs)
+
 
 def jit(fun=None, **kw):
     """`jax.jit` with jaxmcv's compiler options; as ``@jit`` or ``@jit(static_argnames=...)``."""

@@ -208,10 +208,13 @@ class Passes:
                 "render_passes a smaller tile (or for MCV max_clusters or the order)")
 
     def _layout(self, tile: int) -> None:
-        """The state's shape for tiles of `tile` pixels (no compilation yet)."""
+        """The state's shape for tiles of `tile` pixels, from the init program's trace (kept for
+        `_programs`, which lowers it: the estimator's init is traced once, not twice)."""
         self.tile = tile
-        shape = jax.eval_shape(lambda s, e: _init_image(s, e, tile, False, self.devices), self.scene,
-                               self.estimator)
+        guard = self.estimator.needs_guard()  # concrete parameters were checked by check_render_args
+        self._init_trace = _xla.jit(_init_image, static_argnames=("tile", "guard", "devices")).trace(
+            self.scene, self.estimator, tile, guard, self.devices)
+        shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self._init_trace.out_info)
         if self.sharding is not None:   # the state lives split over the devices between passes
             shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), shape)
         self.shape, self.state_bytes = shape, tree_nbytes(shape)
@@ -219,9 +222,8 @@ class Passes:
     def _programs(self) -> None:
         """Compile init, pass and finalize for the current tile; `work_bytes` from XLA's analysis."""
         est, tile, devices, shape = self.estimator, self.tile, self.devices, self.shape
-        guard = est.needs_guard()  # concrete parameters were checked by check_render_args
-        self._init = _xla.jit(_init_image, static_argnames=("tile", "guard", "devices")).lower(
-            self.scene, est, tile, guard, devices).compile()
+        guard = est.needs_guard()
+        self._init = self._init_trace.lower().compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
         self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard", "devices"),
