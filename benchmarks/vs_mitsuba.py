@@ -1,8 +1,12 @@
 """jaxmcv against Mitsuba 3 on Bitterli's Cornell box: the same image, and how fast.
 
 Question: do jaxmcv's plain MC and Mitsuba 3's `direct` integrator agree on the image (goal: mean
-radiance per channel within 1%), and how many samples per second does each render (goal: jaxmcv
-at least half of Mitsuba's llvm variant)?
+radiance per channel within 1%), and how many samples per second does each render (issue 15's goal:
+jaxmcv at least a quarter of Mitsuba's llvm variant, moonshot half)?
+
+Mitsuba's llvm variant needs an LLVM whose x86 backend selects fminimum (Dr.Jit 1.5): LLVM 15
+aborts; Debian's libllvm19 (``apt-get install libllvm19``) works, and `pick_variant` tries each
+system libLLVM in turn.
 
   Mitsuba 3: ../shared/scenes/cornell-box/mitsuba-3/scene_v3.xml, integrator replaced by `direct`
     - "light only": emitter_samples=1, bsdf_samples=0 (one light sample + one shadow ray, our MC);
@@ -485,7 +489,8 @@ def reading(out, tracers, variant, profs) -> list[str]:
         "the pbrt file's triangle meshes with `diffuse` materials (two-sided in pbrt).",
         f"- (b) jaxmcv reaches {', '.join(f'{_sps(v)} samples/s ({t})' for t, v in sps.items())}, "
         f"**{max(sps.values()) / ref['sps']:.3f}×** Mitsuba {variant}'s {_sps(ref['sps'])} samples/s "
-        f"(goal ≥ 0.5{', met' if max(sps.values()) >= 0.5 * ref['sps'] else ', not met'}). Mitsuba spends "
+        f"(issue 15's goal ≥ 0.25{', met' if max(sps.values()) >= 0.25 * ref['sps'] else ', not met'}, moonshot 0.5). "
+        "Mitsuba spends "
         f"{1e6 / ref['sps']:.2f} µs on a whole sample.",
     ]
     if profs:
@@ -496,12 +501,11 @@ def reading(out, tracers, variant, profs) -> list[str]:
             f"- Where jaxmcv's {1e6 / sps[t]:.2f} µs per sample go (tracer={t}, stages timed alone): drawing the "
             f"primary samples {us[k_rng]:.2f} µs, the camera ray with its hit and shading {us[k_pri]:.2f} µs, the "
             f"light sample with BSDF and shadow ray {us[k_ls]:.2f} µs (of which the shadow ray alone "
-            f"{us[k_occ]:.2f} µs). Ray casting is not the main cost: the work around it (threefry random numbers, "
-            "shading, evaluating the BSDF, spawning rays) is, and each of those stages alone costs about as much as "
-            "or more than Mitsuba's whole sample. Mitsuba's llvm variant compiles a sample's whole path into one "
-            "vectorised kernel; jaxmcv runs each stage as XLA ops over arrays of samples, with the arrays in memory "
-            "between them. The stage rates are noisy on this shared machine (compare the RNG row between the two "
-            "tracer columns, which run the same code).")
+            f"{us[k_occ]:.2f} µs). With tracer=embree each ray is a host callback into embreex, which casts one "
+            "ray at a time (rtcIntersect1 / rtcOccluded1); Mitsuba's llvm variant compiles a sample's whole path, "
+            "its rays included, into one vectorised kernel. jaxmcv runs each stage as XLA ops over arrays of "
+            "samples, with the arrays in memory between them. The stage rates are noisy on this shared machine "
+            "(compare the RNG row between the two tracer columns, which run the same code).")
     return lines
 
 
@@ -649,7 +653,7 @@ def main(argv=None):
     ] + speed_table(out, pairs) + [
         "",
         f"- jaxmcv's best light-only throughput (tracer={best[1]}) is **{best[0] / ref['sps']:.3f}×** Mitsuba "
-        f"{variant}'s (goal ≥ 0.5).",
+        f"{variant}'s (goal ≥ 0.25, moonshot 0.5).",
     ] + (["- tracer=jax vs tracer=embree, same keys: " + "; ".join(tracer_note)] if tracer_note else []) + (
         ["", "**Where jaxmcv's time goes** (each stage of MC power, light only, jitted and timed alone; a stage's "
          "cost per sample is 1 / its rate; alone, each stage also writes its outputs to memory, so the costs can add "

@@ -11,9 +11,11 @@ built-in's 1494 triangle emitters (`jaxmcv.scene._builtins.cornell_emitters`, se
 one area emitter each, a box pixel filter and `direct` with emitter_samples=1, bsdf_samples=0.
 Mitsuba picks an emitter uniformly (its default sampling weights); a row with sampling_weight set
 to each emitter's power is shown too. jaxmcv renders through `render_passes(seconds=)`, the CLI's
-`--time` path, tracer=embree. Mitsuba renders in chunks of `--chunk` spp with new seeds until the
-budget is spent, and their mean is its image (its first call, which compiles or loads Dr.Jit's
-kernels, is warmed up before). The reference is jaxmcv MC tree at 8192 spp (benchmarks/_common);
+`--time` path, tracer=embree. Mitsuba renders in calls of at most `--chunk` spp (1024) with new
+seeds, the last one sized to end at the budget from the cost of a call measured beforehand (the
+llvm variant spends a fixed fraction of a second per call, more than a 16-spp call's samples);
+their spp-weighted mean is its image (its first call, which compiles or loads Dr.Jit's kernels,
+is warmed up before). The reference is jaxmcv MC tree at 8192 spp (benchmarks/_common);
 the two renderers' image means are compared against it first (z from the renders' spread).
 
     python benchmarks/vs_mitsuba_many.py            # the run in RESULTS.md
@@ -64,15 +66,36 @@ def mitsuba_many_xml(folder: Path, sampler: str, weighted: bool) -> str:
     return xml
 
 
-def mitsuba_equal_time(scene, seconds: float, chunk: int, seed0: int):
-    """(image, spp, seconds spent): chunks of `chunk` spp until `seconds` are spent, averaged."""
+def mitsuba_rate(scene, seed: int) -> tuple[float, float]:
+    """(seconds per call, seconds per spp) of a warm `mi.render` of `scene`, from a call at 16 and
+    one at 256 spp. The llvm variant spends a fixed fraction of a second per call (it traces the
+    scene's 1494 emitters into its kernel each time), so its renders are sized from this."""
     import mitsuba as mi
 
-    acc, n, t0 = 0.0, 0, time.perf_counter()
-    while n == 0 or time.perf_counter() - t0 < seconds:
-        acc = acc + np.array(mi.render(scene, spp=chunk, seed=seed0 + n), dtype=np.float64)
-        n += 1
-    return acc / n, n * chunk, time.perf_counter() - t0
+    t = {}
+    for spp in (16, 256):
+        t0 = time.perf_counter()
+        np.asarray(mi.render(scene, spp=spp, seed=seed + spp))
+        t[spp] = time.perf_counter() - t0
+    per_spp = max((t[256] - t[16]) / 240, 1e-9)
+    return max(t[16] - 16 * per_spp, 0.0), per_spp
+
+
+def mitsuba_equal_time(scene, seconds: float, chunk: int, seed0: int, rate: tuple[float, float]):
+    """(image, spp, seconds spent): calls of at most `chunk` spp with new seeds, the last sized by
+    `rate` to end at `seconds`, averaged by their spp."""
+    import mitsuba as mi
+
+    per_call, per_spp = rate
+    acc, n, spp, t0 = 0.0, 0, 0, time.perf_counter()
+    while True:
+        fits = int((seconds - (time.perf_counter() - t0) - per_call) / per_spp)
+        c = min(chunk, max(fits, 1 if n == 0 else 0))
+        if c < 1:
+            break
+        acc = acc + c * np.array(mi.render(scene, spp=c, seed=seed0 + n), dtype=np.float64)
+        n, spp = n + 1, spp + c
+    return acc / spp, spp, time.perf_counter() - t0
 
 
 def main(argv=None):
@@ -81,7 +104,7 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=20.0, help="the time budget per render (default 20)")
     ap.add_argument("--rounds", type=int, default=3, help="renders per configuration, interleaved (default 3)")
     ap.add_argument("--resolution", type=int, default=128, help="square image side (default 128)")
-    ap.add_argument("--chunk", type=int, default=16, help="Mitsuba's spp per call (default 16)")
+    ap.add_argument("--chunk", type=int, default=1024, help="Mitsuba's most spp per call (default 1024)")
     C.add_common_args(ap)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -100,15 +123,16 @@ def main(argv=None):
     ref = C.reference(SPEC, scene, ref_spp, args.seed, reuse_stale=args.reuse_stale_reference)
     print(ref.describe(SPEC), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        mts = {}
+        mts, rates = {}, {}
         for name, sampler, weighted in (("Mitsuba direct, independent", "independent", False),
                                         ("Mitsuba direct, multijitter", "multijitter", False),
                                         ("Mitsuba direct, multijitter, power weights", "multijitter", True)):
             t = time.perf_counter()
             sc = mi.load_string(mitsuba_many_xml(Path(tmp), sampler, weighted), resx=res, resy=res, spp=1)
-            mi.render(sc, spp=args.chunk, seed=0)   # compile or load the kernels
-            mts[name] = sc
-            print(f"  {name}: loaded and warmed up in {time.perf_counter() - t:.1f} s", flush=True)
+            mi.render(sc, spp=16, seed=0)   # compile or load the kernels
+            mts[name], rates[name] = sc, mitsuba_rate(sc, 1)
+            print(f"  {name}: loaded and warmed up in {time.perf_counter() - t:.1f} s; a call costs "
+                  f"{rates[name][0]:.2f} s + {1e3 * rates[name][1]:.2f} ms per spp", flush=True)
         est = {"jaxmcv MC tree strat.": jaxmcv.MC(light_sampler="tree", sampler="stratified"),
                "jaxmcv MCV strat.": jaxmcv.MCV(sampler="stratified").prepare(scene)}
         from jaxmcv.progressive import Passes, render_passes
@@ -120,7 +144,7 @@ def main(argv=None):
         for r, order in C.rotations(names, rounds):
             for name in order:
                 if name in mts:
-                    img, spp, spent = mitsuba_equal_time(mts[name], seconds, args.chunk, 1000 * (r + 1))
+                    img, spp, spent = mitsuba_equal_time(mts[name], seconds, args.chunk, 1000 * (r + 1), rates[name])
                 else:
                     rep = render_passes(scene, est[name], key=jax.random.key(r + 1), seconds=seconds, pass_spp=32,
                                         progress=False, programs=progs[name])
