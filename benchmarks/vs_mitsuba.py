@@ -71,6 +71,7 @@ SECTION = "## Mitsuba 3 comparison (benchmarks/vs_mitsuba.py)"
 LIGHT_ONLY = '<integrator type="direct"><integer name="emitter_samples" value="1"/>' \
              '<integer name="bsdf_samples" value="0"/></integrator>'
 MIS_DEFAULT = '<integrator type="direct"/>'
+GOAL, MOONSHOT = 0.25, 0.5  # issue 15: jaxmcv's samples/s over Mitsuba llvm's, same strategy
 
 
 # --------------------------------------------------------------------------------------------
@@ -489,7 +490,8 @@ def reading(out, tracers, variant, profs) -> list[str]:
         "the pbrt file's triangle meshes with `diffuse` materials (two-sided in pbrt).",
         f"- (b) jaxmcv reaches {', '.join(f'{_sps(v)} samples/s ({t})' for t, v in sps.items())}, "
         f"**{max(sps.values()) / ref['sps']:.3f}×** Mitsuba {variant}'s {_sps(ref['sps'])} samples/s "
-        f"(issue 15's goal ≥ 0.25{', met' if max(sps.values()) >= 0.25 * ref['sps'] else ', not met'}, moonshot 0.5). "
+        f"(issue 15's goal ≥ {GOAL}{', met' if max(sps.values()) >= GOAL * ref['sps'] else ', not met'}, "
+        f"moonshot {MOONSHOT}). "
         "Mitsuba spends "
         f"{1e6 / ref['sps']:.2f} µs on a whole sample.",
     ]
@@ -653,7 +655,7 @@ def main(argv=None):
     ] + speed_table(out, pairs) + [
         "",
         f"- jaxmcv's best light-only throughput (tracer={best[1]}) is **{best[0] / ref['sps']:.3f}×** Mitsuba "
-        f"{variant}'s (goal ≥ 0.25, moonshot 0.5).",
+        f"{variant}'s (goal ≥ {GOAL}, moonshot {MOONSHOT}).",
     ] + (["- tracer=jax vs tracer=embree, same keys: " + "; ".join(tracer_note)] if tracer_note else []) + (
         ["", "**Where jaxmcv's time goes** (each stage of MC power, light only, jitted and timed alone; a stage's "
          "cost per sample is 1 / its rate; alone, each stage also writes its outputs to memory, so the costs can add "

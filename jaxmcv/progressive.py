@@ -120,6 +120,11 @@ def _finalize_image(scene, estimator, state, tile: int, guard: bool = True, devi
     return img(rgb), img(var), {k: img(v) for k, v in stats.items()}
 
 
+_INIT = _xla.jit(_init_image, static_argnames=("tile", "guard", "devices"))
+_PASS = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard", "devices"), donate_argnums=(2,))
+_FINAL = _xla.jit(_finalize_image, static_argnames=("tile", "guard", "devices"))
+
+
 def memory_budget(memory: int | None) -> tuple[float, str]:
     """(bytes, how to name it): `memory`, else half the machine's memory (0: unknown, no check)."""
     if memory:
@@ -186,6 +191,7 @@ class Passes:
         W, H = scene.resolution
         devices = resolve_devices(devices, scene.tracer)
         self.scene, self.estimator, self.pass_spp = _for_jit(scene), estimator, int(pass_spp)
+        self.guard = estimator.needs_guard()  # concrete parameters were checked by check_render_args
         self.devices, self.sharding = devices, tile_sharding(devices)
         limit, budget = memory_budget(memory)
         name = type(estimator).__name__
@@ -211,9 +217,7 @@ class Passes:
         """The state's shape for tiles of `tile` pixels, from the init program's trace (kept for
         `_programs`, which lowers it: the estimator's init is traced once, not twice)."""
         self.tile = tile
-        guard = self.estimator.needs_guard()  # concrete parameters were checked by check_render_args
-        self._init_trace = _xla.jit(_init_image, static_argnames=("tile", "guard", "devices")).trace(
-            self.scene, self.estimator, tile, guard, self.devices)
+        self._init_trace = _INIT.trace(self.scene, self.estimator, tile, self.guard, self.devices)
         shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self._init_trace.out_info)
         if self.sharding is not None:   # the state lives split over the devices between passes
             shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), shape)
@@ -221,16 +225,12 @@ class Passes:
 
     def _programs(self) -> None:
         """Compile init, pass and finalize for the current tile; `work_bytes` from XLA's analysis."""
-        est, tile, devices, shape = self.estimator, self.tile, self.devices, self.shape
-        guard = est.needs_guard()
+        est, tile, devices, shape, guard = self.estimator, self.tile, self.devices, self.shape, self.guard
         self._init = self._init_trace.lower().compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        self._pass = _xla.jit(_pass_image, static_argnames=("spp", "tile", "guard", "devices"),
-                              donate_argnums=(2,)).lower(
-            self.scene, est, shape, seed, i32, i32, self.pass_spp, tile, guard, devices).compile()
-        self._final = _xla.jit(_finalize_image, static_argnames=("tile", "guard", "devices")).lower(
-            self.scene, est, shape, tile, guard, devices).compile()
+        self._pass = _PASS.lower(self.scene, est, shape, seed, i32, i32, self.pass_spp, tile, guard, devices).compile()
+        self._final = _FINAL.lower(self.scene, est, shape, tile, guard, devices).compile()
         # the pass's working set beside the state (XLA's temporaries; 0 where the backend gives none)
         stats = [p.memory_analysis() for p in (self._init, self._pass, self._final)]
         self.work_bytes = max((int(getattr(m, "temp_size_in_bytes", 0) or 0) for m in stats if m is not None), default=0)

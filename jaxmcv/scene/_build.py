@@ -22,7 +22,7 @@ from ..geometry import build_bvh
 from ..lights._infinite import DISTANT, POINT, SPOT, ExtraLights, build_environment
 from ..lights._simple import power_table
 from ..lights._tree_build import build_light_tree
-from ._raw import RawCamera, RawScene, look_at, look_at_rh
+from ._raw import ALPHA_ON_LIGHT, RawCamera, RawScene, emits, look_at, look_at_rh
 
 _DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
 
@@ -78,10 +78,6 @@ def _mesh_arrays(raw: RawScene):
     return tuple(np.concatenate(a) for a in (verts, normals, uvs, mats, emission, two_sided))
 
 
-def _emits(L) -> bool:
-    return L is not None and max(L) > 0
-
-
 def _mesh_alpha(raw: RawScene, uv: np.ndarray):
     """Per-triangle alpha, in `_mesh_arrays`' order: (value (T,), texture (T,), alpha uvs (T, 3, 2) or
     None where every alpha texture reads the material's uvs ``uv``)."""
@@ -97,10 +93,8 @@ def _mesh_alpha(raw: RawScene, uv: np.ndarray):
             raise SceneError(where, f"alpha {mesh.alpha}; expected a finite number")
         if not -1 <= tex < X:
             raise SceneError(where, f"alpha refers to texture {tex}, but there are {X}")
-        if (a < 1 or tex >= 0) and _emits(mesh.emission):
-            raise SceneError(where, "an alpha cut-out on an area light is not supported (pbrt-v4 also masks its "
-                                    "emission by a hash of the point, so its light samples see a L and its BSDF "
-                                    "rays a² L: no one image to match); expected alpha 1 on emitters")
+        if (a < 1 or tex >= 0) and emits(mesh.emission):
+            raise SceneError(where, ALPHA_ON_LIGHT)
         value.append(np.full(len(F), a))
         texture.append(np.full(len(F), tex))
         if mesh.alpha_uvs is not None:
@@ -129,9 +123,8 @@ def _alpha(value, texture, auv, raw: RawScene) -> m.Alpha | None:
     for d in raw.disks:
         if not math.isfinite(d.alpha):
             raise SceneError(d.source or raw.source, f"disk alpha {d.alpha}; expected a finite number")
-        if d.alpha < 1 and _emits(d.emission):
-            raise SceneError(d.source or raw.source, "an alpha cut-out on an area light is not supported; "
-                                                     "expected alpha 1 on emitters")
+        if d.alpha < 1 and emits(d.emission):
+            raise SceneError(d.source or raw.source, ALPHA_ON_LIGHT)
     value = np.concatenate([value, np.ones(len(raw.spheres)), [float(d.alpha) for d in raw.disks]])
     texture = np.concatenate([texture, np.full(len(raw.spheres) + len(raw.disks), -1)])
     if not ((value < 1) | (texture >= 0)).any():

@@ -19,7 +19,8 @@ import numpy as np
 from jaxmcv.errors import SceneError
 from jaxmcv.scene._pbrt_files import read_ply
 from jaxmcv.scene._pbrt_materials import INTERFACE
-from jaxmcv.scene._raw import RawDisk, RawMaterial, RawMesh, RawSphere, first_bad_vertex, look_at
+from jaxmcv.scene._raw import (ALPHA_ON_LIGHT, RawDisk, RawMaterial, RawMesh, RawSphere, emits, first_bad_vertex,
+                               look_at)
 
 SHAPES = ("trianglemesh", "plymesh", "sphere", "disk")
 
@@ -144,11 +145,8 @@ class ShapeDirectives:
         textured = material >= 0 and max(self.materials[material].reflectance_texture,
                                           self.materials[material].transmittance_texture) >= 0
         cutout = alpha[:2] not in ((1.0, -1), (0.0, -1))  # alpha 0: dropped below, lights included
-        if cutout and emission is not None and max(emission) > 0:
-            raise SceneError(ps.at("alpha"), f'Shape "{kind}": an alpha cut-out on an area light is not '
-                                             "supported (pbrt-v4 also masks its emission by a hash of "
-                                             "the point, so its light samples see a L and its BSDF rays "
-                                             "a² L: no one image to match); expected alpha 1 on emitters")
+        if cutout and emits(emission):
+            raise SceneError(ps.at("alpha"), f'Shape "{kind}": {ALPHA_ON_LIGHT}')
         shape = getattr(self, "shape_" + kind)(ps, where, st.ctm, st.reverse, material, uvmap, emission,
                                                two_sided, textured, alpha if cutout else (1.0, -1, None))
         self.unused(ps)

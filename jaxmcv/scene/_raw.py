@@ -75,6 +75,17 @@ class RawMaterial:
     scale: float = 1.0
 
 
+# Why a cut-out emitter is refused (the scene builder's check, and the pbrt-v4 loader's at its line).
+ALPHA_ON_LIGHT = ("an alpha cut-out on an area light is not supported (pbrt-v4 also masks its emission by a hash "
+                  "of the point, so its light samples see a L and its BSDF rays a² L: no one image to match); "
+                  "expected alpha 1 on emitters")
+
+
+def emits(L) -> bool:
+    """Whether an emission ``L`` (RGB or None) makes an area light."""
+    return L is not None and max(L) > 0
+
+
 @dataclasses.dataclass
 class RawMesh:
     """A triangle mesh in world space.
