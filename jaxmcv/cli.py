@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -619,5 +620,19 @@ def _interrupted(args) -> str:
     return "jaxmcv: interrupted"
 
 
+def run() -> None:
+    """The console script (and ``python -m jaxmcv``): `main`, then exit with its code. After a
+    Ctrl-C (130) the process ends without the interpreter's teardown: the interrupt can land in an
+    extension's import or an XLA compile whose native threads then crash the finalisation (exit -11
+    after the one line, seen at 3 s into a render); the line is printed and the checkpoint saved by
+    then, so nothing is lost."""
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
