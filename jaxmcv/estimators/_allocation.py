@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._order import rank_descending
 from ._regression import _safe_div
 
 ALLOCATIONS = ("stratified", "random")
@@ -41,7 +42,7 @@ def allocation_order(V: Float[Array, " C"]) -> Int[Array, " C"]:
     """The clusters in the order the allocation CDF lays them out (C,): by decreasing weight (ties
     in index order), so that at every spp the Horvitz–Thompson clusters (the lightest) form one
     interval at the CDF's end and their pool gets a nearly fixed count (module doc, 3)."""
-    return jnp.argsort(-jax.lax.stop_gradient(V), stable=True).astype(jnp.int32)
+    return allocation_layout(V)[0]
 
 
 def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y2, N):
@@ -64,10 +65,15 @@ def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y
 
 def allocation_layout(V: Float[Array, " C"]) -> tuple[Int[Array, " C"], Float[Array, " C"], Float[Array, " C"]]:
     """(order, cdf, V_eff): the clusters as the CDF lays them out (`allocation_order`), the CDF over
-    them in that order (`selection_cdf`), and each cluster's selection probability in index order."""
-    order = allocation_order(V)
-    cdf, V_sorted = selection_cdf(V[order])
-    return order, cdf, jnp.zeros_like(V).at[order].set(V_sorted)
+    them in that order (`selection_cdf`), and each cluster's selection probability in index order.
+    The permutation is applied by a one-hot of the ranks (`_order.rank_descending`), C² selects
+    that are cheaper than a sort and a scatter for the few dozen clusters of a pixel."""
+    C = V.shape[0]
+    rank = rank_descending(jax.lax.stop_gradient(V))                       # (C,) position of cluster i
+    at = rank[:, None] == jnp.arange(C, dtype=jnp.int32)[None, :]           # (C, C): cluster i at position k
+    order = jnp.sum(jnp.where(at, jnp.arange(C, dtype=jnp.int32)[:, None], 0), axis=0, dtype=jnp.int32)
+    cdf, V_sorted = selection_cdf(jnp.sum(jnp.where(at, V[:, None], 0), axis=0))   # one term per column: exact
+    return order, cdf, jnp.sum(jnp.where(at, V_sorted[None, :], 0), axis=1)
 
 
 def clusters_of(V: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:

@@ -140,12 +140,12 @@ from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
 from ._allocation import ALLOCATIONS, _pool_variance, _prob_any, allocate, allocation_layout
 from ._base import FINITE, NONNEGATIVE, POSITIVE, UNIT_INTERVAL, Estimator
 from ._basis import Basis, features
-from ._clusters import max_clusters_bound, mixture_pmf, pixel_clusters, rep_offsets
+from ._clusters import cluster_weights, max_clusters_bound, mixture_pmf, pixel_clusters, rep_offsets
 from ._emission import emission_cv, emission_estimate
 from ._mc import pixel_moments_init, pixel_moments_update
 from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
 from ._moments import moments_init, moments_merge, moments_update
-from ._prepass import _identity, mean_cut_size, resolve_max_clusters
+from ._prepass import ClusterCache, _identity, mean_cut_size, prepare_clusters
 from ._registry import option, positive, register, value
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_fit_centred, sgd_guard, solve_ls,
                           stats_cv_estimate, stats_init, stats_residual_m2, stats_update)
@@ -215,6 +215,7 @@ class MCV(Estimator):
     emission_cv: bool = eqx.field(static=True)
     mis: str = eqx.field(static=True)
     prepared_for: tuple | None = eqx.field(static=True)  # (resolution, lights, source) of `prepare`
+    cache: ClusterCache | None = None   # the pre-pass's clusters, kept by `prepare` (module doc, "Cluster cache")
 
     def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
                  threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
@@ -273,6 +274,7 @@ class MCV(Estimator):
         self.emission_cv = bool(emission_cv)
         self.mis = mis
         self.prepared_for = None
+        self.cache = None
 
     # -------------------------------------------------------------------------------- config
     @property
@@ -313,9 +315,14 @@ class MCV(Estimator):
 
     def replace(self, *, prepared_for=..., **changes) -> "MCV":
         """`Estimator.replace`; the copy keeps ``prepared_for`` (which scene `prepare` sized the
-        cluster cap for; not a constructor argument) unless given."""
+        cluster cap for; not a constructor argument) unless given, and the cluster cache unless a
+        change can alter the clusters' shape (``rep_points``, ``max_cut``, ``max_clusters``,
+        ``per_light_max``) or ``prepared_for`` is given (a changed threshold is caught when the
+        render runs, `ClusterCache.holds`)."""
         new = super().replace(**changes)
         object.__setattr__(new, "prepared_for", self.prepared_for if prepared_for is ... else prepared_for)
+        keep = prepared_for is ... and not set(changes) & {"rep_points", "max_cut", "max_clusters", "per_light_max"}
+        object.__setattr__(new, "cache", self.cache if keep else None)
         return new
 
     def with_max_clusters(self, max_clusters: int | None) -> "MCV":
@@ -337,8 +344,9 @@ class MCV(Estimator):
 
     def prepare(self, scene, spp: int | None = None) -> "MCV":
         """This estimator with ``max_clusters`` resolved for `scene` by `resolve_max_clusters`
-        (unchanged if already set). Call it before `render`; an unresolved estimator still works,
-        with the worst-case number of cluster slots.
+        (unchanged if already set), and the pre-pass's clusters kept for the render when no pixel
+        merges (`_prepass.ClusterCache`: a render then skips its own light cuts). Call it before
+        `render`; an unresolved estimator still works, with the worst-case number of cluster slots.
 
         spp: size the model to the budget too. The cap becomes at most `budget_clusters(spp, scene)`
         (the cap's merge makes coarser clusters, each expecting the samples its fit needs), and a
@@ -350,8 +358,11 @@ class MCV(Estimator):
             est = self.replace(per_light_max=0)
         if est.max_clusters is not None or est.per_light(scene):
             return est
-        cap = resolve_max_clusters(scene, est)
-        return est.replace(max_clusters=cap if budget is None else min(cap, budget), prepared_for=_identity(scene))
+        cap, cache = prepare_clusters(scene, est)
+        est = est.replace(max_clusters=cap if budget is None else min(cap, budget), prepared_for=_identity(scene))
+        if est.max_clusters == cap:   # no pixel merges: the render can take its clusters from the pre-pass
+            object.__setattr__(est, "cache", cache)
+        return est
 
     def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
         """Before a render: a warning when no cluster can be fitted at `spp` (a half's fit needs
@@ -413,6 +424,29 @@ class MCV(Estimator):
                             self.importance_power, self.floor, opened=opened)
         return cl, mean_cut_size(hit, size, p.dtype)
 
+    def _area_clusters(self, scene, pixels, rs):
+        """The area clusters of P pixels from their rep points' hits ``rs``: (nodes (P, C), count
+        (P,), merged (P,), mean cut size (P,)), from the cache where it holds all of them
+        (`ClusterCache.holds`), else by the cuts (`clusters`); the same nodes either way."""
+        def cut(_):
+            cl, size = self.clusters(scene, rs)
+            return cl.nodes, cl.count, cl.merged, size
+
+        cache = self.cache
+        if cache is None or cache.nodes.shape[1] != self.num_area_slots(scene):
+            return cut(None)
+        P, M = pixels.shape[0], self.rep_points
+        shp = lambda a: a.reshape((P, M) + a.shape[1:])  # noqa: E731
+        th = jax.lax.stop_gradient(self.threshold)
+
+        def cached(_):
+            nodes = cache.nodes[pixels]
+            return (nodes, jnp.sum(nodes >= 0, axis=1, dtype=jnp.int32), jnp.zeros((P,), bool),
+                    cache.mean_cut_size[pixels].astype(rs.p.dtype))
+
+        ok = cache.holds(scene.light_tree, pixels, shp(rs.p), shp(rs.ns), shp(rs.valid), th)
+        return jax.lax.cond(ok, cached, cut, None)
+
     # -------------------------------------------------------------------------------- protocol
     def num_halves(self) -> int:
         return 2 if self.cross_fit else 1
@@ -432,10 +466,13 @@ class MCV(Estimator):
                 state["Le_rep"] = primary(scene, rep).Le.reshape(P, self.rep_points, 3)
         else:
             rs = primary(scene, rep)
-            cl, cut_size = self.clusters(scene, rs)
-            V = jnp.where(cl.nodes >= 0, cl.V, 0)   # padding exactly 0 (its rounding residue is not)
-            state.update(nodes=cl.nodes, num_clusters=cl.count, merged=cl.merged.astype(jnp.int32),
-                         mean_cut_size=cut_size)
+            nodes, count, merged, cut_size = self._area_clusters(scene, pixels, rs)
+            M = self.rep_points
+            shp = lambda a: a.reshape((P, M) + a.shape[1:])  # noqa: E731
+            V = jax.vmap(lambda nd, p, n, h: cluster_weights(scene.light_tree, nd, p, n, h, self.importance_power,
+                                                             self.floor))(nodes, shp(rs.p), shp(rs.ns), shp(rs.valid))
+            V = jnp.where(nodes >= 0, V, 0)   # padding exactly 0 (its rounding residue is not)
+            state.update(nodes=nodes, num_clusters=count, merged=merged.astype(jnp.int32), mean_cut_size=cut_size)
             if self.emission_cv:
                 state["Le_rep"] = rs.Le.reshape(P, self.rep_points, 3)
         ex = scene.extra_lights

@@ -1,14 +1,25 @@
 """MCV's cluster pre-pass: the rep points and light cuts of every pixel of an image, without samples,
-to size the per-pixel cluster slots (`MCV.prepare`) and to map the clusters (`jaxmcv stats`).
+to size the per-pixel cluster slots (`MCV.prepare`), to keep the clusters it finds for the render
+(`ClusterCache`) and to map them (`jaxmcv stats`).
 
 The coefficient state is C × K per pixel for C cluster slots. `resolve_max_clusters` sets C to
 the largest cluster count of any pixel of the image, so no pixel of it merges; an unresolved MCV
 uses the worst case min(M (max_cut − 1) + 1, N), correct but larger (benchmarks/RESULTS.md gives
 the counts measured on the built-in scenes).
+
+The clusters do not depend on the render's key, so the pre-pass keeps what it computed: a
+`ClusterCache` holds every pixel's cluster nodes, and a render's `MCV.init` takes a tile's clusters
+from it instead of cutting the light tree again at the rep points, when `ClusterCache.holds` finds
+them current: the same threshold, and the same rep-point hits and light tree (sums of them, within
+float rounding). Anything else (a threshold swept with `eqx.tree_at`, a camera or light moved
+behind the scene's identity) recomputes the tile's clusters as before, so the cache only saves
+time. The weights V are always computed by the render, from the rep points' hits, so that
+``importance_power`` and ``floor`` stay traced and differentiable.
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,10 +28,14 @@ from jaxtyping import Array, Bool, Float, Int
 from .. import _xla
 from ..integrand import primary
 from ..model import for_jit
+from ..lights._tree_build import LightTree
 from ._clusters import max_clusters_bound, max_open, partition_from_opened
 from ._regression import _safe_div
 
 RESOLVE_TILE = 1024  # pixels per tile of the pre-pass
+CACHE_WIDTH = 64     # cluster slots per pixel a ClusterCache holds at most (more: no cache, 256 B a pixel here)
+_HIT_RTOL = 1e-4     # `ClusterCache.holds`: relative tolerance on the rep-point hit sums (float rounding
+                     # differs between the pre-pass's program and a render's; a moved hit differs by far more)
 
 
 def mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> Float[Array, " P"]:
@@ -29,19 +44,61 @@ def mean_cut_size(hit: Bool[Array, "P M"], size: Int[Array, "P M"], dtype) -> Fl
     return _safe_div(jnp.sum(jnp.where(hit, size, 0), axis=1).astype(dtype), nh)
 
 
-@_xla.jit(static_argnames=("tile",))
-def _counts(scene, mcv: MCV, pixels, tile: int):
+def rep_fingerprint(p: Float[Array, "P M 3"], n: Float[Array, "P M 3"], hit: Bool[Array, "P M"]) -> Float[Array, "P 7"]:
+    """Per pixel: the sums of its rep points' hit positions and normals over those with a hit, and
+    their number: what a pixel's cuts depend on besides the light tree and the threshold."""
+    h = hit[..., None]
+    return jnp.concatenate([jnp.sum(jnp.where(h, p, 0), axis=1), jnp.sum(jnp.where(h, n, 0), axis=1),
+                            jnp.sum(hit, axis=1, keepdims=True).astype(p.dtype)], axis=1)
+
+
+def tree_fingerprint(tree: LightTree) -> Float[Array, "4"]:
+    """Sums of the light tree's bounds, cones and powers and of its topology (4,)."""
+    f = lambda a: jnp.sum(a.astype(jnp.float32))  # noqa: E731
+    return jnp.stack([f(tree.lo) + f(tree.hi), f(tree.axis) + f(tree.cos_o) + f(tree.cos_e), f(tree.phi),
+                      f(tree.second_or_light) + f(tree.begin)])
+
+
+def _close(a, b, rtol):
+    return jnp.all(jnp.abs(a - b) <= rtol * (1 + jnp.abs(b)))
+
+
+class ClusterCache(eqx.Module):
+    """The area-light clusters of every pixel of one image, kept by `MCV.prepare` from its
+    pre-pass (module doc): ``nodes`` (H·W, C) in tree order padded -1 (no pixel merged),
+    ``mean_cut_size`` (H·W,), ``hits`` (H·W, 7) the `rep_fingerprint`, ``threshold`` () and
+    ``tree`` (4,) the `tree_fingerprint` they were found with."""
+
+    nodes: Int[Array, "HW C"]
+    mean_cut_size: Float[Array, " HW"]
+    hits: Float[Array, "HW 7"]
+    threshold: Float[Array, ""]
+    tree: Float[Array, "4"]
+
+    def holds(self, tree: LightTree, pixels: Int[Array, " P"], p, n, hit, threshold) -> Bool[Array, ""]:
+        """Whether these are the clusters of all of `pixels` (traced): the same threshold, light
+        tree and rep-point hits (p, n (P, M, 3), hit (P, M)) as when they were found."""
+        fp = rep_fingerprint(p, n, hit)
+        return ((threshold == self.threshold.astype(threshold.dtype))
+                & _close(tree_fingerprint(tree), self.tree, 1e-5)
+                & _close(fp, self.hits[pixels].astype(fp.dtype), _HIT_RTOL))
+
+
+@_xla.jit(static_argnames=("tile", "width"))
+def _counts(scene, mcv: MCV, pixels, tile: int, width: int = 0):
     """Per pixel: the cluster count before any cap (P,), the mean cut size over the rep points
-    with a hit (P,), and how many rep points hit (P,)."""
+    with a hit (P,), and how many rep points hit (P,); with ``width`` > 0 also the clusters' first
+    ``width`` nodes (P, width) and the `rep_fingerprint` (P, 7)."""
     N, M, L = scene.num_lights, mcv.rep_points, mcv.max_cut
     osz, bound = max_open(N, M, L), max_clusters_bound(N, M, L)
 
     def one_tile(pix):
-        _, opened, hit, _, _, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
-        _, _, count = jax.vmap(lambda o, h: partition_from_opened(scene.light_tree, o, h, osz, bound))(opened, hit)
-        return count, mean_cut_size(hit, size, jnp.float32), jnp.sum(hit, axis=1)
+        _, opened, hit, p, n, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
+        _, nodes, count = jax.vmap(lambda o, h: partition_from_opened(scene.light_tree, o, h, osz, bound))(opened, hit)
+        out = (count, mean_cut_size(hit, size, jnp.float32), jnp.sum(hit, axis=1))
+        return out + ((nodes[:, :width], rep_fingerprint(p, n, hit)) if width else ())
 
-    return tuple(a.reshape(-1) for a in jax.lax.map(one_tile, pixels.reshape(-1, tile)))
+    return tuple(a.reshape((-1,) + a.shape[2:]) for a in jax.lax.map(one_tile, pixels.reshape(-1, tile)))
 
 
 def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
@@ -58,6 +115,11 @@ def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
     return maps
 
 
+def _image_pixels(num: int) -> tuple[jax.Array, int]:
+    tile = min(RESOLVE_TILE, num)
+    return jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1), tile
+
+
 def _area_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
     """`cluster_maps` with the area lights' clusters only in ``num_clusters``."""
     W, H = scene.resolution
@@ -66,11 +128,26 @@ def _area_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
         return {"num_clusters": np.full((H, W), scene.num_lights, np.int32),
                 "mean_cut_size": np.zeros((H, W), np.float32),
                 "rep_hits": np.full((H, W), mcv.rep_points, np.int32)}
-    tile = min(RESOLVE_TILE, num)
-    pixels = jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1)
+    pixels, tile = _image_pixels(num)
     out = _counts(for_jit(scene), mcv.with_max_clusters(None), pixels, tile)
     names = ("num_clusters", "mean_cut_size", "rep_hits")
     return {k: np.asarray(v)[:num].reshape(H, W) for k, v in zip(names, out)}
+
+
+def prepare_clusters(scene, mcv: MCV) -> tuple[int, ClusterCache | None]:
+    """(`resolve_max_clusters`, the `ClusterCache` of the image at that many slots) from one
+    pre-pass (light-tree regime); no cache where a pixel needs more than `CACHE_WIDTH` slots."""
+    num = scene.resolution[0] * scene.resolution[1]
+    unresolved = mcv.with_max_clusters(None)
+    width = min(CACHE_WIDTH, unresolved.num_area_slots(scene))
+    pixels, tile = _image_pixels(num)
+    sc = for_jit(scene)
+    count, size, _, nodes, hits = _counts(sc, unresolved, pixels, tile, width)
+    cap = int(np.max(np.asarray(count)[:num]))
+    if cap > width:
+        return cap, None
+    return cap, ClusterCache(nodes=nodes[:num, :cap], mean_cut_size=size[:num], hits=hits[:num],
+                             threshold=jnp.asarray(mcv.threshold), tree=tree_fingerprint(sc.light_tree))
 
 
 def sampled_max_clusters(scene, mcv: MCV, pixels: int = 8192, seed: int = 0) -> int:

@@ -74,6 +74,7 @@ import optax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._basis import Basis, integral
+from ._order import stable_argsort_keys
 
 __all__ = ["Stats", "stats_init", "stats_update", "stats_merge", "solve_ls", "fit_mask", "fit_ls",
            "sgd_fit", "sgd_fit_centred", "sgd_guard", "step_scale", "stats_residual_m2", "cv_estimate", "optimal_alpha", "stats_mean", "stats_cv_estimate",
@@ -310,7 +311,7 @@ def _sgd_per_sample(opt, lr, phi, y, cl, valid, c0, passes):
     cluster's coefficients at each cluster's first sample: O(n K) work instead of the O(n C K) of
     updating a (C, K) table per sample (the same updates, in the same order, per cluster)."""
     n, C = y.shape[0], c0.shape[0]
-    order = jnp.argsort(cl, stable=True)
+    order = stable_argsort_keys(cl, C)
     phi_s, y_s, cl_s, v_s = phi[order], y[order], cl[order], valid[order]
     first = jnp.concatenate([jnp.ones((1,), bool), cl_s[1:] != cl_s[:-1]])
     last = jax.ops.segment_max(jnp.arange(n), cl_s, num_segments=C)       # < 0 where no sample
@@ -351,7 +352,7 @@ def sgd_fit_centred(phi: Float[Array, "n K"], y: Float[Array, " n"], cluster: In
     dtype = jnp.result_type(phi, y)
     valid, cl = _valid(n, C, cluster, mask)
     opt = optax.sgd(lr)
-    order = jnp.argsort(cl, stable=True)
+    order = stable_argsort_keys(cl, C)
     phi_s, y_s, cl_s, v_s = phi[order].astype(dtype), y[order].astype(dtype), cl[order], valid[order]
     first = jnp.concatenate([jnp.ones((1,), bool), cl_s[1:] != cl_s[:-1]])
     last = jax.ops.segment_max(jnp.arange(n), cl_s, num_segments=C)

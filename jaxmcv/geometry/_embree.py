@@ -58,7 +58,7 @@ import numpy as np
 from ..errors import RenderError
 
 INSTALL_HINT = "pip install 'jaxmcv[embree]'"
-_MIN_CHUNK = 8192  # rays per thread-pool task
+_MIN_CHUNK = 2048  # rays per thread-pool task (an MCV tile's 7376 rep-point rays split in 2)
 _MAX_LAZY = 16  # lazily registered scenes kept (LRU); registered ones stay until release()
 _FINGERPRINT = 4096  # sampled vertex coordinates compared when a handle is trusted
 _NUDGE = 2.0**-22  # any_hit / t = 0 re-cast offset, relative to the scene's extent
