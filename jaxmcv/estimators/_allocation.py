@@ -66,14 +66,12 @@ def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y
 def allocation_layout(V: Float[Array, " C"]) -> tuple[Int[Array, " C"], Float[Array, " C"], Float[Array, " C"]]:
     """(order, cdf, V_eff): the clusters as the CDF lays them out (`allocation_order`), the CDF over
     them in that order (`selection_cdf`), and each cluster's selection probability in index order.
-    The permutation is applied by a one-hot of the ranks (`_order.rank_descending`), C² selects
-    that are cheaper than a sort and a scatter for the few dozen clusters of a pixel."""
+    The ranks come from `_order.rank_descending` (no sort for the few dozen clusters of a pixel)."""
     C = V.shape[0]
     rank = rank_descending(jax.lax.stop_gradient(V))                       # (C,) position of cluster i
-    at = rank[:, None] == jnp.arange(C, dtype=jnp.int32)[None, :]           # (C, C): cluster i at position k
-    order = jnp.sum(jnp.where(at, jnp.arange(C, dtype=jnp.int32)[:, None], 0), axis=0, dtype=jnp.int32)
-    cdf, V_sorted = selection_cdf(jnp.sum(jnp.where(at, V[:, None], 0), axis=0))   # one term per column: exact
-    return order, cdf, jnp.sum(jnp.where(at, V_sorted[None, :], 0), axis=1)
+    order = jnp.zeros((C,), jnp.int32).at[rank].set(jnp.arange(C, dtype=jnp.int32), unique_indices=True)
+    cdf, V_sorted = selection_cdf(V[order])
+    return order, cdf, V_sorted[rank]
 
 
 def clusters_of(V: Float[Array, " C"], t: Float[Array, " S"]) -> Int[Array, " S"]:
