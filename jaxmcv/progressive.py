@@ -167,16 +167,23 @@ def refuse_early(estimator, scene, memory=None) -> None:
                          least=f"with the {k} clusters a pixel of {SAMPLED_PIXELS} sampled ones needs")
 
 
+def estimator_bytes(estimator) -> int:
+    """The bytes of the arrays `estimator` holds (MCV's cluster cache: one image's clusters)."""
+    return tree_nbytes([a for a in jax.tree_util.tree_leaves(estimator) if hasattr(a, "shape")])
+
+
 def state_bytes(scene, estimator) -> int:
-    """The bytes of `estimator`'s state over `scene`'s image, from its shape alone (one tile)."""
+    """The bytes of `estimator`'s state over `scene`'s image, from its shape alone (one tile), and
+    of the arrays the estimator holds."""
     W, H = scene.resolution
-    return tree_nbytes(jax.eval_shape(lambda s, e: _init_image(s, e, W * H, False, 1), _for_jit(scene), estimator))
+    return tree_nbytes(jax.eval_shape(lambda s, e: _init_image(s, e, W * H, False, 1), _for_jit(scene), estimator)) \
+        + estimator_bytes(estimator)
 
 
 class Passes:
     """The compiled programs of a render in passes of `pass_spp` (init, one pass, finalize).
 
-    `state_bytes` is the size of the image's state, checked against the memory budget before
+    `state_bytes` is the size of the image's state (and of the estimator's arrays), checked against the memory budget before
     anything is compiled; `work_bytes` a program's largest working set (XLA's temporaries), checked
     with the state once compiled. The budget is `memory` bytes if given, else half the machine's
     memory. With `memory` and no `tile`, a tile whose working set does not fit is shrunk (in
@@ -221,7 +228,7 @@ class Passes:
         shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self._init_trace.out_info)
         if self.sharding is not None:   # the state lives split over the devices between passes
             shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), shape)
-        self.shape, self.state_bytes = shape, tree_nbytes(shape)
+        self.shape, self.state_bytes = shape, tree_nbytes(shape) + estimator_bytes(self.estimator)
 
     def _programs(self) -> None:
         """Compile init, pass and finalize for the current tile; `work_bytes` from XLA's analysis."""

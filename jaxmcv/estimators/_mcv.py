@@ -107,6 +107,13 @@ largest count of any pixel of the image, so no pixel merges; an unresolved estim
 worst case min(M (max_cut − 1) + 1, N). ``max_clusters`` set below the need merges (a stat counts
 where).
 
+Cluster cache. The clusters do not depend on the render's key, so `prepare` keeps its pre-pass's
+(`_prepass.ClusterCache`, when no pixel merges) and `init` takes a tile's clusters from it while
+they are current (the same threshold, rep-point hits and light tree; else it cuts again, a
+`lax.cond`): the same nodes, so the same image, without 16 light cuts per pixel per render. The
+rep points are still traced (for the check, the weights and the emission CV) and the weights
+computed, so ``importance_power`` and ``floor`` act and differentiate as before.
+
 Differentiable: ``lr`` (SGD), ``alpha``, ``floor`` and ``importance_power`` (w ↦ w^γ in Eq. 25)
 are traced leaves. Gradients flow through the fits and through V's HT / P(n ≥ 1) factors and the
 variance estimate, not through the discrete allocation, cut or merge decisions (``threshold`` is
@@ -452,8 +459,9 @@ class MCV(Estimator):
         return 2 if self.cross_fit else 1
 
     def init(self, scene, pixels):
-        """Per pixel: the clusters (key-independent: rep-point cuts, merge, weights, once per
-        render), their selection CDF, the rep points' emission, and empty statistics (module doc)."""
+        """Per pixel: the clusters (key-independent: rep-point cuts and merge, or the cache's, and
+        the weights, once per render), their selection CDF, the rep points' emission, and empty
+        statistics (module doc)."""
         P, C = pixels.shape[0], self.num_area_slots(scene)
         dtype = jnp.result_type(float)
         rep = self.rep_raster(scene, pixels).astype(dtype)
