@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _xla, distributed, interrupt, io
+from . import _exported, _xla, distributed, interrupt, io
 from .errors import RenderError
 from .estimators._prepass import sampled_max_clusters
 from .model import for_jit as _for_jit
@@ -221,23 +221,28 @@ class Passes:
                 "render_passes a smaller tile (or for MCV max_clusters or the order)")
 
     def _layout(self, tile: int) -> None:
-        """The state's shape for tiles of `tile` pixels, from the init program's trace (kept for
-        `_programs`, which lowers it: the estimator's init is traced once, not twice)."""
+        """The state's shape for tiles of `tile` pixels, from the init program (kept for `_programs`,
+        which compiles it: the estimator's init is traced once, not twice, and not at all where
+        `_exported` keeps it)."""
         self.tile = tile
-        self._init_trace = _INIT.trace(self.scene, self.estimator, tile, self.guard, self.devices)
-        shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self._init_trace.out_info)
+        self._init_prog = _exported.prepare(_INIT, "init", (self.scene, self.estimator), self._static(tile))
+        shape = self._init_prog.out_shapes
         if self.sharding is not None:   # the state lives split over the devices between passes
             shape = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), shape)
         self.shape, self.state_bytes = shape, tree_nbytes(shape) + estimator_bytes(self.estimator)
 
+    def _static(self, tile: int) -> dict:
+        return dict(tile=tile, guard=self.guard, devices=self.devices)
+
     def _programs(self) -> None:
         """Compile init, pass and finalize for the current tile; `work_bytes` from XLA's analysis."""
-        est, tile, devices, shape, guard = self.estimator, self.tile, self.devices, self.shape, self.guard
-        self._init = self._init_trace.lower().compile()
+        est, tile, shape = self.estimator, self.tile, self.shape
+        self._init = self._init_prog.compile()
         seed = jax.ShapeDtypeStruct((2,), jnp.uint32)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        self._pass = _PASS.lower(self.scene, est, shape, seed, i32, i32, self.pass_spp, tile, guard, devices).compile()
-        self._final = _FINAL.lower(self.scene, est, shape, tile, guard, devices).compile()
+        self._pass = _exported.prepare(_PASS, "pass", (self.scene, est, shape, seed, i32, i32),
+                                       dict(spp=self.pass_spp, **self._static(tile)), donate_args=(2,)).compile()
+        self._final = _exported.prepare(_FINAL, "final", (self.scene, est, shape), self._static(tile)).compile()
         # the pass's working set beside the state (XLA's temporaries; 0 where the backend gives none)
         stats = [p.memory_analysis() for p in (self._init, self._pass, self._final)]
         self.work_bytes = max((int(getattr(m, "temp_size_in_bytes", 0) or 0) for m in stats if m is not None), default=0)
