@@ -1,6 +1,7 @@
 """Cold and warm compilation through the CLI: `jaxmcv render` twice in fresh processes with one
 empty persistent compilation cache (jaxmcv.compile_cache), the compile seconds each reports in its
-JSON sidecar (tracing, lowering and compiling the render's programs; the MCV pre-pass included),
+JSON sidecar (tracing, lowering and compiling the render's programs, or loading them from the
+caches: `progressive.Passes`; MCV's cluster pre-pass, `MCV.prepare`, runs before and is not in it),
 and once more with --no-compile-cache.
 
     python benchmarks/compile_cache.py           # the run in RESULTS.md
