@@ -99,15 +99,20 @@ def _shapes(tree):
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), tree)
 
 
-def _from_exported(exp, out_shapes, args, donate_args: tuple[int, ...]) -> Program:
+def _from_exported(exp, out_shapes, args, donate_args: tuple[int, ...], fun_name: str) -> Program:
     leaves = jax.tree_util.tree_leaves(args)
     sizes = [len(jax.tree_util.tree_leaves(a)) for a in args]
     starts = [sum(sizes[:i]) for i in range(len(args))]
     donate = tuple(j for i in donate_args for j in range(starts[i], starts[i] + sizes[i]))
     out_tree = jax.tree_util.tree_structure(out_shapes)
 
+    def run(*leaves):
+        return exp.call(*leaves)
+
+    run.__name__ = run.__qualname__ = fun_name   # XLA's cache names its entry after the program, as a traced one
+
     def compile_fn():
-        call = jax.jit(exp.call, donate_argnums=donate, compiler_options=_xla.compiler_options())
+        call = jax.jit(run, donate_argnums=donate, compiler_options=_xla.compiler_options())
         return Flat(call.lower(*_shapes(leaves)).compile(), out_tree)
 
     return Program(out_shapes, compile_fn, True)
@@ -127,7 +132,7 @@ def prepare(jitted, name: str, args: tuple, static: dict, donate_args: tuple[int
         try:
             exp = jax.export.deserialize(bytearray(path.with_suffix(".exp").read_bytes()))
             out_shapes = pickle.loads(path.with_suffix(".out").read_bytes())
-            return _from_exported(exp, out_shapes, args, donate_args)
+            return _from_exported(exp, out_shapes, args, donate_args, jitted._fun.__name__)
         except Exception:   # absent, unreadable or from an incompatible JAX: export it anew
             pass
         leaves, treedef = jax.tree_util.tree_flatten(args)
@@ -153,6 +158,6 @@ def prepare(jitted, name: str, args: tuple, static: dict, donate_args: tuple[int
                     os.replace(tmp, path.with_suffix(suffix))
             except OSError:   # a read-only cache: the program still runs
                 pass
-            return _from_exported(exp, out_shapes, args, donate_args)
+            return _from_exported(exp, out_shapes, args, donate_args, jitted._fun.__name__)
     traced = jitted.trace(*args, **static)
     return Program(_shapes(traced.out_info), lambda: traced.lower().compile(), False)

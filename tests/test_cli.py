@@ -215,9 +215,9 @@ def test_render_mcv_order_auto_runs_the_pilot(capsys, tmp_path):
 @pytest.mark.slow
 def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
     """A fresh process (JAX reads the cache setting at its first compile): --compile-cache DIR
-    fills DIR, MCV's pass program included (JAX skips programs with host callbacks; MCV's
-    parameter checks are host-side when its parameters are concrete, `Estimator.needs_guard`);
-    --no-compile-cache leaves its folder empty. (How much a warm cache saves is measured in
+    fills DIR, MCV's pass program included, compiled and exported (JAX skips programs with host
+    callbacks; MCV's parameter checks are host-side when its parameters are concrete,
+    `Estimator.needs_guard`); --no-compile-cache leaves its folder empty. (How much a warm cache saves is measured in
     benchmarks, not asserted here.)"""
     import os
     import subprocess
@@ -233,6 +233,8 @@ def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
     assert r.returncode == 0, r.stderr
     names = [p.name for p in cache.iterdir()]
     assert any(n.startswith("jit__pass_image") for n in names), names
+    kept = [p.name for p in (cache / "jaxmcv-export").iterdir()]   # and the program itself (jaxmcv._exported)
+    assert any(n.startswith("pass-") and n.endswith(".exp") for n in kept), kept
     off = tmp_path / "off"
     r = subprocess.run([sys.executable, "-m", "jaxmcv", "render", "cornell-box", "--resolution", "2x2", "--spp", "2",
                         "--out", str(tmp_path / "b.exr"), "--quiet", "--no-compile-cache"], capture_output=True,
