@@ -183,12 +183,13 @@ def state_bytes(scene, estimator) -> int:
 class Passes:
     """The compiled programs of a render in passes of `pass_spp` (init, one pass, finalize).
 
-    `state_bytes` is the size of the image's state (and of the estimator's arrays), checked against the memory budget before
-    anything is compiled; `work_bytes` a program's largest working set (XLA's temporaries), checked
-    with the state once compiled. The budget is `memory` bytes if given, else half the machine's
-    memory. With `memory` and no `tile`, a tile whose working set does not fit is shrunk (in
-    proportion, at least halved, up to `SHRINKS` times: part of the working set is fixed) and
-    compiled again."""
+    `state_bytes` is the size of the image's state and of the estimator's arrays, checked against
+    the memory budget before anything is compiled; `work_bytes` a program's largest working set
+    (XLA's temporaries), checked with the state once compiled. The budget is `memory` bytes if
+    given, else half the machine's memory. With `memory` and no `tile`, a tile whose working set
+    does not fit is shrunk (in proportion, at least halved, up to `SHRINKS` times: part of the
+    working set is fixed) and compiled again. The programs come from `_exported` where it keeps
+    them (a warm start), else they are traced."""
 
     def __init__(self, scene, estimator, *, pass_spp: int, tile: int | None = None, devices: int | None = None,
                  memory: int | None = None):
