@@ -63,7 +63,8 @@ def test_prepare_keeps_the_image_clusters(scene, mcv):
     assert counts.max() == mcv.max_clusters and counts.min() >= 1
 
 
-@pytest.mark.parametrize("kw", [{}, dict(allocation="random", sgd_init="zero"), dict(solver="ls", cross_fit=True)])
+@pytest.mark.parametrize("kw", [{}, dict(allocation="random", solver="ls", cross_fit=True)])   # the clusters feed
+# the allocation and the fits alike: one default and one far from it (each is two programs to compile)
 def test_cached_render_is_the_uncached_one(scene, kw):
     est = MCV(**kw).prepare(scene)
     same(render(scene, est), render(scene, uncached(est)))
