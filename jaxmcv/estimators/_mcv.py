@@ -431,9 +431,10 @@ class MCV(Estimator):
                             self.importance_power, self.floor, opened=opened)
         return cl, mean_cut_size(hit, size, p.dtype)
 
-    def _area_clusters(self, scene, pixels, rs):
-        """The area clusters of P pixels from their rep points' hits ``rs``: (nodes (P, C), count
-        (P,), merged (P,), mean cut size (P,)), from the cache where it holds all of them
+    def _area_clusters(self, scene, pixels, rs, p, n, hit):
+        """The area clusters of P pixels from their rep points' hits ``rs`` (a Surface of P * M
+        points; p, n (P, M, 3) and hit (P, M) the same, per pixel): (nodes (P, C), count (P,),
+        merged (P,), mean cut size (P,)), from the cache where it holds all of them
         (`ClusterCache.holds`), else by the cuts (`clusters`); the same nodes either way."""
         def cut(_):
             cl, size = self.clusters(scene, rs)
@@ -442,8 +443,7 @@ class MCV(Estimator):
         cache = self.cache
         if cache is None or cache.nodes.shape[1] != self.num_area_slots(scene):
             return cut(None)
-        P, M = pixels.shape[0], self.rep_points
-        shp = lambda a: a.reshape((P, M) + a.shape[1:])  # noqa: E731
+        P = pixels.shape[0]
         th = jax.lax.stop_gradient(self.threshold)
 
         def cached(_):
@@ -451,7 +451,7 @@ class MCV(Estimator):
             return (nodes, jnp.sum(nodes >= 0, axis=1, dtype=jnp.int32), jnp.zeros((P,), bool),
                     cache.mean_cut_size[pixels].astype(rs.p.dtype))
 
-        ok = cache.holds(scene.light_tree, pixels, shp(rs.p), shp(rs.ns), shp(rs.valid), th)
+        ok = cache.holds(scene.light_tree, pixels, p, n, hit, th)
         return jax.lax.cond(ok, cached, cut, None)
 
     # -------------------------------------------------------------------------------- protocol
@@ -474,11 +474,10 @@ class MCV(Estimator):
                 state["Le_rep"] = primary(scene, rep).Le.reshape(P, self.rep_points, 3)
         else:
             rs = primary(scene, rep)
-            nodes, count, merged, cut_size = self._area_clusters(scene, pixels, rs)
-            M = self.rep_points
-            shp = lambda a: a.reshape((P, M) + a.shape[1:])  # noqa: E731
-            V = jax.vmap(lambda nd, p, n, h: cluster_weights(scene.light_tree, nd, p, n, h, self.importance_power,
-                                                             self.floor))(nodes, shp(rs.p), shp(rs.ns), shp(rs.valid))
+            p, n, hit = (a.reshape((P, self.rep_points) + a.shape[1:]) for a in (rs.p, rs.ns, rs.valid))
+            nodes, count, merged, cut_size = self._area_clusters(scene, pixels, rs, p, n, hit)
+            V = jax.vmap(lambda nd, pm, nm, h: cluster_weights(scene.light_tree, nd, pm, nm, h, self.importance_power,
+                                                               self.floor))(nodes, p, n, hit)
             V = jnp.where(nodes >= 0, V, 0)   # padding exactly 0 (its rounding residue is not)
             state.update(nodes=nodes, num_clusters=count, merged=merged.astype(jnp.int32), mean_cut_size=cut_size)
             if self.emission_cv:
