@@ -14,8 +14,11 @@ one row per configuration.
   memory of one render.)
 - ``static``: constructor arguments (order, rep_points, max_cut, sampler, light_sampler, ...):
   the estimator is rebuilt by its constructor (so re-validated) and the program recompiled once
-  per combination. MCV's cluster cap: one set explicitly is kept; one unresolved, or from
-  `prepare` when a static combination rebuilds the estimator or thresholds are swept, is resolved
+  per combination. MCV's cluster cap: one set explicitly is kept; one from `prepare` is kept with
+  its cluster cache (`_prepass.ClusterCache`, so the renders skip their light cuts) when the
+  combination cannot change the clusters (no `CLUSTER_FIELDS` among its arguments, thresholds not
+  swept, the cap not sized to a budget). Otherwise an unresolved or `prepare`d cap is resolved
+  again: by `MCV.prepare` (cap and cache from one pre-pass) at the estimator's own threshold, or
   to the largest cluster count over the grid's thresholds (`resolve_max_clusters`), so no pixel
   merges clusters at any grid point (and if `prepare(scene, spp=)` had capped it to the budget,
   to at most that budget).
@@ -62,7 +65,7 @@ import numpy as np
 
 from . import _xla
 from .errors import RenderError
-from .estimators._mcv import MCV
+from .estimators._mcv import CLUSTER_FIELDS, MCV
 from .estimators._prepass import _identity, resolve_max_clusters
 from .metrics import EPSILON, relmse
 from .model import for_jit as _for_jit
@@ -262,10 +265,13 @@ def _reference(reference, reference_floor, shape):
 # ------------------------------------------------------------------------------------ building
 
 
-def rebuild(estimator, **changes):
+def rebuild(estimator, *, keep_cap: bool = False, **changes):
     """`estimator` rebuilt by its constructor with `changes` (`Estimator.replace`, so re-validated).
-    An MCV cap set by `prepare` is dropped (the sweep resolves it again)."""
+    An MCV cap set by `prepare` is kept, with its cluster cache, when `keep_cap` and no change can
+    alter the clusters (`CLUSTER_FIELDS`); otherwise it is dropped (the sweep resolves it again)."""
     if isinstance(estimator, MCV) and estimator.prepared_for is not None:
+        if keep_cap and not set(changes) & CLUSTER_FIELDS:
+            return estimator.replace(**changes)
         return estimator.replace(**{"max_clusters": None, "prepared_for": None, **changes})
     return estimator.replace(**changes)
 
@@ -278,7 +284,10 @@ def _needed_clusters(scene, mcv, thresholds) -> int:
 
 
 def _budget_capped(scene, mcv) -> bool:
-    """Whether `prepare` capped this MCV below its need (``prepare(scene, spp=...)``)."""
+    """Whether `prepare` capped this MCV below its need (``prepare(scene, spp=...)``). A cluster
+    cache found at its threshold says not (`prepare` keeps one only where no pixel merges)."""
+    if isinstance(mcv, MCV) and mcv.cache is not None and float(mcv.cache.threshold) == float(mcv.threshold):
+        return False
     return (isinstance(mcv, MCV) and mcv.prepared_for is not None and not mcv.per_light(scene)
             and mcv.max_clusters < _needed_clusters(scene, mcv.with_max_clusters(None), [float(mcv.threshold)]))
 
@@ -293,6 +302,8 @@ def _resolve(scene, estimator, thresholds, spp: int, budget: bool):
         return estimator
     if estimator.max_clusters is not None and (estimator.prepared_for is None or thresholds is None):
         return estimator
+    if thresholds is None:   # `prepare`'s one pre-pass: the cap, and the clusters for the renders
+        return estimator.with_max_clusters(None).prepare(scene, spp if budget else None)
     cap = _needed_clusters(scene, estimator.with_max_clusters(None), sorted({float(t) for t in thresholds or
                                                                               [estimator.threshold]}))
     if budget and hasattr(estimator, "budget_clusters"):
@@ -433,7 +444,7 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
     for combo in bar:
         sdict = dict(zip(sgrid, combo))
         try:
-            est = rebuild(estimator, **sdict) if sdict else estimator
+            est = rebuild(estimator, keep_cap=not budget and "threshold" not in pgrid, **sdict) if sdict else estimator
         except ValueError as e:
             raise RenderError(f"static {sdict}: {e}") from None
         est = _resolve(scene, est, pgrid.get("threshold"), spp, budget)

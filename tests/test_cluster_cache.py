@@ -121,3 +121,22 @@ def test_gradients_match_without_the_cache(scene, mcv):
     g0 = jax.jit(jax.grad(loss))(x, uncached(mcv))
     assert np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_array_equal(np.asarray(g), np.asarray(g0))
+
+
+def test_a_sweep_keeps_the_cache_where_clusters_cannot_change(scene, mcv):
+    """`jaxmcv.sweep` over static arguments: a combination that cannot change the clusters renders
+    with the prepared cap and cache; one that can gets the cap and cache of its own pre-pass; a
+    cap sized to a budget (pixels merge) gets no cache."""
+    from jaxmcv._sweeping import _resolve, rebuild
+
+    table = jaxmcv.sweep(scene, mcv, spp=4, keys=jax.random.split(KEY, 2), static={"order": [0]}, progress=False)
+    est = table[0].estimator
+    assert est.order == 0 and est.max_clusters == mcv.max_clusters and est.cache is mcv.cache
+    reshaped = _resolve(scene, rebuild(mcv, keep_cap=True, max_cut=8), None, 4, False)
+    want = MCV(max_cut=8).prepare(scene)
+    assert reshaped.max_clusters == want.max_clusters
+    np.testing.assert_array_equal(np.asarray(reshaped.cache.nodes), np.asarray(want.cache.nodes))
+    capped = MCV().prepare(scene, spp=12)
+    again = _resolve(scene, rebuild(capped, keep_cap=False, order=0), None, 12, True)
+    want = MCV(order=0).prepare(scene, spp=12)
+    assert again.max_clusters == want.max_clusters < mcv.max_clusters and again.cache is None

@@ -164,6 +164,11 @@ DOMAINS = {"lr": POSITIVE, "threshold": NONNEGATIVE, "floor": UNIT_INTERVAL, "al
 SGD_INITS = ("mean", "zero")
 
 
+CLUSTER_FIELDS = frozenset({"rep_points", "max_cut", "max_clusters", "per_light_max"})
+"""The constructor arguments that can change the clusters' shape (cap and cache), besides the
+scene and the traced threshold (`MCV.replace`, `jaxmcv.sweep`)."""
+
+
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
@@ -328,7 +333,7 @@ class MCV(Estimator):
         render runs, `ClusterCache.holds`)."""
         new = super().replace(**changes)
         object.__setattr__(new, "prepared_for", self.prepared_for if prepared_for is ... else prepared_for)
-        keep = prepared_for is ... and not set(changes) & {"rep_points", "max_cut", "max_clusters", "per_light_max"}
+        keep = prepared_for is ... and not set(changes) & CLUSTER_FIELDS
         object.__setattr__(new, "cache", self.cache if keep else None)
         return new
 
