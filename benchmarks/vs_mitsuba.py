@@ -30,6 +30,10 @@ Method:
   3. Mean radiance per channel: the mean over rounds of each round's image mean, with its standard
      error from the rounds' spread; relative difference jaxmcv vs Mitsuba and its z-score. Spatial
      agreement: 16x16-pixel block means, max |z| over blocks and channels.
+  4. Stages (`--stages`, default unless --quick): each stage of MC power timed alone on one render
+     tile, and the camera and shadow rays alone, through `jaxmcv.trace` / `jaxmcv.occluded` and (for
+     Embree) through the backend's host functions, which the callbacks call: the samples/s a
+     light-only render would reach if everything but its two rays were free (the reading's bound).
 
     python benchmarks/vs_mitsuba.py            # the official run; writes its table into RESULTS.md
     python benchmarks/vs_mitsuba.py --quick    # smoke run: 32x32, 16 spp, 3 rounds, nothing written
@@ -431,11 +435,31 @@ def stage_profile(scene, spp: int, n_pixels: int, runs: int = 5):
     o = surf.p + 1e-3 * surf.ng
     dd = jnp.asarray([0.0, 1.97, 0.0]) - o
     f_o = jax.jit(lambda s, o, d: jaxmcv.occluded(s, o, d, jnp.full(o.shape[:1], 0.999)))
-    return {"primary samples (RNG)": med(f_u, jax.random.key(1)),
+    co, cd = jax.jit(jax.vmap(lambda r: _generate_ray(scene.camera, r)))(raster_positions(pp, u, W))
+    f_c = jax.jit(lambda s, o, d: jaxmcv.trace(s, o, d).t)
+    prof = {"primary samples (RNG)": med(f_u, jax.random.key(1)),
             "camera ray + closest hit + shading (primary)": med(f_p, sc, u),
             "light selection (power)": med(f_s, sc, surf, u),
             "light sample + BSDF + shadow ray (light_contribution)": med(f_l, sc, surf, light, u),
-            "  of which: shadow rays alone (occluded)": med(f_o, sc, o, dd)}
+            "  of which: shadow rays alone (occluded)": med(f_o, sc, o, dd),
+            "camera rays alone (trace)": med(f_c, sc, co, cd)}
+    if scene.tracer == "embree":   # the backend's host functions alone, as the callbacks call them
+        from jaxmcv.geometry import _embree
+
+        entry = _embree._entry_of(scene.info.handle)
+        h = [np.ascontiguousarray(np.asarray(x, np.float32)) for x in (co, cd, o, dd)]
+        tm = np.full(N, 0.999, np.float32)
+        prof["  camera rays, Embree on the host alone"] = med(lambda: _embree._closest_np(entry, h[0], h[1]))
+        prof["  shadow rays, Embree on the host alone"] = med(lambda: _embree._any_hit_np(entry, h[2], h[3], tm))
+    return prof
+
+
+def ray_bound(prof: dict, host: bool) -> float:
+    """Samples/s if a light-only sample cost only its camera and shadow rays (`stage_profile`'s
+    rows): through the public queries, or (host) Embree's host functions alone."""
+    a, b = (("  camera rays, Embree on the host alone", "  shadow rays, Embree on the host alone") if host
+            else ("camera rays alone (trace)", "  of which: shadow rays alone (occluded)"))
+    return 1.0 / (1.0 / prof[a] + 1.0 / prof[b])
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,7 +522,7 @@ def reading(out, tracers, variant, profs) -> list[str]:
     if profs:
         t = max(sps, key=sps.get)
         us = {k: 1e6 / v for k, v in profs[t].items()}
-        k_rng, k_pri, _, k_ls, k_occ = list(us)
+        k_rng, k_pri, _, k_ls, k_occ = list(us)[:5]
         lines.append(
             f"- Where jaxmcv's {1e6 / sps[t]:.2f} µs per sample go (tracer={t}, stages timed alone): drawing the "
             f"primary samples {us[k_rng]:.2f} µs, the camera ray with its hit and shading {us[k_pri]:.2f} µs, the "
@@ -508,6 +532,14 @@ def reading(out, tracers, variant, profs) -> list[str]:
             "its rays included, into one vectorised kernel. jaxmcv runs each stage as XLA ops over arrays of "
             "samples, with the arrays in memory between them. The stage rates are noisy on this shared machine "
             "(compare the RNG row between the two tracer columns, which run the same code).")
+        for t, prof in profs.items():
+            bounds = [(ray_bound(prof, False), "through `jaxmcv.trace` and `jaxmcv.occluded`")]
+            if t == "embree":
+                bounds.append((ray_bound(prof, True), "by Embree's host functions alone, the calls the callbacks make"))
+            lines.append(
+                f"- The rays alone bound tracer={t}: with every other stage free, a light-only sample's camera and "
+                "shadow rays cast " + " and ".join(f"{b_ / ref['sps']:.3f}× Mitsuba's samples/s {how} ({_sps(b_)})"
+                                                   for b_, how in bounds) + ".")
     return lines
 
 
@@ -610,23 +642,19 @@ def main(argv=None):
 
     tile_pixels = min(default_tile(res[0] * res[1], args.spp), res[0] * res[1])  # one render wavefront
     if stages:
+        failed = []
         for t in tracers:
             try:
-                prof = profs[t] = stage_profile(jx[t], args.spp, tile_pixels)
+                profs[t] = stage_profile(jx[t], args.spp, tile_pixels)
             except Exception as e:  # private modules moved: report, do not fail the benchmark
-                prof_lines.append(f"- stage profile ({t}) failed: {type(e).__name__}: {e}")
-                continue
-            if not prof_lines:
-                prof_lines = [f"| stage, run alone (jitted, {tile_pixels} pixels × {args.spp} spp: one render tile) | "
-                              + " | ".join(
-                    f"tracer={tt} samples/s" for tt in tracers) + " |",
-                    "|---|" + "---:|" * len(tracers)]
-                rows = {k: [v] for k, v in prof.items()}
-            else:
-                for k, v in prof.items():
-                    rows[k].append(v)
-        if prof_lines and not prof_lines[0].startswith("- "):
-            prof_lines += [f"| {k} | " + " | ".join(_sps(x) for x in v) + " |" for k, v in rows.items()]
+                failed.append(f"- stage profile ({t}) failed: {type(e).__name__}: {e}")
+        if profs:
+            names = list(dict.fromkeys(k for p in profs.values() for k in p))   # a row only one tracer has: —
+            prof_lines = [f"| stage, run alone (jitted, {tile_pixels} pixels × {args.spp} spp: one render tile) | "
+                          + " | ".join(f"tracer={t} samples/s" for t in profs) + " |", "|---|" + "---:|" * len(profs)]
+            prof_lines += [f"| {k} | " + " | ".join(_sps(p[k]) if k in p else "—" for p in profs.values()) + " |"
+                           for k in names]
+        prof_lines += failed
 
     head.append("- load average at end: " + loadavg())
     cmd = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/vs_mitsuba.py"] + (argv or sys.argv[1:]))
