@@ -8,8 +8,9 @@ programs load from the cache. From how many spp does Embree pay off?
 Per tracer and estimator: one untimed `jaxmcv render --spp 32` fills the cache, then one
 `jaxmcv render --time T` reports its spp, render seconds and compile seconds (the JSON sidecar:
 what the CLI prints), and the process's wall time (start-up, scene build, MCV's pre-pass
-included). Break-even: the spp at which the two tracers' compile plus render times are equal,
-(compile_embree − compile_jax) / (1 / rate_jax − 1 / rate_embree), rate = spp per render second.
+included). Break-even: the spp at which the two tracers' processes take equally long, with
+overhead = process − render seconds (compile, pre-pass, start-up): (overhead_embree −
+overhead_jax) / (1 / rate_jax − 1 / rate_embree), rate = spp per render second.
 
     python benchmarks/tracer_choice.py            # the run in RESULTS.md
     python benchmarks/tracer_choice.py --quick    # MC tree only, 3 s, 32x32, nothing written
@@ -77,13 +78,14 @@ def main(argv=None):
             j, e = got["jax"], got["embree"]
             rj, re_ = j["spp"] / j["seconds"], e["spp"] / e["seconds"]
             gap = 1 / rj - 1 / re_
-            even = (e["compile"] - j["compile"]) / gap if gap > 0 else float("nan")
+            more = (e["wall"] - e["seconds"]) - (j["wall"] - j["seconds"])  # overhead: all but the render
+            even = more / gap if gap > 0 else float("nan")
             rows[-1].append(f"{re_ / rj:.2f}× · break-even {even:.0f} spp")
             rows[-2].append("")
     out = ["### spp reached at equal time, and compile seconds", "",
            "spp, render s, compile s: the sidecar's (what the CLI prints as \"N spp in S s (+ C s compile)\"); process s: "
            "the whole `jaxmcv render` process; spp/s: spp over render seconds. Last column: Embree's rate over the JAX "
-           "tracer's, and the spp from which Embree's render plus compile is the shorter (module doc).", ""]
+           "tracer's, and the spp from which Embree's whole process is the shorter (module doc).", ""]
     out += C.markdown_table(["estimator", "tracer", "spp", "render s", "compile s", "process s", "spp/s",
                              "embree ÷ jax"], rows)
     C.finish("tracer_choice.py", argv, SECTION, head, out, t_start, write)
