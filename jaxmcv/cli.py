@@ -207,6 +207,8 @@ def _prepared(estimator, scene, args=None):
         from .pilot import choose_order, with_order
 
         spp = args.spp or 64
+        if not getattr(args, "size_to_budget", False):   # the pilot's pre-pass is then the render's too
+            estimator = estimator.prepare(scene)
         order, rows = choose_order(scene, estimator, key=jax.random.key(args.seed + 0x9170), pilot_spp=spp)
         for r in rows:
             print(f"pilot order {r.order}: relative variance {r.relvar:.3e} x {r.seconds:.2f} s = {r.cost:.3e}"

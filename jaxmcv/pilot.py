@@ -54,6 +54,7 @@ def choose_order(scene, mcv, *, key, pilot_spp: int = 64, orders=(0, 1, 2), tole
         raise ValueError(f"choose_order: pilot_spp={pilot_spp!r}; the pilot compares variance estimates, "
                          f"which need at least 2 samples per pixel")
     rows = []
+    mcv = mcv.prepare(scene)   # one cluster pre-pass for every order: the clusters do not depend on it
     for k in orders:
         est = with_order(mcv, k, cross_fit=True).prepare(scene)
         run, _ = compile_render(scene, est, spp=pilot_spp)

@@ -32,3 +32,30 @@ def test_bad_orders(orders):
     scene = jaxmcv.load_scene("lit-plane:lights=2", resolution=(2, 2))
     with pytest.raises(ValueError, match="orders"):
         choose_order(scene, jaxmcv.MCV(), key=jax.random.key(0), orders=orders)
+
+
+def test_one_cluster_pre_pass_serves_every_order(monkeypatch):
+    """The clusters do not depend on the order, so the pilot prepares the MCV once (one pre-pass)
+    and every candidate renders with its cap and cluster cache. The renders are stubbed: what is
+    counted is the pre-passes and what each candidate is given."""
+    import numpy as np
+
+    import jaxmcv.estimators._mcv as mcv_module
+    import jaxmcv.pilot as pilot
+
+    scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(4, 4))   # the light-tree regime
+    passes, given = [], []
+    real = mcv_module.prepare_clusters
+    monkeypatch.setattr(mcv_module, "prepare_clusters", lambda *a: passes.append(1) or real(*a))
+
+    def compile_render(scene, est, spp):
+        given.append(est)
+        out = type("E", (), {"rgb": jax.numpy.ones((4, 4, 3)), "variance": jax.numpy.full((4, 4, 3), 0.1)})
+        return (lambda key: out), 0.0
+
+    monkeypatch.setattr(pilot, "compile_render", compile_render)
+    _, rows = choose_order(scene, jaxmcv.MCV(), key=jax.random.key(1), pilot_spp=4, orders=(0, 1, 2))
+    assert len(passes) == 1 and [e.order for e in given] == [0, 1, 2]
+    first = given[0]
+    assert first.cache is not None and all(e.cache is first.cache and e.cross_fit for e in given)
+    assert all(e.max_clusters == first.max_clusters for e in given) and np.isfinite(rows[0].relvar)
