@@ -276,6 +276,15 @@ def worktree(rev: str):
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(wt)], check=True)
 
 
+def at_revision(script: str, rev: str, *args) -> dict:
+    """`json_subprocess(script, root, *args)` with root the working tree (rev "now") or a worktree at
+    `rev`: the script puts root on sys.path (its first argument) and so times that revision's code."""
+    if rev == "now":
+        return json_subprocess(script, REPO, *args)
+    with worktree(rev) as wt:
+        return json_subprocess(script, wt, *args)
+
+
 def release() -> None:
     """Let JAX free the programs compiled so far. Each compiled render keeps its code mapped (about
     1200 memory mappings for an MCV render) while JAX's caches hold it; past vm.max_map_count (65530)

@@ -76,11 +76,7 @@ def main(argv=None):
     for spec in scenes:
         label = C.scene_label(spec)
         for rev in (args.old, "now"):
-            if rev == "now":
-                t = C.json_subprocess(_RUN, C.REPO, spec, res, args.spps, rounds)
-            else:
-                with C.worktree(rev) as wt:
-                    t = C.json_subprocess(_RUN, wt, spec, res, args.spps, rounds)
+            t = C.at_revision(_RUN, rev, spec, res, args.spps, rounds)
             base = {s: t[f"MC tree@{s}"]["ms"] for s in (lo, hi)}
             for name in ESTIMATORS:
                 a, b = t[f"{name}@{lo}"]["ms"], t[f"{name}@{hi}"]["ms"]

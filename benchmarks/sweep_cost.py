@@ -73,11 +73,7 @@ def main(argv=None):
     for spec in scenes:
         label = C.scene_label(spec)
         for rev in (args.old, "now"):
-            if rev == "now":
-                t = C.json_subprocess(_RUN, C.REPO, spec, res, args.spp, rounds)
-            else:
-                with C.worktree(rev) as wt:
-                    t = C.json_subprocess(_RUN, wt, spec, res, args.spp, rounds)
+            t = C.at_revision(_RUN, rev, spec, res, args.spp, rounds)
             mc = t["MC tree"]["ms"]
             base = min(mc.values())
             for name in ("MC tree", "MCV"):
