@@ -42,7 +42,15 @@ def allocation_order(V: Float[Array, " C"]) -> Int[Array, " C"]:
     """The clusters in the order the allocation CDF lays them out (C,): by decreasing weight (ties
     in index order), so that at every spp the Horvitz–Thompson clusters (the lightest) form one
     interval at the CDF's end and their pool gets a nearly fixed count (module doc, 3)."""
-    return allocation_layout(V)[0]
+    return _order_and_rank(V)[0]
+
+
+def _order_and_rank(V: Float[Array, " C"]) -> tuple[Int[Array, " C"], Int[Array, " C"]]:
+    """(`allocation_order`, each cluster's position in it): the ranks from `_order.rank_descending`
+    (no sort for the few dozen clusters of a pixel), the order by scattering them."""
+    C = V.shape[0]
+    rank = rank_descending(jax.lax.stop_gradient(V))
+    return jnp.zeros((C,), jnp.int32).at[rank].set(jnp.arange(C, dtype=jnp.int32), unique_indices=True), rank
 
 
 def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y2, N):
@@ -65,11 +73,8 @@ def _pool_variance(ht: Bool[Array, " C"], V: Float[Array, " C"], n, sum_y, sum_y
 
 def allocation_layout(V: Float[Array, " C"]) -> tuple[Int[Array, " C"], Float[Array, " C"], Float[Array, " C"]]:
     """(order, cdf, V_eff): the clusters as the CDF lays them out (`allocation_order`), the CDF over
-    them in that order (`selection_cdf`), and each cluster's selection probability in index order.
-    The ranks come from `_order.rank_descending` (no sort for the few dozen clusters of a pixel)."""
-    C = V.shape[0]
-    rank = rank_descending(jax.lax.stop_gradient(V))                       # (C,) position of cluster i
-    order = jnp.zeros((C,), jnp.int32).at[rank].set(jnp.arange(C, dtype=jnp.int32), unique_indices=True)
+    them in that order (`selection_cdf`), and each cluster's selection probability in index order."""
+    order, rank = _order_and_rank(V)
     cdf, V_sorted = selection_cdf(V[order])
     return order, cdf, V_sorted[rank]
 
