@@ -7,6 +7,10 @@ from __future__ import annotations
 import argparse
 import math
 
+# The most samples per pixel of a render (and of a pass): sample indices are int32, and a render's
+# last pass may run past its count by up to a pass (jaxmcv._rendering.check_render_args).
+MAX_SPP = 2**30
+
 
 def positive(kind):
     """An argparse type: a `kind` (int or float) > 0."""
@@ -20,6 +24,33 @@ def positive(kind):
         return v
 
     return parse
+
+
+def count(most: int, why: str):
+    """An argparse type: an integer 1 .. `most`, the limit named with `why` in the error."""
+    def parse(text):
+        v = positive(int)(text)
+        if v > most:
+            raise argparse.ArgumentTypeError(f"expected at most {most} ({why}), got {text!r}")
+        return v
+
+    return parse
+
+
+def spp(text: str) -> int:
+    """Samples per pixel: 1 .. `MAX_SPP`."""
+    return count(MAX_SPP, "2^30 samples per pixel: sample indices are int32")(text)
+
+
+def interval(text: str) -> float:
+    """A finite number of seconds >= 0 (0: every time)."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0 <= v < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds >= 0, got {text!r}")
+    return v
 
 
 def seconds(text: str) -> float:
@@ -84,3 +115,16 @@ def size(text: str) -> int:
     if not 1 <= v < math.inf:
         raise argparse.ArgumentTypeError(f"expected a size such as 4GB, 512MB or a number of bytes, got {text!r}")
     return int(v)
+
+
+def coordinator(text: str) -> str:
+    """A coordinator address HOST:PORT (jax.distributed's process 0), PORT 1 .. 65535; an IPv6 host
+    in brackets, [::1]:1234."""
+    host, sep, port = text.rpartition(":")
+    ok = (sep and host and not any(c.isspace() for c in host) and host.count("[") == host.count("]")
+          and port.isascii() and port.isdigit() and len(port) <= 5 and 1 <= int(port) <= 65535)
+    if not ok:
+        shown = text if len(text) <= 80 else text[:80] + f"... ({len(text)} characters)"
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT with a PORT 1 .. 65535, e.g. localhost:1234, "
+                                         f"got {shown!r}")
+    return text

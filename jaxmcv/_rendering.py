@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt32
 
 from . import _xla, distributed
+from ._argtypes import MAX_SPP
 from .errors import RenderError, UnfittedWarning, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
@@ -85,6 +86,9 @@ def check_render_args(scene: Scene, spp, tile, estimator=_UNCHECKED) -> None:
                           f"jaxmcv.MCV(), got {estimator!r}")
     if not _is_count(spp) or spp <= 0:
         raise RenderError(f"spp must be a positive integer, got {spp!r}")
+    if spp > MAX_SPP:
+        raise RenderError(f"spp {spp} is more than jaxmcv renders: at most {MAX_SPP} (2^30) samples per pixel, "
+                          "as sample indices are int32")
     if tile is not None and (not _is_count(tile) or tile <= 0):
         raise RenderError(f"tile must be a positive integer number of pixels, got {tile!r}")
     if not scene.has_lights:

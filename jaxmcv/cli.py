@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
 import warnings
 from pathlib import Path
 
 from . import interrupt
-from ._argtypes import positive, seconds, seed, size
+from ._argtypes import interval, positive, seconds, seed, size, spp
 from .errors import RenderError, SceneError
 
 
@@ -240,22 +242,65 @@ def _outputs(out: str):
     return path, path.with_suffix(".png"), path.with_suffix(".json")
 
 
-def _check_writable(out: str, checkpoint: Path | None = None) -> None:
+def _check_writable(out: str, checkpoint: Path | None = None, scene: str | None = None) -> None:
     """Fail before any rendering if the outputs (and the checkpoint) cannot be written: the folder
-    must exist and take a file, and no output path may be a folder. Removes temporary files a
-    killed run left."""
+    must exist and take a file, no output path may be a folder, and the checkpoint may be neither an
+    output nor the scene file (the render would delete it). Removes temporary files a killed run
+    left."""
     from . import io
 
-    for p in _outputs(out):
-        if p.is_dir():
-            raise SceneError("--out", f"{p} is a folder; expected a file path")
-    io.check_writable(out)
-    if checkpoint is not None:
-        if checkpoint.is_dir():
-            raise SceneError("--checkpoint", f"{checkpoint} is a folder; expected a file path")
-        io.check_writable(checkpoint)
-    for p in _outputs(out) + (Path(out).with_suffix(".cvs.png"),):
-        io.remove_stale_temps(p)
+    outputs = _outputs(out) + (Path(out).with_suffix(".cvs.png"),)
+    try:
+        for p in outputs[:3]:
+            if p.is_dir():
+                raise SceneError("--out", f"{p} is a folder; expected a file path")
+        _writable(out, "--out")
+        if checkpoint is not None:
+            for p in outputs + ((Path(scene),) if scene and Path(scene).is_file() else ()):
+                if _same_file(checkpoint, p):
+                    what = "the scene file" if p not in outputs else "one of the render's outputs"
+                    raise SceneError("--checkpoint", f"{checkpoint} is {what} ({p}), which the render would "
+                                                     f"overwrite and then delete; give another path, such as the "
+                                                     f"default {out}.partial.npz")
+            if checkpoint.is_dir():
+                raise SceneError("--checkpoint", f"{checkpoint} is a folder; expected a file path")
+            _writable(checkpoint, "--checkpoint")
+        for p in outputs:
+            io.remove_stale_temps(p)
+    except OSError as e:   # a name or path longer than the filesystem takes, ...
+        option = "--checkpoint" if checkpoint is not None and str(checkpoint) in str(e.filename or "") else "--out"
+        raise SceneError(option, f"{_short(e.filename or out)}: cannot write: {e.strerror or e}") from None
+
+
+def _writable(path, option: str) -> None:
+    """`io.check_writable`, its refusal naming `option`."""
+    from . import io
+
+    try:
+        io.check_writable(path)
+    except RenderError as e:
+        raise SceneError(option, str(e)) from None
+
+
+def _os_reason(e: Exception) -> str:
+    """What the system said, without the paths (the message names them)."""
+    return getattr(e, "strerror", None) or str(e).splitlines()[0][:200]
+
+
+def _short(path, most: int = 200) -> str:
+    """A path for a message, its middle cut out when it is long."""
+    p = str(path)
+    return p if len(p) <= most else f"{p[:most // 2]}...{p[-most // 2:]} ({len(p)} characters)"
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file (the same path once resolved, or the same inode)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:   # either does not exist
+        return False
 
 
 def _checkpoint_path(args) -> Path:
@@ -298,15 +343,22 @@ def _write_outputs(args, scene, estimator, report):
     layers = {"variance": report.variance.mean(axis=-1)}
     layers.update({f"stats.{k}": v for k, v in report.stats.items()})
     written = [exr, png]
-    with io.OutputSet(sidecar) as out:
-        io.write_exr(out.stage(exr), report.rgb, channels=layers, atomic=False)
-        io.write_png(out.stage(png), report.rgb, atomic=False)
-        if "num_clusters" in report.stats:  # MCV: the CVs per pixel (paper Fig. 5)
-            n = report.stats["num_clusters"]
-            cv_png = exr.with_suffix(".cvs.png")
-            lo, hi = io.write_colormap_png(out.stage(cv_png), n, vmin=0.0, atomic=False)
-            written.append(cv_png)
-        out.commit(_sidecar(args, scene, estimator, report))
+    try:
+        with io.OutputSet(sidecar) as out:
+            io.write_exr(out.stage(exr), report.rgb, channels=layers, atomic=False)
+            io.write_png(out.stage(png), report.rgb, atomic=False)
+            if "num_clusters" in report.stats:  # MCV: the CVs per pixel (paper Fig. 5)
+                n = report.stats["num_clusters"]
+                cv_png = exr.with_suffix(".cvs.png")
+                lo, hi = io.write_colormap_png(out.stage(cv_png), n, vmin=0.0, atomic=False)
+                written.append(cv_png)
+            out.commit(_sidecar(args, scene, estimator, report))
+    except (OSError, RuntimeError) as e:   # a full disk (OpenEXR raises RuntimeError), a folder gone, ...
+        ckpt = _checkpoint_path(args)
+        keep = (f"; its checkpoint {ckpt} is kept: free the space and re-run the same command to resume"
+                if ckpt.exists() else "")
+        raise RenderError(f"{exr}: the outputs could not be written ({_os_reason(e)}); any earlier output set "
+                          f"there is intact{keep}") from None
     print(f"wrote {', '.join(map(str, written + [sidecar]))}: {report.spp} spp in {report.seconds:.2f} s "
           f"(+ {report.compile_seconds:.1f} s compile)")
     if "num_clusters" in report.stats:
@@ -321,16 +373,21 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
     import numpy as np
 
     ckpt = _checkpoint_path(args)
-    _check_writable(args.out, ckpt)  # fail before rendering, not after
+    _check_writable(args.out, ckpt, args.scene)  # fail before rendering, not after
     from . import distributed
 
     if args.distributed:   # first: JAX's runtime must start before anything runs on a device
         if args.order == "auto":
             raise SceneError("--order", "'auto' times a pilot render on each process, which may then choose "
                                         "differently; give the order with --distributed")
-        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-    elif args.coordinator or args.num_processes is not None or args.process_id is not None:
-        raise SceneError("--coordinator", "--coordinator, --num-processes and --process-id need --distributed")
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                               timeout=args.distributed_timeout or distributed.DEFAULT_TIMEOUT, checkpoint=ckpt)
+    else:
+        given = [f"--{d.replace('_', '-')}" for d in ("coordinator", "num_processes", "process_id", "distributed_timeout")
+                 if getattr(args, d) is not None]
+        if given:
+            raise SceneError(given[0], "--coordinator, --num-processes, --process-id and --distributed-timeout need "
+                                       "--distributed")
     if not args.no_compile_cache:  # before anything is compiled (jaxmcv.compile_cache)
         from . import compile_cache
 
@@ -373,8 +430,9 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
         print(f"jaxmcv: warning: {merged} pixels had more clusters than --max-clusters {estimator.max_clusters} and "
               "merged some (their CVs are coarser; the stats.merged layer shows where)", file=sys.stderr)
     if main_process:   # a distributed render: every process has the image, process 0 writes it
-        _write_outputs(args, scene, estimator, report)
-        ckpt.unlink(missing_ok=True)  # the outputs are written: the checkpoint is done with
+        with interrupt.deferred():   # a signal now does not cut the output set short: the work is done
+            _write_outputs(args, scene, estimator, report)
+            ckpt.unlink(missing_ok=True)  # the outputs are written: the checkpoint is done with
     return 0
 
 
@@ -455,7 +513,7 @@ def _add_compare_parser(sub) -> None:
     cmp.add_argument("--baseline", metavar="LABEL", help="the label efficiency ratios are relative to (default: the first)")
     cmp.add_argument("--reference-spp", type=_cmp.parse_reference_spp, default=_cmp.DEFAULT_REFERENCE_SPP,
                      help=f"samples per pixel of the MC-tree reference, two halves (default {_cmp.DEFAULT_REFERENCE_SPP})")
-    cmp.add_argument("--pass-spp", type=positive(int), default=_cmp.DEFAULT_PASS_SPP,
+    cmp.add_argument("--pass-spp", type=spp, default=_cmp.DEFAULT_PASS_SPP,
                      help=f"samples per pixel of one pass (default {_cmp.DEFAULT_PASS_SPP})")
     cmp.add_argument("--seed", type=seed, default=0, help="the renders' keys derive from jax.random.key(SEED)")
     cmp.add_argument("--out", default=_cmp.DEFAULT_OUT, metavar="DIR",
@@ -502,12 +560,19 @@ def _add_estimator_args(p):
                         "not fit is refused with its estimate (default: half the machine's memory)")
     p.add_argument("--distributed", action="store_true",
                    help="one of several processes of one render (jax.distributed; process 0 writes the outputs)")
-    p.add_argument("--coordinator", metavar="HOST:PORT", default=None,
-                   help="--distributed: process 0's address (default: JAX_COORDINATOR_ADDRESS or the cluster's)")
+    from ._argtypes import coordinator
+
+    p.add_argument("--coordinator", type=coordinator, metavar="HOST:PORT", default=None,
+                   help="--distributed: process 0's address, PORT 1 .. 65535 (default: JAX_COORDINATOR_ADDRESS or "
+                        "the cluster's)")
     p.add_argument("--num-processes", type=positive(int), default=None, metavar="N",
                    help="--distributed: how many processes (default: JAX_NUM_PROCESSES or the cluster's)")
     p.add_argument("--process-id", type=int, default=None, metavar="I",
                    help="--distributed: this process's index 0 .. N-1 (default: JAX_PROCESS_ID or the cluster's)")
+    p.add_argument("--distributed-timeout", type=seconds, default=None, metavar="SECONDS",
+                   help="--distributed: how long a process waits for the others, to join at the start, at each "
+                        "exchange and at the end (default 300, at most 86400); past it, or when another process "
+                        "dies, it stops with one line naming that process and the checkpoint to resume from")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -541,12 +606,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(rend)
     _add_estimator_args(rend)
     budget = rend.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--spp", type=positive(int), help="samples per pixel")
+    budget.add_argument("--spp", type=spp, help="samples per pixel")
     budget.add_argument("--time", type=seconds, metavar="SECONDS",
                         help="render for this long (equal time; compilation excluded), every sample in the fits")
-    rend.add_argument("--pass-spp", type=positive(int), default=32,
+    rend.add_argument("--pass-spp", type=spp, default=32,
                       help="samples per pixel of one pass (default 32); the fits see every sample whatever the passes")
-    rend.add_argument("--checkpoint-every", type=float, default=10.0, metavar="SECONDS",
+    rend.add_argument("--checkpoint-every", type=interval, default=10.0, metavar="SECONDS",
                       help="write the resumable state at most this often (default 10; 0: after every pass)")
     _add_compile_cache_args(rend)
     rend.set_defaults(run=_cmd_render)
@@ -554,7 +619,7 @@ def build_parser() -> argparse.ArgumentParser:
     ref = sub.add_parser("reference", help="a high-spp reference in chunks, resumable after an interruption")
     _add_scene_args(ref)
     _add_estimator_args(ref)
-    ref.add_argument("--spp", type=positive(int), required=True)
+    ref.add_argument("--spp", type=spp, required=True)
     _add_compile_cache_args(ref)
     ref.set_defaults(run=_cmd_reference)
 
@@ -564,11 +629,11 @@ def build_parser() -> argparse.ArgumentParser:
                                       "a relMSE/efficiency table, images and results.json")
     dem.add_argument("--out", default="jaxmcv-demo", metavar="DIR",
                      help="output folder (default jaxmcv-demo); the reference is cached in DIR/cache")
-    dem.add_argument("--seconds", type=positive(float), default=_demo.DEFAULT_SECONDS,
+    dem.add_argument("--seconds", type=seconds, default=_demo.DEFAULT_SECONDS,
                      help=f"render time per estimator, compilation excluded (default {_demo.DEFAULT_SECONDS:g})")
     dem.add_argument("--resolution", type=parse_resolution, default=_demo.DEFAULT_RESOLUTION,
                      help="WxH (default {}x{})".format(*_demo.DEFAULT_RESOLUTION))
-    dem.add_argument("--reference-spp", type=positive(int), default=_demo.DEFAULT_REFERENCE_SPP,
+    dem.add_argument("--reference-spp", type=spp, default=_demo.DEFAULT_REFERENCE_SPP,
                      help=f"samples per pixel of the MC-tree reference (default {_demo.DEFAULT_REFERENCE_SPP})")
     dem.add_argument("--no-compile-cache", action="store_true",
                      help="do not keep compiled programs in DIR/cache/xla (JAX's persistent compilation cache)")
@@ -590,50 +655,83 @@ def _one_line_warnings(show):
 
 
 def main(argv: list[str] | None = None) -> int:
-    with interrupt.handled():   # first: Ctrl-C from here on is one line (jaxmcv.interrupt)
-        args, previous = None, warnings.showwarning
-        try:
-            argv = sys.argv[1:] if argv is None else list(argv)
-            args = build_parser().parse_args(argv)
-            if getattr(args, "estimator", None) is not None:
-                check_estimator_options(args, argv)
-            warnings.showwarning = _one_line_warnings(previous)
-            return args.run(args)
-        except (SceneError, RenderError, ValueError) as e:
-            print(f"jaxmcv: error: {e}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            print(_interrupted(args), file=sys.stderr)
-            return 130
-        except Exception:
-            if interrupt.requested():   # e.g. an extension module's import failing on the interrupt
-                print(_interrupted(args), file=sys.stderr)
-                return 130
-            raise
-        finally:
-            warnings.showwarning = previous
+    """Run one command; its exit code (2: bad input, 128 + N: stopped by signal N)."""
+    code = None
+    try:
+        with interrupt.handled():   # first: a signal from here on is one line (jaxmcv.interrupt)
+            code = _main(argv)
+    except KeyboardInterrupt:   # a signal in the instant the handling ends, after the command's own
+        pass
+    return code if code is not None else interrupt.exit_code()
+
+
+def _main(argv: list[str] | None) -> int:
+    args, previous = None, warnings.showwarning
+    try:
+        argv = sys.argv[1:] if argv is None else list(argv)
+        args = build_parser().parse_args(argv)
+        if getattr(args, "estimator", None) is not None:
+            check_estimator_options(args, argv)
+        warnings.showwarning = _one_line_warnings(previous)
+        return args.run(args)
+    except (SceneError, RenderError, ValueError) as e:
+        if interrupt.requested():   # an error raised by the interrupt itself (an import cut short)
+            return _stopped(args)
+        print(f"jaxmcv: error: {_bounded(str(e))}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return _stopped(args)
+    except Exception:
+        if interrupt.requested():   # e.g. an extension module's import failing on the interrupt
+            return _stopped(args)
+        raise
+    finally:
+        warnings.showwarning = previous
+
+
+# The longest error message printed (characters): a message quoting its input is cut here.
+MESSAGE_LIMIT = 2000
+
+
+def _bounded(message: str) -> str:
+    if len(message) <= MESSAGE_LIMIT:
+        return message
+    return message[:MESSAGE_LIMIT] + f"... ({len(message)} characters in all)"
+
+
+def _stopped(args) -> int:
+    print(_interrupted(args), file=sys.stderr)
+    return interrupt.exit_code()
 
 
 def _interrupted(args) -> str:
-    """The line Ctrl-C prints: whether re-running resumes, if this command keeps a checkpoint."""
+    """The line a signal prints: whether re-running resumes, if this command keeps a checkpoint."""
+    what = "terminated (SIGTERM)" if interrupt.signal_number() == signal.SIGTERM else "interrupted"
     ckpt = _checkpoint_path(args) if args is not None and args.command in ("render", "reference") else None
     if ckpt is not None and ckpt.exists():
-        return f"jaxmcv: interrupted; re-run the same command to resume from its checkpoint {ckpt}"
-    return "jaxmcv: interrupted"
+        return f"jaxmcv: {what}; re-run the same command to resume from its checkpoint {ckpt}"
+    return f"jaxmcv: {what}"
 
 
 def run() -> None:
-    """The console script (and ``python -m jaxmcv``): `main`, then exit with its code. After a
-    Ctrl-C (130) the process ends without the interpreter's teardown: the interrupt can land in an
-    extension's import or an XLA compile whose native threads then crash the finalisation (exit -11
-    after the one line, seen at 3 s into a render); the line is printed and the checkpoint saved by
-    then, so nothing is lost."""
+    """The console script (and ``python -m jaxmcv``): `main`, then exit with its code.
+
+    The process ends without the interpreter's finalisation (its exit hooks run first, JAX's
+    among them): a signal can land in an extension's import or an XLA compile whose native threads
+    then crash the finalisation (exit -11 after the one line, seen at 3 s into a render), and the
+    finalisation gives SIGINT back its default action, so a Ctrl-C just after the outputs were
+    written killed the process (-2) or printed a traceback from an exit hook. Until the end a
+    signal exits at once with the command's code (`interrupt.after_command`): by then the line is
+    printed, the checkpoint saved or the outputs written, so nothing is lost."""
+    import atexit
+
     code = main()
-    if code == 130:
+    interrupt.after_command(code)
+    atexit._run_exitfuncs()
+    with contextlib.suppress(Exception):
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(130)
-    sys.exit(code)
+    os._exit(code)
 
 
 if __name__ == "__main__":

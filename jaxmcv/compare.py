@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._argtypes import MAX_SPP
 from .errors import RenderError
 
 DEFAULT_BUDGETS = (0.5, 1.0, 2.0, 4.0, 8.0)
@@ -239,8 +240,8 @@ def parse_reference_spp(text: str) -> int:
         v = int(text)
     except ValueError:
         v = 0
-    if v < 2 or v % 2:
-        raise argparse.ArgumentTypeError(f"expected an even integer >= 2 (two halves of spp / 2), got {text!r}")
+    if v < 2 or v % 2 or v > MAX_SPP:
+        raise argparse.ArgumentTypeError(f"expected an even integer 2 .. 2^30 (two halves of spp / 2), got {text!r}")
     return v
 
 

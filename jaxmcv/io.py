@@ -11,6 +11,7 @@ allows (0666 & ~umask), as `open` would give them.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -47,7 +48,10 @@ def temp_path(path, suffix: str = "") -> str:
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}{TMP_TAG}", suffix=suffix or path.suffix, dir=folder)
     except OSError as e:
-        raise RenderError(f"{path}: cannot write in {folder}: {e.strerror}") from None
+        long = e.errno == errno.ENAMETOOLONG and len(path.name.encode()) < 256
+        raise RenderError(f"{path}: cannot write in {folder}: {e.strerror}"
+                          + (f" (each file is written through a temporary beside it, .{path.name}{TMP_TAG}XXXXXXXX"
+                             f"{suffix or path.suffix}, which is longer: shorten the name)" if long else "")) from None
     os.fchmod(fd, 0o666 & ~_umask())
     os.close(fd)
     return tmp

@@ -12,15 +12,18 @@ last pass past the count are masked out.
 Checkpoints: with ``checkpoint=PATH``, the state, the samples done and the rendering time are
 written atomically to PATH (an .npz) after a pass, at most every ``checkpoint_every`` seconds; a
 run with the same ``config`` resumes from it and gives the bit-identical result of an
-uninterrupted run (with ``spp``; a time budget resumes with the time already spent). A checkpoint
-of another configuration, or one that cannot be read, is refused with its path. The caller
-deletes it once the outputs are written.
+uninterrupted run (with ``spp``; a time budget resumes with the time already spent). What makes
+it the same render is `jaxmcv._fingerprint`'s: the scene by its content, the estimator with its
+arrays, the key, the budget, the pass size and ``config``. A checkpoint of another render is
+refused naming what differs; one that cannot be read, or whose counts or state no render of this
+configuration writes, is refused with its path. A checkpoint the disk will not take is a notice,
+and the render goes on. A signal during a pass lets it end, and the checkpoint is saved before the
+render stops (`jaxmcv.interrupt`). The caller deletes the checkpoint once the outputs are written.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -32,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _exported, _xla, distributed, interrupt, io
+from . import _exported, _fingerprint, _xla, distributed, interrupt, io
 from .errors import RenderError
 from .estimators._prepass import sampled_max_clusters
 from .model import for_jit as _for_jit
@@ -271,10 +274,6 @@ def _progress(total, unit, enabled):
     return tqdm(total=total, unit=unit, disable=not enabled, leave=False, dynamic_ncols=True)
 
 
-def fingerprint(config: dict) -> str:
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def save_checkpoint(path: Path, state, meta: dict) -> None:
     """The state's leaves and `meta` (JSON) in one .npz, written atomically."""
     leaves = {f"leaf{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(state))}
@@ -283,25 +282,77 @@ def save_checkpoint(path: Path, state, meta: dict) -> None:
             np.savez(f, meta=np.asarray(json.dumps(meta)), **leaves)
 
 
-def load_checkpoint(path: Path, like, fp: str) -> tuple[object, dict]:
-    """(state, meta) from `path`, checked against the expected state structure `like` and the
-    configuration's fingerprint `fp`; a RenderError naming the file otherwise."""
-    what = f"{path}: "
+def _try_checkpoint(path: Path, state, meta: dict, log) -> bool:
+    """`save_checkpoint`, or, where the disk refuses it (full, read-only, gone), a notice through
+    `log` (None: none) and False: the render goes on, as its outputs may be on another disk."""
+    try:
+        save_checkpoint(path, state, meta)
+        return True
+    except OSError as e:
+        if log is not None:
+            log(f"jaxmcv: warning: {path}: the checkpoint could not be written ({e.strerror or e}); the render "
+                "goes on, trying again at each checkpoint (a kill loses the passes since the last one written)")
+        return False
+
+
+def _refuse(path, why: str):
+    return RenderError(f"{path}: {why}: delete it, or use another --out (or --checkpoint), to start over")
+
+
+def _checked_meta(path: Path, meta, digests: dict, like_leaves: int, spp: int | None, pass_spp: int) -> tuple[int, float]:
+    """(samples, seconds) of a checkpoint's `meta`, once it is known to be this render's and its
+    counts are ones a render of this configuration writes; a RenderError naming the file otherwise."""
+    if not isinstance(meta, dict):
+        raise _refuse(path, f"the checkpoint's metadata is not a JSON object (got {type(meta).__name__}); it is "
+                            "not one jaxmcv wrote")
+    if meta.get("fingerprint") != _fingerprint.combined(digests):
+        what = _fingerprint.differing(digests, meta.get("parts"))
+        raise _refuse(path, "this checkpoint belongs to another render ("
+                      + (", ".join(what) + " differ" if what else "scene, resolution, estimator, seed, sample count, "
+                         "pass size or devices differ") + ")")
+    samples, seconds = meta.get("samples"), meta.get("seconds")
+    most = spp if spp is not None else np.iinfo(np.int32).max
+    if not (isinstance(samples, int) and not isinstance(samples, bool) and 0 < samples < most
+            and samples % pass_spp == 0):
+        raise _refuse(path, f"the checkpoint's sample count {samples!r} is not one this render writes (a multiple "
+                            f"of the pass size {pass_spp} below {most}); it was edited or is corrupt")
+    if not (isinstance(seconds, (int, float)) and not isinstance(seconds, bool) and 0 <= seconds < math.inf):
+        raise _refuse(path, f"the checkpoint's rendering time {seconds!r} is not a finite number of seconds >= 0; "
+                            "it was edited or is corrupt")
+    if meta.get("leaves", like_leaves) != like_leaves:
+        raise _refuse(path, f"the checkpoint holds {meta.get('leaves')!r} arrays where this render's state has "
+                            f"{like_leaves}")
+    return samples, float(seconds)
+
+
+def load_checkpoint(path: Path, like, digests: dict, spp: int | None, pass_spp: int) -> tuple[object, int, float]:
+    """(state, samples, seconds) from `path`, checked against this render's part digests
+    (`jaxmcv._fingerprint`), the counts a render of it writes, and the expected state structure
+    `like`; a RenderError naming the file and what is wrong otherwise."""
+    like_leaves = jax.tree_util.tree_leaves(like)
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
-            leaves = [z[f"leaf{i}"] for i in range(len(jax.tree_util.tree_leaves(like)))]
+            samples, seconds = _checked_meta(path, meta, digests, len(like_leaves), spp, pass_spp)
+            names = set(z.files) - {"meta"}
+            if names != {f"leaf{i}" for i in range(len(like_leaves))}:
+                raise _refuse(path, f"the checkpoint holds {len(names)} arrays where this render's state has "
+                                    f"{len(like_leaves)}")
+            leaves = [z[f"leaf{i}"] for i in range(len(like_leaves))]
+    except RenderError:
+        raise
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise RenderError(what + f"the checkpoint cannot be read ({type(e).__name__}: {e}); it is truncated or "
+        raise RenderError(f"{path}: the checkpoint cannot be read ({type(e).__name__}: {e}); it is truncated or "
                           "corrupt: delete it to start the render over") from None
-    if meta.get("fingerprint") != fp:
-        raise RenderError(what + "this checkpoint belongs to another render (scene, resolution, estimator, seed, "
-                          "sample count, pass size or devices differ): delete it, or use another --out, to start over")
-    for a, b in zip(leaves, jax.tree_util.tree_leaves(like)):
+    for a, b in zip(leaves, like_leaves):
         if a.shape != tuple(b.shape) or a.dtype != b.dtype:
-            raise RenderError(what + f"the checkpoint's arrays do not match this render ({a.shape} {a.dtype} against "
-                              f"{tuple(b.shape)} {b.dtype}): delete it to start over")
-    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [jnp.asarray(a) for a in leaves]), meta
+            raise _refuse(path, f"the checkpoint's arrays do not match this render ({a.shape} {a.dtype} against "
+                                f"{tuple(b.shape)} {b.dtype})")
+        if np.issubdtype(a.dtype, np.inexact) and not np.isfinite(a).all():
+            raise _refuse(path, "the checkpoint's state holds NaN or infinite values, which no render writes; it was "
+                                "edited or is corrupt")
+    state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [jnp.asarray(a) for a in leaves])
+    return state, samples, seconds
 
 
 def _key_words(key) -> list:
@@ -335,6 +386,9 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         raise RenderError("give exactly one of spp (samples per pixel) and seconds (a time budget)")
     if seconds is not None and not (isinstance(seconds, (int, float)) and 0 < seconds < math.inf):
         raise RenderError(f"the time budget must be a positive, finite number of seconds, got {seconds!r}")
+    if not (isinstance(checkpoint_every, (int, float)) and 0 <= checkpoint_every < math.inf):
+        raise RenderError(f"checkpoint_every must be a finite number of seconds >= 0 (0: after every pass), "
+                          f"got {checkpoint_every!r}")
     check_key(key)
     if spp is not None:
         check_render_args(scene, spp, None, estimator)
@@ -360,8 +414,13 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
             f"working set {_gb(prog.work_bytes)}; this machine has {_gb(machine_memory())})")
     seed = stream_seed(key)
     ckpt = None if checkpoint is None else Path(checkpoint)
-    fp = fingerprint({**(config or {}), "estimator": repr(estimator), "key": _key_words(key),
-                      "spp": spp, "seconds": seconds, "pass_spp": pass_spp, "x64": jax.config.jax_enable_x64})
+    digests = None
+    if ckpt is not None:   # what identifies this render (jaxmcv._fingerprint): the scene by its content
+        digests = {**_fingerprint.part_digests({**(config or {}), "key": _key_words(key), "spp": spp,
+                                                "seconds": seconds, "pass_spp": pass_spp,
+                                                "x64": jax.config.jax_enable_x64}),
+                   "estimator": _fingerprint.tree_digest(estimator),
+                   "scene_content": _fingerprint.scene_digest(scene)}
     done, elapsed = 0, 0.0
     if ckpt is not None:
         io.remove_stale_temps(ckpt)  # what a writer killed mid-checkpoint left
@@ -369,16 +428,15 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
         if not ckpt.exists():
             raise RenderError(f"{ckpt}: process 0 resumes from this checkpoint, which this process cannot see; "
                               "a distributed render needs its --out (and --checkpoint) on a shared filesystem")
-        state, meta = load_checkpoint(ckpt, prog.shape, fp)
+        state, done, elapsed = load_checkpoint(ckpt, prog.shape, digests, spp, pass_spp)
         state = prog.place(state)
-        done, elapsed = int(meta["samples"]), float(meta["seconds"])
     else:
         t = time.perf_counter()
         state = prog.init()
         jax.block_until_ready(state)
         elapsed = time.perf_counter() - t
     total = spp if spp is not None else np.iinfo(np.int32).max
-    bar, last_write, dt = None, time.perf_counter(), 0.0
+    bar, last_write, dt, saved = None, time.perf_counter(), 0.0, True
 
     def more():   # process 0's clock decides for every process (jaxmcv.distributed)
         if spp is not None:
@@ -388,8 +446,9 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     try:
         while more():
             t = time.perf_counter()
-            state = prog.step(state, seed, done, total)
-            jax.block_until_ready(state)
+            with interrupt.deferred():   # a signal ends the pass, then the checkpoint is saved
+                state = prog.step(state, seed, done, total)
+                jax.block_until_ready(state)
             dt = time.perf_counter() - t
             elapsed += dt
             done = min(done + pass_spp, total)
@@ -405,12 +464,16 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
             else:
                 bar.update(1)
             bar.set_postfix(spp=done)
-            stop = interrupt.requested()   # Ctrl-C that Python dropped (jaxmcv.interrupt)
+            stop = interrupt.requested()   # a signal during the pass, or one Python dropped (jaxmcv.interrupt)
             if ckpt is not None and more() and distributed.agree(stop or time.perf_counter() - last_write
                                                                  >= checkpoint_every):
                 host = distributed.gather(state)   # every process takes part; process 0 writes
                 if distributed.is_main():
-                    save_checkpoint(ckpt, host, {"fingerprint": fp, "samples": done, "seconds": elapsed})
+                    with interrupt.deferred():   # a signal does not cut the checkpoint short
+                        saved = _try_checkpoint(ckpt, host, {"fingerprint": _fingerprint.combined(digests),
+                                                             "parts": digests, "samples": done, "seconds": elapsed,
+                                                             "leaves": len(jax.tree_util.tree_leaves(host))},
+                                                log if saved else None)   # one notice per failing spell
                 last_write = time.perf_counter()
             if distributed.multiprocess():   # all stop together, or none: a lone exit would strand the rest
                 if distributed.agree(stop):

@@ -60,7 +60,8 @@ def test_non_finite_camera_is_its_own_error_not_coincide(tmp_path):
     f = tmp_path / "cam.pbrt"
     f.write_text('LookAt nan 0 5  0 0 0  0 1 0\nCamera "perspective"\nWorldBegin\n'
                  'Shape "trianglemesh" "point3 P" [0 0 0 1 0 0 0 1 0]\n')
-    with pytest.raises(SceneError, match=r"LookAt: eye \[nan, 0.0, 5.0\] is not finite; expected finite") as e:
+    # every directive's numbers are checked where they are read (the loader's `numbers`)
+    with pytest.raises(SceneError, match=r"LookAt: nan is not a finite number; expected 9 finite numbers") as e:
         jaxmcv.load_scene(f)
     assert e.value.where == f"{f}:1"
     with pytest.raises(SceneError, match=r"camera: target=\(0, inf, 0\); expected finite numbers"):

@@ -10,7 +10,7 @@ import jaxmcv
 ROOT = pathlib.Path(jaxmcv.__file__).parent
 LAYERS = [
     {"errors", "_argtypes", "_xla", "__init__"},
-    {"colour", "distributed", "interrupt", "io", "metrics", "model", "sampling", "_exported"},
+    {"colour", "distributed", "interrupt", "io", "metrics", "model", "sampling", "_exported", "_fingerprint"},
     {"bsdf", "geometry", "lights"},
     {"scene", "integrand"},
     {"estimators"},

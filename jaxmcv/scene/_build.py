@@ -22,7 +22,8 @@ from ..geometry import build_bvh
 from ..lights._infinite import DISTANT, POINT, SPOT, ExtraLights, build_environment
 from ..lights._simple import power_table
 from ..lights._tree_build import build_light_tree
-from ._raw import ALPHA_ON_LIGHT, RawCamera, RawScene, emits, look_at, look_at_rh
+from ._raw import (ALPHA_ON_LIGHT, CAMERA_MAX, COORD_MAX, COORD_RULE, F32_MAX, F32_TINY, MAX_PIXELS, RawCamera,
+                   RawScene, emits, far_vertex_message, look_at, look_at_rh, shape_range_message)
 
 _DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
 
@@ -45,6 +46,8 @@ def _mesh_arrays(raw: RawScene):
             i = int(np.flatnonzero(bad)[0])
             raise SceneError(where, f"vertex {i} is {P[i].tolist()}; expected finite coordinates "
                                     f"({int(bad.sum())} non-finite vertices in all)")
+        if (far := far_vertex_message(P, P, "")) is not None:
+            raise SceneError(where, far)
         if F.min() < 0 or F.max() >= len(P):
             i = int(np.flatnonzero((F < 0).any(1) | (F >= len(P)).any(1))[0])
             raise SceneError(where, f"triangle {i} has indices {F[i].tolist()}; expected 0 <= index < {len(P)}")
@@ -55,8 +58,9 @@ def _mesh_arrays(raw: RawScene):
         ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         if mesh.normals is not None:
             N = np.asarray(mesh.normals, dtype=np.float64)
-            if N.shape != P.shape or not np.isfinite(N).all():
-                raise SceneError(where, f"normals must be finite with shape {P.shape}, got {N.shape}")
+            if N.shape != P.shape or not (np.abs(N) <= F32_MAX).all():
+                raise SceneError(where, f"normals must be finite (within float32 range) with shape {P.shape}, "
+                                        f"got {N.shape}")
             n = N[F]
         else:
             n = np.repeat(ng[:, None, :], 3, axis=1)
@@ -65,6 +69,10 @@ def _mesh_arrays(raw: RawScene):
             UV = np.asarray(mesh.uvs, dtype=np.float64)
             if UV.shape != (len(P), 2) or not np.isfinite(UV).all():
                 raise SceneError(where, f"uvs must be finite with shape ({len(P)}, 2), got {UV.shape}")
+            if not (np.abs(UV) <= F32_MAX).all():
+                i = int(np.argmax(~(np.abs(UV) <= F32_MAX).all(axis=1)))
+                raise SceneError(where, f"uv {i} is {UV[i].tolist()} (the texture's uscale/vscale included); expected "
+                                        "values within float32 range (3.4e38)")
             uvs.append(UV[F])
         else:
             uvs.append(np.broadcast_to(_DEFAULT_UV, (len(F), 3, 2)))
@@ -100,7 +108,7 @@ def _mesh_alpha(raw: RawScene, uv: np.ndarray):
         if mesh.alpha_uvs is not None:
             UV = np.asarray(mesh.alpha_uvs, dtype=np.float64)
             n = len(mesh.positions)
-            if UV.shape != (n, 2) or not np.isfinite(UV).all():
+            if UV.shape != (n, 2) or not (np.abs(UV) <= F32_MAX).all():
                 raise SceneError(where, f"alpha uvs must be finite with shape ({n}, 2), got {UV.shape}")
             own.append(UV[F])
         else:
@@ -214,6 +222,15 @@ def _extra_lights(raw: RawScene, has_area: bool):
         vals = np.asarray(x.L if x.kind != "infinite" else x.image, float)
         if not (np.all(np.isfinite(vals)) and np.all(vals >= 0)):
             raise SceneError(x.source or raw.source, f"{x.kind} light: radiance must be finite and non-negative")
+        if vals.max(initial=0.0) > 0:  # as the area lights': the variance squares the samples
+            _check_radiance_range(vals.reshape(-1), x.source or raw.source, fd)
+        if x.kind in ("point", "spot") and not np.all(np.abs(np.asarray(x.p, float)) <= COORD_MAX):
+            raise SceneError(x.source or raw.source, f"{x.kind} light: position {np.asarray(x.p, float).tolist()}; "
+                                                     + COORD_RULE)
+        w = np.asarray(x.w, float)
+        if x.kind in ("distant", "spot") and not (np.all(np.isfinite(w)) and np.linalg.norm(w) > 0):
+            raise SceneError(x.source or raw.source, f"{x.kind} light: direction {w.tolist()}; expected a finite, "
+                                                     "non-zero direction")
     env = None
     if envs:
         e = envs[0]
@@ -244,6 +261,8 @@ def _shapes(raw: RawScene):
         c = np.asarray(s.center, dtype=np.float64)
         if not (np.isfinite(c).all() and math.isfinite(s.radius) and s.radius > 0):
             raise SceneError(where, f"sphere needs a finite centre and radius > 0, got {c.tolist()}, {s.radius}")
+        if (bad := shape_range_message(c, s.radius)) is not None:
+            raise SceneError(where, f"sphere: {bad}")
         kind.append(m.SPHERE), center.append(c), radius.append(s.radius)
         normal.append([-1.0 if s.flip_normal else 1.0, 0.0, 0.0])
         material.append(s.material), two.append(s.two_sided)
@@ -254,6 +273,8 @@ def _shapes(raw: RawScene):
         if not (np.isfinite(c).all() and np.isfinite(n).all() and np.linalg.norm(n) > 0
                 and math.isfinite(d.radius) and d.radius > 0):
             raise SceneError(where, "disk needs finite centre, non-zero normal and radius > 0")
+        if (bad := shape_range_message(c, d.radius)) is not None:
+            raise SceneError(where, f"disk: {bad}")
         kind.append(m.DISK), center.append(c), normal.append(_unit(n)), radius.append(d.radius)
         material.append(d.material), two.append(d.two_sided)
         L.append(np.zeros(3) if d.emission is None else _check_emission(d.emission, where))
@@ -276,7 +297,7 @@ def _shapes(raw: RawScene):
             center, normal, radius, kind, center - ext, center + ext)
 
 
-def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
+def _lights(tri, L_tri, two_tri, shape_data, where="") -> tuple[m.Lights, np.ndarray]:
     """The light table (docs/design.md §1) and light_of (P,): primitive id -> light index or -1."""
     _, L_s, two_s, center, normal, radius, kind, lo_s, hi_s = shape_data
     T, A = len(tri), len(kind)
@@ -298,6 +319,10 @@ def _lights(tri, L_tri, two_tri, shape_data) -> tuple[m.Lights, np.ndarray]:
     L = np.concatenate([L_tri[emit_t], L_s[emit_s]])
     two = np.concatenate([two_tri[emit_t], two_s[emit_s]])
     power = np.pi * L.mean(axis=1) * area * np.where(two, 2.0, 1.0)
+    _check_radiance_range(L, where, jnp.result_type(float))  # before the power, which it bounds
+    if N and not float(power.sum()) <= F32_MAX:  # the device's light table, tree and pmf are float32
+        raise SceneError(str(where), f"the area lights' total power (π L area) is {float(power.sum()):.3g}, beyond "
+                                     "float32's range (3.4e38); expected less: rescale the emission or the geometry")
     axis = np.concatenate([_unit(cross), np.where((ks == m.DISK)[:, None], normal[emit_s], [0.0, 0.0, 1.0])])
     # Normal cones (Conty Estevez & Kulla 2018): flat emitters theta_o = 0 (pi when two-sided),
     # spheres emit in every direction (theta_o = pi); every diffuse emitter has theta_e = pi/2.
@@ -358,16 +383,26 @@ def resolve_camera(raw_camera: RawCamera | None, *, camera=None, resolution=None
     if resolution is not None:
         try:
             W, H = (int(v) for v in resolution)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise SceneError(where, f"resolution must be (W, H), got {resolution!r}")
-        if W < 1 or H < 1 or W * H > 2**28:
+        if W < 1 or H < 1 or W * H > MAX_PIXELS:
             raise SceneError(where, f"resolution must be positive and at most 2^28 pixels, got {W}x{H}")
         cam = RawCamera(cam.camera_to_world, cam.fov, (W, H), cam.source)
+    try:
+        W, H = (int(v) for v in cam.resolution)
+    except (TypeError, ValueError, OverflowError):
+        raise SceneError(cam.source or where, f"camera resolution must be (W, H), got {cam.resolution!r}") from None
+    if W < 1 or H < 1 or W * H > MAX_PIXELS:
+        raise SceneError(cam.source or where, f"camera resolution {W}x{H}; expected positive sizes and at most "
+                                              f"2^28 ({MAX_PIXELS}) pixels")
     if not 0 < cam.fov < 180:
         raise SceneError(cam.source or where, f"fov must be in (0, 180) degrees, got {cam.fov}")
     M = np.asarray(cam.camera_to_world, dtype=np.float64)
     if M.shape != (4, 4) or not np.isfinite(M).all() or abs(np.linalg.det(M[:3, :3])) < 1e-12:
         raise SceneError(cam.source or where, "camera transform must be a finite, invertible 4x4 matrix")
+    if not np.all(np.abs(M[:3, 3]) <= CAMERA_MAX):
+        raise SceneError(cam.source or where, f"the camera stands at {M[:3, 3].tolist()}; expected a position within "
+                                              "±1e11 (the renderer's float32 ray tests overflow beyond that)")
     return cam
 
 
@@ -383,19 +418,20 @@ def radiance_range(dtype) -> tuple[float, float]:
     return float(np.sqrt(f.tiny) * 1e4), float(np.sqrt(f.max) / 1e4)
 
 
-def _check_radiance_range(L: np.ndarray, where) -> None:
-    """SceneError when the brightest emitter lies outside `radiance_range` of L's dtype."""
+def _check_radiance_range(L: np.ndarray, where, dtype=None) -> None:
+    """SceneError when the brightest emitter lies outside `radiance_range` of ``dtype`` (default L's)."""
     if L.size == 0:
         return
-    lo, hi = radiance_range(L.dtype)
+    dtype = np.dtype(L.dtype if dtype is None else dtype)
+    lo, hi = radiance_range(dtype)
     top = float(np.max(L))
     if lo <= top <= hi:
         return
-    name = np.dtype(L.dtype).name
+    name = dtype.name
     side = f"above {hi:.2g}, the brightest" if top > hi else f"below {lo:.2g}, the dimmest"
     raise SceneError(str(where), f"the brightest emitter's radiance {top:.3g} is {side} a {name} render supports "
-                     f"(its variance squares the samples; {name} spans {np.finfo(L.dtype).tiny:.2g} to "
-                     f"{np.finfo(L.dtype).max:.2g}): rescale the emission (built-in scenes: emission_scale=)"
+                     f"(its variance squares the samples; {name} spans {np.finfo(dtype).tiny:.2g} to "
+                     f"{np.finfo(dtype).max:.2g}): rescale the emission (built-in scenes: emission_scale=)"
                      + (" or enable float64 (JAX_ENABLE_X64=1)" if name == "float32" else ""))
 
 
@@ -411,10 +447,21 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     tri, ns, uv, mat, L_tri, two_tri = _mesh_arrays(raw)
     a_val, a_tex, a_uv = _mesh_alpha(raw, uv)
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    keep = area2 > 0
+    # The device's normal is cross(e1, e2) over its float32 length: a triangle whose squared length
+    # flushes to 0 in float32 (too small, or collapsed by float32 rounding) is never hit and shades
+    # black, so it is zero-area too.
+    t32 = tri.astype(np.float32)
+    with np.errstate(under="ignore", over="ignore", invalid="ignore"):
+        c32 = np.cross(t32[:, 1] - t32[:, 0], t32[:, 2] - t32[:, 0])
+        n2_32 = np.einsum("ij,ij->i", c32, c32)
+    keep = (area2 > 0) & (n2_32 >= F32_TINY)
     dropped_emitters = int((~keep & (L_tri > 0).any(axis=1)).sum())
     if not keep.all():
-        of_them = f" ({dropped_emitters} of them emitters)" if dropped_emitters else ""
+        parts = [f"{dropped_emitters} of them emitters"] if dropped_emitters else []
+        if (only32 := int((~keep & (area2 > 0)).sum())):
+            parts.append(f"{only32} of them zero-area only in float32, the renderer's precision: too small or "
+                         "too thin for their distance from the origin")
+        of_them = f" ({'; '.join(parts)})" if parts else ""
         warnings.append(f"{raw.source}: dropped {int((~keep).sum())} zero-area triangles{of_them}")
         tri, ns, uv, mat, L_tri, two_tri = (a[keep] for a in (tri, ns, uv, mat, L_tri, two_tri))
         a_val, a_tex = a_val[keep], a_tex[keep]
@@ -425,8 +472,7 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     ns = np.where((np.linalg.norm(ns, axis=-1, keepdims=True) > 0), ns, ng)
     shape_data = _shapes(raw)
     shapes, lo_s, hi_s = shape_data[0], shape_data[7], shape_data[8]
-    lights, light_of = _lights(tri, L_tri, two_tri, shape_data)
-    _check_radiance_range(np.asarray(lights.L), raw.source)
+    lights, light_of = _lights(tri, L_tri, two_tri, shape_data, raw.source)
     extra = _extra_lights(raw, lights.area.shape[0] > 0)
     if lights.area.shape[0] == 0 and extra is None:
         n = dropped_emitters

@@ -30,8 +30,15 @@ def load_raw(spec, **options):
     """
     if _is_path(spec):
         path = Path(spec)
-        if not path.is_file():
-            raise SceneError(str(path), "no such file" if not path.exists() else "not a regular file")
+        try:
+            why = None if path.is_file() else "no such file" if not path.exists() else \
+                "not a regular file (a folder, FIFO or device); expected a scene file"
+        except (OSError, ValueError) as e:  # a name longer than the filesystem takes, a NUL byte
+            why = f"cannot be read ({getattr(e, 'strerror', None) or e})"
+        if why is not None:
+            from ._raw import clip
+
+            raise SceneError(clip(str(path), 200), why)
         suffix = path.suffix.lower()
         if suffix == ".pbrt":
             from ._pbrt import load_pbrt

@@ -36,16 +36,19 @@ directives, keeps the graphics state and the options block, and assembles the `R
 
 from __future__ import annotations
 
+import math
+import re
+import zlib
 from pathlib import Path
 
 import numpy as np
 
 from jaxmcv.errors import SceneError
-from jaxmcv.scene._pbrt_files import read_bytes
+from jaxmcv.scene._pbrt_files import file_problem, read_bytes
 from jaxmcv.scene._pbrt_lexer import Lexer, Params, Tok, number, read_param
 from jaxmcv.scene._pbrt_materials import MaterialDirectives
 from jaxmcv.scene._pbrt_shapes import ShapeDirectives
-from jaxmcv.scene._raw import RawCamera, RawScene
+from jaxmcv.scene._raw import MAX_PIXELS, RawCamera, RawScene, clip
 
 __all__ = ["load_pbrt"]
 
@@ -109,10 +112,13 @@ class _Loader(MaterialDirectives, ShapeDirectives):
 
     def resolve(self, name: str, where: str, what: str) -> tuple[Path, str]:
         """A file named in the scene → (path, display name); inside the scene's folder only."""
-        p = Path(name)
-        full = (p if p.is_absolute() else self.base / p).resolve()
+        try:
+            p = Path(name)
+            full = (p if p.is_absolute() else self.base / p).resolve()
+        except (OSError, ValueError) as e:  # a NUL byte, a loop of symbolic links, ...
+            raise SceneError(where, f'{what} "{clip(name)}" is not a usable file name ({clip(e)})') from None
         if not full.is_relative_to(self.base):
-            raise SceneError(where, f'{what} "{name}" lies outside the scene folder {self.base}; '
+            raise SceneError(where, f'{what} "{clip(name)}" lies outside the scene folder {self.base}; '
                                     "files must be inside the folder of the main scene file")
         shown = name if p.is_absolute() else str(Path(self.display_base) / p)
         return full, shown
@@ -132,14 +138,17 @@ class _Loader(MaterialDirectives, ShapeDirectives):
     # -- parsing ---------------------------------------------------------------------------
 
     def parse_file(self, full: Path, display: str, where: str | None):
-        if len(self.include_stack) >= _MAX_INCLUDE_DEPTH or full in self.include_stack:
+        if full in self.include_stack:
             raise SceneError(where, f"{display} includes itself (directly or through other "
                                     "files)")
+        if len(self.include_stack) >= _MAX_INCLUDE_DEPTH:
+            raise SceneError(where, f"Include/Import nests more than {_MAX_INCLUDE_DEPTH} files deep; "
+                                    "expected fewer levels")
         try:
-            text = read_bytes(full).decode("utf-8", errors="replace")
-        except (OSError, EOFError) as e:
+            text = read_bytes(full, text=True).decode("utf-8", errors="replace")
+        except (OSError, EOFError, ValueError, zlib.error) as e:
             raise SceneError(where or display, f"cannot read scene file {display}: "
-                                               f"{getattr(e, 'strerror', None) or e}") from None
+                                               f"{clip(getattr(e, 'strerror', None) or e, 300)}") from None
         self.include_stack.append(full)
         lex = Lexer(text, display)
         while (tok := lex.next()) is not None:
@@ -167,6 +176,9 @@ class _Loader(MaterialDirectives, ShapeDirectives):
             if v is None:
                 raise SceneError(lex.where(tok.line), f"{tok.value} expects {n} numbers; got "
                                                       f"{t.show() if t else 'end of file'}")
+            if not math.isfinite(v):  # "nan", "inf", or beyond float64 range (1e400)
+                raise SceneError(lex.where(tok.line), f"{tok.value}: {t.show()} is not a finite number; "
+                                                      f"expected {n} finite numbers")
             vals.append(v)
         if len(vals) != n:
             raise SceneError(lex.where(tok.line), f"{tok.value} expects {n} numbers; got "
@@ -193,9 +205,9 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         if tok.kind != "word" or number(tok) is not None:
             raise SceneError(where, f"expected a directive (Shape, Material, AttributeBegin, ...); "
                                     f"got {tok.show()}")
-        handler = getattr(self, "d_" + name, None)
+        handler = getattr(self, "d_" + name, None) if len(name) < 64 else None
         if handler is None or not name[:1].isupper():
-            raise SceneError(where, f'unknown directive "{name}"; expected a pbrt-v4 directive '
+            raise SceneError(where, f'unknown directive "{clip(name)}"; expected a pbrt-v4 directive '
                                     "such as Shape, Material, Texture, AttributeBegin")
         self.directives += 1
         handler(lex, tok, where)
@@ -325,7 +337,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         ps.ignore("filename", "savefp16", "diagonal", "maxcomponentvalue", "writefp16",
                   "coordinatesystem")
         self.unused(ps)
-        self.film = (res, where)
+        self.film = (res, ps.at("xresolution") or ps.at("yresolution") or where)
 
     def d_WorldBegin(self, lex, tok, where):
         self.need_world("WorldBegin", where, world=False)
@@ -341,16 +353,16 @@ class _Loader(MaterialDirectives, ShapeDirectives):
     def d_Include(self, lex, tok, where):
         name = self.string_arg(lex, tok, "a quoted file name")
         full, shown = self.resolve(name, where, "Include")
-        if not full.is_file():
-            raise SceneError(where, f"Include: file {shown} not found")
+        if (why := file_problem(full)) is not None:
+            raise SceneError(where, f"Include: file {clip(shown, 200)} {why}")
         self.parse_file(full, shown, where)
 
     def d_Import(self, lex, tok, where):
         name = self.string_arg(lex, tok, "a quoted file name")
         full, shown = self.resolve(name, where, "Import")
         self.need_world("Import", where)
-        if not full.is_file():
-            raise SceneError(where, f"Import: file {shown} not found")
+        if (why := file_problem(full)) is not None:
+            raise SceneError(where, f"Import: file {clip(shown, 200)} {why}")
         saved, depth = self.state.copy(), len(self.stack)
         self.parse_file(full, shown, where)
         if len(self.stack) != depth:
@@ -369,6 +381,7 @@ class _Loader(MaterialDirectives, ShapeDirectives):
         if not self.directives:
             raise SceneError(str(self.path), "the file is empty; expected a pbrt-v4 scene")
         res = self.film[0]
+        self.warnings = [bound_message(w) for w in self.warnings]
         if self.resolution_override is not None:
             r = self.resolution_override
             ok = (isinstance(r, (tuple, list)) and len(r) == 2
@@ -377,6 +390,9 @@ class _Loader(MaterialDirectives, ShapeDirectives):
                 raise SceneError(str(self.path), f"resolution={r!r}; expected (width, height), "
                                                  "two positive integers")
             res = (int(r[0]), int(r[1]))
+        elif res[0] * res[1] > MAX_PIXELS:  # what --resolution takes (the image is int32-indexed)
+            raise SceneError(self.film[1], f"Film: resolution {res[0]}x{res[1]} is {res[0] * res[1]:.4g} pixels; "
+                                           f"expected at most 2^28 ({MAX_PIXELS}) pixels, as --resolution takes")
         if self.camera is None:
             self.warnings.append(f"{self.path}: no Camera; using pbrt's default (perspective, fov "
                                  "90, at the origin looking down +z)")
@@ -406,9 +422,34 @@ def load_pbrt(path, **options) -> RawScene:
     """
     path = Path(path)
     if unknown := sorted(set(options) - {"resolution"}):
-        raise SceneError(str(path), f"unknown option '{unknown[0]}'; a .pbrt file accepts resolution")
-    if not path.is_file():
-        raise SceneError(str(path), "scene file not found")
+        raise SceneError(str(path), f"unknown option '{clip(unknown[0])}'; a .pbrt file accepts resolution")
+    if (why := file_problem(path)) is not None:
+        raise SceneError(clip(str(path), 200), f"scene file {why}")
     loader = _Loader(path, options)
-    loader.parse_file(path.resolve(), str(path), None)
-    return loader.finish()
+    try:
+        loader.parse_file(path.resolve(), str(path), None)
+        return loader.finish()
+    except SceneError as e:  # input quoted in a message is cut short, however it got there
+        raise SceneError(_bound_where(e.where), bound_message(e.message)) from None
+
+
+_LONG_QUOTE = re.compile(r'"([^"\n]{61,})"')
+MESSAGE_MAX = 1000  # characters: the most of one message (its quoted input is cut first)
+
+
+def bound_message(msg: str) -> str:
+    """``msg``, if over 400 characters with every quoted run over 60 `clip`ped, and at most
+    `MESSAGE_MAX` long (the loader clips what it quotes; this bounds what it missed)."""
+    msg = str(msg)
+    if len(msg) > 400:
+        msg = _LONG_QUOTE.sub(lambda m: f'"{clip(m.group(1))}"', msg)
+    return clip(msg, MESSAGE_MAX)
+
+
+def _bound_where(where: str) -> str:
+    if len(where) <= 200:
+        return where
+    head, sep, line = where.rpartition(":")
+    if sep and line.isdigit():
+        return f"{clip(head, 160)}:{line}"
+    return clip(where, 200)

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import gzip
 import re
+import zlib
 from pathlib import Path
 
 import numpy as np
 
 from jaxmcv.errors import SceneError
+from jaxmcv.scene._raw import clip
 from jaxmcv.scene._trimesh import srgb_to_linear
 
 # ============================================================================================
@@ -22,10 +24,53 @@ from jaxmcv.scene._trimesh import srgb_to_linear
 # ============================================================================================
 
 
-def read_bytes(path: Path) -> bytes:
-    """A file's bytes, gunzipped when it ends in .gz (pbrt-v4 reads .pbrt.gz and .ply.gz)."""
-    data = path.read_bytes()
-    return gzip.decompress(data) if path.suffix == ".gz" else data
+# The most bytes a gzipped file (.pbrt.gz, .ply.gz) may decompress to: a few KB of gzip can
+# expand to gigabytes (a "zip bomb"), so decompression stops here. Files that are not gzipped have
+# no such limit.
+MAX_GUNZIPPED = 2**30
+_CHUNK = 1 << 20
+
+
+def read_bytes(path: Path, *, text: bool = False, magic: bytes | None = None) -> bytes:
+    """A file's bytes, gunzipped when it ends in .gz (pbrt-v4 reads .pbrt.gz and .ply.gz).
+
+    Decompression runs in chunks and stops with a ValueError as soon as the data cannot be what is
+    asked for: a NUL byte in a ``text`` file (a pbrt file is text), a start other than ``magic``,
+    or more than `MAX_GUNZIPPED` bytes. Raises OSError, EOFError or zlib.error on unreadable files.
+    """
+    def check(data: bytes, start: int):
+        if text and (i := data.find(b"\0")) >= 0:
+            raise ValueError(f"binary data (a NUL byte at offset {start + i}); expected a pbrt-v4 text file")
+        if magic is not None and start == 0 and not data.startswith(magic):
+            raise ValueError(f"it does not start with {magic.decode()!r}")
+
+    if path.suffix != ".gz":
+        data = path.read_bytes()
+        check(data, 0)
+        return data
+    out = bytearray()
+    with gzip.open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            check(chunk, len(out))
+            out += chunk
+            if len(out) > MAX_GUNZIPPED:
+                raise ValueError(f"it decompresses to more than {MAX_GUNZIPPED} bytes ({MAX_GUNZIPPED / 2**30:g} "
+                                 "GiB), the most a gzipped file may hold here; expected a smaller file (or "
+                                 "gunzip it: a file that is not gzipped has no such limit)")
+    return bytes(out)
+
+
+def file_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be read as a file: "not found", "is not a regular file ..." or the
+    system's reason (a name too long, ...); None when it is a regular file."""
+    try:
+        if path.is_file():
+            return None
+        if path.exists():
+            return "is not a regular file (a folder, FIFO or device); expected a file"
+    except (OSError, ValueError) as e:
+        return f"cannot be read ({clip(getattr(e, 'strerror', None) or e)})"
+    return "not found"
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
@@ -40,9 +85,9 @@ def read_ply(path: Path, where: str, warn):
         return SceneError(where, f"malformed PLY file {path}: {msg}")
 
     try:
-        data = read_bytes(path)
-    except (OSError, EOFError) as e:
-        raise bad(str(e)) from None
+        data = read_bytes(path, magic=b"ply")
+    except (OSError, EOFError, ValueError, zlib.error) as e:
+        raise bad(getattr(e, "strerror", None) or str(e)) from None
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise bad('expected a "ply" header ending in "end_header"')
@@ -56,6 +101,8 @@ def read_ply(path: Path, where: str, warn):
         if w[0] == "format" and len(w) >= 2:
             fmt = w[1]
         elif w[0] == "element" and len(w) == 3 and w[2].isdigit():
+            if len(w[2]) > 18:  # no file holds that many rows (and int() refuses 4300 digits)
+                raise bad(f'element "{clip(w[1])}" declares {clip(w[2])} rows, more than any file can hold')
             elements.append((w[1], int(w[2]), []))
         elif w[0] == "property" and elements and len(w) == 3 and w[1] in _PLY_TYPES:
             elements[-1][2].append((w[2], _PLY_TYPES[w[1]], None))
@@ -63,19 +110,34 @@ def read_ply(path: Path, where: str, warn):
               and w[2] in _PLY_TYPES and w[3] in _PLY_TYPES):
             elements[-1][2].append((w[4], _PLY_TYPES[w[3]], _PLY_TYPES[w[2]]))
         else:
-            raise bad(f'unexpected header line "{line}"')
+            raise bad(f'unexpected header line "{clip(line)}"')
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise bad(f'format "{fmt}"; expected ascii, binary_little_endian or binary_big_endian')
+        raise bad(f'format "{clip(fmt)}"; expected ascii, binary_little_endian or binary_big_endian')
     read = _ply_ascii_element if fmt == "ascii" else _ply_binary_element
     endian = ">" if fmt == "binary_big_endian" else "<"
     source = data[body:].decode("ascii", "replace").split() if fmt == "ascii" else data
     offset = 0 if fmt == "ascii" else body
     found = {}
+    unit = "values" if fmt == "ascii" else "bytes"
+    total = len(source) - offset  # values or bytes after the header
     for name, count, props in elements:
+        # every row holds at least one value (ASCII) or its scalars and list counts (binary)
+        least = len(props) if fmt == "ascii" else sum(np.dtype(t if c is None else c).itemsize
+                                                      for _, t, c in props)
+        left = len(source) - offset
+        if least and count * least > left:
+            if count > total:  # not a truncation: no file of this size could hold that count
+                raise bad(f'element "{clip(name)}" declares {count} rows, more than the file can hold ({total} '
+                          f"{unit} after the header: room for at most {total // least} rows)")
+            if all(c is None for _, _, c in props):
+                raise bad(f'the file is truncated: element "{clip(name)}" has {left // least} of its '
+                          f"{count} rows")
         try:
             found[name], offset = read(source, offset, count, props, endian)
+        except _Truncated as e:
+            raise bad(f'the file is truncated: element "{clip(name)}" has {e.rows} of its {count} rows') from None
         except (ValueError, IndexError) as e:
-            raise bad(f'element "{name}" is truncated or unreadable ({e})') from None
+            raise bad(f'element "{clip(name)}" is unreadable ({clip(e, 200)})') from None
     vertex, face = found.get("vertex"), found.get("face")
     if vertex is None or not all(k in vertex for k in "xyz"):
         raise bad('needs an element "vertex" with properties x, y, z')
@@ -104,6 +166,14 @@ def read_ply(path: Path, where: str, warn):
         raise bad(f"a face refers to vertex {int(F.max() if F.max() >= len(P) else F.min())}; "
                   f"the file has {len(P)} vertices")
     return P, N, uv, F
+
+
+class _Truncated(ValueError):
+    """A PLY element ends after ``rows`` complete rows."""
+
+    def __init__(self, rows: int):
+        super().__init__(f"{rows} rows")
+        self.rows = rows
 
 
 def _ply_binary_element(data, off, count, props, endian):
@@ -144,8 +214,10 @@ def _ply_binary_element(data, off, count, props, endian):
     order = "big" if endian == ">" else "little"
     for i in range(count):  # mixed sizes (triangles and quads): walk the counts, then gather
         c = int.from_bytes(data[pos + pre:pos + pre + cs], order, signed=cdt.kind == "i")
-        if c < 0 or pos + pre + cs + c * isz + post > len(data):
-            raise ValueError(f"row {i} runs past the end of the file")
+        if c < 0:
+            raise ValueError(f"row {i} has a list of {c} items")
+        if pos + pre + cs + c * isz + post > len(data):
+            raise _Truncated(i)
         starts[i], counts[i] = pos, c
         pos += pre + cs + c * isz + post
     first = np.cumsum(counts) - counts
@@ -166,16 +238,22 @@ def _ply_ascii_element(tokens, off, count, props, endian):
         vals = vals.reshape(count, len(props))
         return {n: vals[:, i] for i, (n, _, _) in enumerate(props)}, off + vals.size
     cols = {n: [] for n, _, _ in props}
-    for _ in range(count):
+    for row in range(count):
+        if off >= len(tokens):
+            raise _Truncated(row)
         for n, _, lst in props:
+            if off >= len(tokens):
+                raise _Truncated(row)
             if lst is None:
                 cols[n].append(float(tokens[off]))
                 off += 1
             else:
                 c = int(tokens[off])
+                if c < 0:
+                    raise ValueError(f"row {row} has a list of {c} items")
                 cols[n].append([float(v) for v in tokens[off + 1:off + 1 + c]])
                 if len(cols[n][-1]) != c:
-                    raise ValueError("too few values")
+                    raise _Truncated(row)
                 off += 1 + c
     out = {}
     for n, _, lst in props:

@@ -8,11 +8,13 @@ the rest.
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
 
 from jaxmcv.errors import SceneError
+from jaxmcv.scene._raw import clip
 
 _SKIP = re.compile(r"(?:\s+|#[^\n]*)+")
 _TOKEN = re.compile(r'"((?:[^"\\\n]|\\.)*)"|(\[)|(\])|([^\s"\[\]#]+)')
@@ -26,7 +28,8 @@ class Tok:
         self.kind, self.value, self.line = kind, value, line  # kind: "str" | "word" | "[" | "]"
 
     def show(self):
-        return f'"{self.value}"' if self.kind == "str" else str(self.value)
+        """The token as written, for a message (`clip`ped: a token may be a whole file long)."""
+        return f'"{clip(self.value)}"' if self.kind == "str" else clip(self.value)
 
 
 class Lexer:
@@ -106,22 +109,23 @@ class Param:
 
     @property
     def decl(self):
-        return f'"{self.type} {self.name}"'
+        return f'"{self.type} {clip(self.name)}"'
 
 
 def read_param(lex: Lexer, decl: Tok) -> Param:
     where = lex.where(decl.line)
     parts = decl.value.split()
+    shown = clip(decl.value)
     if len(parts) != 2:
-        raise SceneError(where, f'malformed parameter declaration "{decl.value}"; expected '
+        raise SceneError(where, f'malformed parameter declaration "{shown}"; expected '
                                 '"type name", e.g. "float radius"')
     type_, name = _TYPE_ALIASES.get(parts[0], parts[0]), parts[1]
     if type_ not in _TYPES:
-        raise SceneError(where, f'parameter "{decl.value}" has unknown type "{parts[0]}"; expected '
+        raise SceneError(where, f'parameter "{shown}" has unknown type "{clip(parts[0])}"; expected '
                                 f"one of {', '.join(sorted(_TYPES))}")
     tok = lex.next()
     if tok is None:
-        raise SceneError(where, f'parameter "{decl.value}" has no value')
+        raise SceneError(where, f'parameter "{shown}" has no value')
     if tok.kind == "[":
         fast = lex.fast_numbers()
         if fast is not None:
@@ -131,17 +135,17 @@ def read_param(lex: Lexer, decl: Tok) -> Param:
             while True:
                 t = lex.next()
                 if t is None:
-                    raise SceneError(where, f'parameter "{decl.value}": "[" is never closed')
+                    raise SceneError(where, f'parameter "{shown}": "[" is never closed')
                 if t.kind == "]":
                     break
                 if t.kind == "[":
-                    raise SceneError(lex.where(t.line), f'parameter "{decl.value}": nested "["')
+                    raise SceneError(lex.where(t.line), f'parameter "{shown}": nested "["')
                 items.append(t)
     elif tok.kind in ("str", "word"):
         items = [tok]  # a bare single value: "string filter" "trilinear"
     else:
-        raise SceneError(lex.where(tok.line), f'parameter "{decl.value}": unexpected "]"')
-    return Param(type_, name, _convert(type_, decl.value, items, where), where)
+        raise SceneError(lex.where(tok.line), f'parameter "{shown}": unexpected "]"')
+    return Param(type_, name, _convert(type_, shown, items, where), where)
 
 
 def _convert(type_, decl, items, where):
@@ -179,7 +183,7 @@ class Params:
         self.owner, self.own, self.defaults, self.used = owner, {}, defaults or {}, set()
         for p in params:
             if p.name in self.own:
-                raise SceneError(p.where, f'{owner}: parameter "{p.name}" is given twice')
+                raise SceneError(p.where, f'{owner}: parameter "{clip(p.name)}" is given twice')
             self.own[p.name] = p
 
     def _get(self, name) -> Param | None:  # given on the directive, else by an Attribute
@@ -212,6 +216,9 @@ class Params:
             raise SceneError(p.where, f"{self.owner}: parameter {p.decl} takes 1 value; "
                                       f"got {len(p.values)}")
         v = p.values[0]
+        if type_ in ("integer", "float") and not math.isfinite(v):
+            raise SceneError(p.where, f"{self.owner}: parameter {p.decl} is {v}; expected a finite "
+                                      f"{'integer' if type_ == 'integer' else 'number'}")
         if type_ == "integer":
             if v != int(v):
                 raise SceneError(p.where, f"{self.owner}: parameter {p.decl} expects an integer; "
@@ -228,8 +235,10 @@ class Params:
             raise SceneError(p.where, f"{self.owner}: parameter {p.decl} needs a non-empty "
                                       f"multiple of {width} values; got {v.size}")
         if integer:
-            if not np.all(v == np.round(v)):
-                raise SceneError(p.where, f"{self.owner}: parameter {p.decl} expects integers")
+            if not np.all((v == np.round(v)) & (np.abs(v) < 2.0**53)):
+                bad = v[~((v == np.round(v)) & (np.abs(v) < 2.0**53))][0]
+                raise SceneError(p.where, f"{self.owner}: parameter {p.decl} expects integers "
+                                          f"(of magnitude below 2^53); got {bad}")
             return v.astype(np.int64).reshape(-1, width) if width > 1 else v.astype(np.int64)
         return v.reshape(-1, width) if width > 1 else v
 

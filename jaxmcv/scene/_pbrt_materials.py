@@ -20,9 +20,9 @@ import numpy as np
 from jaxmcv.colour import LUMINANCE
 from jaxmcv.errors import SceneError
 from jaxmcv.lights._infinite import square_to_sphere
-from jaxmcv.scene._pbrt_files import read_image, substitute_image
+from jaxmcv.scene._pbrt_files import file_problem, read_image, substitute_image
 from jaxmcv.scene._pbrt_lexer import Params
-from jaxmcv.scene._raw import RawLight, RawMaterial, RawTexture
+from jaxmcv.scene._raw import COORD_MAX, COORD_RULE, F32_MAX, RawLight, RawMaterial, RawTexture, clip
 
 MATERIALS = ("diffuse", "conductor", "coateddiffuse", "dielectric", "thindielectric", "diffusetransmission",
              "interface")
@@ -82,8 +82,12 @@ def _emission_rgb(lam, s):
 
 
 def _blackbody_rgb(T):
+    """Linear sRGB of a blackbody of T kelvin (luminance 1), or None when it has no visible light
+    (T so low that its spectrum underflows)."""
     lam = _LAMBDA
-    return _emission_rgb(lam, 1.0 / (lam ** 5 * np.expm1(1.4387769e7 / (lam * T))))
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        s = 1.0 / (lam ** 5 * np.expm1(1.4387769e7 / (lam * T)))
+    return _emission_rgb(lam, s) if np.all(np.isfinite(s)) else None
 
 
 # ============================================================================================
@@ -127,6 +131,9 @@ class MaterialDirectives:
                 frm = point("from", (0, 0, 0))
                 cos_s = cos_e = 1.0
                 w = (0.0, 0.0, 1.0)
+                if not np.all(np.abs(frm) <= COORD_MAX):
+                    raise SceneError(ps.at("from") or where, f'{owner}: "from" becomes {frm.tolist()} under the '
+                                                             f"current transform; {COORD_RULE}")
                 if kind == "spot":
                     to = point("to", (0, 0, 1))
                     w = tuple(to - frm)
@@ -153,8 +160,8 @@ class MaterialDirectives:
             if ps.has("L"):
                 raise SceneError(ps.at("L"), f'{owner}: give "L" or "filename", not both')
             full, shown = self.resolve(fname, ps.at("filename"), "image file")
-            if not full.is_file():
-                raise SceneError(ps.at("filename"), f"{owner}: image file {shown} not found")
+            if (why := file_problem(full)) is not None:
+                raise SceneError(ps.at("filename"), f"{owner}: image file {clip(shown, 200)} {why}")
             img = read_image(full, "sRGB", ps.at("filename")).astype(np.float64)
             if img.shape[0] != img.shape[1]:
                 raise SceneError(ps.at("filename"), f"{owner}: image {shown} is {img.shape[1]}x{img.shape[0]}; "
@@ -205,16 +212,19 @@ class MaterialDirectives:
                 raise SceneError(p.where, f"{owner} takes 3 values; got {len(p.values)}")
             rgb = tuple(float(v) for v in p.values)
         elif p.type == "blackbody":
-            if kind != "illuminant" or len(p.values) != 1 or not p.values[0] > 0:
-                raise SceneError(p.where, f"{owner}: expected one temperature in kelvin, for an "
+            if kind != "illuminant" or len(p.values) != 1 or not 0 < p.values[0] < math.inf:
+                raise SceneError(p.where, f"{owner}: expected one finite temperature in kelvin, for an "
                                           "emission")
             rgb = _blackbody_rgb(float(p.values[0]))
+            if rgb is None:
+                raise SceneError(p.where, f"{owner}: a blackbody of {float(p.values[0]):g} K emits no visible "
+                                          "light; expected a higher temperature (e.g. 1000 to 20000)")
         elif isinstance(p.values, list):  # a named spectrum (or a file)
             rgb = self.named_spectrum(p, owner, kind)
         else:
             v = np.asarray(p.values)
-            if v.size < 4 or v.size % 2 or np.any(np.diff(v[0::2]) <= 0):
-                raise SceneError(p.where, f"{owner}: expected (wavelength nm, value) pairs with "
+            if v.size < 4 or v.size % 2 or not np.all(np.isfinite(v)) or np.any(np.diff(v[0::2]) <= 0):
+                raise SceneError(p.where, f"{owner}: expected finite (wavelength nm, value) pairs with "
                                           "increasing wavelengths")
             if kind == "illuminant":  # pbrt-v4 normalises spectral emission to luminance 1
                 lam = _LAMBDA
@@ -293,12 +303,14 @@ class MaterialDirectives:
         if wrap != "repeat":
             self.warn(ps.at("wrap"), f'{owner}: wrap "{wrap}" is ignored (textures repeat)')
         scale, invert = ps.one("scale", "float", 1.0), bool(ps.one("invert", "bool", False))
+        if not abs(scale) <= F32_MAX:
+            raise SceneError(ps.at("scale"), f"{owner}: scale {scale:g} is beyond float32's range (3.4e38); "
+                                             "expected a smaller factor")
         full, shown = self.resolve(fname, ps.at("filename"), "texture file")
-        if not full.is_file():
-            alt = substitute_image(full, shown)
+        if (why := file_problem(full)) is not None:
+            alt = substitute_image(full, shown) if why == "not found" else None
             if alt is None:
-                raise SceneError(ps.at("filename"), f"{owner}: image file {shown} not "
-                                                    "found")
+                raise SceneError(ps.at("filename"), f"{owner}: image file {clip(shown, 200)} {why}")
             self.warn(ps.at("filename"), f"{owner}: {shown} not found; using {alt[1]} instead")
             full, shown = alt
         # pbrt-v4 decodes 8-bit files as sRGB; "encoding" applies to PNG files only.
@@ -322,7 +334,11 @@ class MaterialDirectives:
             img = read_image(full, encoding, where)
             if float_:
                 img = np.repeat(img[:, :, :1], 3, axis=2)
-            img = img * np.float32(scale)
+            with np.errstate(over="ignore", invalid="ignore"):
+                img = img * np.float32(scale)
+            if not np.all(np.isfinite(img)):
+                raise SceneError(where, f"image {full.name}: its texels times scale {scale:g} are not finite in "
+                                        "float32 (beyond 3.4e38, or NaN in the file); expected finite texels")
             if invert:
                 img = np.maximum(1.0 - img, 0.0).astype(np.float32)
             self.textures.append(RawTexture(image=img, source=str(full)))

@@ -17,10 +17,10 @@ import math
 import numpy as np
 
 from jaxmcv.errors import SceneError
-from jaxmcv.scene._pbrt_files import read_ply
+from jaxmcv.scene._pbrt_files import file_problem, read_ply
 from jaxmcv.scene._pbrt_materials import INTERFACE
-from jaxmcv.scene._raw import (ALPHA_ON_LIGHT, RawDisk, RawMaterial, RawMesh, RawSphere, emits, first_bad_vertex,
-                               look_at)
+from jaxmcv.scene._raw import (ALPHA_ON_LIGHT, F32_MAX, RawDisk, RawMaterial, RawMesh, RawSphere, clip, emits,
+                               far_vertex_message, first_bad_vertex, look_at, shape_range_message)
 
 SHAPES = ("trianglemesh", "plymesh", "sphere", "disk")
 
@@ -52,10 +52,16 @@ class ShapeDirectives:
 
     # -- transforms ------------------------------------------------------------------------
 
-    def apply(self, m):
-        """CTM = CTM · m, unless transforms are for the end time (no motion blur)."""
+    def apply(self, m, where=None, name="the transform"):
+        """CTM = CTM · m, unless transforms are for the end time (no motion blur). The product must
+        stay finite (Scale 1e200 twice overflows float64)."""
         if not self.state.moving:
-            self.state.ctm = self.state.ctm @ m
+            with np.errstate(over="ignore", invalid="ignore"):
+                ctm = self.state.ctm @ m
+            if not np.all(np.isfinite(ctm)):
+                raise SceneError(where, f"{name}: the current transform overflows (its entries are no longer "
+                                        "finite numbers); expected transforms of a reasonable scale")
+            self.state.ctm = ctm
 
     def d_Identity(self, lex, tok, where):
         if not self.state.moving:
@@ -64,17 +70,17 @@ class ShapeDirectives:
     def d_Translate(self, lex, tok, where):
         m = np.eye(4)
         m[:3, 3] = self.numbers(lex, tok, 3)
-        self.apply(m)
+        self.apply(m, where, "Translate")
 
     def d_Scale(self, lex, tok, where):
-        self.apply(np.diag(self.numbers(lex, tok, 3) + [1.0]))
+        self.apply(np.diag(self.numbers(lex, tok, 3) + [1.0]), where, "Scale")
 
     def d_Rotate(self, lex, tok, where):
         a, x, y, z = self.numbers(lex, tok, 4)
         if not math.hypot(x, y, z) > 0:
             raise SceneError(where, "Rotate: the axis is zero; expected angle x y z with a "
                                     "non-zero axis")
-        self.apply(_rotate(a, (x, y, z)))
+        self.apply(_rotate(a, (x, y, z)), where, "Rotate")
 
     def d_LookAt(self, lex, tok, where):
         v = self.numbers(lex, tok, 9)
@@ -82,7 +88,7 @@ class ShapeDirectives:
             world_from_camera = look_at(v[0:3], v[3:6], v[6:9])
         except ValueError as e:
             raise SceneError(where, f"LookAt: {str(e).removeprefix('look-at: ')}") from None
-        self.apply(np.linalg.inv(world_from_camera))
+        self.apply(np.linalg.inv(world_from_camera), where, "LookAt")
 
     def d_Transform(self, lex, tok, where):
         m = np.array(self.numbers(lex, tok, 16)).reshape(4, 4).T  # column-major in the file
@@ -90,7 +96,7 @@ class ShapeDirectives:
             self.state.ctm = m
 
     def d_ConcatTransform(self, lex, tok, where):
-        self.apply(np.array(self.numbers(lex, tok, 16)).reshape(4, 4).T)
+        self.apply(np.array(self.numbers(lex, tok, 16)).reshape(4, 4).T, where, "ConcatTransform")
 
     def d_CoordinateSystem(self, lex, tok, where):
         self.named_cs[self.string_arg(lex, tok)] = self.state.ctm.copy()
@@ -98,8 +104,8 @@ class ShapeDirectives:
     def d_CoordSysTransform(self, lex, tok, where):
         n = self.string_arg(lex, tok)
         if n not in self.named_cs:
-            raise SceneError(where, f'CoordSysTransform: unknown coordinate system "{n}"; '
-                                    f"expected one of {', '.join(sorted(self.named_cs)) or 'none'}")
+            raise SceneError(where, f'CoordSysTransform: unknown coordinate system "{clip(n)}"; '
+                                    f"expected one of {clip(', '.join(sorted(self.named_cs)) or 'none', 200)}")
         self.state.ctm = self.named_cs[n].copy()
 
     def d_ActiveTransform(self, lex, tok, where):
@@ -178,6 +184,11 @@ class ShapeDirectives:
                                         f"only for exactly 3 vertices; P has {len(P)}")
             idx = np.array([[0, 1, 2]])
         N, uv = ps.array("N", "normal", 3), ps.array("uv", "point2", 2)
+        for arr, name, decl in ((N, "N", '"normal N"'), (uv, "uv", '"point2 uv"')):
+            if arr is not None and not np.all(np.abs(arr) <= F32_MAX):
+                i = int(np.argmax(~np.all(np.abs(arr) <= F32_MAX, axis=1)))
+                raise SceneError(ps.at(name), f'Shape "trianglemesh": {decl}, entry {i} is {arr[i].tolist()}; '
+                                              "expected finite numbers within float32 range (|x| <= 3.4e38)")
         if ps.has("S"):
             ps.ignore("S")
             self.warn(ps.at("S"), 'Shape "trianglemesh": tangents "S" are ignored')
@@ -195,8 +206,8 @@ class ShapeDirectives:
         ps.ignore("edgelength")
         fwhere = ps.at("filename")
         full, shown = self.resolve(fname, fwhere, "PLY file")
-        if not full.is_file():
-            raise SceneError(fwhere, f'Shape "plymesh": file {shown} not found')
+        if (why := file_problem(full)) is not None:
+            raise SceneError(fwhere, f'Shape "plymesh": file {clip(shown, 200)} {why}')
         if full not in self.ply_cache:
             self.ply_cache[full] = read_ply(full, fwhere, self.warn)
         P, N, uv, F = self.ply_cache[full]
@@ -232,10 +243,8 @@ class ShapeDirectives:
                              "N (pbrt-v4 orients it by N)")
         out = _transform_mesh(RawMesh(P, idx, material, N, uv, emission, two_sided, where, alpha=a,
                                       alpha_texture=atex, alpha_uvs=auv), ctm, reverse)
-        if (i := first_bad_vertex(out.positions)) >= 0:
-            raise SceneError(where, f"{owner}: vertex {i} {P[i].tolist()} becomes "
-                                    f"{out.positions[i].tolist()} under the current transform; "
-                                    "expected world coordinates within float32 range (|x| <= 3.4e38)")
+        if (far := far_vertex_message(out.positions, P, "the current transform")) is not None:
+            raise SceneError(where, f"{owner}: {far}")
         return out
 
     def shape_sphere(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured,
@@ -254,7 +263,7 @@ class ShapeDirectives:
             raise SceneError(ps.at("alpha"), 'Shape "sphere": alpha cut-outs are supported on triangle '
                                              "meshes and disks only (not modelled on spheres)")
         s = RawSphere((0.0, 0.0, 0.0), r, material, emission, two_sided, reverse, where)
-        return _transform_sphere(s, ctm, where)
+        return _checked(_transform_sphere(s, ctm, where), where, 'Shape "sphere"', "the current transform")
 
     def shape_disk(self, ps, where, ctm, reverse, material, uvmap, emission, two_sided, textured,
                    alpha):
@@ -273,7 +282,7 @@ class ShapeDirectives:
                                              "meshes only (disks carry no uvs); expected a constant alpha")
         d = RawDisk((0.0, 0.0, h), (0.0, 0.0, -1.0 if reverse else 1.0), r, material, emission,
                     two_sided, where, alpha=alpha[0])
-        return _transform_disk(d, ctm, where)
+        return _checked(_transform_disk(d, ctm, where), where, 'Shape "disk"', "the current transform")
 
     def no_texture(self, textured, kind, where):
         if textured:
@@ -306,13 +315,17 @@ class ShapeDirectives:
             raise SceneError(where, "ObjectInstance inside ObjectBegin is not allowed")
         if name not in self.objects:
             raise SceneError(where, f'ObjectInstance: object "{name}" is not defined')
+        how = f'the instance\'s transform (ObjectInstance "{clip(name)}" at {where})'
         for s in self.objects[name]:
             if isinstance(s, RawMesh):
-                self.add(_transform_mesh(s, self.state.ctm, False, where))
+                out = _transform_mesh(s, self.state.ctm, False, where)
+                if (far := far_vertex_message(out.positions, s.positions, how)) is not None:
+                    raise SceneError(s.source, f"instanced shape: {far}")
+                self.add(out)
             elif isinstance(s, RawSphere):
-                self.add(_transform_sphere(s, self.state.ctm, where))
+                self.add(_checked(_transform_sphere(s, self.state.ctm, where), s.source, "instanced sphere", how))
             else:
-                self.add(_transform_disk(s, self.state.ctm, where))
+                self.add(_checked(_transform_disk(s, self.state.ctm, where), s.source, "instanced disk", how))
 
 
 def _check_vertices(P, where, what):
@@ -331,7 +344,8 @@ def _check_vertices(P, where, what):
 def _transform_mesh(m: RawMesh, ctm, reverse, where=None) -> RawMesh:
     """Object → world. Re-winds triangles so that cross(p1 - p0, p2 - p0) is pbrt's normal."""
     L = _invertible(ctm, where or m.source, "a triangle mesh")
-    P = m.positions @ L.T + ctm[:3, 3]
+    with np.errstate(over="ignore", invalid="ignore"):  # overflows are refused by the caller, by name
+        P = m.positions @ L.T + ctm[:3, 3]
     N = None
     if m.normals is not None:
         N = m.normals @ np.linalg.inv(L)  # n' = L^{-T} n, as rows
@@ -340,7 +354,8 @@ def _transform_mesh(m: RawMesh, ctm, reverse, where=None) -> RawMesh:
     idx = np.array(m.indices, dtype=np.int64)
     p0, p1, p2 = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
     if N is not None:
-        flip = np.einsum("ij,ij->i", np.cross(p1 - p0, p2 - p0), N[idx].sum(axis=1)) < 0
+        with np.errstate(over="ignore", invalid="ignore"):
+            flip = np.einsum("ij,ij->i", np.cross(p1 - p0, p2 - p0), N[idx].sum(axis=1)) < 0
     else:
         flip = np.full(len(idx), bool(reverse) != bool(np.linalg.det(L) < 0))
     idx[flip] = idx[flip][:, [0, 2, 1]]
@@ -358,10 +373,20 @@ def _transform_sphere(s: RawSphere, ctm, where) -> RawSphere:
 
 def _invertible(ctm, where, what):
     L = ctm[:3, :3]
-    if not (np.all(np.isfinite(ctm)) and abs(np.linalg.det(L)) > 1e-300):
+    if not np.all(np.isfinite(ctm)):
+        raise SceneError(where, f"{what} under a transform whose entries are not finite numbers; expected "
+                                "finite transforms")
+    if not abs(np.linalg.det(L)) > 1e-300:
         raise SceneError(where, f"{what} under a singular transform (e.g. Scale 0); expected an "
                                 "invertible CTM")
     return L
+
+
+def _checked(shape, where, what, how):
+    """A world-space sphere or disk, unless its centre and radius leave the range a render supports."""
+    if (bad := shape_range_message(shape.center, shape.radius, how)) is not None:
+        raise SceneError(where, f"{what}: {bad}")
+    return shape
 
 
 def _transform_disk(d: RawDisk, ctm, where) -> RawDisk:

@@ -18,6 +18,8 @@ Units and conventions
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 from typing import Literal
 
 import numpy as np
@@ -26,11 +28,75 @@ MaterialKind = Literal["diffuse", "conductor", "coateddiffuse", "dielectric", "d
 F32_MAX = float(np.finfo(np.float32).max)  # ≈ 3.4e38: larger coordinates overflow on the device
 
 
+F32_TINY = float(np.finfo(np.float32).tiny)  # ≈ 1.2e-38: smaller squares flush to 0 on the device
+
+# The world coordinates a render supports. The device computes in float32, and its ray tests
+# multiply up to four coordinates: a triangle's normal is normalised by its squared length
+# (|cross(e1, e2)|², edges to the 4th power), and a sphere's shadow-ray discriminant is |d|² times
+# a squared distance. Past ±1e9 those overflow float32's 3.4e38 (the surface then shades black,
+# or the light table overflows), so larger world coordinates are refused: (2√3 · 1e9)⁴ ≈ 1.4e38.
+COORD_MAX = 1e9
+# The camera may stand farther out (camera rays are unit length: their products have one power of
+# the distance less); 1e11 leaves room for auto-framing, which stands back ~3 scene radii.
+CAMERA_MAX = 1e11
+# The smallest sphere or disk radius: r² must stay above float32's smallest normal number.
+RADIUS_MIN = 1e-18
+# The largest image (pixels) a render takes: the CLI's --resolution limit, and every scene file's.
+MAX_PIXELS = 2**28
+COORD_RULE = ("expected world coordinates within ±1e9 (the renderer's float32 ray tests multiply up to four "
+              "coordinates, which overflows float32's 3.4e38 beyond that)")
+
+
 def first_bad_vertex(P) -> int:
     """Index of the first row of ``P`` (V, 3) holding a NaN, an infinity or a value beyond
     float32 range (|x| > F32_MAX), or -1 if there is none."""
     bad = ~(np.abs(np.asarray(P, dtype=np.float64)) <= F32_MAX).all(axis=-1)
     return int(np.argmax(bad)) if bad.any() else -1
+
+
+def first_far_vertex(P) -> int:
+    """Index of the first row of ``P`` (V, 3) that is not finite or lies beyond ±`COORD_MAX`, or -1."""
+    bad = ~(np.abs(np.asarray(P, dtype=np.float64)) <= COORD_MAX).all(axis=-1)
+    return int(np.argmax(bad)) if bad.any() else -1
+
+
+def far_vertex_message(P_world, P_file, how: str) -> str | None:
+    """What is wrong with the first world-space vertex beyond ±`COORD_MAX` (None if none is): the
+    vertex as written (``P_file``, same rows) and what ``how`` (e.g. "the current transform") makes
+    of it."""
+    if (i := first_far_vertex(P_world)) < 0:
+        return None
+    src, dst = np.asarray(P_file[i], np.float64).tolist(), np.asarray(P_world[i], np.float64).tolist()
+    if src == dst:
+        return f"vertex {i} is {dst}; {COORD_RULE}"
+    return (f"vertex {i} {src} becomes {dst} under {how}, outside the range the renderer's float32 arithmetic "
+            f"supports; {COORD_RULE}")
+
+
+def shape_range_message(center, radius, how: str = "") -> str | None:
+    """What is wrong with a world-space sphere or disk of ``center`` and ``radius`` (None if nothing):
+    its extent must lie within ±`COORD_MAX`, its radius at least `RADIUS_MIN`."""
+    c, r = np.asarray(center, np.float64), float(radius)
+    under = f" under {how}" if how else ""
+    if not (np.all(np.abs(c) + abs(r) <= COORD_MAX) and math.isfinite(r)):
+        return (f"centre {c.tolist()} and radius {r:g}{under} reach outside the range the renderer's float32 "
+                f"arithmetic supports; {COORD_RULE}")
+    if not r >= RADIUS_MIN:
+        return (f"radius {r:g}{under} is below {RADIUS_MIN:g}, the smallest float32 resolves (r² underflows "
+                "to 0 on the device, and the shape disappears)")
+    return None
+
+
+_CLIPPED = re.compile(r"\.\.\. \(\d+ characters\)$")
+
+
+def clip(text, limit: int = 60) -> str:
+    """``text`` for a message: at most ``limit`` characters, with the full length noted past it (input
+    quoted in errors and warnings must not make them unbounded). Text clipped already is kept."""
+    text = str(text)
+    if len(text) <= limit or (_CLIPPED.search(text) and len(text) <= limit + 30):
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
 
 
 @dataclasses.dataclass
