@@ -45,6 +45,7 @@ if str(REPO) not in sys.path:
 
 import jaxmcv  # noqa: E402
 from jaxmcv.metrics import EPSILON, relmse  # noqa: E402
+from jaxmcv import metrics as _metrics  # noqa: E402
 
 SCENES_DIR = REPO.parent / "shared" / "scenes"
 STAIRCASE = SCENES_DIR / "staircase2" / "pbrt-v4" / "scene-v4.pbrt"
@@ -362,15 +363,53 @@ def error(img, ref: "Reference", mask=None) -> float:
     return float(relmse(img[mask], ref.rgb[mask])) if mask.any() else math.nan
 
 
+def outliers(img, ref: "Reference", mask=None) -> "_metrics.Outliers":
+    """`jaxmcv.metrics.outliers` of img against the reference (over the pixels of `mask`): relMSE,
+    the shares of it held by the worst pixel and by the worst 0.1% (⌈N / 1000⌉ of the N pixels),
+    and the relMSE without that 0.1% ("trimmed"; the floor not taken off)."""
+    e = _metrics.relative_squared_error(np.asarray(img, np.float32), ref.rgb)
+    if mask is not None:
+        if not mask.any():
+            return _metrics.Outliers(math.nan, math.nan, math.nan, math.nan, 0)
+        e = e[mask]
+    return _metrics.outliers_of_map(e)
+
+
+def pct(x: float) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{100 * x:.1f}%"
+
+
+# The columns `outlier_cells` fills, for a markdown table or a printed line.
+OUTLIER_HEAD = ["worst-pixel share (median)", "worst 0.1% share (median)", "trimmed relMSE (median)"]
+
+
+def outlier_cells(summ: "Summary") -> list[str]:
+    """The medians over a Summary's renders of the worst pixel's share, the worst 0.1%'s share and
+    the trimmed relMSE (`OUTLIER_HEAD`), formatted; "—" where it recorded none."""
+    return [pct(summ.worst_pixel_share), pct(summ.worst_share), e3(summ.trimmed)]
+
+
+def outlier_text(summ: "Summary") -> str:
+    """The outlier figures of a Summary for a progress line: "worst px 12.3% (0.1%: 15.0%), trimmed 1.234e-03"."""
+    a, b, c = outlier_cells(summ)
+    return f"worst px {a} (0.1%: {b}), trimmed {c}"
+
+
 @dataclasses.dataclass
 class Summary:
     """relMSE over repeated renders (mean ± standard error, median), on all pixels and on the
-    pixels that see no emitter directly; the renders' median time and spp."""
+    pixels that see no emitter directly; the renders' median time and spp; the renders' outlier
+    figures (`outliers`, on all pixels) and their medians."""
 
     errors: list = dataclasses.field(default_factory=list)
     errors_free: list = dataclasses.field(default_factory=list)
     times: list = dataclasses.field(default_factory=list)
     spps: list = dataclasses.field(default_factory=list)
+    tails: list = dataclasses.field(default_factory=list)  # jaxmcv.metrics.Outliers per render
+
+    def _median_of(self, name):
+        v = [getattr(o, name) for o in self.tails]
+        return statistics.median(v) if v and all(math.isfinite(x) for x in v) else math.nan
 
     @staticmethod
     def _se(v):
@@ -383,6 +422,9 @@ class Summary:
     se_free = property(lambda self: self._se(self.errors_free))
     time = property(lambda self: statistics.median(self.times))
     spp = property(lambda self: statistics.median(self.spps) if self.spps else math.nan)
+    worst_pixel_share = property(lambda self: self._median_of("worst_pixel_share"))
+    worst_share = property(lambda self: self._median_of("worst_share"))
+    trimmed = property(lambda self: self._median_of("trimmed_relmse"))
 
 
 def above_floor(x: float, floor: float) -> float:
@@ -416,6 +458,7 @@ def compare(label: str, scene, estimators: dict, ref: "Reference", *, spps, reps
 
     def record(summ, img):
         summ.errors.append(error(img, ref))
+        summ.tails.append(outliers(img, ref))
         if free is not None and free.any() and not free.all():
             summ.errors_free.append(error(img, ref, free))
 
@@ -438,8 +481,8 @@ def compare(label: str, scene, estimators: dict, ref: "Reference", *, spps, reps
                 record(summ, img)
         for name, (_, cs, summ) in runs.items():
             rows.append(dict(scene=label, mode="spp", level=spp, name=name, s=summ, compile=cs))
-            print(f"  {spp:4d} spp  {name:14s} relMSE {pm(summ.mean, summ.se)} (median {e3(summ.median)})"
-                  f"  {summ.time * 1e3:7.1f} ms  (compile {cs:.1f} s)", flush=True)
+            print(f"  {spp:4d} spp  {name:14s} relMSE {pm(summ.mean, summ.se)} (median {e3(summ.median)}; "
+                  f"{outlier_text(summ)})  {summ.time * 1e3:7.1f} ms  (compile {cs:.1f} s)", flush=True)
     if seconds > 0:
         release()
         k_t = jax.random.fold_in(key, 10**6)
@@ -453,8 +496,8 @@ def compare(label: str, scene, estimators: dict, ref: "Reference", *, spps, reps
                 summ[name].spps.append(rep.spp)
         for name, s in summ.items():
             rows.append(dict(scene=label, mode="time", level=seconds, name=name, s=s, compile=None))
-            print(f"  {seconds:g} s  {name:14s} relMSE {pm(s.mean, s.se)} (median {e3(s.median)})"
-                  f"  {s.spp:.0f} spp in {s.time:.2f} s", flush=True)
+            print(f"  {seconds:g} s  {name:14s} relMSE {pm(s.mean, s.se)} (median {e3(s.median)}; "
+                  f"{outlier_text(s)})  {s.spp:.0f} spp in {s.time:.2f} s", flush=True)
     return rows
 
 
@@ -462,7 +505,9 @@ def error_tables(rows: list[dict], floors: dict, baselines: tuple[str, str]) -> 
     """The equal-spp and the equal-time table of `compare` rows, with gains against two baselines.
 
     floors: {scene: (floor on all pixels, floor on the emitter-free pixels)}. A gain vs X is
-    (relMSE_X − floor) / (relMSE − floor); > 1: better than X.
+    (relMSE_X − floor) / (relMSE − floor); > 1: better than X. Next to the median relMSE, the
+    medians over the renders of the outlier figures (`outlier_cells`: the worst pixel's and the
+    worst 0.1%'s share of relMSE, relMSE without that 0.1%; the floor not taken off).
     """
     a, b = baselines
     out = {"spp": [], "time": []}
@@ -474,7 +519,8 @@ def error_tables(rows: list[dict], floors: dict, baselines: tuple[str, str]) -> 
         for name, r in group.items():
             s = r["s"]
             x = above_floor(s.mean, f)
-            cells = [scene, level if mode == "spp" else f"{level:g} s", name, pm(s.mean, s.se), e3(s.median)]
+            cells = [scene, level if mode == "spp" else f"{level:g} s", name, pm(s.mean, s.se), e3(s.median),
+                     *outlier_cells(s)]
             if mode == "spp":
                 cells += [f"{s.time * 1e3:.0f}", f"{r['compile']:.1f}"]
             else:
@@ -490,11 +536,11 @@ def error_tables(rows: list[dict], floors: dict, baselines: tuple[str, str]) -> 
             out[mode].append(cells)
     extra = ["relMSE, emitter-free pixels", f"gain vs {a} there"] if any_free else []
     common = ["reference noise share", f"gain vs {a}", f"gain vs {b}"] + extra
-    align = "lrllrrrrrr" + "rr" * bool(any_free)
-    spp_tab = markdown_table(["scene", "spp", "estimator", "relMSE (mean ± s.e.)", "median relMSE", "time (ms)",
-                              "compile (s)"] + common, out["spp"], align)
+    align = "lrllr" + "r" * len(OUTLIER_HEAD) + "rrrrr" + "rr" * bool(any_free)
+    spp_tab = markdown_table(["scene", "spp", "estimator", "relMSE (mean ± s.e.)", "median relMSE", *OUTLIER_HEAD,
+                              "time (ms)", "compile (s)"] + common, out["spp"], align)
     time_tab = markdown_table(["scene", "budget", "estimator", "relMSE (mean ± s.e.)", "median relMSE",
-                               "spp reached", "seconds spent"] + common, out["time"], align)
+                               *OUTLIER_HEAD, "spp reached", "seconds spent"] + common, out["time"], align)
     return spp_tab, time_tab if out["time"] else []
 
 

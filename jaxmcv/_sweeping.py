@@ -29,6 +29,13 @@ w = 1 / (r² + ε) (ε = `metrics.EPSILON`; the relMSE's), means over pixels and
 - ``relmse`` = mean_k relmse(x_k, r) − floor (`metrics.relmse`; floor: the reference's own noise,
   E⟨(r − true)² w⟩ ≈ ⟨v_r w⟩, which every relMSE against r contains; Reference section of
   benchmarks/_common.py), ``relmse_se`` its standard error over keys, std_k / √K (NaN at K = 1);
+- the outlier figures (`jaxmcv.metrics.outliers`), each the mean over keys of the figure of x_k
+  against r (the per-pixel e_p = mean over channels of (x_k − r)² w, N = H·W pixels, the k =
+  ⌈N / 1000⌉ largest the worst 0.1%): ``worst_pixel_share`` max_p e_p / Σ_p e_p,
+  ``worst_share`` the k largest e_p / Σ_p e_p, ``trimmed_relmse`` the mean of the N − k smallest
+  e_p (the floor NOT removed, unlike ``relmse``); NaN without a reference; each key's `Outliers`
+  in ``outliers_keys`` (for medians over keys). Computed in the program, in its float type;
+  ``to_markdown`` shows the shares as percentages;
 - ``est_relvar`` = ⟨w · mean_k v_k⟩: the error the estimator predicts for itself, in relMSE units;
 - ``emp_relvar`` = ⟨w · s²⟩, s² = Σ_k (x_k − x̄)² / (K − 1) per pixel and channel: the variance
   over keys;
@@ -67,7 +74,7 @@ from . import _xla
 from .errors import RenderError
 from .estimators._mcv import CLUSTER_FIELDS, MCV
 from .estimators._prepass import _identity, resolve_max_clusters
-from .metrics import EPSILON, relmse
+from .metrics import EPSILON, Outliers, relmse, worst_count
 from .model import for_jit as _for_jit
 from ._rendering import MIN_VARIANCE_SPP, _render, check_key, check_render_args, default_tile, warn_fits
 
@@ -80,6 +87,9 @@ class SweepRow:
     params: dict            # {traced parameter: value} of this row's grid point
     relmse: float           # mean over keys, reference floor removed
     relmse_se: float        # its standard error over keys
+    worst_pixel_share: float  # mean over keys of max_p e_p / Σ_p e_p
+    worst_share: float      # mean over keys of the worst 0.1% of e_p / Σ_p e_p
+    trimmed_relmse: float   # mean over keys of the relMSE without the worst 0.1% (floor not removed)
     est_relvar: float       # ⟨w · mean_k v_k⟩
     emp_relvar: float       # ⟨w · s²_keys⟩
     calibration: float      # est_relvar / emp_relvar
@@ -88,11 +98,12 @@ class SweepRow:
     ms_per_spp: float       # per render, compilation excluded
     compile_s: float        # of this row's static combination
     relmse_keys: tuple      # relmse(x_k, r) per key, floor not removed
+    outliers_keys: tuple    # `metrics.Outliers` per key (its relmse: relmse_keys')
     estimator: Any = dataclasses.field(repr=False, compare=False)  # the estimator of this row
 
 
-METRICS = ("relmse", "relmse_se", "est_relvar", "emp_relvar", "calibration", "fitted", "diverged",
-           "ms_per_spp", "compile_s")
+METRICS = ("relmse", "relmse_se", "worst_pixel_share", "worst_share", "trimmed_relmse", "est_relvar", "emp_relvar",
+           "calibration", "fitted", "diverged", "ms_per_spp", "compile_s")
 
 
 @dataclasses.dataclass
@@ -128,17 +139,23 @@ class SweepTable:
             w.writerows(self.to_rows())
 
     def to_markdown(self) -> str:
-        """A markdown table (relMSE as mean ± s.e.)."""
+        """A markdown table (relMSE as mean ± s.e., the outlier shares as percentages)."""
         def num(x):
             if isinstance(x, float):
                 return "—" if not math.isfinite(x) else f"{x:.3e}" if abs(x) < 1e-2 or abs(x) >= 1e4 else f"{x:.4g}"
             return str(x)
 
+        def cell(d, c):
+            if c == "relmse":
+                return num(d[c]) + (f" ± {d['relmse_se']:.1e}" if math.isfinite(d["relmse_se"]) else "")
+            if c in ("worst_pixel_share", "worst_share"):
+                return f"{100 * d[c]:.1f}%" if math.isfinite(d[c]) else "—"
+            return num(d[c])
+
         head = [c for c in self.columns if c != "relmse_se"]
         lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---:" for _ in head) + "|"]
         for d in self.to_rows():
-            cells = [num(d[c]) if c != "relmse" else
-                     num(d[c]) + (f" ± {d['relmse_se']:.1e}" if math.isfinite(d["relmse_se"]) else "") for c in head]
+            cells = [cell(d, c) for c in head]
             lines.append("| " + " | ".join(cells) + " |")
         return "\n".join(lines)
 
@@ -320,7 +337,9 @@ def _with_values(estimator, names, v):
 
 def _summary(rgb, var, stats: dict, ref):
     """One grid point's reductions over its K renders rgb, var (K, H, W, 3), stats {name: (K, H, W)}
-    against ref (H, W, 3) or None: (relmse per key (K,), est_relvar, emp_relvar, {name: sum (K,)})."""
+    against ref (H, W, 3) or None: (relmse per key (K,), est_relvar, emp_relvar, {name: sum (K,)},
+    outlier sums (4, K): Σ_p e_p, max_p e_p, the k largest e_p's sum, the N − k smallest e_p's mean
+    (`_outlier_sums`))."""
     K = rgb.shape[0]
     mean = jnp.mean(rgb, axis=0)
     r = mean if ref is None else ref
@@ -328,7 +347,35 @@ def _summary(rgb, var, stats: dict, ref):
     rel = jnp.full((K,), jnp.nan, rgb.dtype) if ref is None else jax.vmap(lambda x: relmse(x, ref))(rgb)
     emp = jnp.sum((rgb - mean) ** 2, axis=0) / (K - 1) if K > 1 else jnp.full_like(mean, jnp.nan)
     sums = {k: jnp.sum(v.reshape(K, -1), axis=1) for k, v in stats.items()}
-    return rel, jnp.mean(w * jnp.mean(var, axis=0)), jnp.mean(w * emp), sums
+    if ref is None:
+        tails = jnp.full((4, K), jnp.nan, rgb.dtype)
+    else:
+        tails = _outlier_sums(jnp.mean((rgb - ref) ** 2 * w, axis=-1).reshape(K, -1))
+    return rel, jnp.mean(w * jnp.mean(var, axis=0)), jnp.mean(w * emp), sums, tails
+
+
+def _outlier_sums(e):
+    """(K, N) per-pixel relative squared errors -> (4, K): Σ e, max e, the sum of the k = ⌈N / 1000⌉
+    largest, the mean of the N − k smallest (NaN at N = k); sorted ascending (NaN last), as
+    `metrics.outliers_of_map` does on the host."""
+    n = e.shape[1]
+    k = worst_count(n)
+    s = jnp.sort(e, axis=1)
+    rest = jnp.mean(s[:, :n - k], axis=1) if n > k else jnp.full(e.shape[:1], jnp.nan, e.dtype)
+    return jnp.stack([jnp.sum(s, axis=1), s[:, -1], jnp.sum(s[:, n - k:], axis=1), rest])
+
+
+def _outliers_host(tails, rel, k: int) -> tuple:
+    """Per key `metrics.Outliers` from `_outlier_sums` (4, K), the relMSEs (K,) and k."""
+    out = []
+    n_keys = tails.shape[1]
+    for j in range(n_keys):
+        total, top, worst_k, rest = (float(x) for x in tails[:, j])
+        ok = math.isfinite(total) and total > 0
+        out.append(Outliers(relmse=float(rel[j]), worst_pixel_share=top / total if ok else math.nan,
+                            worst_share=worst_k / total if ok else math.nan, trimmed_relmse=rest,
+                            worst_count=k))
+    return tuple(out)
 
 
 @_xla.jit(static_argnames=("names", "spp", "tile"))
@@ -456,19 +503,26 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
         t0 = time.perf_counter()
         out = jax.block_until_ready(prog(sc, est, values, keys, ref))
         seconds = time.perf_counter() - t0
-        rel, est_rv, emp_rv, sums = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), out)
+        rel, est_rv, emp_rv, sums, tails = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), out)
         ms = seconds * 1e3 / (len(points) * K * spp)
         for g, point in enumerate(points):
             pdict = dict(zip(names, point))
             fitted, diverged = _fractions({k: v[g] for k, v in sums.items()}, W * H * K)
             r = rel[g]
+            outl = _outliers_host(tails[g], r, worst_count(W * H))
+
+            def key_mean(name):
+                return float(np.mean([getattr(o, name) for o in outl])) if ref is not None else math.nan
+
             rows.append(SweepRow(
                 static=sdict, params=pdict, relmse=float(np.mean(r) - floor) if ref is not None else math.nan,
                 relmse_se=float(np.std(r, ddof=1) / math.sqrt(K)) if K > 1 and ref is not None else math.nan,
+                worst_pixel_share=key_mean("worst_pixel_share"), worst_share=key_mean("worst_share"),
+                trimmed_relmse=key_mean("trimmed_relmse"),
                 est_relvar=float(est_rv[g]), emp_relvar=float(emp_rv[g]),
                 calibration=float(est_rv[g] / emp_rv[g]) if emp_rv[g] > 0 else math.nan,
                 fitted=float(fitted), diverged=float(diverged), ms_per_spp=ms, compile_s=compile_s,
-                relmse_keys=tuple(float(x) for x in r),
+                relmse_keys=tuple(float(x) for x in r), outliers_keys=outl,
                 estimator=_with_values(est, names, jnp.asarray(point, fd)) if names else est))
         bar.set_postfix(compile_s=f"{compile_s:.1f}")
     bar.close()

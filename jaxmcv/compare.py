@@ -29,6 +29,13 @@ mean seconds spent, s, give the efficiency 1 / (x s); the efficiency ratio again
 is within twice the floor (most of the measured error would be the reference's own), the corrected
 values and the ratio are NaN (JSON null); `efficiency_ratio_raw` is the same ratio uncorrected.
 
+Outliers. Beside each relMSE, `jaxmcv.metrics.outliers` of the same image: the share of it held by
+the worst pixel (worst_pixel_share) and by the worst 0.1% of the pixels (worst_share, k = ⌈N / 1000⌉
+of the N pixels, at least one), and the relMSE of the other N − k pixels (trimmed_relmse). None of
+them has the floor taken off (the trimmed relMSE still holds about the floor; the shares are of the
+raw relMSE). The summary gives their mean, standard error and median over the repetitions; the
+printed table the medians of the worst-pixel share and of the trimmed relMSE.
+
 Estimator specs (the command line): ``[LABEL=]KIND[:OPTIONS]``, KIND one of mc, rmc, mcv, OPTIONS a
 comma-separated list of ``key=value`` (the `jaxmcv render` option of the same name, e.g.
 ``mcv:sampler=stratified,order=2``) or shorthand words: uniform, power, tree
@@ -68,6 +75,16 @@ RELERR_CMAP = "inferno"
 CV_CMAP = "viridis"
 # The relative-error maps share one colour scale, 0 .. this percentile of all their pixels.
 RELERR_PERCENTILE = 99.0
+
+# The outlier figures of every render (`jaxmcv.metrics.outliers`), columns of the rows; the summary
+# has <name>_mean, <name>_se and <name>_median of each.
+OUTLIER_COLUMNS = ("worst_pixel_share", "worst_share", "trimmed_relmse")
+# The log-scaled relative squared error map of the viewer: log10 of e_p, on one scale shared by all
+# estimators, from the largest e_p of any of them down LOGERR_DECADES decades; LOGERR_LISTED of
+# each estimator's worst pixels (at least the worst 0.1%) are listed and marked.
+LOGERR_CMAP = "magma"
+LOGERR_DECADES = 6.0
+LOGERR_LISTED = 5
 
 # Options of `jaxmcv render` that a spec cannot take: compare renders to time budgets, and
 # --size-to-budget sizes MCV's clusters to a given spp.
@@ -370,7 +387,8 @@ class CompareResult:
 
     rows: one dict per estimator × budget × repetition: label, budget (s), rep, seconds (spent),
     spp, passes, relmse, relmse_minus_floor (the plain difference, which can be negative),
-    efficiency (1 / (relMSE · seconds), uncorrected).
+    efficiency (1 / (relMSE · seconds), uncorrected), and the outlier figures `OUTLIER_COLUMNS`
+    (worst_pixel_share, worst_share, trimmed_relmse; `jaxmcv.metrics.outliers`, no floor taken off).
     summary: one dict per estimator × budget (`summarize`). images: {label: the
     `progressive.RenderReport` of repetition 0 at the largest budget}. compile_seconds: {label:
     compilation and warm-up, off the clock}."""
@@ -415,7 +433,9 @@ class CompareResult:
         ref_line = (f"reference: MC tree, {ref.spp} spp in two halves, {'reused' if ref.reused else 'rendered'}; "
                     f"its noise floor {ref.noise_floor:.2e} (half-split; {ref.noise_floor_variance:.2e} from its "
                     "variance) is taken off every relMSE in '- floor' and the efficiency ratio")
-        foot = (f"ratio: efficiency vs {self.baseline} at equal time, (relMSE_b - floor) s_b / ((relMSE - floor) s); "
+        foot = (f"worst px: the share of relMSE held by the worst pixel, trimmed: relMSE without the worst 0.1% of "
+                f"the pixels (at least one), both medians over the repetitions, floor not taken off. "
+                f"ratio: efficiency vs {self.baseline} at equal time, (relMSE_b - floor) s_b / ((relMSE - floor) s); "
                 f"'-': within twice the floor. Compile and warm-up {sum(self.compile_seconds.values()):.1f} s "
                 f"(off the clock); whole run {self.total_seconds:.1f} s")
         return head, ref_line, foot
@@ -437,7 +457,9 @@ def summarize(rows: list[dict], floor: float, baseline: str) -> list[dict]:
     − floor, NaN within twice the floor), floor_share (floor / mean), efficiency (1 / ((mean −
     floor) · seconds)), efficiency_ratio (vs `baseline` at the same budget, floor-corrected; NaN
     where either is within twice the floor), efficiency_ratio_se (first-order, from the relMSEs'
-    standard errors), efficiency_ratio_raw (uncorrected)."""
+    standard errors), efficiency_ratio_raw (uncorrected); for each of `OUTLIER_COLUMNS`,
+    <name>_mean, <name>_se and <name>_median over the repetitions (NaN where the rows lack it or
+    it is NaN in some)."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["label"], r["budget"]), []).append(r)
@@ -454,6 +476,12 @@ def summarize(rows: list[dict], floor: float, baseline: str) -> list[dict]:
                     "relmse_median": statistics.median(err), "relmse_mean": mean, "relmse_se": se,
                     "relmse_minus_floor": x, "floor_share": floor / mean if mean > 0 else math.nan,
                     "efficiency": _nan(1.0 / (x * s_mean)) if x > 0 and s_mean > 0 else math.nan})
+        for name in OUTLIER_COLUMNS:
+            v = [r.get(name, math.nan) for r in g]
+            v = v if all(isinstance(x, (int, float)) and math.isfinite(x) for x in v) else []
+            m, e = _mean_se(v)
+            out[-1].update({f"{name}_mean": m, f"{name}_se": e,
+                            f"{name}_median": statistics.median(v) if v else math.nan})
     by = {(s["label"], s["budget"]): s for s in out}
     for s in out:
         b = by.get((baseline, s["budget"]))
@@ -477,7 +505,7 @@ def format_table(summary: list[dict], baseline: str) -> str:
     """The summary as text, one line per estimator and budget."""
     width = max([22] + [len(s["label"]) + 1 for s in summary])
     head = (f"{'budget':>7} {'estimator':<{width}} {'spp':>7} {'seconds':>8} {'relMSE (mean ± s.e.)':>21} "
-            f"{'median':>10} {'- floor':>10} {'ratio':>13}")
+            f"{'median':>10} {'worst px':>8} {'trimmed':>10} {'- floor':>10} {'ratio':>13}")
     lines = [head, "-" * len(head)]
     last = None
     for s in sorted(summary, key=lambda s: s["budget"]):
@@ -489,8 +517,11 @@ def format_table(summary: list[dict], baseline: str) -> str:
             ratio += "x" + (f" ±{s['efficiency_ratio_se']:.2g}" if math.isfinite(s["efficiency_ratio_se"])
                             and s["label"] != baseline else "")
         pm = f"{_e(s['relmse_mean'])} ± {_e(s['relmse_se'], '.1e')}"
+        share = s.get("worst_pixel_share_median", math.nan)
+        share = f"{100 * share:.1f}%" if math.isfinite(share) else "-"
         lines.append(f"{s['budget']:>6g}s {s['label']:<{width}} {s['spp']:>7.0f} {s['seconds']:>8.2f} {pm:>21} "
-                     f"{_e(s['relmse_median']):>10} {_e(s['relmse_minus_floor']):>10} {ratio:>13}")
+                     f"{_e(s['relmse_median']):>10} {share:>8} {_e(s.get('trimmed_relmse_median', math.nan)):>10} "
+                     f"{_e(s['relmse_minus_floor']):>10} {ratio:>13}")
     return "\n".join(lines)
 
 
@@ -609,9 +640,11 @@ def compare(scene, estimators: dict, *, budgets=DEFAULT_BUDGETS, reps: int = DEF
                         entry = caught.setdefault((label, w.category, str(w.message)[:40]), [w.message, 0])
                         entry[1] += 1
                     err = float(metrics.relmse(rep.rgb, ref.rgb))
+                    out = metrics.outliers(rep.rgb, ref.rgb)
                     rows.append({"label": label, "budget": budget, "rep": r, "seconds": rep.seconds, "spp": rep.spp,
                                  "passes": rep.passes, "relmse": err, "relmse_minus_floor": err - ref.noise_floor,
-                                 "efficiency": 1.0 / (err * rep.seconds) if err > 0 else math.inf})
+                                 "efficiency": 1.0 / (err * rep.seconds) if err > 0 else math.inf,
+                                 **{k: getattr(out, k) for k in OUTLIER_COLUMNS}})
                     if b == len(budgets) - 1 and r == 0:
                         images[label] = rep
                     bar.update(1)
@@ -641,6 +674,24 @@ def relative_error_map(rgb, ref) -> np.ndarray:
 
     d = np.asarray(rgb, np.float64) - ref
     return np.sqrt(np.mean(d**2 / (np.asarray(ref, np.float64) ** 2 + EPSILON), axis=-1)).astype(np.float32)
+
+
+def log_error_maps(errors: dict) -> tuple[dict, float, float]:
+    """{label: (H, W) per-pixel relative squared error (`metrics.relative_squared_error`)} ->
+    ({label: log10 of it, float32}, lo, hi): one scale for all, hi = log10 of the largest finite
+    positive error of any map, lo = hi − LOGERR_DECADES; errors below 10^lo (0 included) are shown
+    at lo, non-finite ones stay non-finite (black)."""
+    pos = [m[np.isfinite(m) & (m > 0)] for m in errors.values()]
+    pos = np.concatenate(pos) if pos else np.zeros(0)
+    hi = float(np.log10(pos.max())) if pos.size else 0.0
+    lo = hi - LOGERR_DECADES
+    out = {}
+    for label, m in errors.items():
+        m = np.asarray(m, np.float64)
+        with np.errstate(invalid="ignore"):
+            v = np.where(np.isfinite(m), np.log10(np.maximum(m, 10.0**lo)), m)
+        out[label] = v.astype(np.float32)
+    return out, lo, hi
 
 
 def _slugs(labels: list[str]) -> dict[str, str]:
@@ -745,10 +796,12 @@ def write(result: CompareResult, out_dir) -> dict:
     file's SHA-256), convergence.png, efficiency.png, images/reference.exr (RGB, the halves as
     layers half_a and half_b, and its variance) and .png; per estimator, repetition 0 at the
     largest budget: images/<slug>.exr (RGB, variance, relerr and stats.* layers), .png,
-    .relerr.png (`relative_error_map`, one scale shared by all estimators) and for MCV .cvs.png
-    (the CVs per pixel, one shared scale); and index.html (the viewer, `jaxmcv.viewer`: every
-    image inlined). Returns the JSON written."""
-    from . import io, viewer
+    .relerr.png (`relative_error_map`, one scale shared by all estimators), .logerr.png (log10 of
+    the per-pixel relative squared error, `log_error_maps`, one scale shared by all) and for MCV
+    .cvs.png (the CVs per pixel, one shared scale); and index.html (the viewer, `jaxmcv.viewer`:
+    every image inlined, the worst pixels of each estimator listed and marked on its log-error
+    map). Returns the JSON written."""
+    from . import io, metrics, viewer
 
     out = check_out_dir(out_dir, "out_dir")
     (out / "images").mkdir(exist_ok=True)
@@ -762,6 +815,8 @@ def write(result: CompareResult, out_dir) -> dict:
     cvs = {label: np.asarray(rep.stats["num_clusters"]) for label, rep in result.images.items()
            if "num_clusters" in rep.stats}
     cv_hi = float(max((np.max(v) for v in cvs.values()), default=1.0)) or 1.0
+    rse = {label: metrics.relative_squared_error(rep.rgb, ref) for label, rep in result.images.items()}
+    logmaps, log_lo, log_hi = log_error_maps(rse)
     images, panels = {}, []
     with io.OutputSet(out / "results.json") as files:
         r_exr, r_png = out / "images" / "reference.exr", out / "images" / "reference.png"
@@ -785,13 +840,22 @@ def write(result: CompareResult, out_dir) -> dict:
             io.write_png(files.stage(png), rep.rgb, atomic=False)
             io.write_colormap_png(files.stage(err_png), errmaps[label], vmin=0.0, vmax=err_hi, cmap=RELERR_CMAP,
                                   atomic=False)
+            log_png = out / "images" / f"{slug}.logerr.png"
+            io.write_colormap_png(files.stage(log_png), logmaps[label], vmin=log_lo, vmax=log_hi, cmap=LOGERR_CMAP,
+                                  atomic=False)
+            outl = metrics.outliers_of_map(rse[label])
+            worst = [{"x": x, "y": y, "error": e, "share": sh} for x, y, e, sh in
+                     metrics.worst_pixels(rse[label], max(outl.worst_count, LOGERR_LISTED))]
             err = float(next(r["relmse"] for r in result.rows
                              if r["label"] == label and r["budget"] == top and r["rep"] == 0))
             entry = {"exr": str(exr.relative_to(out)), "png": str(png.relative_to(out)),
-                     "relerr_png": str(err_png.relative_to(out)), "budget": top, "rep": 0, "spp": rep.spp,
-                     "seconds": rep.seconds, "relmse": err}
+                     "relerr_png": str(err_png.relative_to(out)), "logerr_png": str(log_png.relative_to(out)),
+                     "budget": top, "rep": 0, "spp": rep.spp, "seconds": rep.seconds, "relmse": err,
+                     "outliers": outl.as_dict(), "worst_pixels": worst}
             maps = {"relerr": {"values": errmaps[label], "cmap": RELERR_CMAP, "vmin": 0.0, "vmax": err_hi,
-                               "title": "relative error"}}
+                               "title": "relative error"},
+                    "logerr": {"values": logmaps[label], "cmap": LOGERR_CMAP, "vmin": log_lo, "vmax": log_hi,
+                               "title": "rel. squared error", "log10": True}}
             if label in cvs:
                 cv_png = out / "images" / f"{slug}.cvs.png"
                 io.write_colormap_png(files.stage(cv_png), cvs[label], vmin=0.0, vmax=cv_hi, cmap=CV_CMAP, atomic=False)
@@ -802,8 +866,11 @@ def write(result: CompareResult, out_dir) -> dict:
             images[label] = entry
             s = summ[(label, top)]
             panels.append({"label": label, "maps": maps, "image": np.asarray(rep.rgb),
-                           "info": f"{rep.spp} spp, {rep.seconds:.2f} s, relMSE {err:.3e}; "
-                                   f"ratio at {top:g} s: {_e(s['efficiency_ratio'], '.3g')}"})
+                           "info": f"{rep.spp} spp, {rep.seconds:.2f} s, relMSE {err:.3e}; worst px "
+                                   f"{_e(100 * outl.worst_pixel_share, '.1f')}%, trimmed {_e(outl.trimmed_relmse)}; "
+                                   f"ratio at {top:g} s: {_e(s['efficiency_ratio'], '.3g')}",
+                           "outliers": {"pixels": worst, "count": outl.worst_count,
+                                        "worst_share": outl.worst_share}})
         _write_csv(files.stage(out / "results.csv"), result.rows)
         _write_csv(files.stage(out / "summary.csv"), result.summary)
         plots = [("convergence", plot_convergence(result)), ("efficiency", plot_efficiency(result))]
@@ -826,7 +893,9 @@ def write(result: CompareResult, out_dir) -> dict:
             "rows": result.rows, "summary": result.summary, "images": images,
             "colour_scales": {"relerr": {"cmap": RELERR_CMAP, "vmin": 0.0, "vmax": err_hi,
                                          "percentile": RELERR_PERCENTILE},
-                              "cvs": {"cmap": CV_CMAP, "vmin": 0.0, "vmax": cv_hi}},
+                              "cvs": {"cmap": CV_CMAP, "vmin": 0.0, "vmax": cv_hi},
+                              "logerr": {"cmap": LOGERR_CMAP, "vmin": log_lo, "vmax": log_hi, "log10": True,
+                                         "decades": LOGERR_DECADES}},
             "compile_seconds": result.compile_seconds, "total_seconds": result.total_seconds,
             "device": result.device, "jax_version": result.jax_version,
         })

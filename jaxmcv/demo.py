@@ -17,13 +17,17 @@ Files under `out_dir`:
                                   reused when present (delete it to render it again)
     cache/xla/                    compiled programs, when `compile_cache` is set (as by the CLI)
 
-The table gives relMSE against the reference (docs/design.md §2) and the efficiency 1 / (relMSE · s).
-The reference has noise of its own, which adds about its `noise_floor` (the mean over pixels
-and channels of Var(ref) / (ref² + ε), from its variance estimate) to every relMSE.
+The table gives relMSE against the reference (docs/design.md §2), what sees its outliers
+(`jaxmcv.metrics.outliers`: the share of it held by the worst pixel and by the worst 0.1% of the
+pixels, ⌈N / 1000⌉ of N, and the relMSE without that 0.1%, "trimmed") and the efficiency
+1 / (relMSE · s). The reference has noise of its own, which adds about its `noise_floor` (the mean
+over pixels and channels of Var(ref) / (ref² + ε), from its variance estimate) to every relMSE;
+it is taken off none of these figures (the trimmed relMSE still holds about it).
 """
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 import time
@@ -149,12 +153,23 @@ def _prepare(scene, estimator, pass_spp: int, seed: int) -> float:
 
 
 def format_table(rows) -> str:
-    """The result table as text; speed-up is the efficiency relative to the first row."""
+    """The result table as text; speed-up is the efficiency relative to the first row; worst px
+    and worst 0.1% the shares of relMSE held by the worst pixel and the worst 0.1% of the pixels,
+    trimmed the relMSE without them ("-" where a row lacks them)."""
     base = rows[0]["efficiency"] if rows else 1.0
-    head = f"{'estimator':<22} {'spp':>6} {'seconds':>8} {'relMSE':>10} {'efficiency':>11} {'speed-up':>9}"
+    head = (f"{'estimator':<22} {'spp':>6} {'seconds':>8} {'relMSE':>10} {'worst px':>8} {'worst 0.1%':>10} "
+            f"{'trimmed':>10} {'efficiency':>11} {'speed-up':>9}")
     lines = [head, "-" * len(head)]
+
+    def pct(x):
+        return f"{100 * x:.1f}%" if isinstance(x, (int, float)) and math.isfinite(x) else "-"
+
     for r in rows:
+        trimmed = r.get("trimmed_relmse", math.nan)
+        trimmed = format(trimmed, ".3e") if isinstance(trimmed, (int, float)) and math.isfinite(trimmed) else "-"
         lines.append(f"{r['label']:<22} {r['spp']:>6d} {r['seconds']:>8.2f} {r['relmse']:>10.3e} "
+                     f"{pct(r.get('worst_pixel_share')):>8} {pct(r.get('worst_share')):>10} "
+                     f"{trimmed:>10} "
                      f"{r['efficiency']:>11.3e} {r['efficiency'] / base:>8.2f}x")
     return "\n".join(lines)
 
@@ -181,7 +196,9 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
 
     Returns one dict per estimator: name, label, estimator, spp, passes, seconds, compile_seconds,
     relmse, efficiency, speedup (efficiency relative to the first row), relmse_minus_noise_floor
-    (relMSE less the reference's noise floor: an estimate of the error against the true image), exr, png.
+    (relMSE less the reference's noise floor: an estimate of the error against the true image),
+    worst_pixel_share, worst_share, trimmed_relmse, worst_count (`jaxmcv.metrics.outliers`; no
+    floor taken off), exr, png.
     """
     from . import io
     from .errors import RenderError
@@ -243,6 +260,7 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
             report = render_passes(sc, estimator, key=key, seconds=float(seconds_per_estimator), pass_spp=pass_spp,
                                    progress=progress)
             err = float(metrics.relmse(report.rgb, ref_rgb))
+            outl = metrics.outliers(report.rgb, ref_rgb)
             eff = float(metrics.efficiency(err, report.seconds)) if err > 0 else float("inf")
             exr, png = out / f"{name}.exr", out / f"{name}.png"
             io.write_exr(files.stage(exr), report.rgb, channels={"variance": np.asarray(report.variance).mean(axis=-1)},
@@ -251,7 +269,10 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
             rows.append({"name": name, "label": label, "estimator": repr(estimator), "spp": report.spp,
                          "passes": report.passes, "seconds": report.seconds,
                          "compile_seconds": prep[name] + report.compile_seconds, "relmse": err, "efficiency": eff,
-                         "relmse_minus_noise_floor": err - ref_meta["noise_floor"], "exr": str(exr), "png": str(png)})
+                         "relmse_minus_noise_floor": err - ref_meta["noise_floor"],
+                         "worst_pixel_share": outl.worst_pixel_share, "worst_share": outl.worst_share,
+                         "trimmed_relmse": outl.trimmed_relmse, "worst_count": outl.worst_count,
+                         "exr": str(exr), "png": str(png)})
         base = rows[0]["efficiency"]
         for r in rows:
             r["speedup"] = r["efficiency"] / base
@@ -262,7 +283,10 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
         ref_line = (f"reference: MC tree, {reference_spp} spp, {'reused' if ref_meta['reused'] else 'rendered'} "
                     f"({ref_meta['path']}); its own noise adds about {ref_meta['noise_floor']:.2e} to each relMSE")
         compile_total = sum(prep.values())
-        foot = (f"speed-up: efficiency 1/(relMSE*s) relative to {rows[0]['label']}. Total {total:.1f} s: compile and "
+        foot = (f"worst px, worst 0.1%: the shares of relMSE held by the worst pixel and the worst "
+                f"{rows[0]['worst_count']} ({100 * rows[0]['worst_count'] / (W * H):.2g}%) of the {W * H} pixels; "
+                f"trimmed: relMSE without them.\n"
+                f"speed-up: efficiency 1/(relMSE*s) relative to {rows[0]['label']}. Total {total:.1f} s: compile and "
                 f"warm-up {compile_total:.1f} s, reference {0 if ref_meta['reused'] else reference_seconds:.1f} s, "
                 f"equal-time renders {sum(r['seconds'] for r in rows):.1f} s")
         print("\n".join([header, ref_line, "", format_table(rows), "", foot]), flush=True)

@@ -6,10 +6,23 @@ A sample's path, stage by stage (each stage maps a batch of N samples to arrays,
    frame there (`Surface`). Emission seen directly by the camera is `Surface.Le`.
 2. the caller chooses a light l with pmf p(l | x) from u[LIGHT_CHOICE] (uniform, power, light tree,
    or a light-tree cluster for MCV);
-3. `light_contribution`: a point y on l, uniform by area from u[LIGHT_POS], one shadow ray, and
-       F̂(x, l, y) = f(wo, wi) · Le(y → x) · |cos θ_x| |cos θ_y| / ‖y − x‖² · V(x, y) / pdf_A(y),
-   an unbiased estimate of F(x, l) = ∫_l f Le G V dA (Eq. 21). Dividing by p(l | x) gives the MC
-   sample of Eq. 23.
+3. `light_contribution`: a point y on l from u[LIGHT_POS] (`jaxmcv.lights._points.sample_from`:
+   by solid angle from x, or by area, as `scene.lights.emitter_sampling` says), one shadow ray, and
+       F̂(x, l, y) = f(wo, wi) · Le(y → x) · |cos θ_x| · V(x, y) / pdf_ω(wi),
+   pdf_ω the density of the direction wi = (y − x)/‖y − x‖ per steradian (by area, pdf_A ‖y − x‖² /
+   |cos θ_y|, the form F̂ = f Le G V / pdf_A), an unbiased estimate of F(x, l) = ∫_l f Le G V dA
+   (Eq. 21). Dividing by p(l | x) gives the MC sample of Eq. 23. The same pdf_ω is what MIS sees:
+   `LightSample.pdf_w` for the light sample, `BSDFSample.pdf_light` (`pdf_from`) for a BSDF ray
+   that hits a light.
+
+   What the polynomial CVs see (RMC, MCV: features of u[LIGHT_POS] among others): u[LIGHT_POS]
+   keeps its two dimensions, but with solid-angle sampling (the default) u is first warped by the
+   bilinear cosine warp and then mapped through the spherical triangle, so the polynomial models
+   F̂ as a function of the (warped) spherical-triangle coordinates (u0: share of the triangle's
+   solid angle, u1: position along the arc from vertex p1), not of the area coordinates of the
+   square-root warp; for a sphere seen from outside u is (cos θ within the cone, azimuth). Where
+   the sampling matches f Le cos well, F̂ is nearly constant in u and a CV has little left to
+   remove; `emitter_sampling="area"` gives the old parameterisation back.
 4. optionally `bsdf_contribution`: a BSDF-sampled ray from u[BSDF_LOBE], u[BSDF_DIR], for multiple
    importance sampling with step 3.
 
@@ -28,7 +41,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import bsdf as _bsdf
 from .geometry import occluded, offset_origin, spawn_ray_to, surface_point, trace
 from .lights._infinite import POINT, SPOT, environment_lookup, environment_sample, spot_falloff
-from .lights._points import emitted, sample_point
+from .lights._points import emitted, pdf_from, sample_from
 from .sampling import BSDF_DIR, BSDF_LOBE, JITTER, LIGHT_POS
 from .model import DIELECTRIC, DIFFUSE_TRANSMISSION, Scene, generate_ray, lookup
 
@@ -136,27 +149,26 @@ def without(ls: LightSample, blocked: Bool[Array, " N"]) -> LightSample:
 
 
 def light_sample(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N DIM"]):
-    """(F̂(x, l, y) unoccluded, its shadow ray) for one uniform-by-area point y on light l."""
-    y, ny, pdf_A = jax.vmap(sample_point, in_axes=(None, 0, 0))(scene.lights, light, u[:, LIGHT_POS])
+    """(F̂(x, l, y) unoccluded, its shadow ray) for one point y on light l, sampled from x by solid
+    angle or by area (`scene.lights.emitter_sampling`; module doc, 3)."""
+    y, ny, pdf_w, weight = jax.vmap(sample_from, in_axes=(None, 0, 0, 0, 0))(
+        scene.lights, light, surf.p, surf.ns, u[:, LIGHT_POS])
     v = y - surf.p
     dist2 = jnp.sum(v * v, axis=-1)
     dist = jnp.sqrt(dist2)
     wi = v / jnp.maximum(dist, 1e-30)[:, None]
-    cos_y = jnp.abs(jnp.sum(ny * wi, axis=-1))
     Le = jax.vmap(emitted, in_axes=(None, 0, 0, 0))(scene.lights, light, ny, -wi)
     fcos = jax.vmap(_bsdf_cos)(surf.params, surf.ns, surf.ng, surf.wo, wi)
-    G = cos_y / jnp.maximum(dist2, 1e-30)
-    F = fcos * Le * (G / pdf_A)[:, None]
-    live = surf.valid & (dist2 > 0) & jnp.any(F > 0, axis=-1)
+    F = fcos * Le * weight[:, None]
+    live = surf.valid & (dist2 > 0) & (pdf_w > 0) & jnp.all(jnp.isfinite(F), axis=-1) & jnp.any(F > 0, axis=-1)
     scale_y = jnp.max(jnp.abs(y), axis=-1) + scene.lights.radius[light]
     origin, direction, tmax = spawn_ray_to(surf.p, surf.ng, y, ny, surf.scale, scale_y)
-    pdf_w = pdf_A * dist2 / jnp.maximum(cos_y, 1e-30)
     return (LightSample(F=jnp.where(live[:, None], F, 0.0), pdf_w=jnp.where(live, pdf_w, 0.0), wi=wi),
             ShadowRay(origin=origin, direction=direction, tmax=tmax))
 
 
 def light_contribution(scene: Scene, surf: Surface, light: Int[Array, " N"], u: Float[Array, "N DIM"]) -> LightSample:
-    """F̂(x, l, y): one uniform-by-area point on light l and one shadow ray (see module docstring)."""
+    """F̂(x, l, y): one point on light l and one shadow ray (see module docstring)."""
     ls, ray = light_sample(scene, surf, light, u)
     return without(ls, blocked_by(scene, ray))
 
@@ -165,7 +177,9 @@ class BSDFSample(eqx.Module):
     """A BSDF-sampled ray's direct emission: f Le |cos| / pdf, the light it hit, and pdfs for MIS.
     F holds an area light's emission only; ``F_env`` the infinite light's, where the ray left the
     scene (zeros without one), ``pdf_env`` that light's pdf of the direction and ``pdf_bsdf_env``
-    the BSDF's (both 0 where the ray hit something)."""
+    the BSDF's (both 0 where the ray hit something). ``pdf_light``: the density per steradian with
+    which the light strategy, having chosen the light hit, samples this direction (`pdf_from`;
+    0 where no light was hit); times the selection pmf it is that strategy's pdf for MIS."""
 
     F: Float[Array, "N 3"]
     pdf_bsdf: Float[Array, " N"]
@@ -173,6 +187,7 @@ class BSDFSample(eqx.Module):
     y: Float[Array, "N 3"]
     dist2: Float[Array, " N"]
     cos_y: Float[Array, " N"]
+    pdf_light: Float[Array, " N"]
     F_env: Float[Array, "N 3"] | None = None
     pdf_env: Float[Array, " N"] | None = None
     pdf_bsdf_env: Float[Array, " N"] | None = None
@@ -201,6 +216,11 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> 
     y = origin + jnp.where(ok, hit.t, 0.0)[:, None] * wi
     dist2 = jnp.sum((y - surf.p) ** 2, axis=-1)
     cos_y = jnp.abs(jnp.sum(hit.normal * wi, axis=-1))
+    if scene.num_lights > 0:
+        pdf_light = jax.vmap(pdf_from, in_axes=(None, 0, 0, 0, 0))(scene.lights, lc, surf.p, surf.ns, y)
+        pdf_light = jnp.where(ok, pdf_light, 0.0)
+    else:
+        pdf_light = jnp.zeros_like(dist2)
     F_env = pdf_env = pdf_bsdf_env = None
     env = None if scene.extra_lights is None else scene.extra_lights.environment
     if env is not None:
@@ -209,7 +229,7 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> 
         F_env = jnp.where(out[:, None], fcos * Le_env / jnp.maximum(pdf, 1e-30)[:, None], 0.0)
         pdf_env, pdf_bsdf_env = jnp.where(out, pdf_env, 0.0), jnp.where(out, pdf, 0.0)
     return BSDFSample(F=F, pdf_bsdf=jnp.where(ok, pdf, 0.0), light=light, y=y, dist2=dist2, cos_y=cos_y,
-                      F_env=F_env, pdf_env=pdf_env, pdf_bsdf_env=pdf_bsdf_env)
+                      pdf_light=pdf_light, F_env=F_env, pdf_env=pdf_env, pdf_bsdf_env=pdf_bsdf_env)
 
 
 def extra_sample(scene: Scene, surf: Surface, k: Int[Array, " N"], u: Float[Array, "N DIM"]):

@@ -177,6 +177,30 @@ def test_lit_plane_counts_and_power(n):
         assert d[:, 1].min() >= 2 * r - 1e-9  # no overlaps
 
 
+@pytest.mark.parametrize("n", [1, 64, 201])
+def test_lamp_panel_touches_its_receivers(n):
+    """lamp-panel: n triangle emitters tiling one panel (no gaps, no overlaps: their areas sum to
+    the panel's), facing +z, the given power; the shelf touches its lower edge, the side wall its
+    right edge, and the back wall lies 1e-3 behind it (its plane)."""
+    from jaxmcv.scene._builtins import LAMP_PANEL_GAP, PANEL_X, PANEL_Y0, PANEL_Y1
+
+    s = load_builtin("lamp-panel", lights=n, power=7.0)
+    tris, L = emitters(s)
+    assert n_lights(s) == n
+    np.testing.assert_allclose(triangle_power(tris, L).sum(), 7.0, rtol=1e-9)
+    np.testing.assert_allclose(unit_normals(tris), np.broadcast_to([0, 0, 1], (n, 3)), atol=1e-9)
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1).sum()
+    if n % 2 == 0 and n > 1:   # whole cells: the panel exactly
+        np.testing.assert_allclose(area, 2 * PANEL_X * (PANEL_Y1 - PANEL_Y0), rtol=1e-9)
+    np.testing.assert_allclose(tris[..., 2], -1 + LAMP_PANEL_GAP)
+    assert tris[..., 1].min() == pytest.approx(PANEL_Y0) and tris[..., 0].max() <= PANEL_X + 1e-12
+    names = {s.materials[m.material].name: m for m in s.meshes}
+    shelf, side = names["shelf"].positions, s.meshes[2].positions
+    np.testing.assert_allclose(shelf[:, 1], PANEL_Y0)          # the shelf's plane holds the lower edge
+    np.testing.assert_allclose(side[:, 0], PANEL_X)            # the side wall's plane holds the right edge
+    assert in_view(s.camera, tris.mean(axis=1)).any()
+
+
 @pytest.mark.parametrize("W, H", [(64, 48), (48, 64), (256, 256)])
 def test_lit_plane_camera_sees_only_the_plane(W, H):
     cam = load_builtin("lit-plane", resolution=(W, H)).camera

@@ -19,10 +19,10 @@ import pytest
 
 from jaxmcv import MC, MCV, RMC, io
 from jaxmcv.cli import main
-from jaxmcv.compare import (Reference, check_out_dir, compare, parse_budgets, parse_spec, parse_specs,
-                            relative_error_map, render_reference, summarize, write)
+from jaxmcv.compare import (OUTLIER_COLUMNS, Reference, check_out_dir, compare, log_error_maps, parse_budgets,
+                            parse_spec, parse_specs, relative_error_map, render_reference, summarize, write)
 from jaxmcv.errors import RenderError
-from jaxmcv.metrics import EPSILON
+from jaxmcv.metrics import EPSILON, outliers
 from jaxmcv.progressive import RenderReport
 
 SCENE = "cornell-box:lights=32"
@@ -32,7 +32,9 @@ SPECS = ["mc:tree", "mcv:stratified"]
 # JAX's persistent cache is process-wide, and the test process must not keep writing into a temporary folder.
 TINY = ["--resolution", "8x8", "--budgets", "0.05,0.1", "--reps", "2", "--reference-spp", "64",
         "--no-compile-cache", "--quiet"]
-ROW = re.compile(r"^\s*([0-9.]+)s (\S+)\s+(\d+)\s+([0-9.]+)\s+([0-9.e+-]+) ± ([0-9.e+-]+)\s+([0-9.e+-]+)\s+(\S+)\s+(\S+)")
+# budget, label, spp, seconds, relMSE mean ± s.e., median, worst px (median share), trimmed (median), - floor, ratio
+ROW = re.compile(r"^\s*([0-9.]+)s (\S+)\s+(\d+)\s+([0-9.]+)\s+([0-9.e+-]+) ± ([0-9.e+-]+)\s+([0-9.e+-]+)\s+"
+                 r"([0-9.]+%|-)\s+([0-9.e+-]+|-)\s+(\S+)\s+(\S+)")
 
 
 def run(capsys, *argv):
@@ -154,6 +156,15 @@ def test_summarize_floor_and_ratios():
     assert b["efficiency_ratio_se"] == pytest.approx(b["efficiency_ratio"] * rel)
     (c,) = [s for s in summarize(rows, floor=0.07, baseline="a") if s["label"] == "b"]
     assert math.isnan(c["relmse_minus_floor"]) and math.isnan(c["efficiency_ratio"])  # within twice the floor
+    assert math.isnan(a["worst_pixel_share_median"]) and math.isnan(a["trimmed_relmse_mean"])  # rows without them
+    for r, (share, trim) in zip(rows, [(0.9, 0.01), (0.1, 0.03), (0.5, 0.02), (0.5, 0.04)]):
+        r.update(worst_pixel_share=share, worst_share=share, trimmed_relmse=trim)
+    rows.append({**rows[0], "rep": 2, "worst_pixel_share": 0.2, "worst_share": 0.3, "trimmed_relmse": 0.05})
+    a, b = summarize(rows, floor=0.02, baseline="a")
+    assert a["reps"] == 3 and a["worst_pixel_share_median"] == pytest.approx(0.2)  # of 0.9, 0.1, 0.2
+    assert a["worst_pixel_share_mean"] == pytest.approx(0.4) and a["worst_share_median"] == pytest.approx(0.3)
+    assert a["trimmed_relmse_median"] == pytest.approx(0.03) and a["trimmed_relmse_se"] == pytest.approx(0.02 / 3**0.5)
+    assert b["worst_pixel_share_median"] == 0.5 and b["trimmed_relmse_median"] == pytest.approx(0.03)
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,13 +186,21 @@ def test_cli_prints_the_table_and_writes_the_folder(cli_run):
     assert code == 0, text
     rows = [m.groups() for m in map(ROW.match, text.splitlines()) if m]
     assert [(float(r[0]), r[1]) for r in rows] == [(b, s) for b in (0.05, 0.1) for s in SPECS], text
-    assert all(r[8] == "1x" for r in rows if r[1] == SPECS[0])  # the baseline against itself
+    assert all(r[10] == "1x" for r in rows if r[1] == SPECS[0])  # the baseline against itself
+    assert "worst px" in text and "trimmed" in text
+    data = json.loads((out / "results.json").read_text())
+    summ = {(s["budget"], s["label"]): s for s in data["summary"]}
+    for r in rows:  # the printed worst-pixel share and trimmed relMSE are the summary's medians
+        s = summ[(float(r[0]), r[1])]
+        assert float(r[7].rstrip("%")) == pytest.approx(100 * s["worst_pixel_share_median"], abs=0.051)
+        assert float(r[8]) == pytest.approx(s["trimmed_relmse_median"], rel=1e-3)
     assert "reference: MC tree, 64 spp in two halves, rendered" in text
     data = io.check_outputs(out / "results.json")  # every file it names, by SHA-256
     for name in ("results.csv", "summary.csv", "convergence.png", "efficiency.png", "index.html",
                  "images/reference.exr", "images/reference.png", "images/mc_tree.exr",
-                 "images/mc_tree.png", "images/mc_tree.relerr.png",
-                 "images/mcv_stratified.exr", "images/mcv_stratified.relerr.png", "images/mcv_stratified.cvs.png"):
+                 "images/mc_tree.png", "images/mc_tree.relerr.png", "images/mc_tree.logerr.png",
+                 "images/mcv_stratified.exr", "images/mcv_stratified.relerr.png", "images/mcv_stratified.logerr.png",
+                 "images/mcv_stratified.cvs.png"):
         assert name in data["files"], name
     assert "images/mc_tree.cvs.png" not in data["files"]  # MC has no CVs
     assert data["baseline"] == SPECS[0] and data["budgets"] == [0.05, 0.1] and data["reps"] == 2
@@ -189,7 +208,8 @@ def test_cli_prints_the_table_and_writes_the_folder(cli_run):
     for r in data["rows"]:
         assert r["spp"] >= 32 and r["spp"] % 32 == 0  # whole passes of --pass-spp, at least one
         assert r["seconds"] >= r["budget"] - 0.5 * r["seconds"] / r["passes"] - 1e-9  # render_passes' stopping rule
-    for name in ("convergence.png", "efficiency.png", "images/mcv_stratified.cvs.png"):
+    for name in ("convergence.png", "efficiency.png", "images/mcv_stratified.cvs.png",
+                 "images/mcv_stratified.logerr.png"):
         import matplotlib.image
 
         img = matplotlib.image.imread(out / name)
@@ -218,6 +238,19 @@ def test_numbers_agree_with_a_computation_from_the_written_exrs(cli_run):
         relmse = np.mean((img - ref) ** 2 / (ref**2 + EPSILON))
         (row,) = [r for r in data["rows"] if r["label"] == label and r["budget"] == top and r["rep"] == 0]
         assert row["relmse"] == pytest.approx(relmse, rel=1e-4) and entry["relmse"] == row["relmse"]
+        # the outlier figures, by hand: e_p per pixel, the k = ceil(N / 1000) = 1 worst of 64 pixels
+        e = np.sort(np.mean((img - ref) ** 2 / (ref**2 + EPSILON), -1).ravel())
+        assert row["worst_pixel_share"] == pytest.approx(e[-1] / e.sum(), rel=1e-4)
+        assert row["worst_share"] == pytest.approx(e[-1] / e.sum(), rel=1e-4)  # 0.1% of 64 pixels: one
+        assert row["trimmed_relmse"] == pytest.approx(e[:-1].mean(), rel=1e-4)
+        assert entry["outliers"]["worst_count"] == 1
+        assert {k: entry["outliers"][k] for k in OUTLIER_COLUMNS} == {k: row[k] for k in OUTLIER_COLUMNS}
+        full = np.mean((img - ref) ** 2 / (ref**2 + EPSILON), -1)
+        (wy, wx) = np.unravel_index(np.argmax(full), full.shape)
+        worst = entry["worst_pixels"]
+        assert len(worst) == 5 and (worst[0]["x"], worst[0]["y"]) == (wx, wy)
+        assert worst[0]["share"] == pytest.approx(row["worst_pixel_share"], rel=1e-6)
+        assert [w["error"] for w in worst] == sorted((w["error"] for w in worst), reverse=True)
         np.testing.assert_allclose(lay["relerr"] ** 2, np.mean((img - ref) ** 2 / (ref**2 + EPSILON), -1),
                                    rtol=1e-4, atol=1e-7)
         assert entry["spp"] == row["spp"] and (lay["variance"] >= 0).all()
@@ -228,10 +261,16 @@ def test_numbers_agree_with_a_computation_from_the_written_exrs(cli_run):
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(data["rows"])
+    with open(out / "summary.csv") as f:
+        header = next(csv.reader(f))
+    assert {f"{k}_{m}" for k in OUTLIER_COLUMNS for m in ("mean", "se", "median")} <= set(header)
     for c, r in zip(rows, data["rows"]):
         assert c["label"] == r["label"] and float(c["relmse"]) == pytest.approx(r["relmse"], rel=1e-12)
         assert r["relmse_minus_floor"] == pytest.approx(r["relmse"] - floor, rel=1e-4, abs=1e-9)
         assert r["efficiency"] == pytest.approx(1 / (r["relmse"] * r["seconds"]))
+        for k in OUTLIER_COLUMNS:
+            assert float(c[k]) == pytest.approx(r[k], rel=1e-12)
+        assert 1 / 64 - 1e-9 <= r["worst_pixel_share"] <= 1 and r["trimmed_relmse"] <= r["relmse"] * 64 / 63
     base = data["baseline"]
     summ = {(s["label"], s["budget"]): s for s in data["summary"]}
     for (label, budget), s in summ.items():
@@ -242,6 +281,11 @@ def test_numbers_agree_with_a_computation_from_the_written_exrs(cli_run):
         assert s["relmse_median"] == pytest.approx(statistics.median(err))
         assert s["relmse_se"] == pytest.approx(statistics.stdev(err) / math.sqrt(len(err)))
         assert s["seconds"] == pytest.approx(statistics.fmean(r["seconds"] for r in group))
+        for k in OUTLIER_COLUMNS:
+            v = [r[k] for r in group]
+            assert s[f"{k}_median"] == pytest.approx(statistics.median(v))
+            assert s[f"{k}_mean"] == pytest.approx(statistics.fmean(v))
+            assert s[f"{k}_se"] == pytest.approx(statistics.stdev(v) / math.sqrt(len(v)))
         sb = summ[(base, budget)]
         x, xb = s["relmse_mean"] - floor, sb["relmse_mean"] - floor
         if s["relmse_mean"] > 2 * floor and sb["relmse_mean"] > 2 * floor:
@@ -278,7 +322,7 @@ def test_api_on_a_tiny_scene(cli_run, tmp_path):
     assert [(r["label"], r["budget"], r["rep"]) for r in result.rows] == [
         (lab, b, r) for lab in ("uniform", "tree") for b in (0.05, 0.1) for r in range(2)]
     assert {k for r in result.rows for k in r} == {"label", "budget", "rep", "seconds", "spp", "passes", "relmse",
-                                                   "relmse_minus_floor", "efficiency"}
+                                                   "relmse_minus_floor", "efficiency", *OUTLIER_COLUMNS}
     assert len(result.summary) == 4 and set(result.images) == {"uniform", "tree"}
     assert all(result.compile_seconds[k] > 0 for k in result.labels)
     for label, rep in result.images.items():  # repetition 0 at the largest budget
@@ -286,6 +330,8 @@ def test_api_on_a_tiny_scene(cli_run, tmp_path):
         assert rep.spp == row["spp"] and rep.rgb.shape == (8, 8, 3)
         assert row["relmse"] == pytest.approx(float(np.mean((rep.rgb - ref.rgb) ** 2 / (ref.rgb**2 + EPSILON))),
                                               rel=1e-4)
+        assert {k: row[k] for k in OUTLIER_COLUMNS} == {k: getattr(outliers(rep.rgb, ref.rgb), k)
+                                                        for k in OUTLIER_COLUMNS}
     tree = [s for s in result.summary if s["label"] == "tree"]
     assert all(s["efficiency_ratio"] in (1.0,) or math.isnan(s["efficiency_ratio"]) for s in tree)
     table = result.table()
@@ -359,7 +405,7 @@ def viewer_folder(tmp_path_factory):
 
 
 def test_viewer_is_one_self_contained_file(viewer_folder):
-    out, _ = viewer_folder
+    out, result = viewer_folder
     page = (out / "index.html").read_text(encoding="utf-8")
     assert "http:" not in page and "https:" not in page and "file:" not in page  # no network, no other file
     assert not re.search(r"<(link|img|iframe)\b|<script[^>]*\bsrc=|@import|fetch\(|XMLHttpRequest", page)
@@ -367,14 +413,26 @@ def test_viewer_is_one_self_contained_file(viewer_folder):
     blob = re.search(r'<script id="jaxmcv-data" type="application/json">(.*?)</script>', page, re.S).group(1)
     data = json.loads(blob)
     assert [p["label"] for p in data["panels"]] == ["reference", "mc:tree", "</script><b>x", "mcv — ü"]
-    assert sorted(data["panels"][3]["maps"]) == ["cvs", "relerr"] and data["width"] == 12 and data["height"] == 8
+    assert sorted(data["panels"][3]["maps"]) == ["cvs", "logerr", "relerr"]
+    assert data["width"] == 12 and data["height"] == 8
+    assert "outliers" not in data["panels"][0]  # the reference
+    for p, label in zip(data["panels"][1:], ["mc:tree", "</script><b>x", "mcv — ü"]):
+        o = p["outliers"]
+        assert o["count"] == 1 and len(o["pixels"]) == 5  # 0.1% of 96 pixels: one; five listed
+        e = np.mean((result.images[label].rgb.astype(np.float64) - result.reference.rgb) ** 2
+                    / (result.reference.rgb.astype(np.float64) ** 2 + EPSILON), -1)
+        (y, x) = np.unravel_index(np.argmax(e), e.shape)
+        assert (o["pixels"][0]["x"], o["pixels"][0]["y"]) == (x, y)
+        assert o["pixels"][0]["share"] == pytest.approx(e.max() / e.sum())
+        assert p["maps"]["logerr"]["log10"] is True
 
 
 @needs_chromium
 def test_viewer_selftest_in_headless_chromium(viewer_folder):
     out, _ = viewer_folder
     status, view = selftest(out / "index.html", "selftest=1")
-    assert status.startswith("selftest: ok, 4 images loaded, 4 maps drawn, transforms in sync"), status
+    assert status.startswith("selftest: ok, 4 images loaded, 7 maps drawn, transforms in sync"), status
+    assert status.endswith(", 15 outliers marked"), status  # five squares on each of three estimators
     assert view["zoom"] > 2 and len(view["viewports"]) == 4
     assert len({(v["width"], v["height"]) for v in view["viewports"]}) == 1
 
@@ -425,7 +483,8 @@ def test_viewer_screenshot_panels_show_the_same_zoomed_region(viewer_folder, tmp
 def test_viewer_of_a_real_run_loads_every_image(cli_run):
     _, _, out = cli_run
     status, view = selftest(out / "index.html", "selftest=1")
-    assert status.startswith("selftest: ok, 3 images loaded, 3 maps drawn, transforms in sync"), status
+    assert status.startswith("selftest: ok, 3 images loaded, 5 maps drawn, transforms in sync"), status
+    assert status.endswith(", 10 outliers marked"), status
     assert [v["label"] for v in view["viewports"]] == ["reference", *SPECS]
 
 
@@ -437,3 +496,12 @@ def test_relative_error_map_squares_to_relmse():
     assert m.shape == (4, 5)
     assert np.mean(m.astype(np.float64) ** 2) == pytest.approx(
         float(np.mean((img - ref) ** 2 / (ref**2 + EPSILON))), rel=1e-5)
+
+
+def test_log_error_maps_share_one_scale():
+    a = np.array([[1e-9, 0.0], [1e-2, 10.0]])
+    b = np.array([[1e-1, np.nan], [np.inf, 1e-4]])
+    maps, lo, hi = log_error_maps({"a": a, "b": b})
+    assert hi == pytest.approx(1.0) and lo == pytest.approx(1.0 - 6)  # the largest finite error, six decades
+    np.testing.assert_allclose(maps["a"], [[-5, -5], [-2, 1]], rtol=1e-6)  # below 10^lo (0 too): at lo
+    assert maps["b"][0, 0] == pytest.approx(-1) and np.isnan(maps["b"][0, 1]) and np.isposinf(maps["b"][1, 0])

@@ -14,13 +14,16 @@ from jaxmcv import io
 from jaxmcv.cli import main
 from jaxmcv.demo import DEFAULT_PASS_SPP, ESTIMATORS, format_table, reference_path, run_demo
 from jaxmcv.errors import RenderError
+from jaxmcv.metrics import EPSILON
 
 LABELS = ["MC uniform", "MC power", "MC tree", "MC tree stratified", "RMC O1 (tree)", "RMC O3 (tree)", "MCV",
           "MCV stratified"]
 # 8x8 pixels, 0.2 s per estimator, a 256-spp reference. --no-compile-cache: JAX's persistent cache
 # is process-wide, and the test process must not keep writing into a temporary folder.
 TINY = ["--seconds", "0.2", "--resolution", "8x8", "--reference-spp", "256", "--no-compile-cache", "--quiet"]
-ROW = re.compile(r"^(.+?)\s+(\d+)\s+([0-9.]+)\s+([0-9.eE+-]+)\s+([0-9.eE+-]+)\s+([0-9.]+)x$")
+# label, spp, seconds, relMSE, worst px, worst 0.1%, trimmed, efficiency, speed-up
+ROW = re.compile(r"^(.+?)\s+(\d+)\s+([0-9.]+)\s+([0-9.eE+-]+)\s+([0-9.]+%|-)\s+([0-9.]+%|-)\s+([0-9.eE+-]+|-)\s+"
+                 r"([0-9.eE+-]+)\s+([0-9.]+)x$")
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +41,10 @@ def test_demo_prints_one_row_per_estimator(demo_run):
     assert code == 0, text
     rows = [m.groups() for m in (ROW.match(line) for line in text.splitlines()) if m]
     assert [r[0].strip() for r in rows] == LABELS, text
-    for label, spp, seconds, relmse, eff, speedup in rows:
+    for label, spp, seconds, relmse, worst, worst01, trimmed, eff, speedup in rows:
         spp, seconds, relmse, eff = int(spp), float(seconds), float(relmse), float(eff)
+        assert 100 / 64 - 0.05 <= float(worst.rstrip("%")) <= 100 and worst01 == worst  # 64 pixels: k = 1
+        assert 0 < float(trimmed) <= relmse * 64 / 63 * 1.001, (label, trimmed, relmse)
         assert spp >= DEFAULT_PASS_SPP and spp % DEFAULT_PASS_SPP == 0, (label, spp)  # whole passes, >= 1
         # the budget is met to within half a mean pass (render_passes stops once time + half a mean pass is
         # over it); a pass takes about seconds / passes; 0.01: the printed rounding
@@ -50,7 +55,8 @@ def test_demo_prints_one_row_per_estimator(demo_run):
         # budget stopped half a pass early, at 0.155 s), relMSE and efficiency to 4 digits (5e-4 each);
         # results.json is checked exactly below
         assert eff == pytest.approx(1 / (relmse * seconds), rel=0.005 / seconds + 1e-3)
-    assert float(rows[0][5]) == 1.0
+    assert float(rows[0][8]) == 1.0
+    assert "worst px, worst 0.1%: the shares of relMSE held by the worst pixel and the worst 1 (1.6%) of the 64" in text
     assert "reference: MC tree, 256 spp, rendered" in text
 
 
@@ -72,6 +78,12 @@ def test_demo_writes_images_and_results(demo_run):
         # within half a mean pass of the budget, the rule render_passes stops by (1e-9: rounding)
         assert r["seconds"] >= 0.2 - 0.5 * r["seconds"] / r["passes"] - 1e-9
         assert r["efficiency"] == pytest.approx(1 / (r["relmse"] * r["seconds"]), rel=1e-5)
+        # the outlier figures, recomputed from the written EXRs: e_p per pixel, k = ceil(64 / 1000) = 1
+        e = np.sort(np.mean((img.astype(np.float64) - ref) ** 2 / (ref.astype(np.float64) ** 2 + EPSILON), -1).ravel())
+        assert r["relmse"] == pytest.approx(e.mean(), rel=1e-5) and r["worst_count"] == 1
+        assert r["worst_pixel_share"] == pytest.approx(e[-1] / e.sum(), rel=1e-5)
+        assert r["worst_share"] == pytest.approx(e[-1] / e.sum(), rel=1e-5)
+        assert r["trimmed_relmse"] == pytest.approx(e[:-1].mean(), rel=1e-5)
     assert (out / "reference.png").is_file()
     assert not list(out.rglob("*.partial.npz")), "the reference checkpoint is left behind"
     assert not (out / "cache" / "xla").exists()
@@ -91,11 +103,14 @@ def test_demo_reuses_the_cached_reference(demo_run, capsys):
 
 
 def test_format_table_columns():
-    rows = [{"label": "MC uniform", "spp": 128, "seconds": 2.0, "relmse": 0.5, "efficiency": 1.0},
+    rows = [{"label": "MC uniform", "spp": 128, "seconds": 2.0, "relmse": 0.5, "efficiency": 1.0,
+             "worst_pixel_share": 0.5, "worst_share": 0.625, "trimmed_relmse": 0.01},
             {"label": "MC tree", "spp": 64, "seconds": 2.5, "relmse": 0.1, "efficiency": 4.0}]
     lines = format_table(rows).splitlines()
-    assert lines[0].split() == ["estimator", "spp", "seconds", "relMSE", "efficiency", "speed-up"]
-    assert ROW.match(lines[3]).groups()[5] == "4.00"
+    assert lines[0].split() == ["estimator", "spp", "seconds", "relMSE", "worst", "px", "worst", "0.1%", "trimmed",
+                                "efficiency", "speed-up"]
+    assert ROW.match(lines[2]).groups()[4:7] == ("50.0%", "62.5%", "1.000e-02")
+    assert ROW.match(lines[3]).groups()[4:] == ("-", "-", "-", "4.000e+00", "4.00")  # a row without them
 
 
 @pytest.mark.parametrize("kwargs, message", [

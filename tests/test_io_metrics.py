@@ -189,3 +189,79 @@ def test_relmse_definition():
     np.testing.assert_allclose(metrics.efficiency(0.5, 4.0), 0.5)
     with pytest.raises(ValueError, match="shape"):
         metrics.relmse(np.zeros((2, 2, 3)), np.zeros((2, 3, 3)))
+
+
+# --------------------------------------------------------------------------------------------
+# what sees outliers
+
+
+def test_relative_squared_error_is_the_relmse_per_pixel():
+    ref = np.array([[[0.0, 1.0, 2.0], [1.0, 1.0, 1.0]]])
+    test = np.array([[[0.1, 1.0, 1.0], [1.0, 1.0, 1.0]]])
+    e = metrics.relative_squared_error(test, ref)
+    assert e.shape == (1, 2) and e.dtype == np.float64
+    np.testing.assert_allclose(e, [[np.mean([0.01 / 0.01, 0.0, 1.0 / 4.01]), 0.0]], rtol=1e-12)
+    assert e.mean() == pytest.approx(float(metrics.relmse(test, ref)), rel=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        metrics.relative_squared_error(np.zeros((2, 2, 3)), np.zeros((2, 3, 3)))
+
+
+@pytest.mark.parametrize("n, k", [(1, 1), (16, 1), (999, 1), (1000, 1), (1001, 2), (2304, 3), (128 * 128, 17),
+                                  (10**6, 1000), (10**6 + 1, 1001)])
+def test_worst_count_is_the_ceiling_of_a_thousandth(n, k):
+    assert metrics.worst_count(n) == k
+
+
+def test_a_single_outlier_holds_a_known_share():
+    """99 pixels with e = 1 and one with e = 101: the worst holds 101 / 200; 0.1% of 100 pixels is
+    one pixel, so the worst 0.1% holds the same, and the trimmed relMSE is the other pixels' 1."""
+    e = np.ones((10, 10))
+    e[3, 4] = 101.0
+    o = metrics.outliers_of_map(e)
+    assert o == (2.0, 101 / 200, 101 / 200, 1.0, 1)
+    assert o.as_dict() == {"relmse": 2.0, "worst_pixel_share": 0.505, "worst_share": 0.505, "trimmed_relmse": 1.0,
+                           "worst_count": 1}
+    assert metrics.worst_pixel_share(e) == metrics.worst_share(e) == 0.505 and metrics.trimmed_relmse(e) == 1.0
+    assert metrics.worst_pixels(e, 2) == [(4, 3, 101.0, 0.505), (0, 0, 1.0, 0.005)]  # (x, y, e, share)
+    # the same through images: one channel off by 10 where the reference is 1 (e = 100 / 3 / (1 + ε))
+    ref = np.full((10, 10, 3), 1.0)
+    test = ref.copy()
+    test[3, 4, 0] += 10.0
+    o = metrics.outliers(test, ref)
+    assert o.worst_pixel_share == 1.0 and o.trimmed_relmse == 0.0
+    assert o.relmse == pytest.approx(float(metrics.relmse(test, ref)), rel=1e-6)
+    assert o.relmse == pytest.approx(100 / 3 / (1 + metrics.EPSILON) / 100)
+
+
+def test_ties_and_a_larger_image():
+    # two pixels tie for the worst: the worst pixel holds one of them, not both
+    e = np.array([[4.0, 4.0], [1.0, 1.0]])
+    o = metrics.outliers_of_map(e)
+    assert o.worst_pixel_share == 0.4 and o.worst_share == 0.4 and o.trimmed_relmse == pytest.approx(2.0)
+    assert [p[:2] for p in metrics.worst_pixels(e, 2)] == [(0, 0), (1, 0)]  # ties in row-major order
+    # 2304 pixels (48 x 48): k = 3; the three worst 10, 9, 9 (a tie at the cut), the rest 0.5
+    e = np.full((48, 48), 0.5)
+    e[0, 0], e[5, 7], e[40, 2], e[47, 47] = 10.0, 9.0, 9.0, 0.5
+    total = 10 + 9 + 9 + 0.5 * (2304 - 3)
+    o = metrics.outliers_of_map(e)
+    assert o.worst_count == 3 and o.relmse == pytest.approx(total / 2304)
+    assert o.worst_pixel_share == pytest.approx(10 / total) and o.worst_share == pytest.approx(28 / total)
+    assert o.trimmed_relmse == pytest.approx(0.5)
+    e[47, 47] = 9.0  # now three pixels tie at 9 for two places: the same figures whichever is dropped
+    o2 = metrics.outliers_of_map(e)
+    assert o2.worst_share == pytest.approx(28 / (total + 8.5))
+    assert o2.trimmed_relmse == pytest.approx((0.5 * 2300 + 9) / 2301)
+
+
+def test_outliers_of_degenerate_maps():
+    assert all(np.isnan(x) for x in metrics.outliers_of_map(np.zeros((3, 3)))[1:3])  # a perfect image: no shares
+    assert metrics.outliers_of_map(np.zeros((3, 3))).trimmed_relmse == 0.0
+    one = metrics.outliers_of_map(np.array([[2.0]]))
+    assert one.worst_pixel_share == 1.0 and np.isnan(one.trimmed_relmse)  # N = k: nothing left
+    e = np.ones((4, 4))
+    e[1, 1] = np.nan  # a non-finite pixel counts as the worst: no shares, the trimmed figure is finite
+    o = metrics.outliers_of_map(e)
+    assert np.isnan(o.relmse) and np.isnan(o.worst_pixel_share) and o.trimmed_relmse == 1.0
+    assert metrics.worst_pixels(e, 1)[0][:2] == (1, 1)
+    with pytest.raises(ValueError, match="no pixels"):
+        metrics.outliers_of_map(np.zeros((0, 3)))

@@ -15,6 +15,7 @@ import pytest
 from jax.scipy.special import gammaincc
 
 from jaxmcv.lights import build_light_tree, importance, node_importance, pmf, sample
+from jaxmcv.lights._tree import MIN_CHILD_PROB, UNIFORM_MIX
 from jaxmcv.model import SPHERE, TRIANGLE, Lights
 
 
@@ -269,7 +270,8 @@ def test_all_zero_importance_falls_back_to_power():
     assert float(node_importance(tree, 0, p[0], n[0])) == 0.0
     pm = np.asarray(all_pmfs(tree, p, n))[0]
     power = np.asarray(lights.power, np.float64)
-    np.testing.assert_allclose(pm, power / power.sum(), rtol=1e-4)
+    g = UNIFORM_MIX  # the root's uniform share
+    np.testing.assert_allclose(pm, (1 - g) * power / power.sum() + g / 61, rtol=1e-4)
     dark = make_lights(tri, L=0.0)  # no power either: uniform over the lights
     np.testing.assert_allclose(np.asarray(all_pmfs(build_light_tree(dark), p, n))[0], 1 / 61, rtol=1e-5)
 
@@ -347,3 +349,173 @@ def test_hundred_thousand_lights():
     ls, ps = sampled(tree, P, Nn, U)
     np.testing.assert_allclose(np.asarray(ps), np.asarray(_pmf_of(tree, P, Nn, ls)), rtol=1e-5)
     assert np.isfinite(np.asarray(ps)).all() and (np.asarray(ps) > 0).all()
+
+
+# ---------------------------------------------------------------- the tree does not starve a light that contributes
+
+def cosine_integrals(x, n, tri):
+    """∫ cos⁺θ_x dω over each triangle tri (N, 3, 3) seen from x with unit normal n (float64): the
+    triangle clipped to n·(y − x) ≥ 0, then Lambert's polygon formula ½ |Σ_edges Θ_e n·γ_e| (exact;
+    checked against area sampling in benchmarks/tree_bound.py, which has the same oracle)."""
+    U = tri - x
+    s = U @ n
+    pts, keep = [], []
+    for i in range(3):
+        a, b, sa, sb = U[:, i], U[:, (i + 1) % 3], s[:, i], s[:, (i + 1) % 3]
+        t = sa / np.where(sa != sb, sa - sb, 1.0)
+        pts += [a, a + t[:, None] * (b - a)]
+        keep += [sa >= 0, (sa >= 0) != (sb >= 0)]
+    P, M = np.stack(pts, 1), np.stack(keep, 1)
+    order = np.argsort(~M, axis=1, kind="stable")
+    P, M = np.take_along_axis(P, order[..., None], 1), np.take_along_axis(M, order, 1)
+    last = np.maximum(M.sum(1) - 1, 0)
+    P = np.where(M[..., None], P, np.take_along_axis(P, last[:, None, None], 1))
+    idx = np.arange(P.shape[1])
+    Q = np.where((idx == last[:, None])[..., None], P[:, :1], np.where((idx < last[:, None])[..., None],
+                                                                         np.roll(P, -1, axis=1), P))
+    cr = np.cross(P, Q)
+    cn = np.linalg.norm(cr, axis=-1)
+    th = np.arctan2(cn, np.einsum("...i,...i->...", P, Q))
+    e = np.where(cn > 0, th * (cr @ n) / np.where(cn > 0, cn, 1.0), 0.0).sum(1)
+    return np.where(M.sum(1) >= 3, 0.5 * np.abs(e), 0.0)
+
+
+def test_cosine_oracle_against_area_sampling():
+    rng = np.random.default_rng(11)
+    T = rng.normal(size=(1, 3, 3))
+    nl = np.cross(T[0, 1] - T[0, 0], T[0, 2] - T[0, 0])
+    A = 0.5 * np.linalg.norm(nl)
+    nl /= 2 * A
+    for x in (rng.normal(size=3), T[0].mean(0) + 0.05 * rng.normal(size=3)):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        u = rng.random((400_000, 2))
+        su = np.sqrt(u[:, 0])
+        y = (1 - su)[:, None] * T[0, 0] + (u[:, 1] * su)[:, None] * T[0, 1] + (su * (1 - u[:, 1]))[:, None] * T[0, 2]
+        v = y - x
+        d2 = (v * v).sum(1)
+        w = v / np.sqrt(d2)[:, None]
+        f = np.maximum(w @ n, 0) * np.abs(w @ nl) / d2 * A
+        assert abs(cosine_integrals(x, n, T)[0] - f.mean()) < 5 * f.std() / np.sqrt(len(f)) + 1e-9
+
+
+def _panel_scene():
+    """A lamp panel (12 x 12 quads of one-sided triangles facing down, z = 1), a wall panel
+    perpendicular to it (facing +x, touching its edge), a few two-sided triangles and random
+    one-sided triangles around: receivers touching, beside and in the plane of both panels."""
+    g = np.linspace(-0.3, 0.3, 13)
+    quads = []
+    for i in range(12):
+        for j in range(12):
+            a, b, c, d = ([g[i], g[j], 1.0], [g[i + 1], g[j], 1.0], [g[i + 1], g[j + 1], 1.0], [g[i], g[j + 1], 1.0])
+            quads += [[a, c, b], [a, d, c]]                                  # normal -z
+    ceil = np.array(quads)
+    wall = ceil[::4, :, [2, 0, 1]] * [1, 1, 1] + [-1.3, 0.0, 0.0]           # x = -0.3, in y-z
+    wall = np.where((np.cross(wall[:, 1] - wall[:, 0], wall[:, 2] - wall[:, 0])[:, 0] < 0)[:, None, None],
+                    wall[:, [0, 2, 1]], wall)                               # normal +x
+    rnd = random_triangles(40, seed=21, size=0.1)
+    two = np.zeros(len(ceil) + len(wall) + len(rnd) + 2, bool)
+    two[-10:-2] = True
+    # A bright lamp (one quad facing +z, at z = -0.6 under the panel): a point behind it or in its
+    # plane is inside its bounding sphere, where the importance's cosines are all 1 (I = φ / r²).
+    lamp = np.array([[[-0.2, -0.2, -0.6], [0.2, -0.2, -0.6], [0.2, 0.2, -0.6]],
+                     [[-0.2, -0.2, -0.6], [0.2, 0.2, -0.6], [-0.2, 0.2, -0.6]]])
+    tri = np.concatenate([ceil, wall, rnd, lamp])
+    L = np.ones(len(tri))
+    L[len(ceil):len(ceil) + len(wall)] = 3.0
+    L[-2:] = 1000.0
+    return tri, two, make_lights(tri, np.repeat(L[:, None], 3, 1), two)
+
+
+def _near_points(tri, m, seed):
+    """m points around the emitters: in front of / touching a triangle (h from 1e-5 to 3), beside it
+    in and near its plane, behind it; normals facing it, edge-on to it and random."""
+    rng = np.random.default_rng(seed)
+    ax = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    X, Nn = [], []
+    for k in range(m):
+        j = rng.integers(len(tri))
+        a = ax[j]
+        y = rng.dirichlet([1, 1, 1]) @ tri[j] if k % 3 else tri[j, k % 3 + rng.integers(2)]
+        t = np.cross(a, rng.normal(size=3))
+        t /= np.linalg.norm(t)
+        h = 10.0 ** rng.uniform(-5, 0.5)
+        x = [y + h * a, y + 10.0 ** rng.uniform(-4, 0) * t + rng.choice([0.0, 1e-3 * h, h]) * a,
+             y - 1e-2 * h * a + rng.uniform(0, 0.5) * t][k % 3]
+        r = rng.random()
+        nn = -a if r < 0.35 else np.cross(a, t) if r < 0.65 else rng.normal(size=3)
+        X.append(x), Nn.append(nn / np.linalg.norm(nn))
+    return np.array(X), np.array(Nn)
+
+
+def test_no_light_that_contributes_is_starved():
+    """For every shading point and every light with unoccluded contribution c(l) > 0 (BSDF 1:
+    c(l) = L_l ∫_l cos⁺θ_x cos θ_y / r² dA, exact), p(l) · Σ_k c(k) ≥ C · c(l) with C = γ / N.
+
+    Why C = γ / N: the root's uniform share γ (`UNIFORM_MIX`) gives every light p(l) ≥ γ / N, and
+    Σ_k c(k) ≥ c(l). The importance itself gives no such bound (it is a heuristic: from inside a
+    node's bounding sphere every cosine factor is 1 and d² is r², so a node whose emitters face
+    away from x or are edge-on to it can outweigh one that lights x by any factor). The ratio
+    R(l) = p(l) Σc / c(l) is checked against C for a one-sided receiver (cos⁺, an opaque surface)
+    and a two-sided one (|cos|, as the importance assumes), and p > 0 wherever c > 0. Points: 160
+    near, touching, beside and in the plane of the emitters, 32 behind and in the plane of a bright
+    lamp (inside its bounding sphere, the case that starved the other lights).
+    """
+    tri, two, lights = _panel_scene()
+    tree = build_light_tree(lights)
+    N = len(tri)
+    X, Nn = _near_points(tri, 160, seed=5)
+    # Behind and in the plane of the lamp, inside its bounding sphere (r = 0.28): lit by the panels.
+    rng = np.random.default_rng(6)
+    Xl = np.c_[rng.uniform(-0.3, 0.3, (32, 2)), -0.6 - rng.choice([0.0, 1e-4, 1e-2, 0.1], 32)]
+    Nl = np.c_[0.3 * rng.normal(size=(32, 2)), np.ones(32)]
+    X, Nn = np.r_[X, Xl], np.r_[Nn, Nl / np.linalg.norm(Nl, axis=1, keepdims=True)]
+    ax = np.asarray(lights.axis, np.float64)
+    Lb = np.asarray(lights.L, np.float64).mean(1)
+    pm = np.asarray(all_pmfs(tree, jnp.asarray(X, jnp.float32), jnp.asarray(Nn, jnp.float32)), np.float64)
+    assert np.isfinite(pm).all()
+    np.testing.assert_allclose(pm.sum(1), 1.0, atol=2e-5)
+    C_bound = UNIFORM_MIX / N
+    worst = {}
+    for two_recv in (False, True):
+        Rmin = np.inf
+        for x, n, p in zip(X, Nn, pm):
+            e = cosine_integrals(x, n, tri) + (cosine_integrals(x, -n, tri) if two_recv else 0.0)
+            front = np.einsum("ij,ij->i", x - tri[:, 0], ax) > 0
+            c = np.where(front | two, e, 0.0) * Lb
+            live = c > 0
+            if not live.any():
+                continue
+            assert (p[live] > 0).all()
+            R = p[live] * c.sum() / c[live]
+            assert R.min() >= C_bound * (1 - 1e-4), (R.min(), C_bound)
+            Rmin = min(Rmin, R.min())
+        worst[two_recv] = Rmin
+    # Without the uniform share (the tree before it) the lamp's points gave min R = 7.2e-6 < C
+    # (one-sided receiver); with it, 8.5e-5 here: the bound is what holds there, not the importance.
+    assert np.isfinite(list(worst.values())).all()
+    # Sampling agrees with the pmf at these points too (the uniform branch walks to its pick).
+    U = uniforms(8, (len(X), 64))
+    ls, ps = sampled(tree, jnp.asarray(X, jnp.float32), jnp.asarray(Nn, jnp.float32), U)
+    np.testing.assert_allclose(np.asarray(ps), np.take_along_axis(pm, np.asarray(ls), 1), rtol=1e-5)
+
+
+def test_uniform_share_and_child_floor():
+    """The root mixes γ of uniform selection in, a subtree none; a child whose importance is tiny
+    but > 0 keeps probability ≥ δ (in float32 1 − P(a) would round to 0)."""
+    tri = np.array([[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]],      # faces x: bright and near
+                    [[50.0, 0.0, 1.0], [50.0, 1e-3, 1.0], [50.001, 0.0, 1.0]]])  # tiny and far
+    tri[0] = tri[0][[0, 2, 1]]                                                  # normal -z
+    lights = make_lights(tri, L=np.array([[1.0] * 3, [1e-6] * 3]))
+    tree = build_light_tree(lights)
+    x, n = jnp.array([0.2, 0.2, 0.99]), jnp.array([0.0, 0.0, 1.0])
+    Ia, Ib = (float(node_importance(tree, k, x, n)) for k in (1, 2))
+    assert 0 < min(Ia, Ib) / max(Ia, Ib) < 1e-9
+    pm = np.asarray(all_pmfs(tree, x[None], n[None]))[0]
+    small = int(np.argmin(pm))
+    np.testing.assert_allclose(pm[small], (1 - UNIFORM_MIX) * MIN_CHILD_PROB + UNIFORM_MIX / 2, rtol=1e-4)
+    U = uniforms(9, (1, 20000))
+    ls, ps = sampled(tree, x[None], n[None], U)
+    frac = float(np.mean(np.asarray(ls) == small))
+    assert abs(frac - pm[small]) < 5 * np.sqrt(pm[small] / 20000)

@@ -522,7 +522,8 @@ def test_mis_glossy_unbiased_and_lower_variance(glossy, regime):
     """On a rough-conductor floor, MCV with MIS (power heuristic) matches the exhaustive sum in
     either regime (3 SE aggregate, 5 SE worst pixel-channel over 16 keys) and its variance over
     the keys is lower than light sampling's (the reason MIS exists; summed over the image; with
-    these keys the ratio is 0.72 per light and 0.85 in the tree regime)."""
+    these keys the ratio is 0.84 per light and 0.90 in the tree regime with solid-angle light
+    sampling, 0.72 and 0.85 when it sampled lights by area)."""
     scene, ref, runs = glossy
     assert scene.num_lights == 2
     check_unbiased(runs[regime, "power"], ref, f"MIS power, {regime}")

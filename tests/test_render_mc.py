@@ -180,10 +180,12 @@ def test_mis_changes_variance_not_mean():
     samples either: with the same u, the per-sample difference is mostly ~0 with rare large
     BSDF-hit terms, too skewed for a CLT at hundreds of samples.
     """
+    import dataclasses
+
     scene = glossy_scene()
     R = 16
 
-    def sums(est, base):
+    def sums(est, base, scene=scene):
         return np.array([float(np.asarray(render(scene, est, spp=512, key=jax.random.key(base + r)).rgb,
                                           float).sum()) for r in range(R)])
 
@@ -192,8 +194,15 @@ def test_mis_changes_variance_not_mean():
         mis = sums(MC(mis=mode), 2000)
         z = (mis.mean() - plain.mean()) / math.sqrt(mis.var(ddof=1) / R + plain.var(ddof=1) / R)
         assert abs(z) < 3, f"{mode}: means differ by {z:.2f} SE"
-        # On a glossy floor BSDF sampling must lower the variance (measured 0.13-0.2x).
-        assert mis.var(ddof=1) < plain.var(ddof=1)
+    # On a glossy floor BSDF sampling must lower the variance of light sampling by area. With the
+    # default solid-angle sampling (the sphere by its cone) light sampling alone is already 5-10x
+    # lower in variance here, and MIS lowers it by only ~10-20%, within the noise of 16 keys, so
+    # the variance claim is checked with emitter_sampling="area" (the keys of the test before
+    # solid-angle sampling; over 6 other keys MIS's spread was 0.6-0.7x light sampling's).
+    area = dataclasses.replace(scene, lights=dataclasses.replace(scene.lights, emitter_sampling="area"))
+    plain_area = sums(MC(), 1000, area)
+    mis_area = sums(MC(mis="power"), 2000, area)
+    assert mis_area.var(ddof=1) < plain_area.var(ddof=1)
 
 
 def test_bad_render_arguments(many_light_scene):

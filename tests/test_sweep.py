@@ -13,7 +13,7 @@ import pytest
 import jaxmcv
 from jaxmcv.errors import RenderError
 from jaxmcv.estimators._base import Estimator
-from jaxmcv.metrics import EPSILON, relmse
+from jaxmcv.metrics import EPSILON, outliers, relmse
 
 # The sweep reduces in float32 inside its program, the checks below in float64 from separate
 # renders (whose images match the sweep's to float32 rounding: the same `render._render` program
@@ -44,13 +44,19 @@ def _expected(renders, ref, floor):
     w = 1 / (np.asarray(ref, np.float64) ** 2 + EPSILON)
     est = np.mean(w * v.mean(0))
     emp = np.mean(w * x.var(0, ddof=1))
+    # the outlier figures: each render's (jaxmcv.metrics.outliers, in float64), the mean over keys
+    outl = [outliers(e.rgb, ref) for e in renders]
+    tails = {name: np.mean([getattr(o, name) for o in outl])
+             for name in ("worst_pixel_share", "worst_share", "trimmed_relmse")}
     return dict(relmse=rel.mean() - floor, relmse_se=rel.std(ddof=1) / np.sqrt(len(rel)), est_relvar=est,
-                emp_relvar=emp, calibration=est / emp, relmse_keys=rel)
+                emp_relvar=emp, calibration=est / emp, relmse_keys=rel, **tails)
 
 
 def _check_row(row, expected):
     for name, want in expected.items():
         np.testing.assert_allclose(getattr(row, name), want, rtol=RTOL, err_msg=name)
+    assert [o.relmse for o in row.outliers_keys] == list(row.relmse_keys)
+    assert all(o.worst_count == 1 for o in row.outliers_keys)  # 0.1% of 16 or 64 pixels: one
 
 
 def test_static_rows_equal_separate_renders(scene, reference):
@@ -149,6 +155,15 @@ def test_half_references_give_the_floor(scene):
     table = jaxmcv.sweep(scene, UniformMean(), spp=4, keys=_keys(2), reference=(a, b), progress=False)
     assert table.meta["floor"] == pytest.approx(float(relmse(a, b)) / 4)
     assert table.meta["floor_from"] == "half-split relMSE / 4"
+    (row,) = table
+    for o in row.outliers_keys:  # 16 pixels: the worst 0.1% is the worst pixel
+        assert 1 / 16 <= o.worst_pixel_share <= 1 and o.worst_share == o.worst_pixel_share
+        assert 0 < o.trimmed_relmse <= o.relmse * 16 / 15 * (1 + 1e-6)
+    assert row.trimmed_relmse == pytest.approx(np.mean([o.trimmed_relmse for o in row.outliers_keys]))
+    assert "worst_pixel_share" in table.to_markdown().splitlines()[0] and "%" in table.to_markdown()
+    blind = jaxmcv.sweep(scene, UniformMean(), spp=4, keys=_keys(2), progress=False)  # no reference: NaN
+    assert all(np.isnan(getattr(blind[0], n)) for n in ("relmse", "worst_pixel_share", "worst_share",
+                                                        "trimmed_relmse"))
 
 
 @pytest.mark.parametrize("kwargs, match", [

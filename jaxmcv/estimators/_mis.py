@@ -12,12 +12,14 @@ MIS_MODES = ("none", "balance", "power")
 
 
 def mis_weight(p_a, p_b, mode: str):
-    """Weight of strategy a against b (both pdfs w.r.t. solid angle); 1 where p_b = 0."""
-    if mode == "balance":
-        a, b = p_a, p_b
-    else:
-        a, b = p_a * p_a, p_b * p_b
-    return jnp.where(a + b > 0, a / jnp.where(a + b > 0, a + b, 1.0), 0.0)
+    """Weight of strategy a against b (both pdfs w.r.t. solid angle); 1 where p_b = 0 < p_a, 0
+    where p_a = 0. Written as 1 / (1 + r^k), r = p_b / p_a, so that no pdf's square overflows
+    (the power heuristic of two densities above 1.8e19 was inf / inf in float32)."""
+    pos = p_a > 0
+    r = jnp.where(pos, p_b / jnp.where(pos, p_a, 1.0), 0.0)
+    if mode != "balance":
+        r = r * r
+    return jnp.where(pos, 1.0 / (1.0 + r), 0.0)
 
 
 def bsdf_pdf_towards(surf, wi):
@@ -32,7 +34,7 @@ def bsdf_pdf_towards(surf, wi):
 
 def light_pdf_at_hit(scene, bs, pmf_hit):
     """The light strategy's pdf (solid angle) of a BSDF sample's direction (N,): the selection pmf
-    of the light it hit (N,) times the area pdf, converted; 0 where it hit no light."""
-    lc = jnp.maximum(bs.light, 0)
-    p = pmf_hit / scene.lights.area[lc] * bs.dist2 / jnp.maximum(bs.cos_y, 1e-30)
-    return jnp.where(bs.light >= 0, p, 0.0)
+    of the light it hit (N,) times the density with which the point sampler picks that direction
+    (`BSDFSample.pdf_light`: by solid angle or by area, as the light sample was drawn); 0 where it
+    hit no light."""
+    return jnp.where(bs.light >= 0, pmf_hit * bs.pdf_light, 0.0)

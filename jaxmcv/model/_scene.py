@@ -131,6 +131,9 @@ class Lights(eqx.Module):
     primitive (N,): the primitive id the light is attached to.
     kinds (static): the kinds the table holds, sorted, or None for any; light sampling computes
     points only for these. It must list every kind in ``kind``.
+    emitter_sampling (static): "solid_angle" (default; spherical triangles with the cosine warp and
+    sphere cones, by area where pbrt-v4 falls back) or "area" (every light by area);
+    `jaxmcv.lights._points` module doc.
     """
 
     kind: Int[Array, " N"]
@@ -147,6 +150,7 @@ class Lights(eqx.Module):
     hi: Float[Array, "N 3"]
     primitive: Int[Array, " N"]
     kinds: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    emitter_sampling: str = eqx.field(static=True, default="solid_angle")
 
 
 class Scene(eqx.Module):

@@ -11,6 +11,7 @@ This is the one place that checks a scene, whatever loader produced it:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -435,14 +436,18 @@ def _check_radiance_range(L: np.ndarray, where, dtype=None) -> None:
                      + (" or enable float64 (JAX_ENABLE_X64=1)" if name == "float32" else ""))
 
 
-def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "jax") -> m.Scene:
+def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "jax",
+                emitter_sampling: str = "solid_angle") -> m.Scene:
     """Validate a RawScene and assemble the device Scene (see module docstring).
 
     camera / resolution: overrides, see `resolve_camera`. tracer: "jax" (default; the one that runs
-    on GPU) or "embree" (CPU, `pip install 'jaxmcv[embree]'`).
+    on GPU) or "embree" (CPU, `pip install 'jaxmcv[embree]'`). emitter_sampling: "solid_angle"
+    (default) or "area", how points on the area lights are sampled (`Lights.emitter_sampling`).
     """
     if tracer not in ("jax", "embree"):
         raise SceneError(raw.source, f"tracer={tracer!r}; expected 'jax' or 'embree'")
+    if emitter_sampling not in ("solid_angle", "area"):
+        raise SceneError(raw.source, f"emitter_sampling={emitter_sampling!r}; expected 'solid_angle' or 'area'")
     warnings = list(raw.warnings)
     tri, ns, uv, mat, L_tri, two_tri = _mesh_arrays(raw)
     a_val, a_tex, a_uv = _mesh_alpha(raw, uv)
@@ -473,6 +478,7 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     shape_data = _shapes(raw)
     shapes, lo_s, hi_s = shape_data[0], shape_data[7], shape_data[8]
     lights, light_of = _lights(tri, L_tri, two_tri, shape_data, raw.source)
+    lights = dataclasses.replace(lights, emitter_sampling=emitter_sampling)
     extra = _extra_lights(raw, lights.area.shape[0] > 0)
     if lights.area.shape[0] == 0 and extra is None:
         n = dropped_emitters

@@ -6,6 +6,8 @@
   the side and back walls (the paper's many-light Cornell box uses N = 1494).
 - ``veach-mis``: the classic 5-light Veach MIS scene (Mitsuba ``veach_mi``, 5 sphere lights).
 - ``lit-plane`` (lights=N, default 64): the paper's Fig. 2: a diffuse square under N small lights.
+- ``lamp-panel`` (lights=N, default 64): one emitter panel of N triangles in a room corner, with
+  receivers touching it, beside it and in its plane (where rare samples decide an image).
 
 Every built-in accepts ``resolution=(W, H)``, ``seed`` (unused by veach-mis) and
 ``emission_scale`` (default 1: every emitter's radiance times it, to study how estimators behave
@@ -40,6 +42,7 @@ _OPTIONS = {
     "cornell-box": {"lights": ("int", 1, MAX_LIGHTS), **_COMMON},
     "veach-mis": dict(_COMMON),
     "lit-plane": {"lights": ("int", 1, MAX_LIGHTS), "power": ("float", 0.0, 1e12), **_COMMON},
+    "lamp-panel": {"lights": ("int", 1, MAX_LIGHTS), "power": ("float", 0.0, 1e12), **_COMMON},
 }
 
 
@@ -404,4 +407,63 @@ def lit_plane(*, lights=64, seed=0, power=50.0, resolution=(256, 256)) -> RawSce
     return RawScene([plane, lamps], materials, cam, name="lit-plane", source=spec)
 
 
-BUILTINS = {"cornell-box": cornell_box, "veach-mis": veach_mis, "lit-plane": lit_plane}
+# ------------------------------------------------------------------------------------------------
+# lamp-panel (fireflies: receivers touching, beside and in the plane of an emitter panel)
+# ------------------------------------------------------------------------------------------------
+
+# The panel: x ∈ [-PANEL_X, PANEL_X], y ∈ [PANEL_Y0, PANEL_Y1], LAMP_PANEL_GAP in front of the back
+# wall z = -1, facing +z; a shelf at y = PANEL_Y0 touches its lower edge, a side wall at
+# x = PANEL_X its right edge, and the back wall holds it in its own plane.
+PANEL_X, PANEL_Y0, PANEL_Y1 = 0.4, 0.3, 0.8
+LAMP_PANEL_GAP = 1e-3
+
+
+def panel_triangles(lights: int) -> np.ndarray:
+    """The panel as a grid of nx × ny cells, two triangles each (2 nx ny ≥ lights, cells near-square,
+    the first `lights` triangles kept), wound to face +z. → (lights, 3, 3)."""
+    w, h = 2 * PANEL_X, PANEL_Y1 - PANEL_Y0
+    cells = -(-lights // 2)
+    ny = max(1, round(math.sqrt(cells * h / w)))
+    nx = -(-cells // ny)
+    xs, ys = np.linspace(-PANEL_X, PANEL_X, nx + 1), np.linspace(PANEL_Y0, PANEL_Y1, ny + 1)
+    z = -1.0 + LAMP_PANEL_GAP
+    tris = []
+    for j in range(ny):
+        for i in range(nx):
+            a, b = (xs[i], ys[j], z), (xs[i + 1], ys[j], z)
+            c, d = (xs[i + 1], ys[j + 1], z), (xs[i], ys[j + 1], z)
+            tris += [(a, b, c), (a, c, d)]   # counter-clockwise seen from +z
+    return np.asarray(tris[:lights], np.float64)
+
+
+def lamp_panel(*, lights=64, seed=0, power=10.0, resolution=(128, 96)) -> RawScene:
+    """A room corner lit by one lamp panel of ``lights`` triangle emitters (a lamp mesh made area
+    lights, as the bathroom and classroom of the paper's evaluation have): the geometry where a
+    few rare samples decide an image. A floor (y = 0), a back wall (z = -1) holding the panel
+    1e-3 in front of it (its receivers see the panel edge-on: in its plane), a shelf (y = 0.3,
+    z ∈ [-1, -0.6]) touching the panel's lower edge at a right angle, and a side wall (x = 0.4)
+    touching its right edge. The panel emits ``power`` in all (W, luminance), white; the camera
+    looks at the panel's lower right corner from the front and above. ``seed`` is unused (the
+    panel is a regular grid)."""
+    o = _validate("lamp-panel", dict(lights=lights, seed=seed, power=power, resolution=resolution))
+    spec = _spec("lamp-panel", o)
+    tris = panel_triangles(o["lights"])
+    L = float(o["power"] / triangle_power(tris, np.ones((len(tris), 3))).sum())
+    materials = [RawMaterial("diffuse", name=k, reflectance=r, source=spec)
+                 for k, r in (("floor", (0.5, 0.5, 0.5)), ("wall", (0.7, 0.7, 0.7)), ("shelf", (0.6, 0.5, 0.4)),
+                              ("lamp", (0.0, 0.0, 0.0)))]
+    meshes = [
+        _quad_mesh([(-2, 0, -1), (-2, 0, 2), (2, 0, 2), (2, 0, -1)], 0, f"{spec} floor"),
+        _quad_mesh([(-2, 0, -1), (2, 0, -1), (2, 2, -1), (-2, 2, -1)], 1, f"{spec} back wall"),
+        _quad_mesh([(PANEL_X, 0, -1), (PANEL_X, 2, -1), (PANEL_X, 2, 0.5), (PANEL_X, 0, 0.5)], 1, f"{spec} side wall"),
+        _quad_mesh([(-1, PANEL_Y0, -1), (-1, PANEL_Y0, -0.6), (PANEL_X, PANEL_Y0, -0.6), (PANEL_X, PANEL_Y0, -1)],
+                   2, f"{spec} shelf"),
+        RawMesh(tris.reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3), 3, emission=(L, L, L),
+                source=f"{spec} panel"),
+    ]
+    cam = RawCamera(look_at_rh((-0.35, 1.0, 0.9), (0.15, 0.4, -0.9), (0, 1, 0)), 50.0, o["resolution"],
+                    f"{spec} camera")
+    return RawScene(meshes, materials, cam, name="lamp-panel", source=spec)
+
+
+BUILTINS = {"cornell-box": cornell_box, "veach-mis": veach_mis, "lit-plane": lit_plane, "lamp-panel": lamp_panel}

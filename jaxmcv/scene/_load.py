@@ -96,12 +96,22 @@ def load_scene(spec, *, camera=None, tracer: str = "jax", strict: bool = False, 
         unknown one is a SceneError listing those accepted).
       strict: every loader warning (something approximated, ignored or dropped: see the README's
         scene policy) is an error instead.
+      emitter_sampling: "solid_angle" (default) or "area": how points on the area lights are
+        sampled (`jaxmcv.lights._points`); a built-in spec may also say it
+        ("cornell-box:lights=1494,emitter_sampling=area"), so the CLI can choose it.
 
     Raises SceneError (a ValueError) naming the file and line, or the option, on bad input.
     """
     resolution = options.get("resolution")
+    if not _is_path(spec):   # a built-in's spec options may hold it too
+        from ._builtins import parse_spec
+
+        name, spec_options = parse_spec(str(spec))
+        if "emitter_sampling" in spec_options:   # the loader's merge: keyword options win
+            spec, options = name, {**spec_options, **options}
+    emitter_sampling = options.pop("emitter_sampling", "solid_angle")
     raw = load_raw(spec, **options)
-    scene = build_scene(raw, camera=camera, resolution=resolution, tracer=tracer)
+    scene = build_scene(raw, camera=camera, resolution=resolution, tracer=tracer, emitter_sampling=emitter_sampling)
     if strict and scene.info.warnings:
         where, msg = _split_where(scene.info.warnings[0])
         more = len(scene.info.warnings) - 1

@@ -9,20 +9,32 @@ Images are embedded as linear float16 (little-endian, base64) with a power-of-tw
 (`encode_image`), so that the exposure slider scales linear radiance before the sRGB encoding, as
 `jaxmcv.io.write_png` does; false-colour maps (relative error, CVs per pixel) as float16 scalars
 with their colour table (256 sRGB entries of the matplotlib colour map) and range, coloured in the
-page the way `jaxmcv.io.write_colormap_png` colours the PNGs.
+page the way `jaxmcv.io.write_colormap_png` colours the PNGs. A map with ``"log10": true`` holds
+log10 of its quantity (the log-scaled relative squared error, ``logerr``): coloured the same way,
+its legend and the value under the cursor show 10^value.
+
+Outliers: a panel may list its worst pixels (``"outliers": {"pixels": [{"x", "y", "error",
+"share"}, ...] largest first, "count": k, "worst_share"}``, the first k being the worst 0.1%,
+`jaxmcv.metrics.worst_pixels`). The page lists them under the panel's image with their
+coordinates and share of the relMSE (click one: the view centres on it, zoomed in, and the
+panel shows its log-error map), and marks them with squares on the log-error map (solid: the
+worst 0.1%; dashed: the others listed).
 
 The page: one panel per image (the reference first), zoom (mouse wheel, about the cursor) and pan
 (drag) shared by all panels, double-click to reset, an exposure slider (EV), per panel and global
 toggles between the image and its maps, pixelated rendering when zoomed in, the pixel values under
 the cursor. URL options: ``?selftest=1`` (below), ``?mirror=1`` (every panel shows the reference:
-for a screenshot check that the panels show the same region), ``?mode=relerr`` or ``?mode=cvs``
-(the maps shown first, where a panel has them), ``#view=ZOOM,CX,CY`` (the initial view: zoom over
+for a screenshot check that the panels show the same region), ``?mode=relerr``, ``?mode=logerr`` or
+``?mode=cvs`` (the maps shown first, where a panel has them), ``#view=ZOOM,CX,CY`` (the initial view: zoom over
 the fitted size, centre in image pixels).
 
 Self-test (``?selftest=1``): once loaded, the page dispatches a wheel event on the first panel's
 viewport and a drag on the last one (the listeners a user's input reaches), toggles every map and
-the exposure, and writes into ``<pre id="selftest">`` either ``selftest: ok, N images loaded,
-transforms in sync (...)`` or ``selftest: FAIL: reasons`` (including any script error); its
+the exposure, clicks the worst pixel listed under the last panel that lists any and checks that
+the view centres on it, its square on the log-error map sits on it, it is the largest value of
+that map and every listed pixel has its square, and writes into ``<pre id="selftest">`` either
+``selftest: ok, N images loaded, M maps drawn, transforms in sync (...), P outliers marked`` or
+``selftest: FAIL: reasons`` (including any script error); its
 ``data-view`` attribute holds the final view and each viewport's rectangle (CSS pixels) as JSON.
 """
 
@@ -68,14 +80,20 @@ def colour_table(cmap: str) -> list[int]:
     return [int(x) for x in np.round(rgb * 255).astype(np.uint8).ravel()]
 
 
+def _finite(x):
+    """A float for JSON: None where not finite."""
+    return float(x) if x is not None and np.isfinite(x) else None
+
+
 def _png_uri(data: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
 
 def build_html(*, title: str, panels: list[dict], plots=(), table: str = "", notes: str = "") -> str:
     """The page for `panels` [{"label", "info", "image": (H, W, 3) linear, "maps": {name: {"values":
-    (H, W), "cmap", "vmin", "vmax", "title"}}}], the first being the reference; all panels the same
-    size. plots: [(title, PNG bytes)]; table, notes: preformatted text shown below the panels."""
+    (H, W), "cmap", "vmin", "vmax", "title", optionally "log10"}}, optionally "outliers" (module
+    doc)}], the first being the reference; all panels the same size. plots: [(title, PNG bytes)];
+    table, notes: preformatted text shown below the panels."""
     if not panels:
         raise ValueError("build_html: no panels")
     shapes = {np.asarray(p["image"]).shape[:2] for p in panels}
@@ -87,9 +105,15 @@ def build_html(*, title: str, panels: list[dict], plots=(), table: str = "", not
         for name, m in p.get("maps", {}).items():
             luts.setdefault(m["cmap"], colour_table(m["cmap"]))
             maps[name] = {"data": encode_image(m["values"]), "cmap": m["cmap"], "vmin": float(m["vmin"]),
-                          "vmax": float(m["vmax"]), "title": m.get("title", name)}
-        out.append({"label": str(p["label"]), "info": str(p.get("info", "")), "image": encode_image(p["image"]),
-                    "maps": maps})
+                          "vmax": float(m["vmax"]), "title": m.get("title", name), "log10": bool(m.get("log10"))}
+        panel = {"label": str(p["label"]), "info": str(p.get("info", "")), "image": encode_image(p["image"]),
+                 "maps": maps}
+        if p.get("outliers"):
+            o = p["outliers"]
+            panel["outliers"] = {"count": int(o["count"]), "worst_share": _finite(o.get("worst_share")),
+                                 "pixels": [{"x": int(q["x"]), "y": int(q["y"]), "error": _finite(q["error"]),
+                                             "share": _finite(q["share"])} for q in o["pixels"]]}
+        out.append(panel)
     H, W = shapes.pop()
     data = {"title": title, "width": W, "height": H, "panels": out, "luts": luts,
             "plots": [{"title": t, "src": _png_uri(b)} for t, b in plots], "table": table, "notes": notes}

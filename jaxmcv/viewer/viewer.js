@@ -10,7 +10,9 @@
   const params = new URLSearchParams(location.search);
   const MIRROR = params.has('mirror') && params.get('mirror') !== '0';
   const W = DATA.width, H = DATA.height;
-  const MODES = [['image', 'image'], ['relerr', 'rel. error'], ['cvs', 'CVs']];
+  const MODES = [['image', 'image'], ['relerr', 'rel. error'], ['logerr', 'log error'], ['cvs', 'CVs']];
+  // the map the worst pixels are marked on
+  const OUTLIER_MODE = 'logerr';
   const $ = (id) => document.getElementById(id);
 
   // float16 (as written by numpy '<f2') to float32, by table
@@ -38,6 +40,7 @@
     if (x >= 1) return 255;
     return Math.round((x <= 0.0031308 ? 12.92 * x : 1.055 * Math.pow(x, 1 / 2.4) - 0.055) * 255);
   }
+  const pct = (x) => (x === null || x === undefined || !Number.isFinite(x) ? '-' : (100 * x).toFixed(1) + '%');
   const fmt = (x) => (Number.isFinite(x) ? (Math.abs(x) >= 1e4 || (x !== 0 && Math.abs(x) < 1e-3)
     ? x.toExponential(2) : x.toPrecision(3)) : String(x));
 
@@ -55,9 +58,10 @@
     if (!MIRROR) {
       for (const [name, m] of Object.entries(d.maps)) {
         p.maps[name] = { values: lazy(m.data), lut: DATA.luts[m.cmap], vmin: m.vmin, vmax: m.vmax,
-                         title: m.title, cmap: m.cmap };
+                         title: m.title, cmap: m.cmap, log10: !!m.log10 };
       }
     }
+    p.outliers = !MIRROR && d.outliers && d.outliers.pixels.length ? d.outliers : null;
     const fig = document.createElement('figure');
     fig.className = 'panel';
     const cap = document.createElement('figcaption');
@@ -93,7 +97,38 @@
     canvas.style.width = W + 'px';
     canvas.style.height = H + 'px';
     vp.appendChild(canvas);
+    p.markers = [];
+    p.entries = [];
+    if (p.outliers) {
+      // the worst pixels: listed with their coordinates and share, marked on the log-error map
+      const list = document.createElement('div');
+      list.className = 'outliers';
+      const o = p.outliers, k = o.count;
+      const head = document.createElement('span');
+      head.textContent = `worst ${k} (0.1%): ${pct(o.worst_share)} of relMSE; worst pixels:`;
+      list.appendChild(head);
+      o.pixels.forEach((q, j) => {
+        const b = document.createElement('button');
+        b.type = 'button';
+        b.className = 'outlier' + (j < k ? ' worst' : '');
+        b.textContent = `(${q.x}, ${q.y}) ${pct(q.share)}`;
+        b.title = `pixel (${q.x}, ${q.y}): relative squared error ${fmt(q.error)}, ${pct(q.share)} of the image's ` +
+          `relMSE${j < k ? ' (in the worst 0.1%)' : ''}; click to centre on it`;
+        b.addEventListener('click', () => focus(p, q));
+        list.appendChild(b);
+        p.entries.push(b);
+        const mk = document.createElement('div');
+        mk.className = 'marker' + (j < k ? ' worst' : '');
+        mk.title = b.title;
+        mk.dataset.x = q.x;
+        mk.dataset.y = q.y;
+        vp.appendChild(mk);
+        p.markers.push(mk);
+      });
+      p.list = list;
+    }
     fig.append(cap, vp);
+    if (p.list) fig.appendChild(p.list);  // below the viewport, so that the viewports line up
     $('panels').appendChild(fig);
     Object.assign(p, { figure: fig, viewport: vp, canvas: canvas, ctx: canvas.getContext('2d') });
     bind(p);
@@ -126,7 +161,10 @@
         }
         d[j + 3] = 255;
       }
-      p.legend.textContent = `${m.title}: ${fmt(m.vmin)} – ${fmt(m.vmax)} (${m.cmap}; black: not finite)`;
+      p.legend.textContent = m.log10
+        ? `${m.title}: ${fmt(Math.pow(10, m.vmin))} – ${fmt(Math.pow(10, m.vmax))}, log scale (${m.cmap}; ` +
+          'black: not finite; squares: worst pixels)'
+        : `${m.title}: ${fmt(m.vmin)} – ${fmt(m.vmax)} (${m.cmap}; black: not finite)`;
       p.mapsDrawn.add(p.mode);
     }
     p.ctx.putImageData(img, 0, 0);
@@ -137,7 +175,16 @@
     if (mode !== 'image' && !p.maps[mode]) mode = 'image';
     p.mode = mode;
     for (const [m, b] of Object.entries(p.buttons)) b.classList.toggle('active', m === mode);
+    for (const mk of p.markers) mk.hidden = mode !== OUTLIER_MODE;
     draw(p);
+  }
+  // centre the shared view on a listed pixel, zoomed in, its panel on the log-error map
+  function focus(p, q) {
+    if (p.maps[OUTLIER_MODE]) setMode(p, OUTLIER_MODE);
+    view.z = Math.max(view.z, Math.min(64, Math.max(W, H) / 8));
+    view.cx = q.x + 0.5;
+    view.cy = q.y + 0.5;
+    apply();
   }
 
   // ------------------------------------------------------------------ the shared view
@@ -150,6 +197,12 @@
     for (const p of panels) {
       p.canvas.style.transform = css;
       p.canvas.classList.toggle('smooth', t.s < 1);
+      for (const mk of p.markers) {  // a square around the pixel, at least 9 CSS pixels wide
+        const side = Math.max(9, t.s + 4), x = +mk.dataset.x, y = +mk.dataset.y;
+        mk.style.width = mk.style.height = side + 'px';
+        mk.style.left = (t.tx + (x + 0.5) * t.s - side / 2) + 'px';
+        mk.style.top = (t.ty + (y + 0.5) * t.s - side / 2) + 'px';
+      }
     }
     $('zoom-out').textContent = `zoom ${view.z.toFixed(2)}x (${t.s.toFixed(2)} screen px per pixel)`;
   }
@@ -211,7 +264,9 @@
         const v = p.pixels(), c = p.channels, o = i * c;
         p.value.textContent = 'rgb ' + [0, 1, 2].map((k) => fmt(v[o + Math.min(k, c - 1)])).join(' ');
       } else {
-        p.value.textContent = `${p.maps[p.mode].title} ${fmt(p.maps[p.mode].values()[i])}`;
+        const m = p.maps[p.mode], x = m.values()[i];
+        p.value.textContent = m.log10 ? `${m.title} ${fmt(Math.pow(10, x))} (log10 ${fmt(x)})`
+          : `${m.title} ${fmt(x)}`;
       }
     }
   }
@@ -262,7 +317,7 @@
   // ------------------------------------------------------------------ self-test (?selftest=1)
   function selftest() {
     const out = $('selftest'), fails = [];
-    let loaded = 0, maps = 0;
+    let loaded = 0, maps = 0, outliers = 0;
     try {
       const first = panels[0].viewport, r = first.getBoundingClientRect(), z0 = view.z;
       first.dispatchEvent(new WheelEvent('wheel', {
@@ -295,6 +350,7 @@
           if (px[j] !== 255) { fails.push(`${p.label}: its canvas is not fully drawn`); break; }
         }
       }
+      outliers = selftestOutliers(fails);
     } catch (e) {
       fails.push('exception: ' + (e && e.message));
     }
@@ -310,8 +366,48 @@
     });
     out.textContent = fails.length ? 'selftest: FAIL: ' + fails.join('; ')
       : `selftest: ok, ${loaded} images loaded, ${maps} maps drawn, transforms in sync ` +
-        `(zoom ${view.z.toFixed(3)}x, ${panels.length} panels)`;
+        `(zoom ${view.z.toFixed(3)}x, ${panels.length} panels), ${outliers} outliers marked`;
     out.hidden = false;
+  }
+  // the worst pixels: every listed one has its square; a click on the last listing panel's worst
+  // centres the view on it, shows its log-error map with the square on that pixel, and that pixel
+  // holds the map's largest value. Returns the number of squares.
+  function selftestOutliers(fails) {
+    let marked = 0;
+    for (const p of panels) {
+      if (!p.outliers) continue;
+      if (p.markers.length !== p.outliers.pixels.length || p.entries.length !== p.markers.length) {
+        fails.push(`${p.label}: ${p.markers.length} squares for ${p.outliers.pixels.length} listed pixels`);
+      }
+      marked += p.markers.length;
+    }
+    const p = panels.filter((q) => q.outliers && q.maps[OUTLIER_MODE]).pop();
+    if (!p) return marked;
+    const q = p.outliers.pixels[0];
+    p.entries[0].click();
+    if (p.mode !== OUTLIER_MODE || p.markers[0].hidden) fails.push(`${p.label}: the click did not show its map`);
+    if (Math.abs(view.cx - (q.x + 0.5)) > 1e-6 || Math.abs(view.cy - (q.y + 0.5)) > 1e-6) {
+      fails.push(`${p.label}: the click on (${q.x}, ${q.y}) centred the view on (${view.cx}, ${view.cy})`);
+    }
+    const vr = p.viewport.getBoundingClientRect(), mr = p.markers[0].getBoundingClientRect();
+    const mx = mr.left + mr.width / 2 - vr.left - p.viewport.clientLeft;
+    const my = mr.top + mr.height / 2 - vr.top - p.viewport.clientTop;
+    if (Math.abs(mx - vw / 2) > 1 || Math.abs(my - vh / 2) > 1) {
+      fails.push(`${p.label}: the worst pixel's square is at (${mx}, ${my}), the view's centre (${vw / 2}, ${vh / 2})`);
+    }
+    const v = p.maps[OUTLIER_MODE].values(), top = v[q.y * W + q.x];
+    let hi = -Infinity;
+    for (let i = 0; i < v.length; i++) if (Number.isFinite(v[i]) && v[i] > hi) hi = v[i];
+    if (Number.isFinite(top) && top < hi - 1e-3 * Math.max(1, Math.abs(hi))) {
+      fails.push(`${p.label}: the worst pixel listed (${q.x}, ${q.y}) has ${top} on its map, whose largest is ${hi}`);
+    }
+    hover(mx, my);
+    if ($('hover').textContent !== `pixel (${q.x}, ${q.y})`) {
+      fails.push(`hovering the square shows ${$('hover').textContent}, not pixel (${q.x}, ${q.y})`);
+    }
+    p.buttons.image.click();
+    if (!p.markers[0].hidden) fails.push(`${p.label}: squares still shown on the image`);
+    return marked;
   }
   if (params.has('selftest') && params.get('selftest') !== '0') {
     window.addEventListener('load', () => setTimeout(selftest, 0));
