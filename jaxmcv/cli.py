@@ -310,7 +310,8 @@ def _checkpoint_path(args) -> Path:
 def _render_config(args, scene) -> dict:
     """What identifies a render in its checkpoint (the estimator, key and budget are added by
     `render_passes`)."""
-    return {"scene": args.scene, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer}
+    spec = os.path.realpath(args.scene) if os.path.isfile(args.scene) else args.scene   # ./a.pbrt = /x/a.pbrt
+    return {"scene": spec, "resolution": list(scene.resolution), "seed": args.seed, "tracer": scene.tracer}
 
 
 def _sidecar(args, scene, estimator, report) -> dict:
@@ -353,7 +354,7 @@ def _write_outputs(args, scene, estimator, report):
                 lo, hi = io.write_colormap_png(out.stage(cv_png), n, vmin=0.0, atomic=False)
                 written.append(cv_png)
             out.commit(_sidecar(args, scene, estimator, report))
-    except (OSError, RuntimeError) as e:   # a full disk (OpenEXR raises RuntimeError), a folder gone, ...
+    except (OSError, RuntimeError, RenderError) as e:   # a full disk (OpenEXR: RuntimeError), a folder gone, ...
         ckpt = _checkpoint_path(args)
         keep = (f"; its checkpoint {ckpt} is kept: free the space and re-run the same command to resume"
                 if ckpt.exists() else "")

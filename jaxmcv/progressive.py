@@ -288,9 +288,10 @@ def _try_checkpoint(path: Path, state, meta: dict, log) -> bool:
     try:
         save_checkpoint(path, state, meta)
         return True
-    except OSError as e:
+    except (OSError, RenderError) as e:   # RenderError: io.temp_path's (the folder gone, read-only, no inodes)
         if log is not None:
-            log(f"jaxmcv: warning: {path}: the checkpoint could not be written ({e.strerror or e}); the render "
+            why = getattr(e, "strerror", None) or str(e)
+            log(f"jaxmcv: warning: {path}: the checkpoint could not be written ({why}); the render "
                 "goes on, trying again at each checkpoint (a kill loses the passes since the last one written)")
         return False
 
@@ -475,6 +476,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
                                                              "leaves": len(jax.tree_util.tree_leaves(host))},
                                                 log if saved else None)   # one notice per failing spell
                 last_write = time.perf_counter()
+            if not more():   # a signal during the last pass: the render is done, let it finish
+                break
             if distributed.multiprocess():   # all stop together, or none: a lone exit would strand the rest
                 if distributed.agree(stop):
                     raise KeyboardInterrupt

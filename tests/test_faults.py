@@ -333,3 +333,31 @@ def test_a_signal_after_the_outputs_are_written_is_no_traceback(tmp_path, cache,
     assert proc.returncode == 0, (proc.returncode, err)
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     io.check_outputs(out.with_suffix(".json"))
+
+
+@pytest.mark.parametrize("at", [0, 8])
+def test_a_signal_during_a_pass_saves_or_finishes(small, tmp_path, monkeypatch, at):
+    """SIGTERM inside the pass that starts at sample `at` (of 16, passes of 8), in-process under
+    the CLI's handling: during the first pass the render stops after saving its checkpoint (8
+    samples); during the last one it finishes (16 samples) instead of throwing the render away."""
+    from jaxmcv import interrupt
+    from jaxmcv.progressive import Passes
+
+    step = Passes.step
+
+    def step_then_signal(self, state, seed, start, total):
+        out = step(self, state, seed, start, total)
+        if start == at:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(Passes, "step", step_then_signal)
+    ckpt = tmp_path / "c.partial.npz"
+    kw = dict(key=jax.random.key(0), spp=16, pass_spp=8, progress=False, checkpoint=ckpt, checkpoint_every=1000.0)
+    with interrupt.handled():
+        if at == 0:
+            with pytest.raises(KeyboardInterrupt):
+                render_passes(small, jaxmcv.MC(), **kw)
+            assert interrupt.signal_number() == signal.SIGTERM and _samples(ckpt) == 8
+        else:
+            assert render_passes(small, jaxmcv.MC(), **kw).spp == 16

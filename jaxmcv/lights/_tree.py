@@ -17,8 +17,9 @@ Child choice (`first_child_prob`), in order of precedence:
   3. no power either: P(a) = (#lights under a) / (#lights under the node), i.e. uniform over lights.
 A light whose path has a zero-probability step has tree pmf 0.
 
-Defensive mixture: a descent from the root picks a light uniformly among the lights with power
-(`_count_prob`) with probability γ = `UNIFORM_MIX` = 1/32 and descends by importance otherwise, so
+Defensive mixture: a descent from the root (node 0, also an MCV cluster that is the whole tree)
+descends by the counts of lights with power below each child (`_count_prob`: uniform over those
+lights; a light without power under a powered subtree shares its count) with probability γ = `UNIFORM_MIX` = 1/32 and descends by importance otherwise, so
 P(l) = (1 − γ) P_tree(l) + γ P_uniform(l) with P_uniform(l) ≥ 1 / N for every light with power: no
 such light has a pmf below γ / N, and no sample weighs more than N / γ times the mean (uniform
 selection's bound N, times 32), whatever the importance gets wrong. The importance is a heuristic,
@@ -26,7 +27,7 @@ not a bound: from inside a node's bounding sphere its cosine factors are all 1 a
 near node whose emitters face away from x or are edge-on to it can outweigh the lights that do
 reach x by any factor (benchmarks/RESULTS.md, "Light-tree selection against an exact oracle"). The
 share costs at most a factor 1 / (1 − γ) ≈ 1.03 in the second moment where the importance is right.
-Descents from another node (MCV's clusters) have no uniform share.
+Descents from any other node (MCV's clusters below the root) have no uniform share.
 
 The returned light index is in the ORIGINAL light order (index ``scene.lights`` with it).
 
