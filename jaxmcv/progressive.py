@@ -350,8 +350,8 @@ def load_checkpoint(path: Path, like, digests: dict, spp: int | None, pass_spp: 
             raise _refuse(path, f"the checkpoint's arrays do not match this render ({a.shape} {a.dtype} against "
                                 f"{tuple(b.shape)} {b.dtype})")
         if np.issubdtype(a.dtype, np.inexact) and not np.isfinite(a).all():
-            raise _refuse(path, "the checkpoint's state holds NaN or infinite values, which no render writes; it was "
-                                "edited or is corrupt")
+            raise _refuse(path, "the checkpoint's state holds NaN or infinite values: it was edited or is corrupt, or "
+                                "the render it came from met non-finite samples")
     state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [jnp.asarray(a) for a in leaves])
     return state, samples, seconds
 

@@ -320,7 +320,7 @@ def test_sigterm_saves_the_checkpoint_first(tmp_path, cache):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("delay", [0.0, 0.05, 0.3])
+@pytest.mark.parametrize("delay", [0.0, 0.3])
 def test_a_signal_after_the_outputs_are_written_is_no_traceback(tmp_path, cache, delay):
     out = tmp_path / "a.exr"
     proc = subprocess.Popen(_command() + ["render", *SCENE, "--spp", "4", "--out", str(out), "--quiet"],

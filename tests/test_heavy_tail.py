@@ -5,8 +5,10 @@ The tail is injected: one of the Cornell box's 40 emitters is made 300x brighter
 selected uniformly, so a pixel's samples are mostly small with a rare one about 300x the others
 (at 64 spp a pixel meets that light 1.6 times on average: the tail decides its error). The
 comparisons use the *same samples*: RMC against MC with the same light sampler and key (RMC adds
-its CV to MC's samples), and MCV against MCV with alpha = 0 (the same allocation and samples,
-each cluster's plain mean). So any difference is the CV's doing.
+its CV to MC's samples), so any difference is the CV's doing. MCV against MCV with alpha = 0 (the
+same allocation and samples) is measured by benchmarks/fireflies.py rather than here: at this
+budget only ~7% of its clusters have the samples for a fit, so it equals its plain mean to the
+last digit (1.00x), and the pair cost a minute of the suite.
 """
 
 from __future__ import annotations
@@ -59,7 +61,6 @@ def _errors(scene, est, ref):
 
 PAIRS = {
     "RMC O1 / MC": (jaxmcv.RMC(order=1, light_sampler="uniform"), jaxmcv.MC(light_sampler="uniform")),
-    "MCV / MCV alpha=0": (jaxmcv.MCV(), jaxmcv.MCV(alpha=0.0)),
 }
 
 

@@ -170,7 +170,7 @@ def test_mis_weights_sum_to_one():
 
 @pytest.mark.slow
 def test_mis_changes_variance_not_mean():
-    """MIS (both heuristics) against light sampling alone on a glossy floor: 16 renders of 512 spp
+    """MIS (the power heuristic) against light sampling alone on a glossy floor: 16 renders of 512 spp
     each, independent keys; the image sums' means agree within 3 standard errors taken from the
     spread over the keys, and MIS's spread is below light sampling's.
 
@@ -190,10 +190,11 @@ def test_mis_changes_variance_not_mean():
                                           float).sum()) for r in range(R)])
 
     plain = sums(MC(), 1000)
-    for mode in ("balance", "power"):
-        mis = sums(MC(mis=mode), 2000)
-        z = (mis.mean() - plain.mean()) / math.sqrt(mis.var(ddof=1) / R + plain.var(ddof=1) / R)
-        assert abs(z) < 3, f"{mode}: means differ by {z:.2f} SE"
+    # the power heuristic only: the balance heuristic's weights are checked to sum to 1 above, and
+    # its renders cost the suite a compile and 16 renders for the same unbiasedness claim
+    mis = sums(MC(mis="power"), 2000)
+    z = (mis.mean() - plain.mean()) / math.sqrt(mis.var(ddof=1) / R + plain.var(ddof=1) / R)
+    assert abs(z) < 3, f"power: means differ by {z:.2f} SE"
     # On a glossy floor BSDF sampling must lower the variance of light sampling by area. With the
     # default solid-angle sampling (the sphere by its cone) light sampling alone is already 5-10x
     # lower in variance here, and MIS lowers it by only ~10-20%, within the noise of 16 keys, so
