@@ -670,10 +670,9 @@ def compare(scene, estimators: dict, *, budgets=DEFAULT_BUDGETS, reps: int = DEF
 def relative_error_map(rgb, ref) -> np.ndarray:
     """(H, W): sqrt of the mean over channels of (rgb − ref)² / (ref² + ε), a pixel's relative RMS
     error (dimensionless); its square's mean over pixels is the image's relMSE."""
-    from .metrics import EPSILON
+    from .metrics import relative_squared_error
 
-    d = np.asarray(rgb, np.float64) - ref
-    return np.sqrt(np.mean(d**2 / (np.asarray(ref, np.float64) ** 2 + EPSILON), axis=-1)).astype(np.float32)
+    return np.sqrt(relative_squared_error(rgb, ref)).astype(np.float32)
 
 
 def log_error_maps(errors: dict) -> tuple[dict, float, float]:

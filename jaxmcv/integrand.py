@@ -185,8 +185,6 @@ class BSDFSample(eqx.Module):
     pdf_bsdf: Float[Array, " N"]
     light: Int[Array, " N"]
     y: Float[Array, "N 3"]
-    dist2: Float[Array, " N"]
-    cos_y: Float[Array, " N"]
     pdf_light: Float[Array, " N"]
     F_env: Float[Array, "N 3"] | None = None
     pdf_env: Float[Array, " N"] | None = None
@@ -214,13 +212,11 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> 
     ok = surf.valid & (light >= 0) & (pdf > 0)
     F = jnp.where(ok[:, None], fcos * Le / jnp.maximum(pdf, 1e-30)[:, None], 0.0)
     y = origin + jnp.where(ok, hit.t, 0.0)[:, None] * wi
-    dist2 = jnp.sum((y - surf.p) ** 2, axis=-1)
-    cos_y = jnp.abs(jnp.sum(hit.normal * wi, axis=-1))
     if scene.num_lights > 0:
         pdf_light = jax.vmap(pdf_from, in_axes=(None, 0, 0, 0, 0))(scene.lights, lc, surf.p, surf.ns, y)
         pdf_light = jnp.where(ok, pdf_light, 0.0)
     else:
-        pdf_light = jnp.zeros_like(dist2)
+        pdf_light = jnp.zeros_like(pdf)
     F_env = pdf_env = pdf_bsdf_env = None
     env = None if scene.extra_lights is None else scene.extra_lights.environment
     if env is not None:
@@ -228,8 +224,7 @@ def bsdf_contribution(scene: Scene, surf: Surface, u: Float[Array, "N DIM"]) -> 
         out = surf.valid & (hit.primitive < 0) & (pdf > 0)
         F_env = jnp.where(out[:, None], fcos * Le_env / jnp.maximum(pdf, 1e-30)[:, None], 0.0)
         pdf_env, pdf_bsdf_env = jnp.where(out, pdf_env, 0.0), jnp.where(out, pdf, 0.0)
-    return BSDFSample(F=F, pdf_bsdf=jnp.where(ok, pdf, 0.0), light=light, y=y, dist2=dist2, cos_y=cos_y,
-                      pdf_light=pdf_light, F_env=F_env, pdf_env=pdf_env, pdf_bsdf_env=pdf_bsdf_env)
+    return BSDFSample(F=F, pdf_bsdf=jnp.where(ok, pdf, 0.0), light=light, y=y, pdf_light=pdf_light, F_env=F_env, pdf_env=pdf_env, pdf_bsdf_env=pdf_bsdf_env)
 
 
 def extra_sample(scene: Scene, surf: Surface, k: Int[Array, " N"], u: Float[Array, "N DIM"]):

@@ -187,11 +187,12 @@ def test_lamp_panel_touches_its_receivers(n):
     s = load_builtin("lamp-panel", lights=n, power=7.0)
     tris, L = emitters(s)
     assert n_lights(s) == n
+    # float64 sums of a few hundred terms: rounding near 1e-14, so 1e-9 only absorbs the order of summation
     np.testing.assert_allclose(triangle_power(tris, L).sum(), 7.0, rtol=1e-9)
     np.testing.assert_allclose(unit_normals(tris), np.broadcast_to([0, 0, 1], (n, 3)), atol=1e-9)
     area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1).sum()
     if n % 2 == 0 and n > 1:   # whole cells: the panel exactly
-        np.testing.assert_allclose(area, 2 * PANEL_X * (PANEL_Y1 - PANEL_Y0), rtol=1e-9)
+        np.testing.assert_allclose(area, 2 * PANEL_X * (PANEL_Y1 - PANEL_Y0), rtol=1e-9)   # float64, as above
     np.testing.assert_allclose(tris[..., 2], -1 + LAMP_PANEL_GAP)
     assert tris[..., 1].min() == pytest.approx(PANEL_Y0) and tris[..., 0].max() <= PANEL_X + 1e-12
     names = {s.materials[m.material].name: m for m in s.meshes}

@@ -270,6 +270,8 @@ def test_numbers_agree_with_a_computation_from_the_written_exrs(cli_run):
         assert r["efficiency"] == pytest.approx(1 / (r["relmse"] * r["seconds"]))
         for k in OUTLIER_COLUMNS:
             assert float(c[k]) == pytest.approx(r[k], rel=1e-12)
+        # bounds that hold for any 64-pixel image: the worst pixel holds at least the mean share 1/64 (1e-9:
+        # float rounding of the quotient), and removing it leaves a mean of 63 pixels <= 64/63 of the total's
         assert 1 / 64 - 1e-9 <= r["worst_pixel_share"] <= 1 and r["trimmed_relmse"] <= r["relmse"] * 64 / 63
     base = data["baseline"]
     summ = {(s["label"], s["budget"]): s for s in data["summary"]}
@@ -503,5 +505,6 @@ def test_log_error_maps_share_one_scale():
     b = np.array([[1e-1, np.nan], [np.inf, 1e-4]])
     maps, lo, hi = log_error_maps({"a": a, "b": b})
     assert hi == pytest.approx(1.0) and lo == pytest.approx(1.0 - 6)  # the largest finite error, six decades
-    np.testing.assert_allclose(maps["a"], [[-5, -5], [-2, 1]], rtol=1e-6)  # below 10^lo (0 too): at lo
+    # below 10^lo (0 too): at lo; rtol 1e-6: log10 of float64 values, exact to rounding
+    np.testing.assert_allclose(maps["a"], [[-5, -5], [-2, 1]], rtol=1e-6)
     assert maps["b"][0, 0] == pytest.approx(-1) and np.isnan(maps["b"][0, 1]) and np.isposinf(maps["b"][1, 0])

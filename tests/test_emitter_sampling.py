@@ -125,6 +125,7 @@ def test_triangle_samples_follow_the_pdf(name, x, n):
     # on the emitter: in its plane, inside it
     assert np.abs(y[:, 1] - 1).max() < 1e-5
     assert (y[:, 0] >= -1e-6).all() and (y[:, 2] >= -1e-6).all() and (y[:, 0] + y[:, 2] <= 1 + 1e-5).all()
+    # the weight is 1/pdf computed in float32: a product within a few ulps (1e-5 ≈ 80 float32 ulps)
     assert (pdf > 0).all() and np.allclose(w * pdf, 1, rtol=1e-5)
     # pdf_from(sample) is the sampler's own density (float32 round trip through the inversion:
     # measured max relative difference 1e-4 near the vertices)
@@ -169,7 +170,8 @@ def test_sphere_samples_follow_the_pdf(name, x):
     u = jax.random.uniform(jax.random.key(12), (N, 2))
     y, ny, pdf, w = (np.asarray(a, float) for a in sample_v(lights, 0, f32(x), f32(n), u))
     d = np.linalg.norm(x - CENTRE)
-    np.testing.assert_allclose(np.linalg.norm(y - CENTRE, axis=1), RADIUS, rtol=1e-5)   # on the sphere
+    # on the sphere, to float32 rounding of the point (1e-5 ≈ 80 ulps)
+    np.testing.assert_allclose(np.linalg.norm(y - CENTRE, axis=1), RADIUS, rtol=1e-5)
     np.testing.assert_allclose(np.sum(ny * (y - CENTRE), -1) / RADIUS, 1.0, rtol=1e-4)   # outward normal
     back = np.asarray(pdf_v(lights, 0, f32(x), f32(n), f32(y)), float)
     np.testing.assert_allclose(back, pdf, rtol=1e-6)

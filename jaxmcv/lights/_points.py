@@ -25,8 +25,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ..model import DISK, SPHERE, TRIANGLE, Lights
-from ._spherical import (MAX_SPHERICAL_AREA, MIN_SPHERICAL_AREA, bilinear_pdf, invert_spherical_triangle,
-                         sample_bilinear, sample_spherical_triangle, spherical_triangle_area, triangle_hit,
+from ._spherical import (MAX_SPHERICAL_AREA, MIN_SPHERICAL_AREA, _safe_div, bilinear_pdf,
+                         invert_spherical_triangle, sample_bilinear, sample_spherical_triangle, spherical_triangle_area, triangle_hit,
                          warp_weights)
 
 EMITTER_SAMPLING = ("solid_angle", "area")
@@ -91,11 +91,6 @@ def emitted(lights: Lights, l: Int[Array, ""], n: Float[Array, "3"], w: Float[Ar
     """
     front = (jnp.dot(n, w) > 0) | lights.two_sided[l]
     return jnp.where(front, lights.L[l], 0.0)
-
-
-def _safe_div(a, b):
-    ok = b != 0
-    return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
 
 
 def _present(lights: Lights):

@@ -20,6 +20,7 @@ import numpy as np
 from .. import model as m
 from ..errors import SceneError
 from ..geometry import build_bvh
+from ..lights._points import EMITTER_SAMPLING
 from ..lights._infinite import DISTANT, POINT, SPOT, ExtraLights, build_environment
 from ..lights._simple import power_table
 from ..lights._tree_build import build_light_tree
@@ -446,7 +447,7 @@ def build_scene(raw: RawScene, *, camera=None, resolution=None, tracer: str = "j
     """
     if tracer not in ("jax", "embree"):
         raise SceneError(raw.source, f"tracer={tracer!r}; expected 'jax' or 'embree'")
-    if emitter_sampling not in ("solid_angle", "area"):
+    if emitter_sampling not in EMITTER_SAMPLING:
         raise SceneError(raw.source, f"emitter_sampling={emitter_sampling!r}; expected 'solid_angle' or 'area'")
     warnings = list(raw.warnings)
     tri, ns, uv, mat, L_tri, two_tri = _mesh_arrays(raw)
