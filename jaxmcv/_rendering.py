@@ -23,6 +23,7 @@ from . import _xla, distributed
 from ._argtypes import MAX_SPP
 from .errors import RenderError, UnfittedWarning, VarianceUnavailableWarning
 from .estimators._base import Batch, Estimator
+from .estimators._blocks import inverse
 from .sampling import allocation_uniforms, pixel_samples, stream_seed
 from .model import Scene, for_jit as _for_jit
 
@@ -107,11 +108,25 @@ def check_key(key) -> None:
         raise RenderError(f"key must be a jax.random key such as jax.random.key(0), got {key!r}")
 
 
-def tile_pixels(num: int, tile: int, devices: int = 1) -> Int[Array, "T tile"]:
-    """Pixel ids in tiles of `tile` (T, tile), T a multiple of `devices`; the last tiles are padded
-    by repeating the last pixel."""
-    T = devices * -(-num // (tile * devices))
-    return jnp.minimum(jnp.arange(T * tile, dtype=jnp.int32), num - 1).reshape(T, tile)
+def resolve_tile(estimator, resolution, spp: int, tile: int | None) -> int:
+    """The tile size a render uses: `tile` or `default_tile`, at most the image (its slots in the
+    estimator's `Estimator.pixel_layout`), rounded up to a multiple of the estimator's
+    `Estimator.tile_group` (MCV's blocks: a tile holds whole blocks)."""
+    W, H = resolution
+    order = estimator.pixel_layout(resolution)
+    slots = W * H if order is None else len(order)
+    g = estimator.tile_group
+    t = min(int(tile or default_tile(slots, spp)), slots)
+    return -(-t // g) * g
+
+
+def tile_pixels(num: int, tile: int, devices: int = 1, order=None) -> Int[Array, "T tile"]:
+    """Pixel ids in tiles of `tile` (T, tile), T a multiple of `devices`: ``order`` (slot → pixel id,
+    `Estimator.pixel_layout`; default row-major 0 .. num − 1), the last tiles padded by repeating
+    its last slot."""
+    ids = np.arange(num, dtype=np.int32) if order is None else np.asarray(order, np.int32)
+    T = devices * -(-ids.size // (tile * devices))
+    return jnp.asarray(np.concatenate([ids, np.full(T * tile - ids.size, ids[-1], np.int32)]).reshape(T, tile))
 
 
 def _callbacks_share_a_device(tracer: str | None) -> bool:
@@ -173,10 +188,13 @@ def map_tiles(fn, xs, devices: int = 1):
                          out_specs=sharding.spec, check_vma=False)(xs)
 
 
-def untile(a, num: int, resolution):
-    """A per-pixel array in tiles (T, tile, ...) as an image (H, W, ...)."""
+def untile(a, num: int, resolution, order=None):
+    """A per-pixel array in tiles (T, tile, ...) as an image (H, W, ...); ``order`` as in
+    `tile_pixels` (each pixel read from its real slot, `_blocks.inverse`)."""
     W, H = resolution
-    return a.reshape((-1,) + a.shape[2:])[:num].reshape((H, W) + a.shape[2:])
+    flat = a.reshape((-1,) + a.shape[2:])
+    flat = flat[:num] if order is None else flat[jnp.asarray(inverse(np.asarray(order), num))]
+    return flat.reshape((H, W) + a.shape[2:])
 
 
 def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, " S"], valid, sampler: str) -> Batch:
@@ -201,8 +219,9 @@ def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = Tru
         state = estimator.accumulate(scene, state, pix, draw(seed, pix, index, valid, estimator.sampler))
         return estimator.finalize(scene, state, pix)
 
-    rgb, var, stats = map_tiles(one_tile, tile_pixels(num, tile, devices), devices)
-    img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
+    order = estimator.pixel_layout(scene.resolution)
+    rgb, var, stats = map_tiles(one_tile, tile_pixels(num, tile, devices, order), devices)
+    img = lambda a: untile(a, num, scene.resolution, order)  # noqa: E731
     return Estimate(rgb=img(rgb), variance=img(var), stats={k: img(v) for k, v in stats.items()})
 
 
@@ -240,11 +259,10 @@ def render(scene: Scene, estimator, *, spp: int, key: Key[Array, ""], tile: int 
     """
     check_render_args(scene, spp, tile, estimator)
     check_key(key)
-    W, H = scene.resolution
-    tile = tile or default_tile(W * H, spp)
+    tile = resolve_tile(estimator, scene.resolution, spp, tile)
     devices = resolve_devices(devices, scene.tracer)
     warn_fits(scene, estimator, spp)
-    est = _render(_for_jit(scene), estimator, key, int(spp), min(int(tile), W * H), estimator.needs_guard(), devices)
+    est = _render(_for_jit(scene), estimator, key, int(spp), tile, estimator.needs_guard(), devices)
     est = _whole(est)
     warn_fits(scene, estimator, spp, est.stats)
     return est if spp >= MIN_VARIANCE_SPP else Estimate(est.rgb, variance_or_nan(est.variance, spp), est.stats)
@@ -257,8 +275,7 @@ def compile_render(scene: Scene, estimator, *, spp: int, tile: int | None = None
     devices: as `render`'s.
     """
     check_render_args(scene, spp, tile, estimator)
-    W, H = scene.resolution
-    tile = min(int(tile or default_tile(W * H, spp)), W * H)
+    tile = resolve_tile(estimator, scene.resolution, spp, tile)
     warn_fits(scene, estimator, spp)
     t0 = time.perf_counter()
     scene = _for_jit(scene)

@@ -76,7 +76,7 @@ from .estimators._mcv import CLUSTER_FIELDS, MCV
 from .estimators._prepass import _identity, resolve_max_clusters
 from .metrics import EPSILON, Outliers, relmse, worst_count
 from .model import for_jit as _for_jit
-from ._rendering import MIN_VARIANCE_SPP, _render, check_key, check_render_args, default_tile, warn_fits
+from ._rendering import MIN_VARIANCE_SPP, _render, check_key, check_render_args, resolve_tile, warn_fits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -481,7 +481,7 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
     fd = jnp.result_type(float)
     values = jnp.asarray(np.asarray(points, np.float64).reshape(len(points), len(names)), fd)
     combos = list(itertools.product(*sgrid.values()))
-    tile = min(int(tile or default_tile(W * H, spp)), W * H)
+    tile_arg, tile = tile, resolve_tile(estimator, scene.resolution, spp, tile)
     sc = _for_jit(scene)
     rows = []
     budget = (bool(sgrid) or "threshold" in pgrid) and _budget_capped(scene, estimator)
@@ -496,7 +496,8 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
             raise RenderError(f"static {sdict}: {e}") from None
         est = _resolve(scene, est, pgrid.get("threshold"), spp, budget)
         warn_fits(scene, est, spp)
-        check_render_args(scene, spp, tile, est)
+        check_render_args(scene, spp, tile_arg, est)
+        tile = resolve_tile(est, scene.resolution, spp, tile_arg)   # a static change (MCV's block) can regroup it
         t0 = time.perf_counter()
         prog = _program.lower(sc, est, values, keys, ref, names=names, spp=int(spp), tile=tile).compile()
         compile_s = time.perf_counter() - t0

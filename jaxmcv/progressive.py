@@ -39,7 +39,7 @@ from . import _exported, _fingerprint, _xla, distributed, interrupt, io
 from .errors import RenderError
 from .estimators._prepass import sampled_max_clusters
 from .model import for_jit as _for_jit
-from ._rendering import (check_key, check_render_args, default_tile, draw, map_tiles, resolve_devices, tile_pixels,
+from ._rendering import (check_key, check_render_args, draw, map_tiles, resolve_devices, resolve_tile, tile_pixels,
                          tile_sharding, untile, variance_or_nan, warn_fits)
 from .sampling import stream_seed
 
@@ -97,7 +97,8 @@ def _gb(b: float) -> str:
 def _init_image(scene, estimator, tile: int, guard: bool = True, devices: int = 1):
     estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
-    return map_tiles(lambda pix: estimator.init(scene, pix), tile_pixels(num, tile, devices), devices)
+    return map_tiles(lambda pix: estimator.init(scene, pix),
+                     tile_pixels(num, tile, devices, estimator.pixel_layout(scene.resolution)), devices)
 
 
 def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int, guard: bool = True,
@@ -111,15 +112,17 @@ def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int
         pix, st = x
         return estimator.accumulate(scene, st, pix, draw(seed, pix, index, valid, estimator.sampler))
 
-    return map_tiles(one_tile, (tile_pixels(num, tile, devices), state), devices)
+    return map_tiles(one_tile, (tile_pixels(num, tile, devices, estimator.pixel_layout(scene.resolution)), state),
+                     devices)
 
 
 def _finalize_image(scene, estimator, state, tile: int, guard: bool = True, devices: int = 1):
     estimator = estimator.guarded() if guard else estimator
     num = scene.resolution[0] * scene.resolution[1]
+    order = estimator.pixel_layout(scene.resolution)
     rgb, var, stats = map_tiles(lambda x: estimator.finalize(scene, x[1], x[0]),
-                                (tile_pixels(num, tile, devices), state), devices)
-    img = lambda a: untile(a, num, scene.resolution)  # noqa: E731
+                                (tile_pixels(num, tile, devices, order), state), devices)
+    img = lambda a: untile(a, num, scene.resolution, order)  # noqa: E731
     return img(rgb), img(var), {k: img(v) for k, v in stats.items()}
 
 
@@ -207,14 +210,15 @@ class Passes:
         limit, budget = memory_budget(memory)
         name = type(estimator).__name__
         t0 = time.perf_counter()
-        self._layout(min(int(tile or default_tile(W * H, pass_spp)), W * H))
+        self._layout(resolve_tile(estimator, scene.resolution, pass_spp, tile))
         _check_state(self.state_bytes, name, scene.resolution, limit, budget)
         self._programs()
         for _ in range(SHRINKS if memory and tile is None else 0):   # part of the working set is fixed
             if self.state_bytes + self.work_bytes <= limit or self.tile == 1:
                 break
             share = (limit - self.state_bytes) / self.work_bytes
-            self._layout(max(1, min(self.tile // 2, int(self.tile * share))))
+            self._layout(resolve_tile(estimator, scene.resolution, pass_spp,
+                                      max(1, min(self.tile // 2, int(self.tile * share)))))
             self._programs()
         self.compile_seconds = time.perf_counter() - t0
         if limit and self.state_bytes + self.work_bytes > limit:

@@ -20,15 +20,19 @@ Fixed keys throughout. Tolerances, and why:
 from __future__ import annotations
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxmcv
 from jaxmcv import load_scene
+from jaxmcv.colour import luminance
 from jaxmcv.errors import SceneError
 from jaxmcv.estimators._mc import MC
+from jaxmcv.estimators._mcv import MCV
 from jaxmcv.lights._points import pdf_from, sample_from
 from jaxmcv.lights._spherical import MIN_SPHERICAL_AREA, spherical_triangle_area
 from jaxmcv.model import SPHERE, TRIANGLE, Lights
@@ -337,10 +341,22 @@ def touching_ratios():
             ok = mean > 1e-3 * mean.max()
             out[sampling, sel] = (y.max(1)[ok] / mean[ok]).max()
             assert np.isfinite(v).all()
+    # MCV in its light-tree regime (per_light_max=0: the panel's 2 triangles are cut and clustered,
+    # not one cluster each): a 1-spp render is one sample, y / (V_c p(l | c)) in the Horvitz–Thompson
+    # form (no CV can be fitted from one sample), so S keys give the pixel's S sample weights.
+    scene = touching_scene("solid_angle")
+    render1 = jax.jit(jax.vmap(lambda k: luminance(jaxmcv.render(scene, MCV(per_light_max=0), spp=1, key=k).rgb)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # no CV fitted, no variance at 1 spp: known, not under test
+        y = np.asarray(render1(jax.random.split(jax.random.key(21), S)), float).reshape(S, -1).T
+    mean = y.mean(1)
+    ok = mean > 1e-3 * mean.max()
+    out["solid_angle", "mcv"] = (y.max(1)[ok] / mean[ok]).max()
+    assert np.isfinite(y).all()
     return out
 
 
-@pytest.mark.parametrize("sel", ["uniform", "tree"])
+@pytest.mark.parametrize("sel", ["uniform", "tree", "mcv"])
 def test_touching_panel_sample_weights_bounded(touching_ratios, sel):
     """With solid-angle sampling a sample is (ρ/π) L |cos θ_x| / (p(l) pdf_ω), pdf_ω = 4 bilerp(u′, w)
     / (Σw Ω), so F_l ≤ (ρ/π) L Ω Σw / (4 min w) ≤ (ρ/π) L · 6.22 · 75 (Ω ≤ 6.22 sr, weights in
@@ -349,7 +365,8 @@ def test_touching_panel_sample_weights_bounded(touching_ratios, sel):
     the bilinear interpolation of the vertex cosines against the cosine itself; with 2 lights of
     p(l) ≈ 1/2 the max sample / pixel mean is about 2 × that mismatch. Here the panel's
     foot vertices have cos θ_x = 0 (weight 0.01), so the warp under-samples the directions just
-    above the foot: measured 9.2 (uniform and tree alike). Bound: 30 (3× margin). Area sampling's
+    above the foot: measured 9.2 (uniform and tree alike; MCV's clusters, 9.5, as its cluster
+    weights are near 1/2 each, V_c p(l | c) ≈ p(l)). Bound: 30 (3× margin). Area sampling's
     ratio grows as 1/distance² at the foot (measured 185 with 512 samples, and unbounded as the
     footprint reaches the foot); it must exceed ours by 5× here."""
     sa, area = touching_ratios["solid_angle", sel], touching_ratios["area", "uniform"]

@@ -113,6 +113,17 @@ class Estimator(eqx.Module):
         """Passes must hold a multiple of this many samples (e.g. an SGD's batch size)."""
         return 1
 
+    def pixel_layout(self, resolution: tuple[int, int]) -> np.ndarray | None:
+        """The order in which a render's tiles take the pixels of a W × H image: slot → pixel id
+        (L,), each pixel at least once (a repeat of it is a padding slot the estimator knows), or
+        None for row-major order (the default). MCV's blocks keep each block in one tile."""
+        return None
+
+    @property
+    def tile_group(self) -> int:
+        """A tile holds a multiple of this many slots of `pixel_layout` (MCV's blocks: B²)."""
+        return 1
+
     @property
     def passes_ok(self) -> bool:
         """Whether the estimate can be accumulated over several passes (False for a fit that

@@ -134,7 +134,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ..colour import luminance
 from ..errors import RenderError, SceneError
@@ -146,6 +146,7 @@ from ..lights._tree import sample as tree_sample
 from ..sampling import CLUSTER, JITTER, LIGHT_CHOICE, SAMPLERS
 from ._allocation import ALLOCATIONS, _pool_variance, _prob_any, allocate, allocation_layout
 from ._base import FINITE, NONNEGATIVE, POSITIVE, UNIT_INTERVAL, Estimator
+from ._blocks import block_layout, block_rep_raster, block_total, leave_out, slot_valid
 from ._basis import Basis, features
 from ._clusters import cluster_weights, max_clusters_bound, mixture_pmf, pixel_clusters, rep_offsets
 from ._emission import emission_cv, emission_estimate
@@ -162,9 +163,13 @@ from ._rmc import BASIS_DIMS, SOLVERS
 DOMAINS = {"lr": POSITIVE, "threshold": NONNEGATIVE, "floor": UNIT_INTERVAL, "alpha": FINITE,
            "importance_power": NONNEGATIVE}
 SGD_INITS = ("mean", "zero")
+# Which pixels of a block pool their fit with it (module doc, 11): every rep-point normal within 25°
+# of the block's mean normal, every rep point within 0.25 rad (about 14°) of the block's mean
+# tangent plane, seen from the block's mean hit point.
+POOL_COS, POOL_SLOPE = float(np.cos(np.radians(25.0))), 0.25
 
 
-CLUSTER_FIELDS = frozenset({"rep_points", "max_cut", "max_clusters", "per_light_max"})
+CLUSTER_FIELDS = frozenset({"rep_points", "max_cut", "max_clusters", "per_light_max", "block"})
 """The constructor arguments that can change the clusters' shape (cap and cache), besides the
 scene and the traced threshold (`MCV.replace`, `jaxmcv.sweep`)."""
 
@@ -226,6 +231,7 @@ class MCV(Estimator):
     sgd_init: str = eqx.field(static=True)
     emission_cv: bool = eqx.field(static=True)
     mis: str = eqx.field(static=True)
+    block: int = eqx.field(static=True)
     prepared_for: tuple | None = eqx.field(static=True)  # (resolution, lights, source) of `prepare`
     cache: ClusterCache | None = None   # the pre-pass's clusters, kept by `prepare` (module doc, "Cluster cache")
 
@@ -234,7 +240,7 @@ class MCV(Estimator):
                  cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
                  floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
                  importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean",
-                 emission_cv: bool = True, mis: str = "none"):
+                 emission_cv: bool = True, mis: str = "none", block: int = 1):
         if not _is_int(order) or not 0 <= order <= 6:
             raise ValueError(f"MCV: order={order!r}; expected an integer 0..6")
         if solver not in SOLVERS:
@@ -265,6 +271,12 @@ class MCV(Estimator):
             raise ValueError(f"MCV: mis={mis!r}; expected one of {', '.join(MIS_MODES)}")
         if sgd_init not in SGD_INITS:
             raise ValueError(f"MCV: sgd_init={sgd_init!r}; expected one of {', '.join(SGD_INITS)}")
+        if not _is_int(block) or block < 1:
+            raise ValueError(f"MCV: block={block!r}; expected an integer >= 1 (the side of a block of pixels "
+                             "that shares its clusters and fits; 1: per pixel, the paper's form)")
+        if block > 1 and cross_fit:
+            raise ValueError(f"MCV: cross_fit=True with block={block}: a pooled fit leaves each pixel's own "
+                             "samples out, so its estimate is unbiased already; use one or the other")
         values = dict(lr=lr, threshold=threshold, floor=floor, alpha=alpha, importance_power=importance_power)
         for name, (ok, what) in DOMAINS.items():
             v = values[name]
@@ -285,6 +297,7 @@ class MCV(Estimator):
         self.sgd_init = sgd_init
         self.emission_cv = bool(emission_cv)
         self.mis = mis
+        self.block = int(block)
         self.prepared_for = None
         self.cache = None
 
@@ -419,6 +432,42 @@ class MCV(Estimator):
         ij = jnp.stack([pixels % W, pixels // W], axis=-1).astype(off.dtype)
         return (ij[:, None, :] + off[None]).reshape(-1, 2)
 
+    def block_rep_raster(self, scene, pixels: Int[Array, " P"]) -> Float[Array, "GM 2"]:
+        """Raster positions of the M rep points of each block of a tile in the block layout (P a
+        multiple of B²; G = P / B² blocks), spread over the block's part of the image, (G * M, 2)."""
+        W, H = scene.resolution
+        off = jnp.asarray(rep_offsets(self.rep_points), jnp.result_type(float))
+        return block_rep_raster(pixels, W, H, self.block, off)
+
+    def _pools(self, scene, pixels, rs, rb) -> Bool[Array, " P"]:
+        """Which slots of a tile pool their samples with their block's (module doc, 11): a real pixel
+        (`_blocks.slot_valid`) whose M rep points all hit, with normals within `POOL_COS` of the
+        block's mean normal and positions within `POOL_SLOPE` of the block's mean tangent plane (the
+        block's rep points ``rb``; the pixel's ``rs``). Key-independent, so the choice keeps every
+        estimate unbiased."""
+        W, H = scene.resolution
+        B2, M = self.block ** 2, self.rep_points
+        p, n, hit = (a.reshape((-1, M) + a.shape[1:]) for a in (rs.p, rs.ns, rs.valid))    # (P, M, ...)
+        bp, bn, bh = (a.reshape((-1, 1, M) + a.shape[1:]) for a in (rb.p, rb.ns, rb.valid))  # (G, 1, M, ...)
+        h = bh[..., None]
+        nb = jnp.sum(jnp.where(h, bn, 0), axis=2)                                         # (G, 1, 3)
+        nb = nb / jnp.maximum(jnp.linalg.norm(nb, axis=-1, keepdims=True), 1e-12)
+        pb = _safe_div(jnp.sum(jnp.where(h, bp, 0), axis=2), jnp.sum(bh, axis=2)[..., None].astype(bp.dtype))
+        p, n, hit = (a.reshape((-1, B2) + a.shape[1:]) for a in (p, n, hit))              # (G, B2, M, ...)
+        d = p - pb[:, :, None]
+        out = jnp.abs(jnp.sum(d * nb[:, :, None], -1))
+        ok = (jnp.all(hit, -1) & jnp.any(bh, -1)
+              & jnp.all(jnp.sum(n * nb[:, :, None], -1) >= POOL_COS, -1)
+              & jnp.all(out <= POOL_SLOPE * jnp.linalg.norm(d, axis=-1), -1))
+        return ok.reshape(-1) & slot_valid(pixels, W, H, self.block)
+
+    def cut_points(self, scene, pixels: Int[Array, " P"]):
+        """The hits whose light cuts make the clusters (a Surface): the P pixels' M rep points
+        (P * M), or with blocks the M rep points of each block of a tile in the block layout
+        (P / B² * M)."""
+        raster = self.rep_raster(scene, pixels) if self.block == 1 else self.block_rep_raster(scene, pixels)
+        return primary(scene, raster.astype(jnp.result_type(float)))
+
     def rep_cuts(self, scene, rs):
         """Cuts at the rep points' hits ``rs`` (a Surface of P * M points): (cut nodes (P, M, max_cut),
         split nodes (P, M, max_cut − 1), hit (P, M), p, n, cut size)."""
@@ -460,23 +509,45 @@ class MCV(Estimator):
         return jax.lax.cond(ok, cached, cut, None)
 
     # -------------------------------------------------------------------------------- protocol
+    def pixel_layout(self, resolution):
+        """Block by block (`_blocks.block_layout`) with blocks; row-major (None) per pixel."""
+        return None if self.block == 1 else block_layout(resolution[0], resolution[1], self.block)
+
+    @property
+    def tile_group(self) -> int:
+        return self.block ** 2
+
     def num_halves(self) -> int:
         return 2 if self.cross_fit else 1
 
     def init(self, scene, pixels):
         """Per pixel: the clusters (key-independent: rep-point cuts and merge, or the cache's, and
-        the weights, once per render), their selection CDF, the rep points' emission, and empty
-        statistics (module doc)."""
+        the weights, once per render; with blocks, the block's), their selection CDF, the rep
+        points' emission, and empty statistics (module doc)."""
         P, C = pixels.shape[0], self.num_area_slots(scene)
         dtype = jnp.result_type(float)
         rep = self.rep_raster(scene, pixels).astype(dtype)
         state = {}
+        blocks = self.block > 1
+        if blocks:   # module doc, 11: the blocks' rep points, and which pixels pool with their block
+            rb = self.cut_points(scene, pixels)
+            rs = primary(scene, rep)
+            state["pool"] = self._pools(scene, pixels, rs, rb)
         if self.per_light(scene):   # paper §5.2 case 1: V_i = 1/N, the light is the cluster
             V = jnp.full((P, C), 1.0 / max(C, 1), dtype)
             state.update(num_clusters=jnp.full((P,), C, jnp.int32), merged=jnp.zeros((P,), jnp.int32),
                          mean_cut_size=jnp.zeros((P,), dtype))
             if self.emission_cv:    # the rep points only for the emission CV
-                state["Le_rep"] = primary(scene, rep).Le.reshape(P, self.rep_points, 3)
+                state["Le_rep"] = (rs if blocks else primary(scene, rep)).Le.reshape(P, self.rep_points, 3)
+        elif blocks:   # one cut and one partition per block, from the block's rep points
+            cl, cut_size = self.clusters(scene, rb)
+            each = lambda a: jnp.repeat(a, self.block ** 2, axis=0)  # noqa: E731
+            nodes = each(cl.nodes)
+            V = jnp.where(nodes >= 0, each(cl.V), 0)
+            state.update(nodes=nodes, num_clusters=each(cl.count), merged=each(cl.merged).astype(jnp.int32),
+                         mean_cut_size=each(cut_size))
+            if self.emission_cv:
+                state["Le_rep"] = rs.Le.reshape(P, self.rep_points, 3)
         else:
             rs = primary(scene, rep)
             p, n, hit = (a.reshape((P, self.rep_points) + a.shape[1:]) for a in (rs.p, rs.ns, rs.valid))
@@ -662,19 +733,55 @@ class MCV(Estimator):
     def finalize(self, scene, state, pixels):
         keys = ("stats", "rgb_sum", "emission", "V_eff") + (("coeffs",) if self.solver == "sgd" else ()) \
             + (("Le_rep",) if self.emission_cv else ())
-        out, var, counts = jax.vmap(self._finalize_pixel)({k: state[k] for k in keys})
+        per_pixel = {k: state[k] for k in keys}
+        if self.block > 1:   # module doc, 11
+            per_pixel["pooled"], per_pixel["use"] = self._pooled_fits(state)
+        out, var, counts = jax.vmap(self._finalize_pixel)(per_pixel)
         if self.mis != "none":   # the MIS-weighted BSDF samples: a plain mean
             out = out + state["bsdf"].mean
             var = var + jax.vmap(type(state["bsdf"]).variance_of_mean)(state["bsdf"])
         stats = dict(num_clusters=state["num_clusters"], merged=state["merged"],
                      mean_cut_size=state["mean_cut_size"], fitted_clusters=counts[:, 0],
                      empty_clusters=counts[:, 1], diverged=counts[:, 2])
+        if self.block > 1:
+            stats["pooled"] = state["pool"].astype(jnp.int32)
         return out, var, stats
+
+    def _pooled_fits(self, state) -> tuple[Float[Array, "P C K"], Bool[Array, "P C"]]:
+        """Each pixel's CV coefficients from its block's statistics with its own samples left out,
+        and where they are used (module doc, 11): (coefficients (P, C, K), use (P, C))."""
+        B2 = self.block ** 2
+        own = jax.tree_util.tree_map(lambda a: a[:, 0], state["stats"])                 # (P, C, ...)
+        pool = state["pool"]
+        grouped = lambda a: a.reshape((-1, B2) + a.shape[1:])  # noqa: E731
+        total = jax.vmap(block_total)(jax.tree_util.tree_map(grouped, own), grouped(pool))
+        total = jax.tree_util.tree_map(lambda a: jnp.repeat(a, B2, axis=0), total)       # (P, C, ...)
+        rest = jax.vmap(leave_out)(total, own)
+        rest = jax.tree_util.tree_map(lambda r, t: jnp.where(pool.reshape((-1,) + (1,) * (r.ndim - 1)), r, t),
+                                      rest, total)
+        alpha = self.alpha.astype(own.mean_y.dtype)
+        if self.solver == "ls":
+            coeffs = jax.vmap(lambda r: solve_ls(r, self.ridge))(rest)
+        else:   # the pixels' own SGD fits (each on its own samples), averaged over the block but the pixel
+            c, bad = jax.vmap(lambda s, cf: sgd_guard(s, cf, alpha))(own, state["coeffs"][:, 0])
+            w = jnp.where(pool[:, None] & ~bad, own.n, 0.0)                               # (P, C)
+            wc = w[..., None] * c
+            sum_w = jnp.repeat(jnp.sum(grouped(w), axis=1), B2, axis=0)
+            sum_wc = jnp.repeat(jnp.sum(grouped(wc), axis=1), B2, axis=0)
+            coeffs = _safe_div(sum_wc - wc, (sum_w - w)[..., None])
+        enough = rest.n >= max(self.min_samples, 1)
+        # on the neighbours' samples the CV must lower the variance (their own fit: in sample for
+        # them, but independent of this pixel's samples, so the choice keeps it unbiased)
+        helps = jax.vmap(lambda r, cf: stats_residual_m2(r, cf, alpha))(rest, coeffs) <= rest.M_yy
+        use = pool[:, None] & enough & helps
+        return jnp.where(use[..., None], coeffs, 0.0), use
 
     def _coefficients(self, stats, st):
         """The fitted coefficients (H, C, K): LS from each half's statistics, or SGD's carried ones;
         0 (the plain mean) where the half has fewer than ``min_samples`` samples or its SGD fit
         diverged (`_regression.sgd_guard`, on the half's own samples); and diverged (H, C)."""
+        if "pooled" in st:   # the block's fit, without this pixel's samples (`_pooled_fits`)
+            return st["pooled"][None], jnp.zeros((1,) + st["pooled"].shape[:1], bool)
         c = jax.vmap(lambda s: solve_ls(s, self.ridge))(stats) if self.solver == "ls" else st["coeffs"]
         c = jnp.where((stats.n >= self.min_samples)[..., None], c, 0)
         if self.solver == "sgd":
@@ -709,7 +816,7 @@ class MCV(Estimator):
             s0 = jax.tree_util.tree_map(lambda a: a[0], stats)
             est = stats_cv_estimate(s0, coeffs[0], alpha)
             m2 = stats_residual_m2(s0, coeffs[0], alpha)
-            fitted = cv_form & (n >= max(self.min_samples, 1))
+            fitted = cv_form & ((st["use"] & (n >= 1)) if "use" in st else (n >= max(self.min_samples, 1)))
         s2 = _safe_div(m2, n - 1)                                          # residual variance, ddof 1
         sum_y, sum_y2 = jnp.sum(stats.sum_y, 0), jnp.sum(stats.sum_y2, 0)
         sum_rgb = st["rgb_sum"]
@@ -760,7 +867,7 @@ def _from_args(a) -> MCV:
     return MCV(order=1 if a.order == "auto" else a.order, solver=value(a, "solver"), lr=a.lr,
                rep_points=a.rep_points, max_cut=a.max_cut, threshold=a.threshold, max_clusters=a.max_clusters,
                allocation=a.allocation, cross_fit=a.cross_fit, sampler=a.sampler, alpha=float(a.alpha),
-               sgd_init=a.sgd_init, emission_cv=a.emission_cv, mis=a.mis)
+               sgd_init=a.sgd_init, emission_cv=a.emission_cv, mis=a.mis, block=a.block)
 
 
 option("rep_points", type=positive(int), default=16, help="representative points per pixel, a perfect square (default 16)")
@@ -780,8 +887,11 @@ option("cross_fit", action="store_true",
 option("emission_cv", action=argparse.BooleanOptionalAction, default=True,
        help="the rep points' emission as a control variate for the emission the camera sees (default on; "
             "--no-emission-cv: the plain mean)")
+option("block", type=positive(int), default=1,
+       help="side B of the blocks of B x B pixels that share one set of clusters and pool their fits, each pixel's "
+            "CVs fitted on its block's samples without its own (default 1: per pixel, the paper's form)")
 register("mcv", help="adaptive multiple control variates (Xu & Wang 2025)", build=_from_args,
          defaults={"solver": "sgd"},
          takes=("order", "solver", "lr", "alpha", "rep_points", "max_cut", "threshold", "max_clusters",
-                "size_to_budget", "allocation", "sgd_init", "cross_fit", "emission_cv", "sampler", "mis"),
+                "size_to_budget", "allocation", "sgd_init", "cross_fit", "emission_cv", "sampler", "mis", "block"),
          why_not={"light_sampler": "MCV picks a cluster by its weight and descends the light tree inside it"})

@@ -26,9 +26,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import _xla
-from ..integrand import primary
 from ..model import for_jit
 from ..lights._tree_build import LightTree
+from ._blocks import inverse
 from ._clusters import max_clusters_bound, max_open, partition_from_opened
 from ._regression import _safe_div
 
@@ -93,7 +93,7 @@ def _counts(scene, mcv: MCV, pixels, tile: int, width: int = 0):
     osz, bound = max_open(N, M, L), max_clusters_bound(N, M, L)
 
     def one_tile(pix):
-        _, opened, hit, p, n, size = mcv.rep_cuts(scene, primary(scene, mcv.rep_raster(scene, pix)))
+        _, opened, hit, p, n, size = mcv.rep_cuts(scene, mcv.cut_points(scene, pix))
         _, nodes, count = jax.vmap(lambda o, h: partition_from_opened(scene.light_tree, o, h, osz, bound))(opened, hit)
         out = (count, mean_cut_size(hit, size, jnp.float32), jnp.sum(hit, axis=1))
         return out + ((nodes[:, :width], rep_fingerprint(p, n, hit)) if width else ())
@@ -115,9 +115,28 @@ def cluster_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
     return maps
 
 
-def _image_pixels(num: int) -> tuple[jax.Array, int]:
-    tile = min(RESOLVE_TILE, num)
-    return jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1), tile
+def _image_pixels(num: int, mcv: MCV | None = None, resolution=None) -> tuple[jax.Array, int]:
+    """The pre-pass's slots, padded to whole tiles, and its tile: the pixels (one cut set each), or
+    with MCV's blocks the block layout (a tile a multiple of B² slots; one cut set per B²)."""
+    if mcv is None or mcv.block == 1:
+        tile = min(RESOLVE_TILE, num)
+        return jnp.minimum(jnp.arange(-(-num // tile) * tile, dtype=jnp.int32), num - 1), tile
+    order = mcv.pixel_layout(resolution)
+    g = mcv.tile_group
+    tile = min(-(-RESOLVE_TILE // g) * g, order.size)
+    pad = -(-order.size // tile) * tile - order.size
+    return jnp.asarray(np.concatenate([order, np.full(pad, order[-1], np.int32)])), tile
+
+
+def _per_pixel(a, mcv: MCV, resolution) -> np.ndarray:
+    """A pre-pass output (one value per cut set) as one per pixel (W·H,)."""
+    W, H = resolution
+    a = np.asarray(a)
+    if mcv.block == 1:
+        return a[:W * H]
+    order = mcv.pixel_layout(resolution)
+    per_slot = np.repeat(a[:order.size // mcv.tile_group], mcv.tile_group, axis=0)
+    return per_slot[inverse(order, W * H)]
 
 
 def _area_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
@@ -128,10 +147,10 @@ def _area_maps(scene, mcv: MCV) -> dict[str, np.ndarray]:
         return {"num_clusters": np.full((H, W), scene.num_lights, np.int32),
                 "mean_cut_size": np.zeros((H, W), np.float32),
                 "rep_hits": np.full((H, W), mcv.rep_points, np.int32)}
-    pixels, tile = _image_pixels(num)
+    pixels, tile = _image_pixels(num, mcv, scene.resolution)
     out = _counts(for_jit(scene), mcv.with_max_clusters(None), pixels, tile)
     names = ("num_clusters", "mean_cut_size", "rep_hits")
-    return {k: np.asarray(v)[:num].reshape(H, W) for k, v in zip(names, out)}
+    return {k: _per_pixel(v, mcv, scene.resolution).reshape(H, W) for k, v in zip(names, out)}
 
 
 def prepare_clusters(scene, mcv: MCV) -> tuple[int, ClusterCache | None]:
@@ -140,8 +159,11 @@ def prepare_clusters(scene, mcv: MCV) -> tuple[int, ClusterCache | None]:
     num = scene.resolution[0] * scene.resolution[1]
     unresolved = mcv.with_max_clusters(None)
     width = min(CACHE_WIDTH, unresolved.num_area_slots(scene))
-    pixels, tile = _image_pixels(num)
+    pixels, tile = _image_pixels(num, mcv, scene.resolution)
     sc = for_jit(scene)
+    if mcv.block > 1:   # one cut set per block: no per-pixel cache (the render cuts B² times fewer sets)
+        count, _, _ = _counts(sc, unresolved, pixels, tile)
+        return int(np.max(_per_pixel(count, mcv, scene.resolution))), None
     count, size, _, nodes, hits = _counts(sc, unresolved, pixels, tile, width)
     cap = int(np.max(np.asarray(count)[:num]))
     if cap > width:
@@ -157,6 +179,8 @@ def sampled_max_clusters(scene, mcv: MCV, pixels: int = 8192, seed: int = 0) -> 
     W, H = scene.resolution
     if mcv.per_light(scene):
         return scene.num_lights
+    if mcv.block > 1:   # the blocks' pre-pass is B² times cheaper than the pixels': all of it
+        return prepare_clusters(scene, mcv)[0]
     num = W * H
     pick = np.sort(np.random.default_rng(seed).choice(num, size=min(pixels, num), replace=False))
     tile = min(RESOLVE_TILE, pick.size)
