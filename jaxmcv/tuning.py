@@ -294,6 +294,10 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
     """
     if not isinstance(estimator, MCV):
         raise RenderError(f"tune: estimator must be a jaxmcv.MCV, got {estimator!r}")
+    if estimator.block > 1:
+        raise RenderError(f"tune: MCV(block={estimator.block}) pools each pixel's fit over its block, which the "
+                          "tuning model (one pixel's own fits) does not describe yet: tune MCV(block=1), or sweep "
+                          "the block form's weights with jaxmcv.sweep")
     params = (params,) if isinstance(params, str) else tuple(params)
     bad = [p for p in params if p not in _TRANSFORMS]
     if not params or bad:

@@ -234,3 +234,29 @@ def test_a_block_larger_than_the_image_renders():
         e = jaxmcv.render(scene, MCV(block=8).prepare(scene), spp=8, key=jax.random.key(0))
     assert np.isfinite(np.asarray(e.rgb)).all() and e.rgb.shape == (2, 3, 3)
     assert np.asarray(luminance(e.rgb)).min() > 0
+
+
+def test_tune_refuses_the_block_form_naming_it():
+    """`jaxmcv.tune`'s model is one pixel's own fits: it refuses the pooled form rather than tune it
+    with the wrong model."""
+    from jaxmcv.errors import RenderError
+
+    scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(4, 4))
+    with pytest.raises(RenderError, match=r"block=2"):
+        jaxmcv.tune(scene, MCV(block=2), spp=4)
+
+
+def test_cluster_maps_and_the_cap_come_from_the_blocks():
+    """`prepare` sizes the cap from one cut set per block, and the maps (`jaxmcv stats`) give every
+    pixel its block's count: constant over each block, and the cap is their maximum."""
+    from jaxmcv.estimators._prepass import cluster_maps
+
+    scene = jaxmcv.load_scene("cornell-box:lights=40,seed=5", resolution=(7, 5))
+    est = MCV(block=3)
+    maps = cluster_maps(scene, est)
+    n = maps["num_clusters"]
+    assert n.shape == (5, 7)
+    for by in range(0, 5, 3):
+        for bx in range(0, 7, 3):
+            assert len(np.unique(n[by:by + 3, bx:bx + 3])) == 1, (by, bx)
+    assert est.prepare(scene).max_clusters == n.max() and est.prepare(scene).cache is None

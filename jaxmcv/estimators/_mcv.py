@@ -95,6 +95,20 @@ the per-pixel kernels are vmapped):
    caps the area clusters; the E extra clusters come on top (and `budget_clusters` gives the area
    clusters the budget of their share S (1 − p_extra)).
 
+11. Blocks (``block`` B > 1, beyond the paper; issue 31; `_blocks`): the pixels of each B × B block
+   (clipped by the image's edge) share one set of clusters, cut at M rep points spread over the
+   block (one cut set per block, B² fewer than per pixel), with the block's weights V. Each
+   pixel's CV coefficients for cluster c are fitted on the block's samples of c without its own
+   (LS on Σ_block − Σ_pixel of the statistics; SGD: the block's other pixels' own SGD fits,
+   averaged by their sample counts), so the fit sees about (B² − 1)× a pixel's samples and does
+   not depend on the pixel's own: its CV estimate is unbiased, with either sampler, with no
+   cross-fit (refused with blocks). A pixel pools (``pooled`` stat) only where its rep points all
+   hit, their normals lie within 25° of the block's mean normal and their positions within 0.25 rad
+   of the block's mean tangent plane (`POOL_COS`, `POOL_SLOPE`); a cluster uses the pooled fit
+   only where the others hold ≥ min_samples of its samples and the fit lowers their residual
+   variance. Both choices are independent of the pixel's own samples; elsewhere the pixel takes
+   the cluster's plain mean. Renders keep each block in one tile (`pixel_layout`, `tile_group`).
+
 Stats per pixel: ``num_clusters`` (the E extra clusters included), ``merged`` (1 where the cap had
 to merge), ``mean_cut_size`` (over the rep points with a hit; 0 in the per-light regime),
 ``fitted_clusters`` (clusters whose CV was fitted) and ``empty_clusters`` (clusters with V > 0 that
@@ -208,7 +222,8 @@ class MCV(Estimator):
     rep points' emission as a control variate for the emission the camera sees (module doc, 8). mis:
     "none", "balance" or "power", MIS with one BSDF sample per sample (module doc, 9). floor,
     importance_power, rep_points, max_cut, threshold and max_clusters only act in the light-tree
-    regime (N > per_light_max).
+    regime (N > per_light_max). block: B, the side of the blocks of pixels that share clusters and
+    pool their fits (module doc, 11); 1 (default) is per pixel, the paper's form.
     """
 
     lr: Float[Array, ""]
