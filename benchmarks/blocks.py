@@ -89,6 +89,25 @@ def block_sizes(scene, ref, spp: int, keys: int, sizes) -> list[dict]:
     return out
 
 
+def cluster_pass(spec: str, tracer: str, runs) -> list[list[str]]:
+    """Seconds of `MCV.prepare` (the cluster pre-pass: rep points and light cuts of every pixel, or of
+    every block, and the cap) per (resolution, block side), compile included once, then timed again."""
+    out = []
+    for res, b in runs:
+        scene = jaxmcv.load_scene(spec, resolution=res, tracer=tracer)
+        est = jaxmcv.MCV(block=b)
+        t0 = time.perf_counter()
+        cap = est.prepare(scene).max_clusters
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        est.prepare(scene)
+        again = time.perf_counter() - t0
+        out.append([f"{res[0]}x{res[1]}", str(b), f"{first:.1f}", f"{again:.1f}", str(cap)])
+        print(f"  pre-pass {res[0]}x{res[1]} block {b}: {first:.1f} s, again {again:.1f} s, cap {cap}", flush=True)
+        C.release()
+    return out
+
+
 def plot(rows: list[dict], label: str, spp: int) -> None:
     import matplotlib
 
@@ -142,6 +161,10 @@ def main(argv=None):
     C.release()
     sz = block_sizes(scene, ref, args.spp, nkeys, sizes)
     plot(sz, label, args.spp)
+    C.release()
+    passes = cluster_pass(args.scene, args.tracer, [((256, 256), 1), ((256, 256), 4)] if args.quick else
+                          [((1024, 1024), 1), ((1024, 1024), 4), ((1024, 1024), 8), ((4096, 4096), 4),
+                           ((4096, 4096), 8)])
     fit_tab = C.markdown_table(["form", *[f"order {o}" for o in orders]],
                                [[f, *[C.pct(v[o]) for o in orders]] for f, v in fitted.items()])
     study_tab = C.markdown_table(["form", "order", "lr", "CVs fitted", "relMSE (floor off)", "s.e.",
@@ -152,10 +175,14 @@ def main(argv=None):
         [[r["name"], C.pm(r["relmse"], r["se"]), C.pct(r["worst"]), C.pct(r["pooled"]), C.pct(r["fitted"]),
           "—" if r["clusters"] is None else f"{r['clusters']:.1f}", f"{r['seconds'] * 1e3:.0f}", f"{r['compile']:.1f}"]
          for r in sz])
+    pass_tab = C.markdown_table(["resolution", "block side", "pre-pass (s, with compile)", "pre-pass again (s)",
+                                 "cluster cap"], passes)
     out = notes + ["", f"### The sweep ({args.spp} spp, {nkeys} keys; lr traced, order static)", "",
                    "Share of CVs fitted:", ""] + fit_tab + ["", "relMSE per (lr, order):", ""] + study_tab + [
         "", f"### Block size against error and cost ({args.spp} spp, {nkeys} keys; LS, stratified sampler)", "",
-        f"![block size]({FIGURE.relative_to(C.REPO / 'benchmarks')})", ""] + size_tab
+        f"![block size]({FIGURE.relative_to(C.REPO / 'benchmarks')})", ""] + size_tab + [
+        "", "### The cluster pre-pass (`MCV(block=B).prepare(scene)`: every cut set of the image, and the cap)", ""
+    ] + pass_tab
     C.finish("blocks.py", argv, SECTION, head, out, t_start, write)
 
 

@@ -48,10 +48,14 @@ SAMPLERS = {"MC uniform": jaxmcv.MC(light_sampler="uniform"), "MC power": jaxmcv
 # keeps its allocation and samples and takes each cluster's plain mean.
 SAME_SAMPLES = {"RMC O1 / MC power": (jaxmcv.RMC(order=1), jaxmcv.MC(light_sampler="power")),
                 "MCV / MCV alpha=0": (jaxmcv.MCV(), jaxmcv.MCV(alpha=0.0)),
-                "MCV strat. / alpha=0": (jaxmcv.MCV(sampler="stratified"), jaxmcv.MCV(sampler="stratified", alpha=0.0))}
+                "MCV strat. / alpha=0": (jaxmcv.MCV(sampler="stratified"), jaxmcv.MCV(sampler="stratified", alpha=0.0)),
+                # issue 31: fits pooled over 4x4 blocks (the others' samples), so the CVs are fitted at 64 spp
+                "MCV pooled strat. / alpha=0": (jaxmcv.MCV(sampler="stratified", block=4, solver="ls"),
+                                                jaxmcv.MCV(sampler="stratified", block=4, solver="ls", alpha=0.0))}
 ESTIMATORS = {"MC uniform": jaxmcv.MC(light_sampler="uniform"),
               "MC tree strat.": jaxmcv.MC(light_sampler="tree", sampler="stratified"),
-              "RMC O1": jaxmcv.RMC(order=1), "MCV": jaxmcv.MCV(), "MCV strat.": jaxmcv.MCV(sampler="stratified")}
+              "RMC O1": jaxmcv.RMC(order=1), "MCV": jaxmcv.MCV(), "MCV strat.": jaxmcv.MCV(sampler="stratified"),
+              "MCV pooled strat.": jaxmcv.MCV(sampler="stratified", block=4, solver="ls")}
 
 
 def _load(spec, res, sampling, tracer):

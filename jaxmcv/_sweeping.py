@@ -63,6 +63,7 @@ import inspect
 import itertools
 import math
 import time
+import warnings
 from typing import Any, Mapping, Sequence
 
 import equinox as eqx
@@ -71,7 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _xla
-from .errors import RenderError
+from .errors import RenderError, UnfittedWarning
 from .estimators._mcv import CLUSTER_FIELDS, MCV
 from .estimators._prepass import _identity, resolve_max_clusters
 from .metrics import EPSILON, Outliers, relmse, worst_count
@@ -525,6 +526,15 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
                 fitted=float(fitted), diverged=float(diverged), ms_per_spp=ms, compile_s=compile_s,
                 relmse_keys=tuple(float(x) for x in r), outliers_keys=outl,
                 estimator=_with_values(est, names, jnp.asarray(point, fd)) if names else est))
+        low = [(dict(zip(names, p)), rows[-len(points) + g].fitted) for g, p in enumerate(points)
+               if rows[-len(points) + g].fitted < 0.5]
+        if low:   # after the render, as `jaxmcv.render` warns (issue 31): a study of unfitted CVs is degenerate
+            where, share = low[0]
+            warnings.warn(f"sweep: {cls}{' ' + str(sdict) if sdict else ''}{' at ' + str(where) if where else ''}"
+                          f"{f' (and {len(low) - 1} more grid points)' if len(low) > 1 else ''}: only {share:.1%} of "
+                          f"the CVs were fitted at spp={spp}, the others are each cluster's plain mean, so rows that "
+                          "differ only in the fit's parameters (lr, order) can be identical; more spp, a lower order, "
+                          "or MCV(block=...) (pooled fits) fit more", UnfittedWarning, stacklevel=2)
         bar.set_postfix(compile_s=f"{compile_s:.1f}")
     bar.close()
     meta = dict(spp=int(spp), keys=K, floor=floor, floor_from=floor_how, tile=tile,

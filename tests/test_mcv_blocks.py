@@ -260,3 +260,15 @@ def test_cluster_maps_and_the_cap_come_from_the_blocks():
         for bx in range(0, 7, 3):
             assert len(np.unique(n[by:by + 3, bx:bx + 3])) == 1, (by, bx)
     assert est.prepare(scene).max_clusters == n.max() and est.prepare(scene).cache is None
+
+
+def test_a_sweep_of_unfitted_cvs_says_so_after_the_render():
+    """A sweep whose CVs were mostly not fitted warns after its render (`UnfittedWarning`, naming
+    the sweep and the share), as `render` does: such rows differ in nothing but the fit's knobs."""
+    from jaxmcv.errors import UnfittedWarning
+
+    scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(4, 4))
+    with pytest.warns(UnfittedWarning, match=r"sweep: MCV.*% of the CVs were fitted at spp=16"):
+        table = jaxmcv.sweep(scene, MCV(order=2).prepare(scene), spp=16, keys=jax.random.split(jax.random.key(0), 2),
+                             params={"lr": [0.01]}, calibration=False, progress=False)
+    assert table[0].fitted < 0.5
