@@ -90,7 +90,10 @@ def scene_label(spec) -> str:
     s = str(spec)
     if "/" in s:
         parts = Path(s).parts
-        return parts[parts.index("scenes") + 1] if "scenes" in parts else Path(s).stem
+        if "scenes" not in parts:
+            return Path(s).stem
+        i = parts.index("scenes") + 1
+        return parts[i + 1] if parts[i] == "corpus" and len(parts) > i + 2 else parts[i]   # corpus/<name>/...
     return s
 
 

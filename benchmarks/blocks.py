@@ -108,6 +108,45 @@ def cluster_pass(spec: str, tracer: str, runs) -> list[list[str]]:
     return out
 
 
+def explained(specs, tracer: str, res, spp: int, orders) -> list[list[str]]:
+    """How much of a cluster's sample variance its polynomial CV can remove at all: the in-sample
+    R² = 1 − Σ residual² / Σ (y − ȳ)² of the LS fit on a whole 4×4 block's samples of each cluster
+    (spp per pixel, one key; clusters with ≥ 48 samples). An upper bound on what any fit of that
+    basis (pooled or per pixel, out of sample) can take off the in-cluster variance."""
+    from jaxmcv._rendering import draw
+    from jaxmcv.estimators._blocks import block_total
+    from jaxmcv.estimators._regression import solve_ls, stats_residual_m2
+    from jaxmcv.sampling import stream_seed
+    import jax.numpy as jnp
+
+    out = []
+    for spec in specs:
+        scene = jaxmcv.load_scene(spec, resolution=res, tracer=tracer)
+        for order in orders:
+            est = jaxmcv.MCV(block=4, solver="ls", order=order).prepare(scene)
+            pix = jnp.asarray(est.pixel_layout(scene.resolution))
+
+            @jax.jit
+            def go(pix, est=est):
+                st = est.init(scene, pix)
+                batch = draw(stream_seed(jax.random.key(3)), pix, jnp.arange(spp), jnp.ones(spp, bool), est.sampler)
+                st = est.accumulate(scene, st, pix, batch)
+                own = jax.tree_util.tree_map(lambda a: a[:, 0], st["stats"])
+                g = lambda a: a.reshape((-1, 16) + a.shape[1:])  # noqa: E731
+                tot = jax.vmap(block_total)(jax.tree_util.tree_map(g, own), g(jnp.ones_like(st["pool"])))
+                c = jax.vmap(lambda t: solve_ls(t, 1e-6))(tot)
+                return tot.n, tot.M_yy, jax.vmap(lambda t, cf: stats_residual_m2(t, cf, 1.0))(tot, c)
+
+            n, m_yy, m2 = (np.asarray(a, np.float64) for a in go(pix))
+            ok = (n >= 48) & (m_yy > 0)
+            r2 = 1 - m2[ok] / m_yy[ok]
+            out.append([C.scene_label(spec), str(order), str(int(ok.sum())), f"{np.median(r2):.3f}",
+                        f"{np.quantile(r2, 0.9):.3f}", f"{1 - m2[ok].sum() / m_yy[ok].sum():.3f}"])
+            print("  R²", out[-1], flush=True)
+            C.release()
+    return out
+
+
 def plot(rows: list[dict], label: str, spp: int) -> None:
     import matplotlib
 
@@ -162,6 +201,8 @@ def main(argv=None):
     sz = block_sizes(scene, ref, args.spp, nkeys, sizes)
     plot(sz, label, args.spp)
     C.release()
+    r2 = explained([args.scene, "lit-plane:lights=1000"], args.tracer, res, 16 if args.quick else 256,
+                   [1] if args.quick else [1, 2, 3])
     passes = cluster_pass(args.scene, args.tracer, [((256, 256), 1), ((256, 256), 4)] if args.quick else
                           [((1024, 1024), 1), ((1024, 1024), 4), ((1024, 1024), 8), ((4096, 4096), 4),
                            ((4096, 4096), 8)])
@@ -177,10 +218,14 @@ def main(argv=None):
          for r in sz])
     pass_tab = C.markdown_table(["resolution", "block side", "pre-pass (s, with compile)", "pre-pass again (s)",
                                  "cluster cap"], passes)
+    r2_tab = C.markdown_table(["scene", "order", "clusters (≥ 48 samples)", "R² median", "R² 90th pct.",
+                               "variance-weighted R²"], r2)
     out = notes + ["", f"### The sweep ({args.spp} spp, {nkeys} keys; lr traced, order static)", "",
                    "Share of CVs fitted:", ""] + fit_tab + ["", "relMSE per (lr, order):", ""] + study_tab + [
         "", f"### Block size against error and cost ({args.spp} spp, {nkeys} keys; LS, stratified sampler)", "",
         f"![block size]({FIGURE.relative_to(C.REPO / 'benchmarks')})", ""] + size_tab + [
+        "", f"### What the polynomial can explain (in-sample R² of the LS fit on a 4×4 block's samples of each "
+            f"cluster, {16 if args.quick else 256} spp per pixel)", ""] + r2_tab + [
         "", "### The cluster pre-pass (`MCV(block=B).prepare(scene)`: every cut set of the image, and the cap)", ""
     ] + pass_tab
     C.finish("blocks.py", argv, SECTION, head, out, t_start, write)

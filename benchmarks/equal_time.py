@@ -28,8 +28,9 @@ import _common as C  # noqa: E402  (puts the repository on sys.path)
 import jaxmcv  # noqa: E402
 
 SECTION = "## Equal time with outlier-aware metrics (benchmarks/equal_time.py)"
-SCENES = ["cornell-box:lights=1494", str(C.STAIRCASE), str(C.REPO.parent / "shared" / "scenes" / "corpus" / "coffee"
-                                                           / "scene-v4.pbrt"), "lamp-panel:lights=200"]
+SCENES = ["cornell-box:lights=1494", str(C.STAIRCASE),
+          str(C.REPO.parent / "shared" / "scenes" / "corpus" / "coffee" / "pbrt-v4" / "scene-v4.pbrt"),
+          "lamp-panel:lights=200"]
 ESTIMATORS = {
     "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform"),
     "MC tree strat.": lambda: jaxmcv.MC(light_sampler="tree", sampler="stratified"),

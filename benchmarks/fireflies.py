@@ -40,7 +40,7 @@ SECTION = "## Firefly census (issue 30)"
 SHARED = _common.REPO.parent / "shared" / "scenes"
 DEFAULT_SCENES = ["lamp-panel:lights=200", "cornell-box:lights=1494", "lit-plane:lights=1000", "veach-mis",
                   str(SHARED / "staircase2" / "pbrt-v4" / "scene-v4.pbrt"),
-                  *[str(p) for p in sorted((SHARED / "corpus").glob("*/scene-v4.pbrt"))]]
+                  *[str(p) for p in sorted((SHARED / "corpus").glob("*/pbrt-v4/scene-v4.pbrt"))]]
 QUICK_SCENES = ["lamp-panel:lights=200", "cornell-box:lights=1494"]
 SAMPLERS = {"MC uniform": jaxmcv.MC(light_sampler="uniform"), "MC power": jaxmcv.MC(light_sampler="power"),
             "MC tree": jaxmcv.MC(light_sampler="tree")}
@@ -112,6 +112,7 @@ def main(argv=None) -> None:
     ap.add_argument("--emitter-sampling", default=None,
                     help="comma-separated load_scene(emitter_sampling=) values to compare, e.g. area,solid_angle")
     ap.add_argument("--quick", action="store_true", help="two built-ins, 2 keys, 32 1-spp renders")
+    ap.add_argument("--section", default=SECTION, help=f"the RESULTS.md heading to write (default {SECTION!r})")
     _common.add_common_args(ap)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -171,7 +172,7 @@ def main(argv=None) -> None:
                 "(over all keys), and of the largest pixel error (> 1: the CV made it worse):", ""]
     out += _common.markdown_table(["scene", "CV / plain", "relMSE", "worst 1% of plain's", "largest pixel"], same_rows)
     out += ["", *notes]
-    _common.finish("fireflies.py", argv, SECTION, head, out, t_start,
+    _common.finish("fireflies.py", argv, args.section, head, out, t_start,
                    args.write if args.write is not None else not args.quick)
 
 
