@@ -530,7 +530,8 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
                if rows[-len(points) + g].fitted < 0.5]
         if low:   # after the render, as `jaxmcv.render` warns (issue 31): a study of unfitted CVs is degenerate
             where, share = low[0]
-            warnings.warn(f"sweep: {cls}{' ' + str(sdict) if sdict else ''}{' at ' + str(where) if where else ''}"
+            warnings.warn(f"sweep: {cls} order {est.order}{' (static ' + str(sdict) + ')' if sdict else ''}"
+                          f"{' at ' + str(where) if where else ''}"
                           f"{f' (and {len(low) - 1} more grid points)' if len(low) > 1 else ''}: only {share:.1%} of "
                           f"the CVs were fitted at spp={spp}, the others are each cluster's plain mean, so rows that "
                           "differ only in the fit's parameters (lr, order) can be identical; more spp, a lower order, "

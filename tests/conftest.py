@@ -53,6 +53,22 @@ def _release_compiled_programs():
     jax.clear_caches()
     gc.collect()
 
+
+def fast_compile_env(**extra: str) -> dict:
+    """os.environ for a subprocess whose checks are tolerances, not bit-for-bit identities between
+    programs: XLA:CPU's legacy (elemental IR) emitters instead of its MLIR fusion emitters, the same
+    fusions of the same HLO emitted to LLVM IR directly, which halves XLA's backend compile time
+    (jax 0.10.2, a 4x4 cornell-box:lights=32 MCV render: backend compile 9.4 -> 4.4 s, the first call
+    11.6 -> 6.3 s, the image bit for bit the same). Not for the whole suite: between two programs of
+    different shapes (tile sizes, device counts, a cached and an uncached render) the legacy emitters
+    differ by up to 1 ulp in some pixel-channels (measured: 82 of 768 in a 16x16 MC render at tiles 256
+    and 128), where the library promises, and tests check, identical images."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        flags = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+    return dict(os.environ, XLA_FLAGS=flags, **extra)
+
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_SCENES = REPO.parent / "shared" / "scenes"
 

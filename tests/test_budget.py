@@ -84,13 +84,26 @@ def test_cli_size_to_budget_needs_spp(capsys, tmp_path):
     code = main(["render", "cornell-box:lights=32", "--estimator", "mcv", "--size-to-budget", "--time", "1",
                  "--out", str(tmp_path / "a.exr")])
     assert code == 2 and "--size-to-budget sizes the clusters to --spp" in capsys.readouterr().err
-    code = main(["render", "cornell-box:lights=1494", "--resolution", "4x4", "--estimator", "mcv", "--size-to-budget",
-                 "--spp", "64", "--out", str(tmp_path / "b.exr"), "--quiet"])
-    out, err = capsys.readouterr()
+    # The two renders (two MCV programs, compile-bound) through the CLI in subprocesses with XLA's
+    # faster-compiling legacy emitters (conftest.fast_compile_env): what is checked is what they print.
+    code, out, err = _cli("render", "cornell-box:lights=1494", "--resolution", "4x4", "--estimator", "mcv",
+                          "--size-to-budget", "--spp", "64", "--out", str(tmp_path / "b.exr"), "--quiet")
     assert code == 0, err
     fitted = float(out.split("fitted ")[1].split("%")[0])
     assert fitted >= 50 and "warning" not in err, (out, err)
-    code = main(["render", "cornell-box:lights=1494", "--resolution", "4x4", "--estimator", "mcv",
-                 "--spp", "64", "--out", str(tmp_path / "c.exr"), "--quiet"])
-    err = capsys.readouterr().err
+    code, _, err = _cli("render", "cornell-box:lights=1494", "--resolution", "4x4", "--estimator", "mcv",
+                        "--spp", "64", "--out", str(tmp_path / "c.exr"), "--quiet")
     assert code == 0 and "jaxmcv: warning: MCV order 1 needs 12 samples per cluster" in err, err
+
+
+def _cli(*argv):
+    """`jaxmcv` (cli.main) in a subprocess: exit code, stdout, stderr."""
+    import subprocess
+    import sys
+
+    from conftest import fast_compile_env
+
+    code = f"import sys; from jaxmcv.cli import main; sys.exit(main({list(argv)!r}))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env=fast_compile_env(JAX_PLATFORMS="cpu"), timeout=900)
+    return r.returncode, r.stdout, r.stderr

@@ -219,14 +219,15 @@ def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
     callbacks; MCV's parameter checks are host-side when its parameters are concrete,
     `Estimator.needs_guard`); --no-compile-cache leaves its folder empty. (How much a warm cache saves is measured in
     benchmarks, not asserted here.)"""
-    import os
     import subprocess
     import sys
+
+    from conftest import fast_compile_env  # what is checked is the cache's files, not an image
 
     def render(*extra):
         return subprocess.run([sys.executable, "-m", "jaxmcv", "render", "cornell-box", "--resolution", "2x2",
                                "--spp", "2", "--out", str(tmp_path / "a.exr"), "--quiet", *extra],
-                              capture_output=True, text=True, timeout=600)
+                              capture_output=True, text=True, timeout=600, env=fast_compile_env())
 
     cache = tmp_path / "xla"
     r = render("--compile-cache", str(cache), "--estimator", "mcv")
@@ -238,7 +239,7 @@ def test_render_keeps_its_compiled_programs_in_the_persistent_cache(tmp_path):
     off = tmp_path / "off"
     r = subprocess.run([sys.executable, "-m", "jaxmcv", "render", "cornell-box", "--resolution", "2x2", "--spp", "2",
                         "--out", str(tmp_path / "b.exr"), "--quiet", "--no-compile-cache"], capture_output=True,
-                       text=True, timeout=600, env={**os.environ, "JAXMCV_COMPILE_CACHE": str(off)})
+                       text=True, timeout=600, env=fast_compile_env(JAXMCV_COMPILE_CACHE=str(off)))
     assert r.returncode == 0, r.stderr
     assert not off.exists() or not any(off.iterdir())
 

@@ -10,21 +10,38 @@ there, and a scene that needs a file listed as absent must be refused naming tha
 
 from __future__ import annotations
 
+import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
 import jaxmcv
-from conftest import SHARED_SCENES
+from conftest import SHARED_SCENES, fast_compile_env
 from jaxmcv.errors import SceneError
 
 CORPUS = SHARED_SCENES / "corpus"
 SCENES = sorted(p.parent.parent.name for p in CORPUS.glob("*/pbrt-v4/scene-v4.pbrt")) if CORPUS.is_dir() else []
 ESTIMATORS = {"MC tree": jaxmcv.MC(light_sampler="tree"), "RMC": jaxmcv.RMC(), "MCV": jaxmcv.MCV()}
 MODELLED = ("infinite", "distant", "point", "spot")
+
+
+_RENDER_SCRIPT = r"""
+import json, sys
+import jax, numpy as np, jaxmcv
+scene = jaxmcv.load_scene(sys.argv[1], resolution=(8, 8))
+ESTIMATORS = {"MC tree": jaxmcv.MC(light_sampler="tree"), "RMC": jaxmcv.RMC(), "MCV": jaxmcv.MCV()}
+renders = {}
+for est_name, est in ESTIMATORS.items():
+    out = jaxmcv.render(scene, est.prepare(scene), spp=4, key=jax.random.key(1))
+    renders[est_name] = dict(rgb=np.asarray(out.rgb, float).tolist(), variance=np.asarray(out.variance, float).tolist(),
+                             num_clusters=np.asarray(out.stats["num_clusters"]).tolist() if est_name == "MCV" else None)
+extra = scene.extra_lights
+print(json.dumps(dict(num_lights=int(scene.num_lights), extra=extra.count if extra is not None else 0, renders=renders)))
+"""
 
 
 def _file(name):
@@ -62,19 +79,23 @@ def test_corpus_scene_loads_and_renders(name):
         with pytest.raises(SceneError, match=re.escape(needed[0]) + " not found"):
             jaxmcv.load_scene(path, resolution=(8, 8))
         return
-    scene = jaxmcv.load_scene(path, resolution=(8, 8))
-    assert scene.num_lights >= area_blocks
+    # Loading and the three renders run in a subprocess with XLA's faster-compiling legacy emitters
+    # (conftest.fast_compile_env: these checks are shapes, finiteness and signs, not bit-for-bit
+    # identities); it returns the renders' arrays, checked here as before.
+    proc = subprocess.run([sys.executable, "-c", _RENDER_SCRIPT, str(path)], capture_output=True, text=True,
+                          env=fast_compile_env(JAX_PLATFORMS="cpu"), timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["num_lights"] >= area_blocks
     assert all(kind in MODELLED for kind in others), others
-    extra = scene.extra_lights
-    assert (extra.count if extra is not None else 0) == len(others), (others, extra)
-    for est_name, est in ESTIMATORS.items():
-        est = est.prepare(scene)
-        out = jaxmcv.render(scene, est, spp=4, key=jax.random.key(1))
-        rgb = np.asarray(out.rgb)
+    assert got["extra"] == len(others), (others, got["extra"])
+    for est_name in ESTIMATORS:
+        out = got["renders"][est_name]
+        rgb = np.asarray(out["rgb"], float)
         assert rgb.shape == (8, 8, 3) and np.all(np.isfinite(rgb)), (name, est_name)
-        assert np.all(np.isfinite(np.asarray(out.variance))), (name, est_name)
+        assert np.all(np.isfinite(np.asarray(out["variance"], float))), (name, est_name)
         if est_name == "MC tree":  # the CV estimators' pixels may be negative at 4 spp (unbiased, not positive)
             assert np.all(rgb >= 0), name
         if est_name == "MCV":  # every pixel has a cluster for each extra light
-            E = extra.count if extra is not None else 0
-            assert np.all(np.asarray(out.stats["num_clusters"]) >= E + (scene.num_lights > 0)), name
+            E = got["extra"]
+            assert np.all(np.asarray(out["num_clusters"]) >= E + (got["num_lights"] > 0)), name

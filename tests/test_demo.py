@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import contextlib
-import io as io_text
 import json
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
+from conftest import fast_compile_env
 from jaxmcv import io
 from jaxmcv.cli import main
 from jaxmcv.demo import DEFAULT_PASS_SPP, ESTIMATORS, format_table, reference_path, run_demo
@@ -26,13 +27,21 @@ ROW = re.compile(r"^(.+?)\s+(\d+)\s+([0-9.]+)\s+([0-9.eE+-]+)\s+([0-9.]+%|-)\s+(
                  r"([0-9.eE+-]+)\s+([0-9.]+)x$")
 
 
+def _python(code: str) -> subprocess.CompletedProcess:
+    """Run ``code`` in a subprocess with XLA's faster-compiling legacy emitters
+    (conftest.fast_compile_env): the demo compiles nine programs, and these tests check its table,
+    files and their consistency, not bit-for-bit identities between programs."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=fast_compile_env(JAX_PLATFORMS="cpu"), timeout=900)
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
+    """`jaxmcv demo` (cli.main, as before in process) in a subprocess (`_python`): exit code, stdout."""
     out = tmp_path_factory.mktemp("demo")
-    buf = io_text.StringIO()  # capsys is function-scoped, so the module fixture redirects stdout itself
-    with contextlib.redirect_stdout(buf):
-        code = main(["demo", "--out", str(out), *TINY])
-    return code, buf.getvalue(), out
+    proc = _python(f"import sys; from jaxmcv.cli import main; sys.exit(main({['demo', '--out', str(out), *TINY]!r}))")
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    return proc.returncode, proc.stdout, out
 
 
 @pytest.mark.slow
@@ -90,14 +99,18 @@ def test_demo_writes_images_and_results(demo_run):
 
 
 @pytest.mark.slow
-def test_demo_reuses_the_cached_reference(demo_run, capsys):
+def test_demo_reuses_the_cached_reference(demo_run):
     _, _, out = demo_run
     exr = reference_path(out, "cornell-box:lights=1494", (8, 8), 256, 0)
     before = exr.stat().st_mtime_ns
-    # Compiled programs are still in memory, so this costs a few renders of 8x8 pixels.
-    rows = run_demo(out, 0.2, (8, 8), progress=False, estimators=["mc-tree", "rmc-o1"], reference_spp=256)
+    # run_demo in a subprocess too (`_python`; it compiles its two programs again): its rows as JSON
+    proc = _python("import json; from jaxmcv.demo import run_demo; "
+                   f"rows = run_demo({str(out)!r}, 0.2, (8, 8), progress=False, estimators=['mc-tree', 'rmc-o1'], "
+                   "reference_spp=256); print(); print(json.dumps([{k: r[k] for k in ('name', 'speedup')} for r in rows]))")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads(proc.stdout.strip().splitlines()[-1])
     assert exr.stat().st_mtime_ns == before
-    assert "reused" in capsys.readouterr().out
+    assert "reused" in proc.stdout
     assert [r["name"] for r in rows] == ["mc-tree", "rmc-o1"] and rows[0]["speedup"] == 1.0
     assert json.loads((out / "results.json").read_text())["reference"]["reused"] is True
 

@@ -218,7 +218,11 @@ _PROC = {}
 def _float64_run(request):
     """Start the float64 run as the module begins (if any of its tests is selected)."""
     if any(it.module is request.module and "float64" in it.name for it in request.session.items):
-        env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
+        # compile-bound: XLA's faster-compiling legacy emitters (conftest.fast_compile_env); its checks
+        # are finiteness and finite differences to stated tolerances, not bit-for-bit identities
+        from conftest import fast_compile_env  # here: this file also runs as the script
+
+        env = fast_compile_env(JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
         _PROC["run"] = (subprocess.Popen([sys.executable, __file__], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                          text=True, env=env), time.perf_counter())
     yield

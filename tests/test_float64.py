@@ -30,13 +30,14 @@ own variance estimate): each flip moves one sample of 512 per channel of the ima
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
+
+from conftest import fast_compile_env
 
 RES, SPP = (8, 8), 8
 PER_LIGHT, TREE = "cornell-box", "cornell-box:lights=32"   # 2 lights ≤ per_light_max = 8 < 32
@@ -79,7 +80,9 @@ def _renders():
     """Start both renders as the module begins (float64 and float32 side by side)."""
     args = [json.dumps(CONFIGS), json.dumps(RES), str(SPP)]
     for name, x64 in (("float64", "1"), ("float32", "0")):
-        env = dict(os.environ, JAX_ENABLE_X64=x64, JAX_PLATFORMS="cpu")
+        # compile-bound: XLA's faster-compiling legacy emitters (conftest.fast_compile_env), in both
+        # processes; the comparison is to a tolerance, not bit for bit
+        env = fast_compile_env(JAX_ENABLE_X64=x64, JAX_PLATFORMS="cpu")
         _PROCS[name] = (subprocess.Popen([sys.executable, "-c", _SCRIPT, *args], stdout=subprocess.PIPE,
                                          stderr=subprocess.PIPE, text=True, env=env), time.perf_counter())
     yield

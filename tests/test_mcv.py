@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 import jaxmcv
-from conftest import glossy_scene
+from conftest import fast_compile_env, glossy_scene
 from jaxmcv.estimators._basis import features
 from jaxmcv.estimators._regression import sgd_fit, sgd_fit_centred
 from jaxmcv.estimators._allocation import allocate, clusters_of, selection_cdf
@@ -120,7 +120,7 @@ def _subprocesses():
     for name, script in (("x64", _X64_SCRIPT), ("grad", _GRAD_SCRIPT)):
         _PROCS[name] = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
                                         stderr=subprocess.PIPE, text=True,
-                                        env=dict(os.environ, JAX_PLATFORMS="cpu"))
+                                        env=fast_compile_env(JAX_PLATFORMS="cpu"))  # gradients to tolerances
     yield
     for proc in _PROCS.values():
         if proc.poll() is None:

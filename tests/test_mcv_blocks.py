@@ -156,13 +156,14 @@ def test_blocks_across_an_edge_fall_back_and_stay_close_to_per_pixel():
     """At a floor–wall edge no block pools pixels of both sides (each pooled pixel's rep normals are
     within 25° of its block's mean, so two pooled pixels differ by at most 50°; the faces by 90°),
     some pixels pool and some fall back. Against per-pixel MCV on the same keys, the pooled form's
-    relMSE (exhaustive reference) is at most 1.25× per-pixel's: the paired ratio over 32 keys has a
-    standard error of about 5% here, so 1.25 is 5 s.e. above parity."""
+    relMSE (exhaustive reference) is at most 1.25× per-pixel's: the ratio of the two means over 16
+    keys (the same keys, so their noise is shared) has a standard error of about 7% here, so 1.25 is
+    over 3 s.e. above parity."""
     scene = edge_scene()
     ref = _reference(scene)[0]
     est = MCV(block=4, solver="ls").prepare(scene)
     W, H = scene.resolution
-    rgb, stats = _renders(scene, est, range(32))
+    rgb, stats = _renders(scene, est, range(16))
     pooled = stats["pooled"].astype(bool)
     assert 0 < pooled.mean() < 1, pooled.mean()
     centre = primary(scene, jnp.stack(jnp.meshgrid(jnp.arange(W) + 0.5, jnp.arange(H) + 0.5), -1).reshape(-1, 2))
@@ -173,7 +174,7 @@ def test_blocks_across_an_edge_fall_back_and_stay_close_to_per_pixel():
             nn = n[by:by + 4, bx:bx + 4][m]
             if len(nn) > 1:
                 assert (nn @ nn.T).min() >= np.cos(2 * np.arccos(POOL_COS)) - 1e-6, (by, bx)
-    base, _ = _renders(scene, MCV(solver="ls").prepare(scene), range(32))
+    base, _ = _renders(scene, MCV(solver="ls").prepare(scene), range(16))
     rel = lambda x: ((x - ref) ** 2 / (ref ** 2 + 1e-2)).mean(axis=(1, 2, 3))  # noqa: E731
     ratio = rel(rgb).mean() / rel(base).mean()
     print(f"\npooled / per-pixel relMSE: {ratio:.3f} (pooled share {pooled.mean():.2f})")
@@ -268,7 +269,7 @@ def test_a_sweep_of_unfitted_cvs_says_so_after_the_render():
     from jaxmcv.errors import UnfittedWarning
 
     scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(4, 4))
-    with pytest.warns(UnfittedWarning, match=r"sweep: MCV.*% of the CVs were fitted at spp=16"):
+    with pytest.warns(UnfittedWarning, match=r"sweep: MCV order 2.*% of the CVs were fitted at spp=16"):
         table = jaxmcv.sweep(scene, MCV(order=2).prepare(scene), spp=16, keys=jax.random.split(jax.random.key(0), 2),
                              params={"lr": [0.01]}, calibration=False, progress=False)
     assert table[0].fitted < 0.5

@@ -8,8 +8,16 @@ from pathlib import Path
 
 import pytest
 
+from conftest import fast_compile_env
+
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "quickstart.ipynb"
 TUNING = NOTEBOOK.with_name("tuning.ipynb")
+
+
+def _fast_compile(monkeypatch):
+    """The kernel compiles with XLA's faster-compiling legacy emitters (conftest.fast_compile_env): the
+    notebooks' checks are statistical margins, not bit-for-bit identities between programs."""
+    monkeypatch.setenv("XLA_FLAGS", fast_compile_env()["XLA_FLAGS"])
 
 
 def _read(path=NOTEBOOK):
@@ -37,6 +45,7 @@ def test_quickstart_runs(monkeypatch):
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
     monkeypatch.setenv("MPLBACKEND", "Agg")  # the kernel inherits it: no windows, no inline backend
+    _fast_compile(monkeypatch)
     nb = _read()
     # Raises CellExecutionError, with the failing cell and its traceback, if any cell fails.
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
@@ -54,6 +63,7 @@ def test_tuning_runs(monkeypatch):
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    _fast_compile(monkeypatch)
     nb = _read(TUNING)
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(TUNING.parent)}}).execute()
@@ -87,6 +97,7 @@ def test_studies_runs(monkeypatch):
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    _fast_compile(monkeypatch)
     nb = _read(STUDIES)
     _assert_no_outputs(nb)
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",

@@ -433,12 +433,12 @@ def test_sgd_guard_rule():
     assert not bool(sgd_guard(stats, bad.at[1:].set(0), alpha)[1][0])   # M2(α*) ≤ M_yy always
 
 
-@pytest.fixture(scope="module")
-def lr_sweep():
+def lr_sweep_arrays(path):
     """The rendered lr sweep (module doc of `jaxmcv.estimators._regression`): RMC (SGD from zero,
     light tree) and MCV (SGD from the running mean, light-tree regime) on cornell-box:lights=32,
     8×8 at 32 spp, over R = 8 fixed keys, against MC with the light tree on the same keys; one
-    compilation per estimator (lr is a traced leaf; value and d/d lr together)."""
+    compilation per estimator (lr is a traced leaf; value and d/d lr together). Written to the
+    .npz ``path``, keys "MC" and "name|i|field" (i: the index into LR_SWEEP)."""
     import equinox as eqx
 
     import jaxmcv
@@ -454,12 +454,36 @@ def lr_sweep():
             return jnp.mean(r.rgb), (r.rgb, r.variance, r.stats["diverged"])
 
         f = jax.jit(jax.value_and_grad(loss, has_aux=True))
-        for lr in LR_SWEEP:
+        for i, lr in enumerate(LR_SWEEP):
             runs = [f(jnp.asarray(lr, jnp.result_type(float)), k) for k in keys]
-            out[name, lr] = dict(rgb=np.stack([np.asarray(r[0][1][0]) for r in runs]),
-                                 var=np.stack([np.asarray(r[0][1][1]) for r in runs]),
-                                 diverged=sum(int(r[0][1][2].sum()) for r in runs),
-                                 grad=np.array([float(r[1]) for r in runs]))
+            out[f"{name}|{i}|rgb"] = np.stack([np.asarray(r[0][1][0]) for r in runs])
+            out[f"{name}|{i}|var"] = np.stack([np.asarray(r[0][1][1]) for r in runs])
+            out[f"{name}|{i}|diverged"] = np.array(sum(int(r[0][1][2].sum()) for r in runs))
+            out[f"{name}|{i}|grad"] = np.array([float(r[1]) for r in runs])
+    np.savez(path, **out)
+
+
+@pytest.fixture(scope="module")
+def lr_sweep(tmp_path_factory):
+    """`lr_sweep_arrays`, run in a subprocess with XLA's faster-compiling legacy emitters
+    (conftest.fast_compile_env; three compile-bound programs): the same keys and samples, the same
+    values to float32 rounding, and the checks below are in standard errors. As a dict: "MC", and
+    (name, lr) -> dict(rgb, var, diverged, grad)."""
+    from conftest import fast_compile_env
+
+    path = tmp_path_factory.mktemp("lr_sweep") / "lr_sweep.npz"
+    code = (f"import sys; sys.path.insert(0, {os.path.dirname(__file__)!r}); import test_regression; "
+            f"test_regression.lr_sweep_arrays({str(path)!r})")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=fast_compile_env(JAX_PLATFORMS="cpu"), timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = {}
+    with np.load(path) as z:
+        out["MC"] = z["MC"]
+        for name in ("RMC", "MCV"):
+            for i, lr in enumerate(LR_SWEEP):
+                r = {k: z[f"{name}|{i}|{k}"] for k in ("rgb", "var", "grad")}
+                out[name, lr] = dict(r, diverged=int(z[f"{name}|{i}|diverged"]))
     return out
 
 

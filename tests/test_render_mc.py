@@ -168,18 +168,10 @@ def test_mis_weights_sum_to_one():
         np.testing.assert_allclose(w, 1.0, rtol=1e-6)
 
 
-@pytest.mark.slow
-def test_mis_changes_variance_not_mean():
-    """MIS (the power heuristic) against light sampling alone on a glossy floor: 16 renders of 512 spp
-    each, independent keys; the image sums' means agree within 3 standard errors taken from the
-    spread over the keys, and MIS's spread is below light sampling's.
-
-    Not the renders' own variance estimates: light sampling alone is heavy-tailed on the glossy
-    floor, so one render's sample variance misses its rare large samples (one render against
-    another, z up to 3.3 was seen with that SE, at 16384 spp and with either RNG). Not paired
-    samples either: with the same u, the per-sample difference is mostly ~0 with rare large
-    BSDF-hit terms, too skewed for a CLT at hundreds of samples.
-    """
+def mis_sums(out):
+    """test_mis_changes_variance_not_mean's renders (its docstring): the 16 image sums of each of
+    light sampling and MIS (power), with solid-angle and with area emitter sampling, to the .npz
+    ``out``."""
     import dataclasses
 
     scene = glossy_scene()
@@ -189,10 +181,44 @@ def test_mis_changes_variance_not_mean():
         return np.array([float(np.asarray(render(scene, est, spp=512, key=jax.random.key(base + r)).rgb,
                                           float).sum()) for r in range(R)])
 
-    plain = sums(MC(), 1000)
     # the power heuristic only: the balance heuristic's weights are checked to sum to 1 above, and
     # its renders cost the suite a compile and 16 renders for the same unbiasedness claim
-    mis = sums(MC(mis="power"), 2000)
+    area = dataclasses.replace(scene, lights=dataclasses.replace(scene.lights, emitter_sampling="area"))
+    np.savez(out, plain=sums(MC(), 1000), mis=sums(MC(mis="power"), 2000),
+             plain_area=sums(MC(), 1000, area), mis_area=sums(MC(mis="power"), 2000, area))
+
+
+@pytest.mark.slow
+def test_mis_changes_variance_not_mean(tmp_path):
+    """MIS (the power heuristic) against light sampling alone on a glossy floor: 16 renders of 512 spp
+    each, independent keys; the image sums' means agree within 3 standard errors taken from the
+    spread over the keys, and MIS's spread is below light sampling's.
+
+    Not the renders' own variance estimates: light sampling alone is heavy-tailed on the glossy
+    floor, so one render's sample variance misses its rare large samples (one render against
+    another, z up to 3.3 was seen with that SE, at 16384 spp and with either RNG). Not paired
+    samples either: with the same u, the per-sample difference is mostly ~0 with rare large
+    BSDF-hit terms, too skewed for a CLT at hundreds of samples.
+
+    The renders (`mis_sums`) run in a subprocess with XLA's faster-compiling legacy emitters
+    (conftest.fast_compile_env; four compile-bound programs): the same keys and samples, the same
+    sums to float32 rounding, and the checks here are in standard errors.
+    """
+    import os
+    import subprocess
+    import sys
+
+    from conftest import fast_compile_env
+
+    out = tmp_path / "sums.npz"
+    code = f"import sys; sys.path.insert(0, {os.path.dirname(__file__)!r}); import test_render_mc; test_render_mc.mis_sums({str(out)!r})"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=fast_compile_env(JAX_PLATFORMS="cpu"), timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with np.load(out) as z:
+        plain, mis, plain_area, mis_area = (z[k] for k in ("plain", "mis", "plain_area", "mis_area"))
+    R = plain.size
+    assert R == mis.size == 16
     z = (mis.mean() - plain.mean()) / math.sqrt(mis.var(ddof=1) / R + plain.var(ddof=1) / R)
     assert abs(z) < 3, f"power: means differ by {z:.2f} SE"
     # On a glossy floor BSDF sampling must lower the variance of light sampling by area. With the
@@ -200,9 +226,6 @@ def test_mis_changes_variance_not_mean():
     # lower in variance here, and MIS lowers it by only ~10-20%, within the noise of 16 keys, so
     # the variance claim is checked with emitter_sampling="area" (the keys of the test before
     # solid-angle sampling; over 6 other keys MIS's spread was 0.6-0.7x light sampling's).
-    area = dataclasses.replace(scene, lights=dataclasses.replace(scene.lights, emitter_sampling="area"))
-    plain_area = sums(MC(), 1000, area)
-    mis_area = sums(MC(mis="power"), 2000, area)
     assert mis_area.var(ddof=1) < plain_area.var(ddof=1)
 
 

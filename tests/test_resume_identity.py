@@ -22,6 +22,8 @@ import jaxmcv
 from jaxmcv.errors import RenderError
 from jaxmcv.progressive import render_passes
 
+from conftest import fast_compile_env
+
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 PLY = """ply
@@ -171,7 +173,8 @@ def test_cli_resume_after_editing_the_scene_or_the_view_is_refused(tmp_path):
     """The user's path: `jaxmcv render` killed, the pbrt file's light made 10x brighter (or, for an
     OBJ, --look-at or --fov changed), the same command again: a one-line refusal naming the
     checkpoint and what differs, not a render that mixes the two (0.409x the new image before)."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "JAXMCV_COMPILE_CACHE": str(tmp_path / "xla")}
+    # XLA's faster-compiling legacy emitters (conftest.fast_compile_env): what is checked is a refusal
+    env = fast_compile_env(PYTHONUNBUFFERED="1", JAXMCV_COMPILE_CACHE=str(tmp_path / "xla"))
     path = pbrt_scene(tmp_path)
     out = tmp_path / "a.exr"
     ckpt = Path(str(out) + ".partial.npz")

@@ -97,7 +97,8 @@ the per-pixel kernels are vmapped):
 
 11. Blocks (``block`` B > 1, beyond the paper; issue 31; `_blocks`): the pixels of each B × B block
    (clipped by the image's edge) share one set of clusters, cut at M rep points spread over the
-   block (one cut set per block, B² fewer than per pixel), with the block's weights V. Each
+   block (one cut set per block, B² fewer than per pixel); the weights V stay each pixel's own
+   (Eqs. 25–26 at its rep points; the block's weights starved clusters at a block's edge). Each
    pixel's CV coefficients for cluster c are fitted on the block's samples of c without its own
    (LS on Σ_block − Σ_pixel of the statistics; SGD: the block's other pixels' own SGD fits,
    averaged by their sample counts), so the fit sees about (B² − 1)× a pixel's samples and does
@@ -558,7 +559,12 @@ class MCV(Estimator):
             cl, cut_size = self.clusters(scene, rb)
             each = lambda a: jnp.repeat(a, self.block ** 2, axis=0)  # noqa: E731
             nodes = each(cl.nodes)
-            V = jnp.where(nodes >= 0, each(cl.V), 0)
+            # the weights per pixel, at its own rep points: the block's (one set for B² pixels) starved
+            # clusters that light a pixel at the block's edge (a receiver touching an emitter panel)
+            p, n, hit = (a.reshape((P, self.rep_points) + a.shape[1:]) for a in (rs.p, rs.ns, rs.valid))
+            V = jax.vmap(lambda nd, pm, nm, h: cluster_weights(scene.light_tree, nd, pm, nm, h, self.importance_power,
+                                                               self.floor))(nodes, p, n, hit)
+            V = jnp.where(nodes >= 0, V, 0)
             state.update(nodes=nodes, num_clusters=each(cl.count), merged=each(cl.merged).astype(jnp.int32),
                          mean_cut_size=each(cut_size))
             if self.emission_cv:
