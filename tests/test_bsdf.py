@@ -29,6 +29,7 @@ import pytest
 import jaxmcv
 from jaxmcv import bsdf as B
 from jaxmcv.model import COATED_DIFFUSE, CONDUCTOR, DIELECTRIC, DIFFUSE, DIFFUSE_TRANSMISSION, Materials
+from conftest import fast_compile_env
 
 
 def mk(kind, R=(0.8, 0.6, 0.4), alpha=(0.2, 0.2), eta=(1.5, 1.5, 1.5), k=(0.0, 0.0, 0.0)):
@@ -79,7 +80,7 @@ def _x64_subprocess():
     global _X64_PROC
     _X64_PROC = subprocess.Popen([sys.executable, "-c", _X64_SCRIPT, json.dumps(_x64_cases())],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                 env=dict(os.environ, JAX_PLATFORMS="cpu"))
+                                 env=fast_compile_env(JAX_PLATFORMS="cpu"))   # a tolerance check
     yield
     if _X64_PROC.poll() is None:
         _X64_PROC.kill()

@@ -16,6 +16,7 @@ import pytest
 
 from jaxmcv import io
 from jaxmcv.cli import main
+from conftest import fast_compile_env
 
 ARGS = ["render", "cornell-box:lights=40", "--resolution", "6x6", "--spp", "24", "--pass-spp", "8",
         "--estimator", "mcv", "--seed", "5", "--quiet"]
@@ -83,7 +84,8 @@ def _jaxmcv(*args, **kw):
     """The installed console script, as a user runs it."""
     if _JAXMCV is None:
         pytest.skip("the jaxmcv console script is not installed")
-    return subprocess.Popen([_JAXMCV, *args], env=dict(os.environ, JAX_PLATFORMS="cpu"), stdout=subprocess.PIPE,
+    # fault tests: their checks are messages and exit codes, so the faster-compiling emitters do
+    return subprocess.Popen([_JAXMCV, *args], env=fast_compile_env(JAX_PLATFORMS="cpu"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
 
 

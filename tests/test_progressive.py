@@ -24,6 +24,7 @@ from jaxmcv import io
 from jaxmcv.cli import main
 from jaxmcv.errors import RenderError
 from jaxmcv.progressive import Passes, pass_schedule, render_passes
+from conftest import fast_compile_env
 
 N = 48  # samples per pixel: passes of 20, 20 and 8 (the last one masked: 8 of 20 valid)
 
@@ -213,7 +214,9 @@ def test_sigkill_and_resume_is_bit_identical(tmp_path, command, spp, extra):
     the rendering time of both runs (at least what the checkpoint held). The three processes share
     a compilation cache. MCV's stats layers and JSON stats come through the checkpoint too (the
     code path of `render` and `reference` alike: `render_passes`)."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
+    # the same program in all three processes, so XLA's faster-compiling legacy emitters keep the
+    # comparison bit for bit (conftest.fast_compile_env)
+    env = fast_compile_env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
     common = ["cornell-box:lights=40,seed=5", "--resolution", "6x6", "--spp", str(spp), "--quiet", *extra]
     killed, clean = tmp_path / "killed.exr", tmp_path / "clean.exr"
     ckpt = tmp_path / "killed.exr.partial.npz"

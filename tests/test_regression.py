@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import fast_compile_env
 
 from jaxmcv.estimators import (Basis, crossfit_estimate, crossfit_masks, cv_estimate, features, fit_ls,
                                fit_mask, optimal_alpha, sgd_fit, solve_ls, stats_cv_estimate,
@@ -469,7 +470,6 @@ def lr_sweep(tmp_path_factory):
     (conftest.fast_compile_env; three compile-bound programs): the same keys and samples, the same
     values to float32 rounding, and the checks below are in standard errors. As a dict: "MC", and
     (name, lr) -> dict(rgb, var, diverged, grad)."""
-    from conftest import fast_compile_env
 
     path = tmp_path_factory.mktemp("lr_sweep") / "lr_sweep.npz"
     code = (f"import sys; sys.path.insert(0, {os.path.dirname(__file__)!r}); import test_regression; "
@@ -585,7 +585,7 @@ _SCRIPT = textwrap.dedent('''
 @pytest.fixture(scope="module", autouse=True)
 def _x64_process():
     '''Start the float64 run at the module's first test, so that it overlaps the others.'''
-    env = dict(os.environ, JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")
+    env = fast_compile_env(JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")   # compared to a tolerance
     code = _SCRIPT + "\nimport json; print(json.dumps(compute()))\n"
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
