@@ -79,6 +79,7 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=5, help="seeds per estimator (default 5)")
     ap.add_argument("--ref-spp", type=int, default=8192, help="reference spp (default 8192)")
     ap.add_argument("--estimators", default=",".join(ESTIMATORS), help="comma list of estimator names")
+    ap.add_argument("--section", default=SECTION, help=f"the RESULTS.md heading to write (default {SECTION!r})")
     C.add_common_args(ap)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -119,7 +120,7 @@ def main(argv=None):
     out = refs + ["", f"Equal {seconds:g} s, {reps} seeds per estimator:", ""] + time_tab + [
         "", "The seeds (spread: the largest of largest / median and median / smallest):", ""] + spreads + [
         "", "The issue's goals (medians over the seeds; relMSE with the reference's floor in it):", ""] + goal_tab
-    C.finish("equal_time.py", argv, SECTION, head, out, t_start, write)
+    C.finish("equal_time.py", argv, args.section, head, out, t_start, write)
 
 
 if __name__ == "__main__":

@@ -413,9 +413,10 @@ class MCV(Estimator):
         need, H = self.min_samples, self.num_halves()
         what = (f"MCV order {self.order} needs {need:g} samples per cluster{' and cross-fit half' * (H > 1)} "
                 f"to fit a CV ({self.min_samples_factor:g} x {self.basis.num_coeffs} coefficients)")
-        fix = ("more spp, a lower order or a lower min_samples_factor fit more; so do fewer clusters "
-               "(prepare(scene, spp=...), jaxmcv render --size-to-budget), though on the scenes measured that "
-               "did not lower the error (benchmarks/RESULTS.md, budget.py)")
+        fix = ("more spp, a lower order or a lower min_samples_factor fit more; so do fits pooled over blocks of "
+               "pixels (MCV(block=4), --block 4) and fewer clusters (prepare(scene, spp=...), jaxmcv render "
+               "--size-to-budget), though on the scenes measured neither lowered the error (benchmarks/RESULTS.md: "
+               "blocks.py, budget.py)")
         if stats is None:
             if need > 0 and spp < need * H:
                 return [f"{what}, but spp={spp} gives at most {spp // H}: no CV is fitted, every cluster is "
