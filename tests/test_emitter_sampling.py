@@ -39,6 +39,7 @@ from jaxmcv.model import SPHERE, TRIANGLE, Lights
 from jaxmcv.sampling import DIM, pixel_samples, stream_seed
 from jaxmcv.scene import RawCamera, RawMaterial, RawMesh, RawScene, build_scene, look_at
 from test_light_tree import chi2_pvalue
+from test_render_mc import polygon_irradiance
 
 f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
 TRI = np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 1.0]])   # in the plane y = 1, area 1/2
@@ -206,24 +207,13 @@ def test_sphere_samples_follow_the_pdf(name, x):
     assert p > 1e-3, f"sphere {name}: chi-square p = {p:.2e}"
 
 
-def _lambert(x, n, verts):
-    R = np.asarray(verts, float) - x
-    R /= np.linalg.norm(R, axis=1, keepdims=True)
-    tot = 0.0
-    for i in range(len(R)):
-        a, b = R[i], R[(i + 1) % len(R)]
-        c = np.cross(a, b)
-        tot += math.acos(np.clip(a @ b, -1, 1)) * (c @ n) / np.linalg.norm(c)
-    return abs(tot) / 2
-
-
 @pytest.mark.parametrize("sampling", ["solid_angle", "area"])
 def test_means_match_analytic_irradiance(sampling):
     """E(x) = ∫ |cos θ_x| dω, estimated by mean(|cos θ_x| / pdf_ω): Lambert's formula for the
     triangle, π sin²θmax for a sphere wholly above x's horizon; 4 standard errors."""
     N = 50_000
     u = jax.random.uniform(jax.random.key(13), (N, 2))
-    cases = [(triangle_lights(TRI, sampling), x, n, _lambert(np.asarray(x, float), np.asarray(n, float), TRI))
+    cases = [(triangle_lights(TRI, sampling), x, n, polygon_irradiance(np.asarray(x, float), np.asarray(n, float), np.asarray(TRI, float)))
              for _, x, n in TRI_CASES if np.any(np.asarray(n) != 0)]
     lights = sphere_lights()
     if sampling == "area":
