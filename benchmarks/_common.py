@@ -54,7 +54,8 @@ RESULTS = HERE / "RESULTS.md"
 # Sources that do not change what an MC reference renders (so editing them keeps the cache).
 _NOT_REFERENCE = ("jaxmcv/cli.py", "jaxmcv/demo.py", "jaxmcv/__main__.py", "jaxmcv/estimators/_rmc.py",
                   "jaxmcv/estimators/_mcv.py", "jaxmcv/estimators/_clusters.py",
-                  "jaxmcv/estimators/_regression.py", "jaxmcv/estimators/_basis.py")
+                  "jaxmcv/estimators/_regression.py", "jaxmcv/estimators/_basis.py",
+                  "jaxmcv/estimators/_registry.py", "jaxmcv/_argtypes.py", "jaxmcv/_sweeping.py")
 
 
 # --------------------------------------------------------------------------------------------

@@ -47,6 +47,8 @@ SAMPLERS = {"MC uniform": jaxmcv.MC(light_sampler="uniform"), "MC power": jaxmcv
 # (CV estimator, the same samples without the CV): RMC adds its CV to MC's samples; MCV with alpha = 0
 # keeps its allocation and samples and takes each cluster's plain mean.
 SAME_SAMPLES = {"RMC O1 / MC power": (jaxmcv.RMC(order=1), jaxmcv.MC(light_sampler="power")),
+                # the paper's same-sample fit (RMC's default before issue 30's cross-fit and fit test)
+                "RMC O1 same-sample / MC power": (jaxmcv.RMC(order=1, cross_fit=False), jaxmcv.MC(light_sampler="power")),
                 "MCV / MCV alpha=0": (jaxmcv.MCV(), jaxmcv.MCV(alpha=0.0)),
                 "MCV strat. / alpha=0": (jaxmcv.MCV(sampler="stratified"), jaxmcv.MCV(sampler="stratified", alpha=0.0)),
                 # issue 31: fits pooled over 4x4 blocks (the others' samples), so the CVs are fitted at 64 spp

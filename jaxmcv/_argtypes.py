@@ -26,6 +26,17 @@ def positive(kind):
     return parse
 
 
+def non_negative(text: str) -> float:
+    """An argparse type: a finite float >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = None
+    if v is None or not 0 <= v < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return v
+
+
 def count(most: int, why: str):
     """An argparse type: an integer 1 .. `most`, the limit named with `why` in the error."""
     def parse(text):

@@ -45,8 +45,9 @@ w = 1 / (r² + ε) (ε = `metrics.EPSILON`; the relMSE's), means over pixels and
   K ≥ 2 keys and spp ≥ 2 (the variance estimate needs 2 samples per pixel). Without a reference,
   r is the mean of the renders x̄ and relmse is NaN;
 - ``fitted``: for MCV the share of the pixels' clusters whose CV was fitted, Σ fitted_clusters /
-  Σ num_clusters over pixels and keys; NaN for estimators without that stat (MC; RMC fits every
-  pixel); ``diverged``: MCV Σ diverged / Σ fitted_clusters, RMC the share of pixels whose SGD fit
+  Σ num_clusters over pixels and keys; for RMC with its fit test the share of the pixels'
+  cross-fit halves that used their CV, Σ cv_used / (2 × pixels × keys); NaN for estimators
+  without those stats (MC; RMC without the test uses every fit); ``diverged``: MCV Σ diverged / Σ fitted_clusters, RMC the share of pixels whose SGD fit
   diverged (0 with LS), NaN for MC;
 - ``ms_per_spp``: the wall time of the combination's compiled program (after compiling) over
   grid points × keys × spp, in ms: the cost of one render's spp inside the batch, shared by the
@@ -403,6 +404,8 @@ def _fractions(sums: dict, pixels: int):
     if "fitted_clusters" in sums and "num_clusters" in sums:
         fitted = sums["fitted_clusters"].sum()
         return fitted / max(sums["num_clusters"].sum(), 1), sums["diverged"].sum() / fitted if fitted else math.nan
+    if "cv_used" in sums:   # RMC with its fit test: the share of the pixels' two halves that used their CV
+        return sums["cv_used"].sum() / (2 * pixels), sums["diverged"].sum() / pixels
     if "diverged" in sums:
         return math.nan, sums["diverged"].sum() / pixels
     return math.nan, math.nan
@@ -530,12 +533,14 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
                if rows[-len(points) + g].fitted < 0.5]
         if low:   # after the render, as `jaxmcv.render` warns (issue 31): a study of unfitted CVs is degenerate
             where, share = low[0]
+            verb, rest, fix = (("used", "the plain mean of their half", "a lower fit_test") if cls == "RMC" else
+                               ("fitted", "each cluster's plain mean", "MCV(block=...) (pooled fits)"))
             warnings.warn(f"sweep: {cls} order {est.order}{' (static ' + str(sdict) + ')' if sdict else ''}"
                           f"{' at ' + str(where) if where else ''}"
                           f"{f' (and {len(low) - 1} more grid points)' if len(low) > 1 else ''}: only {share:.1%} of "
-                          f"the CVs were fitted at spp={spp}, the others are each cluster's plain mean, so rows that "
-                          "differ only in the fit's parameters (lr, order) can be identical; more spp, a lower order, "
-                          "or MCV(block=...) (pooled fits) fit more", UnfittedWarning, stacklevel=2)
+                          f"the CVs were {verb} at spp={spp}, the others are {rest}, so rows that differ only in the "
+                          f"fit's parameters (lr, order) can be identical; more spp, a lower order, or {fix} fit more",
+                          UnfittedWarning, stacklevel=2)
         bar.set_postfix(compile_s=f"{compile_s:.1f}")
     bar.close()
     meta = dict(spp=int(spp), keys=K, floor=floor, floor_from=floor_how, tile=tile,

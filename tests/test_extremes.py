@@ -4,7 +4,7 @@ tests/test_regression.py).
 
 1. Pathwise gradient against central finite differences, float64, for the traced parameters whose
    effect on a render is continuous given its random numbers: ``lr`` and ``alpha`` of `MCV` (SGD)
-   and of `RMC(solver="sgd")`, in four configurations on cornell-box:lights=32 at 4×4 (`FD_CONFIGS`):
+   and of `RMC(solver="sgd", fit_test=0)`, in four configurations on cornell-box:lights=32 at 4×4 (`FD_CONFIGS`):
    MCV's default (stratified allocation, light-tree regime, emission CV), random allocation with
    cross-fitting, the per-light regime (``per_light_max=64``: 32 clusters, one per light) with the
    emission CV off, and RMC with SGD. The loss of a key is mean((rgb − ref)²) + mean(variance), ref
@@ -125,7 +125,9 @@ FD_CONFIGS = {   # name: (estimator, keyword arguments, spp); min_samples_factor
     # 32 clusters: V Q = 4 needs 128 spp for the CV form (at 64, V Q = 2 is below 2 + 8 eps Q: all HT)
     "MCV per-light regime, no emission CV": ("MCV", dict(per_light_max=64, emission_cv=False, min_samples_factor=1),
                                              128),
-    "RMC SGD": ("RMC", dict(solver="sgd"), 64),
+    # fit_test=0: every cross-fitted fit is used, so the gradients run through the fits (RMC's
+    # default test would keep none at this budget, and its indicator is piecewise constant)
+    "RMC SGD": ("RMC", dict(solver="sgd", fit_test=0.0), 64),
 }
 FD_SCENE, FD_RES, FD_KEYS, FD_REF_SPP, FD_H = "cornell-box:lights=32", (4, 4), 64, 1024, 1e-6
 SWEEP_SCENE, SWEEP_RES, SWEEP_SPP = "cornell-box", (2, 2), 16
@@ -180,7 +182,7 @@ def sweep_case(name: str, order: int) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     scene = _scene(SWEEP_SCENE, SWEEP_RES)
     if name == "RMC SGD":
-        est = RMC(order=order, solver="sgd")
+        est = RMC(order=order, solver="sgd", fit_test=0.0)   # the fits used (as FD_CONFIGS' RMC SGD)
     else:
         est = MCV(order=order, solver=name.split()[1].lower(), min_samples_factor=0.25,
                   emission_cv=False).prepare(scene)

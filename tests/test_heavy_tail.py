@@ -4,8 +4,9 @@ huge sample into a larger error, and stay unbiased.
 The tail is injected: one of the Cornell box's 40 emitters is made 300x brighter, and lights are
 selected uniformly, so a pixel's samples are mostly small with a rare one about 300x the others
 (at 64 spp a pixel meets that light 1.6 times on average: the tail decides its error). The
-comparisons use the *same samples*: RMC against MC with the same light sampler and key (RMC adds
-its CV to MC's samples), so any difference is the CV's doing. MCV against MCV with alpha = 0 (the
+comparisons use the *same samples*: RMC (its default cross-fitted form with the fit test) against
+MC with the same light sampler and key (RMC adds its CV to MC's samples), so any difference is the
+CV's doing. MCV against MCV with alpha = 0 (the
 same allocation and samples) is measured by benchmarks/fireflies.py rather than here: at this
 budget only ~7% of its clusters have the samples for a fit, so it equals its plain mean to the
 last digit (1.00x), and the pair cost a minute of the suite.

@@ -436,7 +436,7 @@ def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
     key = jax.random.key(3)
     # sgd_init="zero": RMC's SGD starts at 0 (Salaün's), MCV's default starts at the mean
     mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light", sgd_init="zero")
-    rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree")
+    rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree", cross_fit=False)   # MCV's same-sample fit
     ra, rb = render(scene, mcv, spp=S, key=key), render(scene, rmc, spp=S, key=key)   # the same samples
     (a, va, stats), (b, vb) = (ra.rgb, ra.variance, ra.stats), (rb.rgb, rb.variance)
     assert np.all(np.asarray(stats["num_clusters"]) == 1) and np.asarray(stats["merged"]).all()

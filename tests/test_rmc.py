@@ -1,18 +1,23 @@
-"""The RMC estimator end to end (the regression machinery itself is tested in test_regression.py).
-
-The integrand is compiled once per module: MC sample values are computed once, and each RMC
-configuration only runs its per-pixel regression (`RMC.pixel`) on them, as `RMC.estimate` does.
+"""The RMC estimator end to end (the regression machinery itself is tested in test_regression.py):
+its default cross-fitted form with the fit test (issue 30) against a hand-computed cross-fit on the
+same samples and against the exhaustive sum over lights; the paper's same-sample form beside it.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxmcv
 from jaxmcv import MC, RMC
-from jaxmcv.errors import VarianceUnavailableWarning
+from jaxmcv.colour import luminance
+from jaxmcv.errors import SceneError, UnfittedWarning, VarianceUnavailableWarning
+from jaxmcv.estimators._basis import features
+from jaxmcv.estimators._regression import crossfit_estimate, fit_ls
+from jaxmcv.estimators._rmc import BASIS_DIMS
+from jaxmcv.sampling import pixel_samples, stream_seed
 P, SPP = 36, 64
 KEY = jax.random.key(0)
 
@@ -78,16 +83,105 @@ def test_gradients_match_finite_differences(scene):
 
 
 def test_render_through_the_public_api(scene):
-    # RMC(order=1) at SPP with KEY: the program test_orders_and_solvers_are_finite_and_close_to_mc compiled
-    est = jaxmcv.render(scene, RMC(order=1), spp=SPP, key=KEY)
+    # RMC(order=1) at SPP with KEY: the program test_orders_and_solvers_are_finite_and_close_to_mc compiled.
+    # At 64 spp the fit test keeps few of these pixels' CVs, and the render says so after it.
+    with pytest.warns(UnfittedWarning, match=r"RMC order 1 .* at spp=64 only [0-9.]+% of the pixels' halves used"):
+        est = jaxmcv.render(scene, RMC(order=1), spp=SPP, key=KEY)
     assert est.rgb.shape == (6, 6, 3) and np.isfinite(est.rgb).all()
+    used = np.asarray(est.stats["cv_used"])
+    assert used.shape == (6, 6) and used.min() >= 0 and used.max() <= 2 and 0 < used.sum() < used.size
+
+
+def test_a_budget_where_the_fit_test_cannot_pass_is_said_before_the_render(scene):
+    """Order 3 (L = 69, T L = 138): a half of 32 spp has 16 samples and n R² ≤ n < 138."""
+    assert RMC(order=3).leverage_bound == 69 and RMC(order=1).leverage_bound == 6
+    with pytest.warns(UnfittedWarning, match=r"RMC order 3 .* spp=32 gives a half at most 16 samples: no CV is used"):
+        r = jaxmcv.render(scene, RMC(order=3), spp=32, key=KEY)
+    assert not np.asarray(r.stats["cv_used"]).any()
+
+
+def _pixel_luminance_samples(scene, pixels, spp, key):
+    """(φ (P, S, K), Y (P, S)): the samples RMC(order=1)'s render draws for `pixels` with `key`,
+    computed here from the sampler and MC(light_sampler="power")'s sample values."""
+    basis = RMC(order=1).basis
+
+    @jax.jit
+    def draw(key):
+        seed = stream_seed(key)
+        u = jax.vmap(lambda p: pixel_samples(seed, p, jnp.arange(spp)))(pixels)
+        values = MC(light_sampler="power").sample_values(scene, pixels, u).reshape(len(pixels), spp, 3)
+        phi = jax.vmap(jax.vmap(lambda x: features(basis, x)))(u[:, :, jnp.array(BASIS_DIMS["salaun"])])
+        return phi, luminance(values)
+
+    return *draw(key), basis
+
+
+def test_cross_fit_matches_a_hand_computed_cross_fit(scene):
+    """RMC(fit_test=0) is `_regression.crossfit_estimate` with LS fits on the pixel's own samples
+    split by parity (an independent implementation: per-sample masks, not streamed statistics).
+    Float32 rounding of two summation orders: 1e-4 relative."""
+    pixels = jnp.arange(36)
+    phi, Y, basis = _pixel_luminance_samples(scene, pixels, SPP, KEY)
+    hand = jax.jit(jax.vmap(lambda f, y: crossfit_estimate(lambda *a: fit_ls(*a[:2], a[2], 1, a[3]), basis, f, y,
+                                                           None, 1)[0]))(phi, Y)
+    r = jaxmcv.render(scene, RMC(order=1, fit_test=0), spp=SPP, key=KEY)
+    got = np.asarray(luminance(r.rgb)).reshape(-1)
+    np.testing.assert_allclose(got, np.asarray(hand), rtol=1e-4, atol=1e-6)
+    assert np.abs(got - np.asarray(Y.mean(1))).max() > 1e-4   # the CV moved the estimate
 
 
 @pytest.mark.parametrize("kwargs, match", [
     (dict(order=-1), "order"), (dict(order=1.5), "order"), (dict(basis_dims="xyz"), "basis_dims"),
     (dict(solver="adam"), "solver"), (dict(passes=0), "passes"), (dict(alpha="best"), "alpha"),
-    (dict(light_sampler="magic"), "light_sampler"),
+    (dict(light_sampler="magic"), "light_sampler"), (dict(cross_fit="yes"), "cross_fit"),
+    (dict(fit_test=-1.0), "fit_test"), (dict(fit_test=float("nan")), "fit_test"), (dict(fit_test=True), "fit_test"),
+    (dict(cross_fit=False, fit_test=2.0), "fit_test=2.0 needs cross_fit=True"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         RMC(**kwargs)
+
+
+def test_fit_test_without_cross_fit_is_refused_on_the_command_line():
+    from jaxmcv import cli
+
+    args = cli.build_parser().parse_args(["render", "cornell-box", "--estimator", "rmc", "--no-cross-fit", "--fit-test", "2", "--spp", "4", "--out", "x.exr"])
+    with pytest.raises(SceneError, match="--fit-test.*needs --cross-fit"):
+        cli.make_estimator(args)
+    args = cli.build_parser().parse_args(["render", "cornell-box", "--estimator", "rmc", "--no-cross-fit", "--spp", "4", "--out", "x.exr"])
+    est = cli.make_estimator(args)
+    assert (est.cross_fit, est.fit_test) == (False, 0.0)
+    est = cli.make_estimator(cli.build_parser().parse_args(["render", "cornell-box", "--estimator", "rmc", "--spp", "4", "--out", "x.exr"]))
+    assert (est.cross_fit, est.fit_test) == (True, 2.0)
+
+
+@pytest.fixture(scope="module")
+def exhaustive():
+    """The box of test_mcv (occluders, 40 lights) and its exhaustive-sum reference (`test_mcv.reference`)."""
+    from test_mcv import REF_KEY, REF_SPP, _exhaustive
+
+    box = jaxmcv.load_scene("cornell-box:lights=40,seed=5", resolution=(6, 6))
+    F, Le = (np.asarray(x, np.float64) for x in _exhaustive(box, REF_SPP, jax.random.key(REF_KEY)))
+    v = F.sum(axis=2) + Le
+    W, H = box.resolution
+    ref = (v.mean(1).reshape(H, W, 3), (v.var(1, ddof=1) / v.shape[1]).reshape(H, W, 3),
+           (v.sum(-1).var(1, ddof=1) / v.shape[1]).reshape(H, W))
+    return box, ref
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kwargs", [dict(fit_test=0.5), dict(fit_test=0.0), dict(solver="sgd", lr=0.05, fit_test=0.5)])
+def test_cross_fit_with_its_fit_test_is_unbiased(exhaustive, kwargs):
+    """The cross-fitted estimate, with the test deciding per half (T = 0.5 at 32 spp: n R² > 3, which
+    about half of the halves pass here) and without it, matches the exhaustive sum over 128 keys
+    (`test_mcv.check_unbiased`: 3 SE aggregate, 5 SE worst pixel-channel)."""
+    from test_mcv import check_unbiased
+
+    box, ref = exhaustive
+    est = RMC(order=1, **kwargs)
+    run = jax.jit(lambda k: jaxmcv.render(box, est, spp=32, key=k))
+    out = [run(jax.random.key(5000 + k)) for k in range(128)]
+    if kwargs["fit_test"] > 0:   # the test both kept and rejected fits
+        used = np.stack([np.asarray(r.stats["cv_used"]) for r in out])
+        assert 0.1 < used.mean() / 2 < 0.9, used.mean() / 2
+    check_unbiased(np.stack([np.asarray(r.rgb, np.float64) for r in out]), ref, f"RMC cross-fit {kwargs}")

@@ -888,7 +888,7 @@ def _from_args(a) -> MCV:
         raise SceneError("--alpha", "mcv takes a numeric --alpha (its CVs use a fixed weight), not 'optimal'")
     return MCV(order=1 if a.order == "auto" else a.order, solver=value(a, "solver"), lr=a.lr,
                rep_points=a.rep_points, max_cut=a.max_cut, threshold=a.threshold, max_clusters=a.max_clusters,
-               allocation=a.allocation, cross_fit=a.cross_fit, sampler=a.sampler, alpha=float(a.alpha),
+               allocation=a.allocation, cross_fit=bool(value(a, "cross_fit")), sampler=a.sampler, alpha=float(a.alpha),
                sgd_init=a.sgd_init, emission_cv=a.emission_cv, mis=a.mis, block=a.block)
 
 
@@ -904,8 +904,6 @@ option("allocation", choices=ALLOCATIONS, default="stratified",
        help="samples per cluster: floor(V n) plus a random remainder (stratified, default), or each drawn by V")
 option("sgd_init", only_with=("solver", "sgd"), choices=SGD_INITS, default="mean",
        help="--solver sgd: start each cluster's fit at its mean (default) or at 0 (the paper)")
-option("cross_fit", action="store_true",
-       help="unbiased variant: fit on one half of each cluster's samples, evaluate on the other")
 option("emission_cv", action=argparse.BooleanOptionalAction, default=True,
        help="the rep points' emission as a control variate for the emission the camera sees (default on; "
             "--no-emission-cv: the plain mean)")
@@ -913,7 +911,7 @@ option("block", type=positive(int), default=1,
        help="side B of the blocks of B x B pixels that share one set of clusters and pool their fits, each pixel's "
             "CVs fitted on its block's samples without its own (default 1: per pixel, the paper's form)")
 register("mcv", help="adaptive multiple control variates (Xu & Wang 2025)", build=_from_args,
-         defaults={"solver": "sgd"},
+         defaults={"solver": "sgd", "cross_fit": False},
          takes=("order", "solver", "lr", "alpha", "rep_points", "max_cut", "threshold", "max_clusters",
                 "size_to_budget", "allocation", "sgd_init", "cross_fit", "emission_cv", "sampler", "mis", "block"),
          why_not={"light_sampler": "MCV picks a cluster by its weight and descends the light tree inside it"})

@@ -140,6 +140,9 @@ option("solver", choices=("ls", "sgd"), default=None,
 option("lr", only_with=("solver", "sgd"), type=positive(float), default=0.01,
        help="--solver sgd: learning rate (default 0.01)")
 option("alpha", type=alpha, default=1.0, help="control-variate weight: a number (rmc also 'optimal')")
+option("cross_fit", action=argparse.BooleanOptionalAction, default=None,
+       help="fit on one half of the samples (each cluster's; rmc: the pixel's), evaluate on the other, and swap: "
+            "unbiased (default: off for mcv, on for rmc)")
 option("light_sampler", choices=("uniform", "power", "tree"), default="power",
        help="how a light is chosen (default power)")
 option("sampler", choices=("independent", "stratified"), default="independent",

@@ -9,12 +9,35 @@ least-squares solve or by SGD. The estimate is Eq. 4,
 
 and RGB follows the paper's §6: rgb = (mean rgb / Y(mean rgb)) · ⟨F⟩*, with the plain mean where
 Y(mean rgb) ≈ 0. Order 0 reduces to MC (g is the sample mean).
+
+Cross-fitting and the fit test (issue 30; both on by default). A pixel's samples are split into two
+halves by the parity of their rank in its stream (over every pass), and each half is corrected by
+the CV fitted on the other: ⟨F⟩* = Σ_h (n_h / n) [α G_h̄ + mean_{i∈h}(Y_i − α g_h̄(u_i))], which is
+unbiased for any fit when the samples are independent (``sampler="independent"``; the stratified
+sampler places a pixel's samples jointly, so there it is only nearly so). Cross-fitting alone does
+not stop a firefly from growing: a spike H among the n_h samples of the fitting half pulls c' by
+about (H / n_h) A⁻¹ φ'(u*) (A = XᵀX / n_h ≈ I), which adds about (H / n_h) ‖φ'(u*)‖ / √n_h̄ to the
+other half's estimate, as large as the spike's own H / n at a corner of the cube. So a half's fit
+is used only where it explains more of its own samples' variance than one sample can:
+
+    n_h R²_h > T L,     R²_h = 1 − Σ_h (r − r̄)² / Σ_h (Y − Ȳ)²,     L = max_u ‖φ'(u)‖² = Σ_{α≠0} Π_d (2α_d + 1),
+
+since a lone spike moves its leverage, φ'(u*)ᵀ(XᵀX)⁻¹φ'(u*) ≈ ‖φ'(u*)‖² / n_h ≤ L / n_h, of the
+half's sum of squares onto the fit (L = 6 for order 1 over 2 dims, 69 for order 3). T = 2
+(``fit_test``, default) leaves a factor 2 for XᵀX / n_h ≠ I at small n_h; elsewhere the half's
+coefficients are 0 and the other half gets its plain mean. The test reads only the fitting half,
+so the estimate stays unbiased. At n_h ≤ T L it cannot pass (order 1: spp ≤ 24; order 3: spp ≤
+276) and RMC is MC with its light sampler: `fit_warnings` says so. stats: ``cv_used`` (H, W), the
+halves (0–2) whose CV was used. ``cross_fit=False`` (with fit_test 0) is Salaün et al.'s
+same-sample fit, biased by O(1/n) and measured to amplify fireflies (benchmarks/RESULTS.md,
+"Regression MC that does not amplify a firefly").
 """
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax
+import numpy as np
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -24,6 +47,7 @@ from ..sampling import JITTER, LIGHT_CHOICE, LIGHT_POS
 from ._base import FINITE, POSITIVE, Estimator
 from ._basis import Basis, features
 from ._mc import MC
+from .._argtypes import non_negative
 from ._registry import option, positive, register, value
 from ._regression import (DEFAULT_RIDGE, _safe_div, sgd_fit, sgd_guard, solve_ls, stats_cv_estimate, stats_init,
                           stats_optimal_alpha, stats_residual_m2, stats_update)
@@ -35,10 +59,11 @@ BASIS_DIMS = {
     "full": (JITTER.start, JITTER.start + 1, LIGHT_CHOICE, LIGHT_POS.start, LIGHT_POS.start + 1),
 }
 SOLVERS = ("ls", "sgd")
+FIT_TEST = 2.0   # the default T of the fit test n_h R² > T L (module doc)
 
 
 class RMC(Estimator):
-    """One polynomial CV per pixel (Salaün et al. 2022), fitted on all of the pixel's samples.
+    """One polynomial CV per pixel (Salaün et al. 2022), cross-fitted over two halves of its samples.
 
     order: polynomial total degree (static). basis_dims: "salaun" (2-D, default), "light" (3-D)
     or "full" (5-D, with the sub-pixel jitter). solver: "ls" (direct, ridge `ridge`, from the
@@ -50,11 +75,16 @@ class RMC(Estimator):
     to the MIS-combined sample value). SGD steps are bounded (min(lr, 1/‖φ‖²)) and a diverged SGD
     fit (non-finite, or doubling the estimate's variance) falls back to the plain mean (`_regression`
     module doc); stats: ``diverged`` (H, W), 1 where that happened (always 0 for LS).
+    cross_fit (default True): each half of a pixel's samples corrected by the other half's fit;
+    fit_test T (default 2 with cross_fit, else 0; 0 turns it off): a half's fit is used only where
+    n_h R²_h > T L (module doc). ``RMC(cross_fit=False)`` is the paper's same-sample form.
     """
 
     lr: Float[Array, ""]
     alpha: Float[Array, ""]
     order: int = eqx.field(static=True)
+    cross_fit: bool = eqx.field(static=True)
+    fit_test: float = eqx.field(static=True)
     basis_dims: str = eqx.field(static=True)
     solver: str = eqx.field(static=True)
     passes: int = eqx.field(static=True)
@@ -67,7 +97,7 @@ class RMC(Estimator):
 
     def __init__(self, order: int = 1, basis_dims: str = "salaun", solver: str = "ls", lr=0.01, passes: int = 1,
                  batch_size: int = 1, alpha=1.0, ridge: float = DEFAULT_RIDGE, light_sampler: str = "power",
-                 sampler: str = "independent", mis: str = "none"):
+                 sampler: str = "independent", mis: str = "none", cross_fit: bool = True, fit_test: float | None = None):
         if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 6:
             raise ValueError(f"order={order!r}; expected an integer 0..6")
         if basis_dims not in BASIS_DIMS:
@@ -80,6 +110,16 @@ class RMC(Estimator):
         if isinstance(alpha, str) and alpha != "optimal":
             raise ValueError(f"alpha={alpha!r}; expected a number or 'optimal'")
         MC(light_sampler=light_sampler, sampler=sampler, mis=mis)  # validates the three names
+        if not isinstance(cross_fit, (bool, np.bool_)):
+            raise ValueError(f"RMC: cross_fit={cross_fit!r}; expected True or False")
+        if fit_test is None:
+            fit_test = FIT_TEST if cross_fit else 0.0
+        if isinstance(fit_test, bool) or not isinstance(fit_test, (int, float)) or not 0 <= fit_test < np.inf:
+            raise ValueError(f"RMC: fit_test={fit_test!r}; expected a finite number >= 0 (0: no test)")
+        if fit_test > 0 and not cross_fit:
+            raise ValueError(f"RMC: fit_test={fit_test!r} needs cross_fit=True: a test on the samples the CV "
+                             "is applied to would bias the estimate")
+        self.cross_fit, self.fit_test = bool(cross_fit), float(fit_test)
         self.order, self.basis_dims, self.solver = order, basis_dims, solver
         self.passes, self.batch_size, self.ridge = passes, batch_size, float(ridge)
         self.alpha_mode = "optimal" if isinstance(alpha, str) else "fixed"
@@ -108,59 +148,126 @@ class RMC(Estimator):
     def passes_ok(self) -> bool:
         return self.solver == "ls" or self.passes == 1
 
+    def num_halves(self) -> int:
+        return 2 if self.cross_fit else 1
+
+    @property
+    def leverage_bound(self) -> float:
+        """L = max_u ‖φ'(u)‖² = Σ_{α≠0} Π_d (2α_d + 1) (at the cube's corners): n_h R² of a fit
+        that only one sample drives stays below about L (`fit_test`, module doc)."""
+        return float(np.sum(np.prod(2 * self.basis.table + 1, axis=1)) - 1)
+
+    def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
+        """Where the fit test keeps RMC from using its CV (module doc): before a render, when it
+        cannot pass at `spp` (a half has n_h ≤ spp / 2 ≤ T L samples); after one (concrete
+        `stats`), when fewer than half of the pixels' halves used their CV."""
+        if self.fit_test <= 0:
+            return []
+        bound = self.fit_test * self.leverage_bound
+        what = (f"RMC order {self.order} uses a half's CV only where n R^2 > {self.fit_test:g} x {self.leverage_bound:g} "
+                f"(fit_test x the basis's largest squared norm: the most one sample can explain)")
+        fix = (f"more spp, a lower order, or a lower fit_test use more fits (fit_test=0 uses every fit, "
+               f"cross_fit=False is the paper's same-sample form, which amplifies fireflies: benchmarks/RESULTS.md)")
+        if stats is None:
+            if spp // 2 <= bound:
+                return [f"{what}, but spp={spp} gives a half at most {spp // 2} samples: no CV is used, the image "
+                        f"is MC with light_sampler={self.light_sampler!r}; {fix}"]
+            return []
+        if "cv_used" not in stats or self.fit_warnings(scene, spp):   # said before the render
+            return []
+        used = np.asarray(stats["cv_used"])
+        share = float(used.sum()) / max(2 * used.size, 1)
+        if share < 0.5:
+            return [f"{what}: at spp={spp} only {share:.1%} of the pixels' halves used their CV, the others are "
+                    f"their plain mean; {fix}"]
+        return []
+
     def init(self, scene, pixels):
-        """State per pixel: `Stats` of (φ, Y) (one cluster), Σ rgb, and the SGD coefficients."""
-        P, K = pixels.shape[0], self.basis.num_coeffs
+        """State per pixel: `Stats` of (φ, Y) (one "cluster" per cross-fit half), Σ rgb, and the
+        SGD coefficients (one set per half)."""
+        P, K, H = pixels.shape[0], self.basis.num_coeffs, self.num_halves()
         dtype = jnp.result_type(float)
-        stats = jax.vmap(lambda _: stats_init(1, K, dtype))(jnp.arange(P))
-        return dict(stats=stats, rgb_sum=jnp.zeros((P, 3), dtype), coeffs=jnp.zeros((P, 1, K), dtype))
+        stats = jax.vmap(lambda _: stats_init(H, K, dtype))(jnp.arange(P))
+        return dict(stats=stats, rgb_sum=jnp.zeros((P, 3), dtype), coeffs=jnp.zeros((P, H, K), dtype))
 
     def accumulate(self, scene, state, pixels, batch):
         P, S, _ = batch.u.shape
+        H = self.num_halves()
         values = MC(light_sampler=self.light_sampler, sampler=self.sampler, mis=self.mis).sample_values(
             scene, pixels, batch.u).reshape(P, S, 3)
         x = batch.u[:, :, jnp.array(BASIS_DIMS[self.basis_dims])]
         phi = jax.vmap(jax.vmap(features, in_axes=(None, 0)), in_axes=(None, 0))(self.basis, x)
         Y = luminance(values)
         valid = jnp.broadcast_to(batch.valid, (P, S))
-        stats = jax.vmap(lambda st, f, y, m: stats_update(st, f, y, None, None, m))(state["stats"], phi, Y, valid)
+        # a sample's half: the parity of its rank in the pixel's stream (all passes)
+        before = jnp.sum(state["stats"].n, axis=-1).astype(jnp.int32)                       # (P,)
+        rank = jnp.cumsum(valid, axis=1, dtype=jnp.int32) - 1
+        half = (before[:, None] + rank) % H                                                  # (P, S)
+        stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
+            state["stats"], phi, Y, half, valid)
         rgb_sum = state["rgb_sum"] + jnp.sum(jnp.where(valid[..., None], values, 0), axis=1)
         coeffs = state["coeffs"]
         if self.solver == "sgd":
-            coeffs = jax.vmap(lambda f, y, m, c0: sgd_fit(f, y, None, 1, lr=self.lr, passes=self.passes,
-                                                          batch_size=self.batch_size, mask=m, coeffs0=c0))(
-                phi, Y, valid, coeffs)
+            coeffs = jax.vmap(lambda f, y, h, m, c0: sgd_fit(f, y, h, H, lr=self.lr, passes=self.passes,
+                                                             batch_size=self.batch_size, mask=m, coeffs0=c0))(
+                phi, Y, half, valid, coeffs)
         return dict(stats=stats, rgb_sum=rgb_sum, coeffs=coeffs)
 
     def finalize(self, scene, state, pixels):
-        rgb, var, diverged = jax.vmap(self._pixel)(state["stats"], state["rgb_sum"], state["coeffs"])
-        return rgb, var, {"diverged": diverged.astype(jnp.int32)}
+        rgb, var, diverged, used = jax.vmap(self._pixel)(state["stats"], state["rgb_sum"], state["coeffs"])
+        extra = {"diverged": diverged.astype(jnp.int32)}
+        if self.fit_test > 0:
+            extra["cv_used"] = used.astype(jnp.int32)
+        return rgb, var, extra
 
     def _pixel(self, stats, rgb_sum, coeffs):
-        """One pixel: (rgb (3,), variance (3,), diverged ()) from its statistics (Eq. 4, paper §6)."""
-        c = solve_ls(stats, self.ridge) if self.solver == "ls" else coeffs
-        alpha_of = lambda c: stats_optimal_alpha(stats, c) if self.alpha_mode == "optimal" else self.alpha  # noqa: E731
-        diverged = jnp.zeros((1,), bool)
+        """One pixel: (rgb (3,), variance (3,), diverged (), halves whose CV was used ()) from its
+        statistics (Eq. 4, paper §6; module doc for the cross-fit form and its test)."""
+        c = solve_ls(stats, self.ridge) if self.solver == "ls" else coeffs                   # (H, K)
+        alpha_of = lambda c: (stats_optimal_alpha(stats, c) if self.alpha_mode == "optimal"  # noqa: E731
+                              else jnp.broadcast_to(self.alpha, c.shape[:1]))
+        diverged = jnp.zeros(c.shape[:1], bool)
         if self.solver == "sgd":   # the divergence fallback (`_regression.sgd_guard`)
             c, diverged = sgd_guard(stats, c, alpha_of(c))
-        alpha = alpha_of(c)
-        est = stats_cv_estimate(stats, c, alpha)[0]
-        n = stats.n[0]
-        var_Y = _safe_div(stats_residual_m2(stats, c, alpha)[0], n * (n - 1))
+        alpha = alpha_of(c)                                   # each on the samples its fit was made on
+        used = jnp.ones(c.shape[:1], bool)
+        if self.fit_test > 0:      # on the fit's own half only, so the other half's estimate stays unbiased
+            r2 = 1 - _safe_div(stats_residual_m2(stats, c, alpha), stats.M_yy)
+            used = (stats.M_yy > 0) & (stats.n * r2 > self.fit_test * self.leverage_bound)
+            c = jnp.where(used[:, None], c, 0)            # zero coefficients: the plain mean
+        n_h = stats.n
+        n = jnp.sum(n_h)
+        if self.cross_fit:         # half h evaluated with the other half's fit
+            other, a_o = c[::-1], alpha[::-1]
+            est = _safe_div(jnp.sum(n_h * stats_cv_estimate(stats, other, a_o)), n)
+            r_h = stats.mean_y - a_o * jnp.sum(other * stats.mean_phi, -1)
+            m2 = jnp.sum(stats_residual_m2(stats, other, a_o)) + _safe_div(n_h[0] * n_h[1], n) * (r_h[1] - r_h[0]) ** 2
+        else:
+            est = stats_cv_estimate(stats, c, alpha)[0]
+            m2 = stats_residual_m2(stats, c, alpha)[0]
+        var_Y = _safe_div(m2, n * (n - 1))
         mean_rgb = _safe_div(rgb_sum, n)
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
         ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), jnp.finfo(mean_rgb.dtype).tiny)
-        return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, diverged[0]
+        return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, jnp.any(diverged), jnp.sum(used & (n_h > 0))
 
 
 def _from_args(a) -> RMC:
     if a.order == "auto":
         raise SceneError("--order", "'auto' is only available with --estimator mcv")
+    cross_fit = bool(value(a, "cross_fit"))
+    if a.fit_test is not None and a.fit_test > 0 and not cross_fit:
+        raise SceneError("--fit-test", f"{a.fit_test:g} needs --cross-fit: a test on the samples the CV is applied "
+                                       "to would bias the estimate")
     return RMC(order=a.order, solver=value(a, "solver"), lr=a.lr, passes=a.passes, alpha=a.alpha,
-               light_sampler=a.light_sampler, sampler=a.sampler, mis=a.mis)
+               light_sampler=a.light_sampler, sampler=a.sampler, mis=a.mis, cross_fit=cross_fit, fit_test=a.fit_test)
 
 
 option("passes", only_with=("solver", "sgd"), type=positive(int), default=1,
        help="--solver sgd: passes over the samples (default 1)")
-register("rmc", help="regression MC (Salaün et al. 2022)", build=_from_args, defaults={"solver": "ls"},
-         takes=("order", "solver", "lr", "passes", "alpha", "light_sampler", "sampler", "mis"))
+option("fit_test", type=non_negative, default=None,
+       help=f"with --cross-fit: a half's CV is used only where n R^2 > T L, L the basis's largest squared norm "
+            f"(T default {FIT_TEST:g}; 0: always; without --cross-fit 0)")
+register("rmc", help="regression MC (Salaün et al. 2022)", build=_from_args,
+         defaults={"solver": "ls", "cross_fit": True},
+         takes=("order", "solver", "lr", "passes", "alpha", "cross_fit", "fit_test", "light_sampler", "sampler", "mis"))
