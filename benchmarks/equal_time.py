@@ -92,7 +92,8 @@ def main(argv=None):
     ref_spp = 256 if args.quick else args.ref_spp
     write = args.write if args.write is not None else not args.quick
 
-    head = C.header([f"- tracer={args.tracer} · light sampling only (no MIS) · {res[0]}x{res[1]} · equal "
+    head = C.header([f"- tracer={args.tracer} · every estimator's default mis='auto' (MIS power on scenes with glossy "
+                     f"materials, light sampling alone elsewhere) · {res[0]}x{res[1]} · equal "
                      f"{seconds:g} s through `render_passes(pass_spp={PASS_SPP})`, {reps} seeds · references MC tree, "
                      f"independent (+ MIS with BSDF sampling on {', '.join(C.MIS_REFERENCE)}), {ref_spp} spp, "
                      f"key({args.seed})"])

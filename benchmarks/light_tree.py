@@ -75,10 +75,10 @@ TAILS = "### staircase2: heavy tails"
 SCENES = ("cornell-box:lights=1494", "lit-plane:lights=10000", str(C.STAIRCASE))
 CUT_SCENES = ("cornell-box", "veach-mis") + SCENES  # Table 1 also lists the few-light scenes
 ESTIMATORS = {  # name -> MC configuration
-    "uniform": dict(light_sampler="uniform"),
-    "power": dict(light_sampler="power"),
-    "tree": dict(light_sampler="tree"),
-    "tree strat.": dict(light_sampler="tree", sampler="stratified"),
+    "uniform": dict(light_sampler="uniform", mis="none"),
+    "power": dict(light_sampler="power", mis="none"),
+    "tree": dict(light_sampler="tree", mis="none"),
+    "tree strat.": dict(light_sampler="tree", sampler="stratified", mis="none"),
 }
 
 
@@ -279,9 +279,9 @@ def summary(rows, floors, reps) -> list[str]:
 # part 4: staircase2's heavy-tailed relMSE, many paired renders
 
 TAIL_ESTIMATORS = {  # name -> MC configuration: light sampling only, at every spp of --tails-spp
-    "MC uniform": dict(light_sampler="uniform"),
-    "MC power": dict(light_sampler="power"),
-    "MC tree": dict(light_sampler="tree"),
+    "MC uniform": dict(light_sampler="uniform", mis="none"),
+    "MC power": dict(light_sampler="power", mis="none"),
+    "MC tree": dict(light_sampler="tree", mis="none"),
 }
 TAIL_MIS = {  # with MIS of BSDF sampling, at the largest spp only
     "MC uniform + MIS": dict(light_sampler="uniform", mis="power"),

@@ -321,6 +321,10 @@ def _sidecar(args, scene, estimator, report) -> dict:
     import numpy as np
 
     config = {f.name: getattr(estimator, f.name) for f in dataclasses.fields(estimator)}
+    if config.get("mis") == "auto":   # what "auto" chose for this scene (`estimators._mis.resolve_mis`)
+        from .estimators._mis import resolve_mis
+
+        config["mis_resolved"] = resolve_mis("auto", scene)
     return {
         "scene": args.scene, "resolution": list(scene.resolution), "estimator": type(estimator).__name__,
         "estimator_config": config, "spp": report.spp, "passes": report.passes, "seed": args.seed,

@@ -179,6 +179,8 @@ def test_render_mcv_writes_the_cv_map_and_stats(capsys, tmp_path):
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["estimator"] == "MCV" and meta["estimator_config"]["solver"] == "sgd"
     assert meta["estimator_config"]["emission_cv"] is True
+    # the default mis="auto" and what it chose for this all-diffuse box
+    assert (meta["estimator_config"]["mis"], meta["estimator_config"]["mis_resolved"]) == ("auto", "none")
     from jaxmcv.cli import build_parser, make_estimator
 
     args = build_parser().parse_args(["render", "cornell-box", "--spp", "1", "--out", "x.exr", "--estimator", "mcv",

@@ -58,7 +58,7 @@ def test_spec_grammar_shorthands_and_labels():
     s = parse_spec("mc:tree,stratified")
     assert s.label == "mc:tree,stratified" and s.kind == "mc"
     assert s.options == {"light_sampler": "tree", "sampler": "stratified"}
-    assert (s.estimator.light_sampler, s.estimator.sampler, s.estimator.mis) == ("tree", "stratified", "none")
+    assert (s.estimator.light_sampler, s.estimator.sampler, s.estimator.mis) == ("tree", "stratified", "auto")
     long = parse_spec("mc:light_sampler=tree,sampler=stratified").estimator
     assert repr(long) == repr(s.estimator)
     m = parse_spec("fast=mcv:sampler=stratified,order=2,cross_fit,no_emission_cv,max_cut=8")

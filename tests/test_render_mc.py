@@ -19,7 +19,7 @@ import jaxmcv
 from conftest import glossy_scene
 from jaxmcv.errors import RenderError
 from jaxmcv.estimators._mc import MC
-from jaxmcv.estimators._mis import mis_weight
+from jaxmcv.estimators._mis import mis_weight, resolve_mis
 from jaxmcv.integrand import light_contribution, primary, raster_positions
 from jaxmcv._rendering import render
 from jaxmcv.sampling import DIM, pixel_samples, stream_seed
@@ -160,6 +160,22 @@ def test_determinism_and_tile_independence(many_light_scene):
     assert not np.array_equal(a.rgb, d.rgb)
 
 
+def test_mis_auto_is_power_on_glossy_scenes_and_none_on_diffuse_ones():
+    """`mis="auto"` (every estimator's default) resolves from the scene's static material kinds, and
+    renders exactly as the mode it resolves to (the same program: bit for bit)."""
+    box, plates = (jaxmcv.load_scene(s, resolution=(4, 4)) for s in ("cornell-box", "veach-mis"))
+    assert resolve_mis("auto", box) == "none" and resolve_mis("auto", plates) == "power"
+    assert resolve_mis("auto", glossy_scene()) == "power"
+    assert all(resolve_mis(m, plates) == m for m in ("none", "balance", "power"))
+    assert MC().mis == "auto" and jaxmcv.RMC().mis == "auto" and jaxmcv.MCV().mis == "auto"
+    key = jax.random.key(4)
+    for scene, mode in ((box, "none"), (plates, "power")):
+        auto = render(scene, MC(), spp=4, key=key).rgb
+        np.testing.assert_array_equal(np.asarray(auto), np.asarray(render(scene, MC(mis=mode), spp=4, key=key).rgb))
+    with pytest.raises(ValueError, match="mis='sometimes'; expected one of auto, none, balance, power"):
+        MC(mis="sometimes")
+
+
 def test_mis_weights_sum_to_one():
     p = jnp.array([0.0, 0.3, 1.0, 5.0, 1e-8])
     q = jnp.array([2.0, 0.3, 0.0, 1e3, 1e8])
@@ -184,8 +200,8 @@ def mis_sums(out):
     # the power heuristic only: the balance heuristic's weights are checked to sum to 1 above, and
     # its renders cost the suite a compile and 16 renders for the same unbiasedness claim
     area = dataclasses.replace(scene, lights=dataclasses.replace(scene.lights, emitter_sampling="area"))
-    np.savez(out, plain=sums(MC(), 1000), mis=sums(MC(mis="power"), 2000),
-             plain_area=sums(MC(), 1000, area), mis_area=sums(MC(mis="power"), 2000, area))
+    np.savez(out, plain=sums(MC(mis="none"), 1000), mis=sums(MC(mis="power"), 2000),
+             plain_area=sums(MC(mis="none"), 1000, area), mis_area=sums(MC(mis="power"), 2000, area))
 
 
 @pytest.mark.slow

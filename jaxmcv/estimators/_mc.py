@@ -19,7 +19,7 @@ from ..integrand import (blocked_by, bsdf_contribution, extra_sample, light_cont
 from ..lights._select import SELECTORS, select, selection_pmf
 from ..sampling import LIGHT_CHOICE, SAMPLERS, one_minus_epsilon
 from ._base import Estimator
-from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
+from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, resolve_mis
 from ._moments import moments_init, moments_update
 from ._registry import register
 
@@ -37,13 +37,14 @@ def pixel_moments_update(m, values, valid):
 class MC(Estimator):
     """Plain MC with light selection `light_sampler` ("uniform", "power" or "tree").
 
-    sampler: "independent" (default) or "stratified" (jaxmcv.sampling). mis: "none" (light
+    sampler: "independent" (default) or "stratified" (jaxmcv.sampling). mis: "auto" (default:
+    "power" on a scene with glossy materials, else "none"; `_mis.resolve_mis`), "none" (light
     sampling only, as in Salaün et al. and the paper), "balance" or "power".
     """
 
     light_sampler: str = eqx.field(static=True, default="power")
     sampler: str = eqx.field(static=True, default="independent")
-    mis: str = eqx.field(static=True, default="none")
+    mis: str = eqx.field(static=True, default="auto")
 
     def __check_init__(self):
         if self.light_sampler not in SELECTORS:
@@ -59,6 +60,7 @@ class MC(Estimator):
         With `scene.extra_lights`, u[LIGHT_CHOICE] < p_extra picks one of them uniformly, and the
         rest of its range (rescaled to [0, 1)) the area light, as before."""
         P, S, D = u.shape
+        mis = resolve_mis(self.mis, scene)
         u = u.reshape(P * S, D)
         pix = jnp.repeat(pixels, S)
         surf = primary(scene, raster_positions(pix, u, scene.resolution[0]))
@@ -90,7 +92,7 @@ class MC(Estimator):
             xs = without(xs, blocked)
             if scene.num_lights > 0:
                 ls = without(ls, blocked)
-        if self.mis == "none":
+        if mis == "none":
             if scene.num_lights > 0:
                 value = value + ls.F * inv_pmf[:, None]
             if ex is not None:
@@ -98,17 +100,17 @@ class MC(Estimator):
             return value
         bs = bsdf_contribution(scene, surf, u)
         if scene.num_lights > 0:
-            w_light = mis_weight(pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
+            w_light = mis_weight(pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), mis)
             lc = jnp.maximum(bs.light, 0)
             pmf_hit = jax.vmap(lambda p, n, l: selection_pmf(scene, self.light_sampler, p, n, l))(surf.p, surf.ns, lc)
-            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, pmf_hit * p_area), self.mis)
+            w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, pmf_hit * p_area), mis)
             value = value + ls.F * (inv_pmf * w_light)[:, None] + bs.F * w_bsdf[:, None]
         if ex is not None:
             # a delta light (pdf_w 0) takes weight 1; the infinite light is weighed against BSDF sampling
-            w_x = jnp.where(xs.pdf_w > 0, mis_weight(pmf_x * xs.pdf_w, bsdf_pdf_towards(surf, xs.wi), self.mis), 1.0)
+            w_x = jnp.where(xs.pdf_w > 0, mis_weight(pmf_x * xs.pdf_w, bsdf_pdf_towards(surf, xs.wi), mis), 1.0)
             value = value + jnp.where(extra[:, None], xs.F * (w_x / pmf_x)[:, None], 0.0)
             if bs.F_env is not None:
-                value = value + bs.F_env * mis_weight(bs.pdf_bsdf_env, pmf_x * bs.pdf_env, self.mis)[:, None]
+                value = value + bs.F_env * mis_weight(bs.pdf_bsdf_env, pmf_x * bs.pdf_env, mis)[:, None]
         return value
 
     def init(self, scene, pixels):

@@ -71,8 +71,9 @@ the per-pixel kernels are vmapped):
    and α from the samples (Eq. 5); Var(Le) is the residual's sample variance / S. The per-light
    regime traces the M rep points for it too; ``emission_cv=False`` is the plain mean.
 
-9. MIS with BSDF sampling (``mis`` "balance" or "power", beyond the paper; "none", the paper's
-   light sampling only, is the default): each sample also casts one BSDF-sampled ray (u[BSDF_LOBE],
+9. MIS with BSDF sampling (``mis`` "balance" or "power", beyond the paper; "none" is the paper's
+   light sampling only; the default "auto" is "power" on scenes with glossy materials and "none"
+   elsewhere, `_mis.resolve_mis`): each sample also casts one BSDF-sampled ray (u[BSDF_LOBE],
    u[BSDF_DIR]), as `MC` does. The light strategy's pdf of a direction toward light l is the
    pixel's selection mixture V_c p(l | c) times the area pdf (c the one cluster holding l,
    `_clusters.mixture_pmf`; V_c = 1/N per light). V_c is a fixed selection probability under either
@@ -166,7 +167,7 @@ from ._basis import Basis, features
 from ._clusters import cluster_weights, max_clusters_bound, mixture_pmf, pixel_clusters, rep_offsets
 from ._emission import emission_cv, emission_estimate
 from ._mc import pixel_moments_init, pixel_moments_update
-from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight
+from ._mis import MIS_MODES, bsdf_pdf_towards, light_pdf_at_hit, mis_weight, resolve_mis
 from ._moments import moments_init, moments_merge, moments_update
 from ._prepass import ClusterCache, _identity, mean_cut_size, prepare_clusters
 from ._registry import option, positive, register, value
@@ -221,7 +222,8 @@ class MCV(Estimator):
     importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). sgd_init:
     "mean" or "zero" (the paper), the SGD's starting coefficients (module doc). emission_cv: the
     rep points' emission as a control variate for the emission the camera sees (module doc, 8). mis:
-    "none", "balance" or "power", MIS with one BSDF sample per sample (module doc, 9). floor,
+    "auto" (default: "power" where the scene has glossy materials, else "none"), "none", "balance"
+    or "power", MIS with one BSDF sample per sample (module doc, 9). floor,
     importance_power, rep_points, max_cut, threshold and max_clusters only act in the light-tree
     regime (N > per_light_max). block: B, the side of the blocks of pixels that share clusters and
     pool their fits (module doc, 11); 1 (default) is per pixel, the paper's form.
@@ -256,7 +258,7 @@ class MCV(Estimator):
                  cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
                  floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
                  importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean",
-                 emission_cv: bool = True, mis: str = "none", block: int = 1):
+                 emission_cv: bool = True, mis: str = "auto", block: int = 1):
         if not _is_int(order) or not 0 <= order <= 6:
             raise ValueError(f"MCV: order={order!r}; expected an integer 0..6")
         if solver not in SOLVERS:
@@ -586,7 +588,7 @@ class MCV(Estimator):
             V = jnp.concatenate([V * (1 - pe), jnp.broadcast_to(pe / ex.count, (P, ex.count))], axis=1)
             state["num_clusters"] = state["num_clusters"] + ex.count
         state.update(jax.vmap(self._empty_pixel)(V))
-        if self.mis != "none":
+        if resolve_mis(self.mis, scene) != "none":
             state["bsdf"] = pixel_moments_init(P)
         return state
 
@@ -638,9 +640,10 @@ class MCV(Estimator):
             light, pmf = self._area_choice(scene, state, surf, c, uf)
             ls = light_contribution(scene, surf, light, uf)
             inv = _safe_div(jnp.ones_like(pmf), pmf)
-            if self.mis != "none":   # module doc, 9
+            mis = resolve_mis(self.mis, scene)
+            if mis != "none":   # module doc, 9
                 V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
-                inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), self.mis)
+                inv = inv * mis_weight(V_s * pmf * ls.pdf_w, bsdf_pdf_towards(surf, ls.wi), mis)
                 bs = bsdf_contribution(scene, surf, uf)
                 state["bsdf"] = pixel_moments_update(state["bsdf"], self._bsdf_area(scene, state, V_eff, surf, bs),
                                                      batch.valid)
@@ -681,7 +684,7 @@ class MCV(Estimator):
         else:
             p_hit = jax.vmap(functools.partial(mixture_pmf, scene.light_tree))(
                 state["nodes"][pix], V_area[pix], surf.p, surf.ns, lb)
-        w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), self.mis)
+        w_bsdf = mis_weight(bs.pdf_bsdf, light_pdf_at_hit(scene, bs, p_hit), resolve_mis(self.mis, scene))
         return bs.F * w_bsdf[:, None]
 
     def _extra_values(self, scene, state, surf, c, uf, valid):
@@ -708,17 +711,18 @@ class MCV(Estimator):
             wi = jnp.where(is_x[:, None], xs.wi, ls.wi)
             pdf_l = jnp.where(is_x, xs.pdf_w, pmf_a * ls.pdf_w)
         inv = _safe_div(jnp.ones_like(pmf), pmf)
-        if self.mis != "none":
+        mis = resolve_mis(self.mis, scene)
+        if mis != "none":
             # the light strategy's pdf of wi: V_c p(l | c) pdf_w (V_env pdf_env for the sky); a delta
             # light (pdf_w 0, no BSDF sample reaches it) takes weight 1
             V_s = jnp.take_along_axis(V_eff, c, axis=1).reshape(-1)
-            w = mis_weight(V_s * pdf_l, bsdf_pdf_towards(surf, wi), self.mis)
+            w = mis_weight(V_s * pdf_l, bsdf_pdf_towards(surf, wi), mis)
             inv = inv * jnp.where(is_x & (xs.pdf_w <= 0), 1.0, w)
             bs = bsdf_contribution(scene, surf, uf)
             value = self._bsdf_area(scene, state, V_eff[:, :CA], surf, bs) if CA > 0 else jnp.zeros_like(bs.F)
             if bs.F_env is not None:   # the sky is the last extra light, slot C − 1
                 V_env = jnp.repeat(V_eff[:, -1], S)
-                value = value + bs.F_env * mis_weight(bs.pdf_bsdf_env, V_env * bs.pdf_env, self.mis)[:, None]
+                value = value + bs.F_env * mis_weight(bs.pdf_bsdf_env, V_env * bs.pdf_env, mis)[:, None]
             state["bsdf"] = pixel_moments_update(state["bsdf"], value, valid)
         return F * inv[:, None]
 
@@ -759,7 +763,7 @@ class MCV(Estimator):
         if self.block > 1:   # module doc, 11
             per_pixel["pooled"], per_pixel["use"] = self._pooled_fits(state)
         out, var, counts = jax.vmap(self._finalize_pixel)(per_pixel)
-        if self.mis != "none":   # the MIS-weighted BSDF samples: a plain mean
+        if resolve_mis(self.mis, scene) != "none":   # the MIS-weighted BSDF samples: a plain mean
             out = out + state["bsdf"].mean
             var = var + jax.vmap(type(state["bsdf"]).variance_of_mean)(state["bsdf"])
         stats = dict(num_clusters=state["num_clusters"], merged=state["merged"],

@@ -1,5 +1,14 @@
 """Multiple importance sampling of a light sample against a BSDF sample (Veach 1997): the weights
-and the two strategies' solid-angle pdfs of one direction, for MC and MCV."""
+and the two strategies' solid-angle pdfs of one direction, for MC and MCV, and which mode a scene
+needs (``mis="auto"``, every estimator's default).
+
+"auto" is "power" on a scene with a glossy material (a conductor or a coated diffuse; any scene
+whose material kinds are not known statically) and "none" where every material is diffuse (or
+dielectric, which takes no direct light): light sampling alone gives a glossy lobe's rare
+in-lobe sample a huge weight, and BSDF sampling is what bounds it (issue 30: on staircase2 at 64
+spp, MIS took MC tree strat.'s worst pixel from 79% of its relMSE to 4%), while on a diffuse scene
+the BSDF ray only costs. The choice reads the static kinds of `scene.materials`, so it is made when
+a program is traced, never per sample."""
 
 from __future__ import annotations
 
@@ -7,8 +16,19 @@ import jax
 import jax.numpy as jnp
 
 from .. import bsdf as _bsdf
+from ..model import COATED_DIFFUSE, CONDUCTOR
 
-MIS_MODES = ("none", "balance", "power")
+MIS_MODES = ("auto", "none", "balance", "power")
+GLOSSY_KINDS = (CONDUCTOR, COATED_DIFFUSE)
+
+
+def resolve_mis(mode: str, scene) -> str:
+    """The MIS mode a render of `scene` uses: `mode` itself, or for "auto" "power" where the scene
+    has a glossy material kind (`GLOSSY_KINDS`, or unknown kinds) and "none" otherwise (module doc)."""
+    if mode != "auto":
+        return mode
+    kinds = scene.materials.kinds
+    return "power" if kinds is None or any(k in GLOSSY_KINDS for k in kinds) else "none"
 
 
 def mis_weight(p_a, p_b, mode: str):

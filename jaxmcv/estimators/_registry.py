@@ -147,5 +147,6 @@ option("light_sampler", choices=("uniform", "power", "tree"), default="power",
        help="how a light is chosen (default power)")
 option("sampler", choices=("independent", "stratified"), default="independent",
        help="primary samples: independent or stratified (default independent)")
-option("mis", choices=("none", "balance", "power"), default="none",
-       help="combine light sampling with BSDF sampling (one BSDF ray per sample; default none)")
+option("mis", choices=("auto", "none", "balance", "power"), default="auto",
+       help="combine light sampling with BSDF sampling (one BSDF ray per sample); default auto: power on a scene "
+            "with glossy materials (conductor, coated diffuse), none where every material is diffuse")

@@ -97,7 +97,7 @@ class RMC(Estimator):
 
     def __init__(self, order: int = 1, basis_dims: str = "salaun", solver: str = "ls", lr=0.01, passes: int = 1,
                  batch_size: int = 1, alpha=1.0, ridge: float = DEFAULT_RIDGE, light_sampler: str = "power",
-                 sampler: str = "independent", mis: str = "none", cross_fit: bool = True, fit_test: float | None = None):
+                 sampler: str = "independent", mis: str = "auto", cross_fit: bool = True, fit_test: float | None = None):
         if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 6:
             raise ValueError(f"order={order!r}; expected an integer 0..6")
         if basis_dims not in BASIS_DIMS:
