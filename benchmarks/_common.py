@@ -153,7 +153,7 @@ def reference_estimator(spec):
     with BSDF sampling (power heuristic) on the scenes of MIS_REFERENCE."""
     if scene_label(spec) in MIS_REFERENCE:
         return jaxmcv.MC(light_sampler="tree", mis="power"), "MC tree, independent, MIS power"
-    return jaxmcv.MC(light_sampler="tree"), "MC tree, independent"
+    return jaxmcv.MC(light_sampler="tree", mis="none"), "MC tree, independent"   # light sampling only, as cached
 
 
 @dataclasses.dataclass

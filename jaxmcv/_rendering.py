@@ -208,7 +208,7 @@ def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, "
 def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = True, devices: int = 1) -> Estimate:
     # Traced parameters are checked when the program runs; concrete ones were checked on the host
     # (`Estimator.needs_guard`), and the program then holds no host callback.
-    estimator = estimator.guarded() if guard else estimator
+    estimator = (estimator.guarded() if guard else estimator).refusing_gradients()
     num = scene.resolution[0] * scene.resolution[1]
     seed = stream_seed(key)
     index = jnp.arange(spp, dtype=jnp.int32)

@@ -94,16 +94,20 @@ def _gb(b: float) -> str:
     return f"{b / 1e9:.3g} GB"
 
 
-def _init_image(scene, estimator, tile: int, guard: bool = True, devices: int = 1):
+def _init_image(scene, estimator, tile: int, guard: bool = True, devices: int = 1, refuse: bool = True):
+    """Every pixel's initial state. refuse: `Estimator.refusing_gradients` (render programs; `jaxmcv.tune`
+    differentiates the cluster weights here and passes False)."""
     estimator = estimator.guarded() if guard else estimator
+    estimator = estimator.refusing_gradients() if refuse else estimator
     num = scene.resolution[0] * scene.resolution[1]
     return map_tiles(lambda pix: estimator.init(scene, pix),
                      tile_pixels(num, tile, devices, estimator.pixel_layout(scene.resolution)), devices)
 
 
 def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int, guard: bool = True,
-                devices: int = 1):
+                devices: int = 1, refuse: bool = True):
     estimator = estimator.guarded() if guard else estimator
+    estimator = estimator.refusing_gradients() if refuse else estimator
     num = scene.resolution[0] * scene.resolution[1]
     index = start + jnp.arange(spp, dtype=jnp.int32)
     valid = index < total
@@ -117,7 +121,7 @@ def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int
 
 
 def _finalize_image(scene, estimator, state, tile: int, guard: bool = True, devices: int = 1):
-    estimator = estimator.guarded() if guard else estimator
+    estimator = (estimator.guarded() if guard else estimator).refusing_gradients()
     num = scene.resolution[0] * scene.resolution[1]
     order = estimator.pixel_layout(scene.resolution)
     rgb, var, stats = map_tiles(lambda x: estimator.finalize(scene, x[1], x[0]),

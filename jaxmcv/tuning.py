@@ -134,8 +134,8 @@ def _pixel_pilot(mcv: MCV, st) -> tuple:
 @_xla.jit(static_argnames=("spp", "tile"))
 def _pilot(scene, mcv: MCV, seed, spp: int, tile: int) -> Pilot:
     num = scene.resolution[0] * scene.resolution[1]
-    state = _init_image(scene, mcv, tile)
-    state = _pass_image(scene, mcv, state, seed, jnp.int32(0), jnp.int32(spp), spp, tile)
+    state = _init_image(scene, mcv, tile, refuse=False)
+    state = _pass_image(scene, mcv, state, seed, jnp.int32(0), jnp.int32(spp), spp, tile, refuse=False)
     flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), state)
     out = jax.vmap(lambda st: _pixel_pilot(mcv, st))(flat)
     real = jnp.arange(out[0].shape[0]) < num
@@ -218,7 +218,7 @@ class VarianceObjective:
 
     def weights(self, m: MCV, scene=None):
         """V (P, C) of every pixel's clusters under m's weights (differentiable in them)."""
-        V = _init_image(self.scene if scene is None else scene, m, self.tile)["V_eff"]
+        V = _init_image(self.scene if scene is None else scene, m, self.tile, refuse=False)["V_eff"]
         return V.reshape((-1,) + V.shape[2:])
 
     def evaluate(self, values: dict, pilots, scene):

@@ -110,16 +110,22 @@ def test_no_cache_where_pixels_merge(scene, mcv):
 
 
 def test_gradients_match_without_the_cache(scene, mcv):
-    """d/d(floor, importance_power) of a rendered loss: the weights are computed by the render
-    from the rep points either way, so the cache leaves the gradient unchanged."""
+    """d/d(floor, importance_power) of the cluster weights as `jaxmcv.tune` differentiates them
+    (`progressive._init_image` unrefused; a render refuses these gradients): the weights are
+    computed from the rep points either way, so the cache leaves the gradient unchanged."""
+    from jaxmcv.progressive import _init_image
+
+    W, H = scene.resolution
+
     def loss(x, est):
         e = eqx.tree_at(lambda m: (m.floor, m.importance_power), est, (x[0], x[1]))
-        return jnp.sum(jaxmcv.render(scene, e, spp=SPP, key=KEY).rgb)
+        V = _init_image(scene, e, W * H, refuse=False)["V_eff"]
+        return jnp.sum(V * jnp.arange(V.size, dtype=V.dtype).reshape(V.shape))   # a weighting: Σ V = 1 per pixel
 
     x = jnp.asarray([0.05, 1.0], jnp.float32)
     g = jax.jit(jax.grad(loss))(x, mcv)
     g0 = jax.jit(jax.grad(loss))(x, uncached(mcv))
-    assert np.all(np.isfinite(np.asarray(g)))
+    assert np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(g) != 0)
     np.testing.assert_array_equal(np.asarray(g), np.asarray(g0))
 
 

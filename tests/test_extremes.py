@@ -22,20 +22,20 @@ tests/test_regression.py).
    counts, a cluster's Horvitz–Thompson / CV form, the cut and the merge), so a render's gradient
    with respect to them is not the gradient of the expected loss and no finite difference of a
    render checks it: `jaxmcv.tune` optimises a model of the variance as a function of the cluster
-   weights instead, and tests/test_tune.py checks that model. ``threshold`` has no gradient (it
-   only moves the cut). For these three only finiteness is checked (here and in
-   tests/test_gradients.py).
+   weights instead, and tests/test_tune.py checks that model. ``threshold`` only moves the cut.
+   A render refuses the gradient in these three (tests/test_gradients.py).
 
 2. Sweeps: no NaN or Inf in any image, variance or jitted gradient (reverse mode, of mean(rgb) +
-   mean(variance), with respect to every traced parameter and the lights' radiance L) for
+   mean(variance), with respect to every differentiable traced parameter and the lights' radiance
+   L) for
    - orders 0 and 3 × {float32, float64} for MCV SGD, MCV LS and RMC SGD, in MCV's per-light regime
      (cornell-box, 2 lights, 2×2, 16 spp, ``min_samples_factor=0.25``): about 8 samples per
      cluster, so the fits at orders 2 and 3 (K = 10, 20 coefficients) are under-determined, the
      ridge's case. d/dL runs back through the fits (the LS solve, the SGD scan), which no traced
      parameter of LS does. The regime and the emission CV (off here, saving a fifth of each
-     compilation) do not depend on the order: the light-tree regime's floor and importance_power
-     gradients are checked finite at order 1 in float64 by the finite-difference run, and in
-     float32 by the 10^5-light and 1-spp tests here and by tests/test_gradients.py;
+     compilation) do not depend on the order. floor, importance_power and threshold are traced
+     but not differentiated (render refuses their gradients, `Estimator.no_gradient`), so one
+     program still covers their extremes;
    - 1 light (lit-plane:lights=1) and 10^5 lights (lit-plane:lights=100000, the most a built-in
      takes; about 4 s to build) at 2×2: MC with each light sampler (at 10^5 lights not uniform
      selection, which has no table to break), RMC and MCV;
@@ -85,8 +85,14 @@ def _params(est) -> tuple[str, ...]:
     return tuple(k for k in TRACED if isinstance(getattr(est, k, None), jax.Array))
 
 
+def _differentiable(est) -> tuple[str, ...]:
+    """The traced parameters a render differentiates: not floor, importance_power or threshold, whose
+    gradients render refuses (`Estimator.no_gradient`; tests/test_gradients.py)."""
+    return tuple(k for k in _params(est) if k not in est.no_gradient)
+
+
 def _with(est, p: dict):
-    names = _params(est)
+    names = tuple(k for k in _params(est) if k in p)   # the others keep est's values
     if not names:
         return est
     return eqx.tree_at(lambda e: tuple(getattr(e, k) for k in names), est, tuple(p[k] for k in names))
@@ -98,7 +104,10 @@ def compiled(scene, est, spp, key=KEY, variance_in_loss=True):
     lights' radiance L (the scene is an argument of the program, not a constant of it), and p0
     their values. Other parameter values reuse the compiled program."""
 
-    def loss(p, s):
+    diff = set(_differentiable(est)) | {"L"}
+
+    def loss(pd, pn, s):   # pd differentiated, pn (the refused parameters) traced only
+        p = pd | pn
         s = eqx.tree_at(lambda s: s.lights.L, s, p["L"])
         r = render(s, _with(est, p), spp=spp, key=key)
         return jnp.mean(r.rgb) + (jnp.mean(r.variance) if variance_in_loss else 0.0), r
@@ -106,7 +115,7 @@ def compiled(scene, est, spp, key=KEY, variance_in_loss=True):
     jf = jax.jit(jax.value_and_grad(loss, has_aux=True))
 
     def f(p):
-        (v, r), g = jf(p, scene)
+        (v, r), g = jf({k: x for k, x in p.items() if k in diff}, {k: x for k, x in p.items() if k not in diff}, scene)
         return float(v), r, g
 
     return f, {k: getattr(est, k) for k in _params(est)} | {"L": scene.lights.L}
@@ -162,7 +171,7 @@ def fd_case(name: str) -> dict:
         return jnp.mean((r.rgb - ref) ** 2) + jnp.mean(r.variance), (counts, jnp.isfinite(r.rgb).all())
 
     f = jax.jit(jax.vmap(jax.value_and_grad(loss, has_aux=True), in_axes=(None, 0)))
-    x = {k: getattr(est, k) for k in _params(est)}
+    x = {k: getattr(est, k) for k in _differentiable(est)}
     (L, (counts, finite)), g = f(x, keys)
     out = dict(L=np.asarray(L).tolist(), finite=bool(np.all(finite)), counts=np.asarray(counts).tolist(),
                grad={k: np.asarray(v).tolist() for k, v in g.items()}, fd={}, h={}, same_counts={})
@@ -425,8 +434,8 @@ def test_pathwise_gradient_matches_central_differences_float64(config, param):
     probability 6e-5, and the truncation bias, ≈ 1e-12 relative, is far below the standard error).
     Also: the stats that count discrete decisions agree at x and x ± h in every key, every key has
     fitted clusters and a nonzero gradient (so the comparison compares something), the criterion
-    rejects 2 g and g / 2, and the other traced parameters (floor, importance_power, threshold)
-    have finite float64 gradients. Printed: the mean gradient and mean difference with their
+    rejects 2 g and g / 2, and every differentiated parameter has a finite float64 gradient (floor,
+    importance_power and threshold are refused by render: tests/test_gradients.py). Printed: the mean gradient and mean difference with their
     standard errors over the keys."""
     r = _float64()
     assert r["dtype"] == "float64"

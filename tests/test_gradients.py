@@ -68,14 +68,14 @@ def test_jitted_gradients_are_finite_for_every_traced_parameter(scene, name):
     tree-regime configurations have padded cluster slots (V = 0, π = 0): the Horvitz–Thompson
     variance term divides by π², the case that once gave NaN gradients under jit."""
     mcv = CONFIGS[name].prepare(scene)
-    names = ("lr", "alpha", "floor", "importance_power")
+    names = ("lr", "alpha")   # the differentiable ones; floor and importance_power are refused (below)
 
     def loss(values):
         m = eqx.tree_at(lambda e: tuple(getattr(e, k) for k in names), mcv, tuple(values[k] for k in names))
         est = jaxmcv.render(scene, m, spp=8, key=KEY)
         return jnp.mean(est.rgb) + jnp.mean(est.variance), est.stats.get("num_clusters")
 
-    x = {"lr": 0.01, "alpha": 1.0, "floor": 0.02, "importance_power": 1.0}
+    x = {"lr": 0.01, "alpha": 1.0}
     # One program: the cluster counts come from the differentiated render itself (no separate render).
     grads, counts = jax.jit(jax.grad(loss, has_aux=True))({k: jnp.float32(v) for k, v in x.items()})
     if not mcv.per_light(scene):
@@ -83,6 +83,32 @@ def test_jitted_gradients_are_finite_for_every_traced_parameter(scene, name):
         assert np.asarray(counts).min() < C, "no pixel has padded cluster slots: the test would not test them"
     for k, g in grads.items():
         assert np.isfinite(float(g)), (name, k, g)
+
+
+@pytest.mark.parametrize("name, value", [("floor", 0.02), ("importance_power", 1.0), ("threshold", 0.02)])
+def test_gradients_through_discrete_choices_are_refused(scene, name, value):
+    """floor, importance_power and threshold act through discrete choices (issue 33: the render's
+    gradient in floor and importance_power had the wrong sign against finite differences): jax.grad
+    through render raises at trace time, naming the parameter and what to use; a gradient in lr
+    with them traced but not differentiated, and a vmap over them, still run."""
+    mcv = MCV().prepare(scene)
+
+    def loss(v, which=name):
+        m = eqx.tree_at(lambda e: getattr(e, which), mcv, v)
+        return jnp.mean(jaxmcv.render(scene, m, spp=4, key=KEY).rgb)
+
+    what = "jaxmcv.tune" if name != "threshold" else "jaxmcv.sweep"
+    with pytest.raises(RenderError, match=rf"MCV: no gradient in {name}: .*{what}"):
+        jax.grad(loss)(jnp.float32(value))
+    with pytest.raises(RenderError, match=rf"no gradient in {name}"):
+        jax.jvp(loss, (jnp.float32(value),), (jnp.float32(1.0),))
+
+    def two(lr, v):   # the parameter traced by jit beside lr, only lr differentiated
+        m = eqx.tree_at(lambda e: (e.lr, getattr(e, name)), mcv, (lr, v))
+        return jnp.mean(jaxmcv.render(scene, m, spp=4, key=KEY).rgb)
+
+    assert np.isfinite(float(jax.jit(jax.grad(two))(jnp.float32(0.01), jnp.float32(value))))
+    assert np.isfinite(np.asarray(jax.vmap(loss)(jnp.asarray([value, 2 * value], jnp.float32)))).all()
 
 
 @pytest.mark.slow

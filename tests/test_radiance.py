@@ -68,7 +68,8 @@ ESTIMATORS = {
     # (MCV with LS, random allocation and cross-fit was linear too, measured; left out for CI's time.)
     "MCV SGD": jaxmcv.MCV(max_clusters=16),
 }
-TRACED = {"RMC SGD": ("lr", "alpha"), "MCV SGD": ("lr", "alpha", "floor", "importance_power")}
+# the parameters a render differentiates (floor, importance_power and threshold are refused: test_gradients.py)
+TRACED = {"RMC SGD": ("lr", "alpha"), "MCV SGD": ("lr", "alpha")}
 
 
 @functools.partial(jax.jit, static_argnames="names")

@@ -18,6 +18,7 @@ arguments, traced under `jit` (`render` runs all three in one program; `render_p
 from __future__ import annotations
 
 import abc
+import functools
 import inspect
 
 import equinox as eqx
@@ -47,6 +48,17 @@ class Batch(eqx.Module):
     t: Float[Array, "P S"]
     index: Int[Array, " S"]
     valid: Bool[Array, " S"]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _refuse_gradient(x, message: str):
+    """x, whose derivative is refused: differentiating through it raises RenderError(message)."""
+    return x
+
+
+@_refuse_gradient.defjvp
+def _refuse_gradient_jvp(message, primals, tangents):
+    raise RenderError(message)
 
 
 class Estimator(eqx.Module):
@@ -99,6 +111,25 @@ class Estimator(eqx.Module):
                 est = eqx.tree_at(lambda e, n=name: getattr(e, n), est, v)
             elif not bool(np.all(ok(np.asarray(v)))):
                 raise RenderError(f"{msg}, got {np.asarray(v)!r}")
+        return est
+
+    @property
+    def no_gradient(self) -> dict:
+        """{traced parameter: why a render's gradient in it is not the gradient of the expected
+        loss}: the parameters `refusing_gradients` refuses to differentiate (default none)."""
+        return {}
+
+    def refusing_gradients(self) -> "Estimator":
+        """This estimator with each `no_gradient` parameter passed through an identity whose JVP
+        raises a RenderError naming it (at trace time, only when jax.grad or jax.jvp actually
+        differentiates with respect to it; values, vmap and the other parameters' gradients are
+        unchanged). Render programs apply it; `jaxmcv.tune` reads the same weights unrefused."""
+        est = self
+        for name, why in self.no_gradient.items():
+            v = getattr(est, name)
+            if isinstance(v, jax.Array):
+                est = eqx.tree_at(lambda e, n=name: getattr(e, n), est,
+                                  _refuse_gradient(v, f"{type(self).__name__}: no gradient in {name}: {why}"))
         return est
 
     def needs_guard(self) -> bool:

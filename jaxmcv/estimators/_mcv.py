@@ -128,16 +128,16 @@ Cluster cache. The clusters do not depend on the render's key, so `prepare` keep
 they are current (the same threshold, rep-point hits and light tree; else it cuts again, a
 `lax.cond`): the same nodes, so the same image, without 16 light cuts per pixel per render. The
 rep points are still traced (for the check, the weights and the emission CV) and the weights
-computed, so ``importance_power`` and ``floor`` act and differentiate as before.
+computed, so ``importance_power`` and ``floor`` act as before.
 
-Differentiable: ``lr`` (SGD), ``alpha``, ``floor`` and ``importance_power`` (w ↦ w^γ in Eq. 25)
-are traced leaves. Gradients flow through the fits and through V's HT / P(n ≥ 1) factors and the
-variance estimate, not through the discrete allocation, cut or merge decisions (``threshold`` is
-traced too so that sweeping it does not recompile, but it has no gradient). With stratified
-allocation the estimate itself depends on V only through its Horvitz–Thompson clusters. Because
-the allocation carries no pathwise derivative, these gradients of a render are biased for tuning γ
-and the floor: `jaxmcv.tune` minimises a model of the variance as a function of V instead
-(`jaxmcv.tuning`). Each traced parameter is checked against its domain (`domains`) on the host and,
+Differentiable: ``lr`` (SGD) and ``alpha`` are traced leaves whose render gradients flow through
+the fits and the variance estimate. ``floor``, ``importance_power`` (w ↦ w^γ in Eq. 25) and
+``threshold`` are traced too (a sweep over them does not recompile), but they act through the
+discrete allocation, the HT / CV form of each cluster, the cut and the merge, which carry no
+pathwise derivative: a render's gradient in them is not the gradient of the expected loss
+(measured with the wrong sign, issue 33), so render programs refuse it (`no_gradient`,
+`Estimator.refusing_gradients`: a RenderError at trace time). `jaxmcv.tune` minimises a model of
+the variance as a function of V instead (`jaxmcv.tuning`, which reads V unrefused). Each traced parameter is checked against its domain (`domains`) on the host and,
 traced, by `eqx.error_if` when the program runs, also after `eqx.tree_at`.
 """
 
@@ -406,6 +406,19 @@ class MCV(Estimator):
         if est.max_clusters == cap:   # no pixel merges: the render can take its clusters from the pre-pass
             object.__setattr__(est, "cache", cache)
         return est
+
+    @property
+    def no_gradient(self) -> dict:
+        """floor, importance_power and threshold act on a render through discrete choices (issue 33):
+        its gradient in them is not the gradient of the expected loss, so render programs refuse it."""
+        weights = ("it acts on a render through discrete choices (each cluster's sample count under the allocation, "
+                   "its CV or Horvitz-Thompson form, the cut and the merge), so the render's gradient in it is not "
+                   "the gradient of the expected loss (it can have the wrong sign); tune the cluster weights with "
+                   "jaxmcv.tune (a model of the variance, differentiable in floor and importance_power) or compare "
+                   "values with jaxmcv.sweep; lr and alpha are differentiable through render")
+        return {"floor": weights, "importance_power": weights,
+                "threshold": "it only moves the light cut (a discrete choice), so the render's gradient in it "
+                             "would be 0, not the gradient of the expected loss; compare values with jaxmcv.sweep"}
 
     def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
         """Before a render: a warning when no cluster can be fitted at `spp` (a half's fit needs
