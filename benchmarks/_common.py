@@ -145,7 +145,9 @@ def source_hash() -> str:
 # Measured at 24x24, 2048 spp, two seeds: staircase2's light-only reference had a half-split
 # relMSE 3.5x its variance-based floor (2.1e-2 vs 6.0e-3; image means 0.250 and 0.276), the MIS
 # one 5.9e-4 vs 6.2e-4 (0.2592 and 0.2595); veach-mis: floor 6.4e-3 light-only, 8.0e-4 with MIS.
-MIS_REFERENCE = ("staircase2", "veach-mis")
+# coffee (glossy cups and table): its light-only 8192-spp reference at 48x48 had halves differing by
+# relMSE 0.486 against 0.022 predicted (a firefly in the reference), RESULTS.md "...: coffee".
+MIS_REFERENCE = ("staircase2", "veach-mis", "coffee")
 
 
 def reference_estimator(spec):

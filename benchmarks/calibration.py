@@ -31,8 +31,11 @@ SECTION = "## Calibration of the variance estimates (benchmarks/calibration.py)"
 SCENES = ("cornell-box:lights=32", "cornell-box:lights=4")
 ESTIMATORS = {
     "MC tree": (jaxmcv.MC(light_sampler="tree"), {}),
+    # RMC's default: cross-fitted, with its fit test (issue 30); then the paper's same-sample fit
     "RMC LS order 1": (jaxmcv.RMC(solver="ls"), {}),
     "RMC LS order 3": (jaxmcv.RMC(solver="ls", order=3), {}),
+    "RMC LS order 1 same-sample": (jaxmcv.RMC(solver="ls", cross_fit=False), {}),
+    "RMC LS order 3 same-sample": (jaxmcv.RMC(solver="ls", order=3, cross_fit=False), {}),
     "MCV": (jaxmcv.MCV(solver="ls"), {"solver": ["ls", "sgd"], "cross_fit": [False, True]}),
 }
 

@@ -372,6 +372,9 @@ def _write_outputs(args, scene, estimator, report):
               f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters); fitted "
               f"{fitted.sum() / max(np.minimum(n, estimator.num_slots(scene)).sum(), 1):.1%} of them "
               "(stats.fitted_clusters; the others use their plain mean)")
+    if "cv_used" in report.stats:   # RMC's fit test (estimators._rmc module doc)
+        print(f"{exr}: the fit test kept the CV of {np.mean(np.asarray(report.stats['cv_used'])) / 2:.1%} of the "
+              "pixels' cross-fit halves (stats.cv_used; the others use their plain mean)")
     if "pooled" in report.stats:
         print(f"{exr}: {np.mean(np.asarray(report.stats['pooled'])):.1%} of the pixels fit their CVs on their "
               f"{estimator.block}x{estimator.block} block's samples (stats.pooled; the others, at an edge, on their own)")

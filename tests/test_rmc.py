@@ -185,3 +185,14 @@ def test_cross_fit_with_its_fit_test_is_unbiased(exhaustive, kwargs):
         used = np.stack([np.asarray(r.stats["cv_used"]) for r in out])
         assert 0.1 < used.mean() / 2 < 0.9, used.mean() / 2
     check_unbiased(np.stack([np.asarray(r.rgb, np.float64) for r in out]), ref, f"RMC cross-fit {kwargs}")
+
+
+def test_cli_says_how_many_fits_the_test_kept(tmp_path, capsys):
+    from jaxmcv import cli
+
+    out = tmp_path / "rmc.exr"
+    code = cli.main(["render", "cornell-box:lights=24,seed=2", "--resolution", "6x6", "--spp", "64",
+                     "--estimator", "rmc", "--out", str(out), "--quiet"])
+    stdout = capsys.readouterr().out
+    assert code == 0 and out.exists()
+    assert "the fit test kept the CV of" in stdout and "stats.cv_used" in stdout
