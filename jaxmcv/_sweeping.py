@@ -47,8 +47,8 @@ w = 1 / (r² + ε) (ε = `metrics.EPSILON`; the relMSE's), means over pixels and
 - ``fitted``: for MCV the share of the pixels' clusters whose CV was fitted, Σ fitted_clusters /
   Σ num_clusters over pixels and keys; for RMC with its fit test the share of the pixels'
   cross-fit halves that used their CV, Σ cv_used / (2 × pixels × keys); NaN for estimators
-  without those stats (MC; RMC without the test uses every fit); ``diverged``: MCV Σ diverged / Σ fitted_clusters, RMC the share of pixels whose SGD fit
-  diverged (0 with LS), NaN for MC;
+  without those stats (MC; RMC without the test uses every fit); ``diverged``: MCV Σ diverged /
+  Σ fitted_clusters, RMC the share of pixels whose SGD fit diverged (0 with LS), NaN for MC;
 - ``ms_per_spp``: the wall time of the combination's compiled program (after compiling) over
   grid points × keys × spp, in ms: the cost of one render's spp inside the batch, shared by the
   rows of one static combination (one program); key-independent work (MCV's clusters) may be

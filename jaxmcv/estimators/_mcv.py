@@ -130,15 +130,16 @@ they are current (the same threshold, rep-point hits and light tree; else it cut
 rep points are still traced (for the check, the weights and the emission CV) and the weights
 computed, so ``importance_power`` and ``floor`` act as before.
 
-Differentiable: ``lr`` (SGD) and ``alpha`` are traced leaves whose render gradients flow through
-the fits and the variance estimate. ``floor``, ``importance_power`` (w ↦ w^γ in Eq. 25) and
+Differentiable: ``lr`` (SGD) and ``alpha`` are traced leaves whose render gradients flow through the
+fits and the variance estimate. ``floor``, ``importance_power`` (w ↦ w^γ in Eq. 25) and
 ``threshold`` are traced too (a sweep over them does not recompile), but they act through the
 discrete allocation, the HT / CV form of each cluster, the cut and the merge, which carry no
-pathwise derivative: a render's gradient in them is not the gradient of the expected loss
-(measured with the wrong sign, issue 33), so render programs refuse it (`no_gradient`,
-`Estimator.refusing_gradients`: a RenderError at trace time). `jaxmcv.tune` minimises a model of
-the variance as a function of V instead (`jaxmcv.tuning`, which reads V unrefused). Each traced parameter is checked against its domain (`domains`) on the host and,
-traced, by `eqx.error_if` when the program runs, also after `eqx.tree_at`.
+pathwise derivative: a render's gradient in them is not the gradient of the expected loss (measured
+with the wrong sign, issue 33), so render programs refuse it (`no_gradient`,
+`Estimator.refusing_gradients`: a RenderError at trace time). `jaxmcv.tune` minimises a model of the
+variance as a function of V instead (`jaxmcv.tuning`, which reads V unrefused). Each traced
+parameter is checked against its domain (`domains`) on the host and, traced, by `eqx.error_if` when
+the program runs, also after `eqx.tree_at`.
 """
 
 from __future__ import annotations

@@ -4,10 +4,11 @@ needs (``mis="auto"``, every estimator's default).
 
 "auto" is "power" on a scene with a glossy material (a conductor or a coated diffuse; any scene
 whose material kinds are not known statically) and "none" where every material is diffuse (or
-dielectric, which takes no direct light): light sampling alone gives a glossy lobe's rare
-in-lobe sample a huge weight, and BSDF sampling is what bounds it (issue 30; benchmarks/RESULTS.md,
-"Issue 30: reading of the later 2026-12-25 runs"), while on a diffuse scene the BSDF ray only costs. The choice reads the static kinds of `scene.materials`, so it is made when
-a program is traced, never per sample."""
+dielectric, which takes no direct light): light sampling alone gives a glossy lobe's rare in-lobe
+sample a huge weight, and BSDF sampling is what bounds it (issue 30; benchmarks/RESULTS.md, "Issue
+30: reading of the later 2026-12-25 runs"), while on a diffuse scene the BSDF ray only costs. The
+choice reads the static kinds of `scene.materials`, so it is made when a program is traced, never
+per sample."""
 
 from __future__ import annotations
 

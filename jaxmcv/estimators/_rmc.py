@@ -20,7 +20,8 @@ about (H / n_h) A⁻¹ φ'(u*) (A = XᵀX / n_h ≈ I), which adds about (H / n_
 other half's estimate, as large as the spike's own H / n at a corner of the cube. So a half's fit
 is used only where it explains more of its own samples' variance than one sample can:
 
-    n_h R²_h > T L,     R²_h = 1 − Σ_h (r − r̄)² / Σ_h (Y − Ȳ)²,     L = max_u ‖φ'(u)‖² = Σ_{α≠0} Π_d (2α_d + 1),
+    n_h R²_h > T L,    R²_h = 1 − Σ_h (r − r̄)² / Σ_h (Y − Ȳ)²,
+    L = max_u ‖φ'(u)‖² = Σ_{α≠0} Π_d (2α_d + 1),
 
 since a lone spike moves its leverage, φ'(u*)ᵀ(XᵀX)⁻¹φ'(u*) ≈ ‖φ'(u*)‖² / n_h ≤ L / n_h, of the
 half's sum of squares onto the fit (L = 6 for order 1 over 2 dims, 69 for order 3). T = 2
@@ -128,10 +129,10 @@ class RMC(Estimator):
         self.lr = jnp.asarray(lr, fd)
         self.light_sampler, self.sampler, self.mis = light_sampler, sampler, mis
 
-
     def constructor_args(self) -> dict:
         args = super().constructor_args()
         return {**args, "alpha": "optimal"} if self.alpha_mode == "optimal" else args
+
     @property
     def basis(self) -> Basis:
         return Basis(len(BASIS_DIMS[self.basis_dims]), self.order)
@@ -159,18 +160,18 @@ class RMC(Estimator):
 
     def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
         """Where the fit test keeps RMC from using its CV (module doc): before a render, when it
-        cannot pass at `spp` (a half has n_h ≤ spp / 2 ≤ T L samples); after one (concrete
+        cannot pass at `spp` (each half has n_h ≤ ⌈spp / 2⌉ ≤ T L samples); after one (concrete
         `stats`), when fewer than half of the pixels' halves used their CV."""
         if self.fit_test <= 0:
             return []
         bound = self.fit_test * self.leverage_bound
         what = (f"RMC order {self.order} uses a half's CV only where n R^2 > {self.fit_test:g} x {self.leverage_bound:g} "
                 f"(fit_test x the basis's largest squared norm: the most one sample can explain)")
-        fix = (f"more spp, a lower order, or a lower fit_test use more fits (fit_test=0 uses every fit, "
-               f"cross_fit=False is the paper's same-sample form, which amplifies fireflies: benchmarks/RESULTS.md)")
+        fix = ("more spp, a lower order, or a lower fit_test use more fits (fit_test=0 uses every fit, "
+               "cross_fit=False is the paper's same-sample form, which amplifies fireflies: benchmarks/RESULTS.md)")
         if stats is None:
-            if spp // 2 <= bound:
-                return [f"{what}, but spp={spp} gives a half at most {spp // 2} samples: no CV is used, the image "
+            if (spp + 1) // 2 <= bound:
+                return [f"{what}, but spp={spp} gives a half at most {(spp + 1) // 2} samples: no CV is used, the image "
                         f"is MC with light_sampler={self.light_sampler!r}; {fix}"]
             return []
         if "cv_used" not in stats or self.fit_warnings(scene, spp):   # said before the render
