@@ -9,7 +9,9 @@ and the share of the cross-fit halves whose CV the fit test kept. A ratio above 
 worse.
 
 Forms: the paper's same-sample fit (`cross_fit=False`); cross-fitted without the test
-(`fit_test=0`); cross-fitted with the test at T = 1 and the default T = 2 (`_rmc` module doc).
+(`fit_test=0`); cross-fitted with the test at T = 1 and the default T = 2 (`_rmc` module doc);
+cross-fitted with each half's fit made without its largest sample (`robust=True`), without and with
+the test (whose bound is then T (K − 1)).
 
     python benchmarks/rmc_fit_test.py                  # the run in RESULTS.md
     python benchmarks/rmc_fit_test.py --quick          # smoke run: one built-in, 2 keys, nothing written
@@ -43,6 +45,9 @@ FORMS = {
     "cross-fit": lambda o: jaxmcv.RMC(order=o, fit_test=0.0),
     "cross-fit, T=1": lambda o: jaxmcv.RMC(order=o, fit_test=1.0),
     "cross-fit, T=2 (default)": lambda o: jaxmcv.RMC(order=o),
+    # the fits without each half's largest sample (robust=True); the test's bound is then T (K - 1)
+    "robust": lambda o: jaxmcv.RMC(order=o, fit_test=0.0, robust=True),
+    "robust, T=2": lambda o: jaxmcv.RMC(order=o, robust=True),
 }
 
 

@@ -130,12 +130,46 @@ def test_cross_fit_matches_a_hand_computed_cross_fit(scene):
     assert np.abs(got - np.asarray(Y.mean(1))).max() > 1e-4   # the CV moved the estimate
 
 
+def test_robust_fit_leaves_each_half_largest_sample_out(scene):
+    """RMC(robust=True, fit_test=0), rendered in 4 passes of 16 spp (the held sample is carried and
+    displaced across passes), against a hand computation on the same samples: per parity half, the
+    LS fit without the half's largest Y, applied to all of the other half's samples. 1e-4 relative
+    (float32, two summation orders)."""
+    from jaxmcv.estimators._regression import cv_estimate
+    from jaxmcv.progressive import render_passes
+
+    pixels = jnp.arange(36)
+    phi, Y, basis = _pixel_luminance_samples(scene, pixels, SPP, KEY)
+
+    @jax.jit
+    @jax.vmap
+    def hand(f, y):
+        even = jnp.arange(SPP) % 2 == 0
+        halves = (even, ~even)
+        total = 0.0
+        for h in (0, 1):
+            in_h = halves[h]
+            top = jnp.argmax(jnp.where(in_h, y, -jnp.inf))
+            c = fit_ls(f, y, None, 1, in_h & (jnp.arange(SPP) != top))
+            other = halves[1 - h]
+            total = total + jnp.sum(other) * cv_estimate(c, basis, f, y, 1.0, None, other)[0]
+        return total / SPP
+
+    r = render_passes(scene, RMC(order=1, fit_test=0, robust=True), key=KEY, spp=SPP, pass_spp=16, progress=False)
+    got = np.asarray(luminance(r.rgb)).reshape(-1)
+    np.testing.assert_allclose(got, np.asarray(hand(phi, Y)), rtol=1e-4, atol=1e-6)
+    plain = jaxmcv.render(scene, RMC(order=1, fit_test=0), spp=SPP, key=KEY)
+    assert np.abs(got - np.asarray(luminance(plain.rgb)).reshape(-1)).max() > 1e-5   # another fit
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(order=-1), "order"), (dict(order=1.5), "order"), (dict(basis_dims="xyz"), "basis_dims"),
     (dict(solver="adam"), "solver"), (dict(passes=0), "passes"), (dict(alpha="best"), "alpha"),
     (dict(light_sampler="magic"), "light_sampler"), (dict(cross_fit="yes"), "cross_fit"),
     (dict(fit_test=-1.0), "fit_test"), (dict(fit_test=float("nan")), "fit_test"), (dict(fit_test=True), "fit_test"),
     (dict(cross_fit=False, fit_test=2.0), "fit_test=2.0 needs cross_fit=True"),
+    (dict(robust=1), "robust"), (dict(robust=True, solver="sgd"), "robust=True needs cross_fit=True and solver='ls'"),
+    (dict(robust=True, cross_fit=False), "robust=True needs"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -170,10 +204,12 @@ def exhaustive():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kwargs", [dict(fit_test=0.5), dict(fit_test=0.0), dict(solver="sgd", lr=0.05, fit_test=0.5)])
+@pytest.mark.parametrize("kwargs", [dict(fit_test=0.5), dict(fit_test=0.0), dict(solver="sgd", lr=0.05, fit_test=0.5),
+                                    dict(robust=True, fit_test=0.5)])
 def test_cross_fit_with_its_fit_test_is_unbiased(exhaustive, kwargs):
     """The cross-fitted estimate, with the test deciding per half (T = 0.5 at 32 spp: n R² > 3, which
-    about half of the halves pass here) and without it, matches the exhaustive sum over 128 keys
+    about half of the halves pass here; robust, n R² > 1 without the half's largest sample) and
+    without it, matches the exhaustive sum over 128 keys
     (`test_mcv.check_unbiased`: 3 SE aggregate, 5 SE worst pixel-channel)."""
     from test_mcv import check_unbiased
 

@@ -29,7 +29,11 @@ half's sum of squares onto the fit (L = 6 for order 1 over 2 dims, 69 for order 
 coefficients are 0 and the other half gets its plain mean. The test reads only the fitting half,
 so the estimate stays unbiased. At n_h ≤ T L it cannot pass (order 1: spp ≤ 24; order 3: spp ≤
 276) and RMC is MC with its light sampler: `fit_warnings` says so. stats: ``cv_used`` (H, W), the
-halves (0–2) whose CV was used. ``cross_fit=False`` (with fit_test 0) is Salaün et al.'s
+halves (0–2) whose CV was used. ``robust=True`` (LS only) makes each half's fit without that
+half's largest Y, held out of the streamed statistics as it arrives (`_hold_largest`: a larger one
+displaces it back in, so nothing is subtracted), and the test's bound is then T (K − 1), n R²'s
+expectation for a fit of noise; the estimates and variances still use every sample.
+``cross_fit=False`` (with fit_test 0) is Salaün et al.'s
 same-sample fit, biased by O(1/n) and measured to amplify fireflies (benchmarks/RESULTS.md,
 "Regression MC that does not amplify a firefly").
 """
@@ -78,7 +82,8 @@ class RMC(Estimator):
     module doc); stats: ``diverged`` (H, W), 1 where that happened (always 0 for LS).
     cross_fit (default True): each half of a pixel's samples corrected by the other half's fit;
     fit_test T (default 2 with cross_fit, else 0; 0 turns it off): a half's fit is used only where
-    n_h R²_h > T L (module doc). ``RMC(cross_fit=False)`` is the paper's same-sample form.
+    n_h R²_h > T L (module doc). robust (LS only): each half's fit made without its largest sample,
+    the test's bound T (K − 1). ``RMC(cross_fit=False)`` is the paper's same-sample form.
     """
 
     lr: Float[Array, ""]
@@ -86,6 +91,7 @@ class RMC(Estimator):
     order: int = eqx.field(static=True)
     cross_fit: bool = eqx.field(static=True)
     fit_test: float = eqx.field(static=True)
+    robust: bool = eqx.field(static=True)
     basis_dims: str = eqx.field(static=True)
     solver: str = eqx.field(static=True)
     passes: int = eqx.field(static=True)
@@ -98,7 +104,8 @@ class RMC(Estimator):
 
     def __init__(self, order: int = 1, basis_dims: str = "salaun", solver: str = "ls", lr=0.01, passes: int = 1,
                  batch_size: int = 1, alpha=1.0, ridge: float = DEFAULT_RIDGE, light_sampler: str = "power",
-                 sampler: str = "independent", mis: str = "auto", cross_fit: bool = True, fit_test: float | None = None):
+                 sampler: str = "independent", mis: str = "auto", cross_fit: bool = True, fit_test: float | None = None,
+                 robust: bool = False):
         if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 6:
             raise ValueError(f"order={order!r}; expected an integer 0..6")
         if basis_dims not in BASIS_DIMS:
@@ -120,7 +127,12 @@ class RMC(Estimator):
         if fit_test > 0 and not cross_fit:
             raise ValueError(f"RMC: fit_test={fit_test!r} needs cross_fit=True: a test on the samples the CV "
                              "is applied to would bias the estimate")
-        self.cross_fit, self.fit_test = bool(cross_fit), float(fit_test)
+        if not isinstance(robust, (bool, np.bool_)):
+            raise ValueError(f"RMC: robust={robust!r}; expected True or False")
+        if robust and not (cross_fit and solver == "ls"):
+            raise ValueError("RMC: robust=True needs cross_fit=True and solver='ls' (a half's LS fit without its "
+                             "largest sample)")
+        self.cross_fit, self.fit_test, self.robust = bool(cross_fit), float(fit_test), bool(robust)
         self.order, self.basis_dims, self.solver = order, basis_dims, solver
         self.passes, self.batch_size, self.ridge = passes, batch_size, float(ridge)
         self.alpha_mode = "optimal" if isinstance(alpha, str) else "fixed"
@@ -158,15 +170,23 @@ class RMC(Estimator):
         that only one sample drives stays below about L (`fit_test`, module doc)."""
         return float(np.sum(np.prod(2 * self.basis.table + 1, axis=1)) - 1)
 
+    @property
+    def test_bound(self) -> float:
+        """The fit test's n_h R² bound: T L, or with `robust` (the largest sample left out of the fit)
+        T (K − 1), K − 1 being n R²'s expectation for a fit of noise (module doc)."""
+        return self.fit_test * ((self.basis.num_coeffs - 1) if self.robust else self.leverage_bound)
+
     def fit_warnings(self, scene, spp: int, stats: dict | None = None) -> list[str]:
         """Where the fit test keeps RMC from using its CV (module doc): before a render, when it
         cannot pass at `spp` (each half has n_h ≤ ⌈spp / 2⌉ ≤ T L samples); after one (concrete
         `stats`), when fewer than half of the pixels' halves used their CV."""
         if self.fit_test <= 0:
             return []
-        bound = self.fit_test * self.leverage_bound
-        what = (f"RMC order {self.order} uses a half's CV only where n R^2 > {self.fit_test:g} x {self.leverage_bound:g} "
-                f"(fit_test x the basis's largest squared norm: the most one sample can explain)")
+        bound = self.test_bound
+        what = (f"RMC order {self.order} uses a half's CV only where n R^2 > {bound:g} "
+                + ("(fit_test x (K - 1), its fit made without the half's largest sample)" if self.robust else
+                   f"(fit_test x {self.leverage_bound:g}, the basis's largest squared norm: the most one sample "
+                   "can explain)"))
         fix = ("more spp, a lower order, or a lower fit_test use more fits (fit_test=0 uses every fit, "
                "cross_fit=False is the paper's same-sample form, which amplifies fireflies: benchmarks/RESULTS.md)")
         if stats is None:
@@ -189,7 +209,10 @@ class RMC(Estimator):
         P, K, H = pixels.shape[0], self.basis.num_coeffs, self.num_halves()
         dtype = jnp.result_type(float)
         stats = jax.vmap(lambda _: stats_init(H, K, dtype))(jnp.arange(P))
-        return dict(stats=stats, rgb_sum=jnp.zeros((P, 3), dtype), coeffs=jnp.zeros((P, H, K), dtype))
+        state = dict(stats=stats, rgb_sum=jnp.zeros((P, 3), dtype), coeffs=jnp.zeros((P, H, K), dtype))
+        if self.robust:   # each half's largest sample so far, held out of `stats` (module doc)
+            state.update(top_y=jnp.full((P, H), -jnp.inf, dtype), top_phi=jnp.zeros((P, H, K), dtype))
+        return state
 
     def accumulate(self, scene, state, pixels, batch):
         P, S, _ = batch.u.shape
@@ -201,31 +224,52 @@ class RMC(Estimator):
         Y = luminance(values)
         valid = jnp.broadcast_to(batch.valid, (P, S))
         # a sample's half: the parity of its rank in the pixel's stream (all passes)
-        before = jnp.sum(state["stats"].n, axis=-1).astype(jnp.int32)                       # (P,)
+        held = jnp.sum(jnp.isfinite(state["top_y"]), axis=-1) if self.robust else 0
+        before = (jnp.sum(state["stats"].n, axis=-1) + held).astype(jnp.int32)               # (P,)
         rank = jnp.cumsum(valid, axis=1, dtype=jnp.int32) - 1
         half = (before[:, None] + rank) % H                                                  # (P, S)
-        stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
-            state["stats"], phi, Y, half, valid)
+        out = {}
+        if self.robust:
+            out, valid_fit, (phi_old, y_old, displaced) = _hold_largest(state["top_y"], state["top_phi"], phi, Y,
+                                                                        half, valid)
+            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
+                state["stats"], phi, Y, half, valid_fit)
+            halves = jnp.broadcast_to(jnp.arange(H), (P, H))
+            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
+                stats, phi_old, y_old, halves, displaced)
+        else:
+            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
+                state["stats"], phi, Y, half, valid)
         rgb_sum = state["rgb_sum"] + jnp.sum(jnp.where(valid[..., None], values, 0), axis=1)
         coeffs = state["coeffs"]
         if self.solver == "sgd":
             coeffs = jax.vmap(lambda f, y, h, m, c0: sgd_fit(f, y, h, H, lr=self.lr, passes=self.passes,
                                                              batch_size=self.batch_size, mask=m, coeffs0=c0))(
                 phi, Y, half, valid, coeffs)
-        return dict(stats=stats, rgb_sum=rgb_sum, coeffs=coeffs)
+        return dict(stats=stats, rgb_sum=rgb_sum, coeffs=coeffs, **out)
 
     def finalize(self, scene, state, pixels):
-        rgb, var, diverged, used = jax.vmap(self._pixel)(state["stats"], state["rgb_sum"], state["coeffs"])
+        fit_stats = state["stats"]
+        if self.robust:   # the fits without each half's largest sample; the estimates with all samples
+            H = self.num_halves()
+            halves = jnp.broadcast_to(jnp.arange(H), state["top_y"].shape)
+            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
+                fit_stats, state["top_phi"], jnp.where(jnp.isfinite(state["top_y"]), state["top_y"], 0), halves,
+                jnp.isfinite(state["top_y"]))
+        else:
+            stats = fit_stats
+        rgb, var, diverged, used = jax.vmap(self._pixel)(stats, state["rgb_sum"], state["coeffs"], fit_stats)
         extra = {"diverged": diverged.astype(jnp.int32)}
         if self.fit_test > 0:
             extra["cv_used"] = used.astype(jnp.int32)
         return rgb, var, extra
 
-    def _pixel(self, stats, rgb_sum, coeffs):
+    def _pixel(self, stats, rgb_sum, coeffs, fit_stats):
         """One pixel: (rgb (3,), variance (3,), diverged (), halves whose CV was used ()) from its
-        statistics (Eq. 4, paper §6; module doc for the cross-fit form and its test)."""
-        c = solve_ls(stats, self.ridge) if self.solver == "ls" else coeffs                   # (H, K)
-        alpha_of = lambda c: (stats_optimal_alpha(stats, c) if self.alpha_mode == "optimal"  # noqa: E731
+        statistics `stats` and those the fits are made on, `fit_stats` (the same but with `robust`;
+        Eq. 4, paper §6; module doc for the cross-fit form and its test)."""
+        c = solve_ls(fit_stats, self.ridge) if self.solver == "ls" else coeffs               # (H, K)
+        alpha_of = lambda c: (stats_optimal_alpha(fit_stats, c) if self.alpha_mode == "optimal"  # noqa: E731
                               else jnp.broadcast_to(self.alpha, c.shape[:1]))
         diverged = jnp.zeros(c.shape[:1], bool)
         if self.solver == "sgd":   # the divergence fallback (`_regression.sgd_guard`)
@@ -233,8 +277,8 @@ class RMC(Estimator):
         alpha = alpha_of(c)                                   # each on the samples its fit was made on
         used = jnp.ones(c.shape[:1], bool)
         if self.fit_test > 0:      # on the fit's own half only, so the other half's estimate stays unbiased
-            r2 = 1 - _safe_div(stats_residual_m2(stats, c, alpha), stats.M_yy)
-            used = (stats.M_yy > 0) & (stats.n * r2 > self.fit_test * self.leverage_bound)
+            r2 = 1 - _safe_div(stats_residual_m2(fit_stats, c, alpha), fit_stats.M_yy)
+            used = (fit_stats.M_yy > 0) & (fit_stats.n * r2 > self.test_bound)
             c = jnp.where(used[:, None], c, 0)            # zero coefficients: the plain mean
         n_h = stats.n
         n = jnp.sum(n_h)
@@ -251,6 +295,24 @@ class RMC(Estimator):
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
         ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), jnp.finfo(mean_rgb.dtype).tiny)
         return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, jnp.any(diverged), jnp.sum(used & (n_h > 0))
+
+
+def _hold_largest(top_y, top_phi, phi, Y, half, valid):
+    """Per pixel and half, the largest sample so far held out of the fit's statistics (`robust`):
+    the batch's largest of the half replaces the held one when larger. Returns (the new held
+    samples {top_y (P, H), top_phi (P, H, K)}, the batch's samples to add (P, S), and the displaced
+    held samples (φ (P, H, K), y (P, H), mask (P, H)) to add as well). Exact: nothing is subtracted."""
+    H = top_y.shape[1]
+    in_h = valid[:, None, :] & (half[:, None, :] == jnp.arange(H)[None, :, None])              # (P, H, S)
+    y_h = jnp.where(in_h, Y[:, None, :], -jnp.inf)
+    i = jnp.argmax(y_h, axis=-1)                                                               # (P, H)
+    cand = jnp.take_along_axis(y_h, i[..., None], axis=-1)[..., 0]
+    take = cand > top_y
+    cand_phi = jnp.take_along_axis(phi, i[..., None], axis=1)                                  # (P, H, K)
+    held = jnp.any(take[..., None] & (jnp.arange(Y.shape[1]) == i[..., None]) & in_h, axis=1)  # (P, S)
+    displaced = take & jnp.isfinite(top_y)
+    new = dict(top_y=jnp.where(take, cand, top_y), top_phi=jnp.where(take[..., None], cand_phi, top_phi))
+    return new, valid & ~held, (top_phi, jnp.where(displaced, top_y, 0), displaced)
 
 
 def _from_args(a) -> RMC:
