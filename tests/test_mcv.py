@@ -98,17 +98,21 @@ from jaxmcv.estimators._mcv import MCV
 from jaxmcv._rendering import render
 s = jaxmcv.load_scene("cornell-box:lights=12,seed=2", resolution=(3, 3))
 m = MCV(lr=0.05, min_samples_factor=1, max_cut=4, max_clusters=4, allocation="random")
-def loss(knobs):
-    lr, power, floor = knobs
+def loss(lr, power, floor):   # power and floor traced beside lr; render refuses their gradients
     e = eqx.tree_at(lambda e: (e.lr, e.importance_power, e.floor), m, (lr, power, floor))
     r = render(s, e, spp=32, key=jax.random.key(4))
     return jnp.sum(r.rgb) + 1e-3 * jnp.sum(r.variance), r.stats["merged"].sum()
 f = jax.jit(jax.value_and_grad(loss, has_aux=True))
 x = (jnp.float32(0.05), jnp.float32(1.0), jnp.float32(0.02))
-(v, merged), g = f(x)
+(v, merged), g = f(*x)
 h = 2e-3
-fd = (float(f((x[0] + h, x[1], x[2]))[0][0]) - float(f((x[0] - h, x[1], x[2]))[0][0])) / (2 * h)
-print(json.dumps(dict(dtype=str(v.dtype), merged=int(merged), grad=[float(t) for t in g], fd=fd)))
+fd = (float(f(x[0] + h, x[1], x[2])[0][0]) - float(f(x[0] - h, x[1], x[2])[0][0])) / (2 * h)
+try:
+    jax.grad(lambda p: loss(x[0], p, x[2])[0])(x[1])
+    refused = False
+except jaxmcv.RenderError as e:
+    refused = "importance_power" in str(e)
+print(json.dumps(dict(dtype=str(v.dtype), merged=int(merged), grad=[float(g)], fd=fd, refused=refused)))
 """
 _PROCS = {}
 
@@ -584,14 +588,13 @@ def test_one_light_two_spp_all_occluded():
 
 def test_render_grads_float32():
     """Light-tree regime, random allocation, a merging cap: jax.grad of a rendered loss (Σ rgb + 1e-3 Σ variance)
-    w.r.t. lr agrees with central finite differences; w.r.t. importance_power and floor (the
-    weight hooks) it is finite, and not all zero."""
+    w.r.t. lr, with importance_power and floor traced beside it, agrees with central finite
+    differences; w.r.t. importance_power the render refuses (tests/test_gradients.py)."""
     r = _result("grad")
     print(f"\nfloat32 render (cornell-box, 12 lights, max_clusters=4): {r}")
-    g_lr, g_pow, g_floor = r["grad"]
-    assert r["merged"] > 0
+    (g_lr,) = r["grad"]
+    assert r["merged"] > 0 and r["refused"]
     assert math.isfinite(g_lr) and g_lr != 0 and abs(g_lr - r["fd"]) <= 2e-2 * abs(r["fd"]) + 1e-4
-    assert math.isfinite(g_pow) and math.isfinite(g_floor) and (g_pow != 0 or g_floor != 0)
 
 
 @pytest.fixture(scope="module")
