@@ -127,7 +127,8 @@ for kill in range(20):
         os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # its "wrote ..." lines, cut by the kill, must not
                                                       # run into the server's "killed"
         cli._check_writable(out)  # as a render does first: removes a killed writer's temporaries
-        scene = types.SimpleNamespace(resolution=(8, 4), tracer="jax")
+        scene = types.SimpleNamespace(resolution=(8, 4), tracer="jax",  # all diffuse: mis="auto" is "none"
+                                      materials=types.SimpleNamespace(kinds=(0,)))
         for i in range(1_000_000):
             rgb = np.full((4, 8, 3), float(i), np.float32)
             report = types.SimpleNamespace(rgb=rgb, variance=rgb, stats={"num_clusters": rgb[..., 0]}, spp=i,
