@@ -287,7 +287,7 @@ def tune(scene, estimator: MCV, *, params=("importance_power", "floor"), objecti
       steps: optimiser steps. keys / held_out: the pilot renders' PRNG keys to tune on and to judge
         on (default: 2 keys each, independent). optimizer: an optax transformation (default
         adam(0.05)) acting on the unconstrained parameters (log γ, logit floor, α).
-      pilot_spp: samples per pixel of each pilot render (default 4 spp; module doc).
+      pilot_spp: samples per pixel of each pilot render (default 4 × spp, four times the renders' own; module doc).
       verify: renders per estimator at `spp` on fresh keys to check the model's gain (module doc;
         0: no check, else ≥ 2).
     Returns the tuned MCV and a `TuneHistory` (``measured``: the check's figures, or None).
