@@ -126,6 +126,8 @@ def test_cross_fit_matches_a_hand_computed_cross_fit(scene):
                                                            None, 1)[0]))(phi, Y)
     r = jaxmcv.render(scene, RMC(order=1, fit_test=0), spp=SPP, key=KEY)
     got = np.asarray(luminance(r.rgb)).reshape(-1)
+    # float32: streamed centred statistics against per-sample masked sums, two summation orders
+    # (about 1e-6 relative each); atol for the pixels near 0
     np.testing.assert_allclose(got, np.asarray(hand), rtol=1e-4, atol=1e-6)
     assert np.abs(got - np.asarray(Y.mean(1))).max() > 1e-4   # the CV moved the estimate
 
@@ -157,6 +159,7 @@ def test_robust_fit_leaves_each_half_largest_sample_out(scene):
 
     r = render_passes(scene, RMC(order=1, fit_test=0, robust=True), key=KEY, spp=SPP, pass_spp=16, progress=False)
     got = np.asarray(luminance(r.rgb)).reshape(-1)
+    # float32, as above, plus the passes' merges of the statistics (another summation order)
     np.testing.assert_allclose(got, np.asarray(hand(phi, Y)), rtol=1e-4, atol=1e-6)
     plain = jaxmcv.render(scene, RMC(order=1, fit_test=0), spp=SPP, key=KEY)
     assert np.abs(got - np.asarray(luminance(plain.rgb)).reshape(-1)).max() > 1e-5   # another fit

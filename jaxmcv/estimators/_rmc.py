@@ -232,14 +232,10 @@ class RMC(Estimator):
         if self.robust:
             out, valid_fit, (phi_old, y_old, displaced) = _hold_largest(state["top_y"], state["top_phi"], phi, Y,
                                                                         half, valid)
-            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
-                state["stats"], phi, Y, half, valid_fit)
-            halves = jnp.broadcast_to(jnp.arange(H), (P, H))
-            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
-                stats, phi_old, y_old, halves, displaced)
+            stats = _update_pixels(state["stats"], phi, Y, half, valid_fit)
+            stats = _update_pixels(stats, phi_old, y_old, jnp.broadcast_to(jnp.arange(H), (P, H)), displaced)
         else:
-            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
-                state["stats"], phi, Y, half, valid)
+            stats = _update_pixels(state["stats"], phi, Y, half, valid)
         rgb_sum = state["rgb_sum"] + jnp.sum(jnp.where(valid[..., None], values, 0), axis=1)
         coeffs = state["coeffs"]
         if self.solver == "sgd":
@@ -253,9 +249,8 @@ class RMC(Estimator):
         if self.robust:   # the fits without each half's largest sample; the estimates with all samples
             H = self.num_halves()
             halves = jnp.broadcast_to(jnp.arange(H), state["top_y"].shape)
-            stats = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))(
-                fit_stats, state["top_phi"], jnp.where(jnp.isfinite(state["top_y"]), state["top_y"], 0), halves,
-                jnp.isfinite(state["top_y"]))
+            held = jnp.isfinite(state["top_y"])
+            stats = _update_pixels(fit_stats, state["top_phi"], jnp.where(held, state["top_y"], 0), halves, held)
         else:
             stats = fit_stats
         rgb, var, diverged, used = jax.vmap(self._pixel)(stats, state["rgb_sum"], state["coeffs"], fit_stats)
@@ -295,6 +290,10 @@ class RMC(Estimator):
         # The colour ratio is treated as fixed: Var(rgb) ≈ Var(⟨F⟩*) (mean rgb / Y(mean rgb))².
         ratio = mean_rgb / jnp.maximum(luminance(mean_rgb), jnp.finfo(mean_rgb.dtype).tiny)
         return rgb_from_luminance(mean_rgb, est), var_Y * ratio**2, jnp.any(diverged), jnp.sum(used & (n_h > 0))
+
+
+# `stats_update` per pixel: statistics (P,), samples (P, n, ...) with their halves and mask (P, n)
+_update_pixels = jax.vmap(lambda st, f, y, h, m: stats_update(st, f, y, h, None, m))
 
 
 def _hold_largest(top_y, top_phi, phi, Y, half, valid):
