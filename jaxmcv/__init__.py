@@ -24,6 +24,7 @@ _WHERE = {
     "RenderError": "errors", "SceneError": "errors",
     "Estimator": "estimators._base", "MC": "estimators._mc", "MCV": "estimators._mcv", "RMC": "estimators._rmc",
     "TreeSplit": "estimators._split", "OptimalMIS": "estimators._omis",
+    "Replicates": "estimators._replicates",
     "Hit": "geometry", "occluded": "geometry", "trace": "geometry",
     "Estimate": "_rendering", "compile_render": "_rendering", "render": "_rendering",
     "RenderReport": "progressive", "render_passes": "progressive",

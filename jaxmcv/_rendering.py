@@ -98,6 +98,7 @@ def check_render_args(scene: Scene, spp, tile, estimator=_UNCHECKED) -> None:
     if estimator is not _UNCHECKED:
         estimator.guarded()  # concrete parameters outside their domain: a RenderError naming them
         estimator.check(scene)
+        estimator.check_budget(int(spp))
 
 
 def check_key(key) -> None:
@@ -197,10 +198,12 @@ def untile(a, num: int, resolution, order=None):
     return flat.reshape((H, W) + a.shape[2:])
 
 
-def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, " S"], valid, sampler: str) -> Batch:
-    """The samples with global indices `index` of each pixel's stream, as a `Batch`."""
-    u = jax.vmap(lambda p: pixel_samples(seed, p, index, sampler))(pixels)
-    t = jax.vmap(lambda p: allocation_uniforms(seed, p, index))(pixels)
+def draw(seed: UInt32[Array, "2"], pixels: Int[Array, " P"], index: Int[Array, " S"], valid, estimator) -> Batch:
+    """The samples with global indices `index` of each pixel's stream for `estimator` (its
+    sampler and replicates), as a `Batch`."""
+    sampler, R = estimator.sampler, estimator.replicates
+    u = jax.vmap(lambda p: pixel_samples(seed, p, index, sampler, R))(pixels)
+    t = jax.vmap(lambda p: allocation_uniforms(seed, p, index, R))(pixels)
     return Batch(u=u, t=t.astype(u.dtype), index=index, valid=valid)
 
 
@@ -216,7 +219,7 @@ def _render(scene: Scene, estimator, key, spp: int, tile: int, guard: bool = Tru
 
     def one_tile(pix):
         state = estimator.init(scene, pix)
-        state = estimator.accumulate(scene, state, pix, draw(seed, pix, index, valid, estimator.sampler))
+        state = estimator.accumulate(scene, state, pix, draw(seed, pix, index, valid, estimator))
         return estimator.finalize(scene, state, pix)
 
     order = estimator.pixel_layout(scene.resolution)

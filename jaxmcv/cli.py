@@ -345,7 +345,7 @@ def _write_outputs(args, scene, estimator, report):
     from . import io
 
     exr, png, sidecar = _outputs(args.out)
-    layers = {"variance": report.variance.mean(axis=-1)}
+    layers = {"variance": report.variance}
     layers.update({f"stats.{k}": v for k, v in report.stats.items()})
     written = [exr, png]
     try:
@@ -417,6 +417,10 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
     interrupt.check()
     estimator = _prepared(make_estimator(args), scene, args)
+    if args.replicates > 1:   # after the pre-pass and any pilot, which size the estimator itself
+        from .estimators import Replicates
+
+        estimator = Replicates(estimator, args.replicates)
     from ._rendering import resolve_devices
 
     try:
@@ -558,6 +562,10 @@ def _add_cluster_args(p):
 
 def _add_estimator_args(p):
     _estimators().add_arguments(p)
+    p.add_argument("--replicates", type=positive(int), default=1, metavar="R",
+                   help="any estimator: the mean of R renders on independently scrambled, interleaved samples, "
+                        "with the variance from their spread (unbiased for either sampler; jaxmcv.Replicates); "
+                        "spp a multiple of R (default 1: the estimator's own variance estimate)")
     p.add_argument("--seed", type=seed, default=0, help="the render's key is jax.random.key(SEED) (0 .. 2^32 - 1)")
     p.add_argument("--out", required=True, help="output PATH.exr; PATH.png and PATH.json are written beside it")
     p.add_argument("--checkpoint", metavar="PATH.npz",

@@ -833,7 +833,7 @@ def write(result: CompareResult, out_dir) -> dict:
             slug = slugs[label]
             exr, png = out / "images" / f"{slug}.exr", out / "images" / f"{slug}.png"
             err_png = out / "images" / f"{slug}.relerr.png"
-            layers = {"variance": np.asarray(rep.variance).mean(axis=-1), "relerr": errmaps[label]}
+            layers = {"variance": np.asarray(rep.variance), "relerr": errmaps[label]}
             layers.update({f"stats.{k}": v for k, v in rep.stats.items()})
             io.write_exr(files.stage(exr), rep.rgb, channels=layers, atomic=False)
             io.write_png(files.stage(png), rep.rgb, atomic=False)

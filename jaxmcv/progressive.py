@@ -114,7 +114,7 @@ def _pass_image(scene, estimator, state, seed, start, total, spp: int, tile: int
 
     def one_tile(x):
         pix, st = x
-        return estimator.accumulate(scene, st, pix, draw(seed, pix, index, valid, estimator.sampler))
+        return estimator.accumulate(scene, st, pix, draw(seed, pix, index, valid, estimator))
 
     return map_tiles(one_tile, (tile_pixels(num, tile, devices, estimator.pixel_layout(scene.resolution)), state),
                      devices)

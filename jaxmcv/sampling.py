@@ -39,6 +39,12 @@ randomisation (the seeds), so the estimators stay unbiased.
 
 `allocation_uniforms`: the same 1-D construction with its own seed, for MCV's stratified cluster
 allocation; independent of every dimension of both samplers.
+
+Replicates (``replicates=R``, `jaxmcv.Replicates`): sample i belongs to replicate r = i mod R and
+is sample j = i div R of that replicate's own stream, whose per-pixel key is mixed with r; for the
+stratified sampler the R streams are then independently scrambled sequences (R independent
+randomised QMC estimates, whose spread gives an unbiased variance), for the independent sampler
+nothing changes. R = 1 is the stream above, bit for bit.
 """
 
 from __future__ import annotations
@@ -60,7 +66,7 @@ SAMPLERS = ("independent", "stratified")
 _PAIRS = (JITTER, LIGHT_POS, BSDF_DIR)
 _SINGLES = (LIGHT_CHOICE, BSDF_LOBE, CLUSTER)
 # Hash tags: one per-pixel key per family, then one seed per (pair or dimension, role).
-_INDEPENDENT, _STRATIFIED, _ALLOCATION = 0, 1, 2
+_INDEPENDENT, _STRATIFIED, _ALLOCATION, _REPLICATE = 0, 1, 2, 3
 _SHUFFLE, _SCRAMBLE_X, _SCRAMBLE_Y = 0, 1, 2
 
 
@@ -186,10 +192,19 @@ def stream_seed(key: Key[Array, ""]) -> UInt32[Array, "2"]:
     return jax.random.bits(key, (2,), jnp.uint32)
 
 
+def _replicate(key: UInt32[Array, ""], i: UInt32[Array, " S"], replicates: int):
+    """(key of each sample's replicate (S,) or the key itself, index in it (S,)): module doc."""
+    if replicates == 1:
+        return key, i
+    R = _u32(replicates)
+    return _mix_tag(_mix(key, i % R), _REPLICATE), i // R
+
+
 def pixel_samples(seed: UInt32[Array, "2"], pixel: Int[Array, ""], index: Int[Array, " S"],
-                  sampler: str = "independent") -> Float[Array, "S 9"]:
+                  sampler: str = "independent", replicates: int = 1) -> Float[Array, "S 9"]:
     """The primary samples with global indices `index` of one pixel, shape (S, DIM), each in
-    [0, 1), of the default float dtype (float64 under jax_enable_x64)."""
+    [0, 1), of the default float dtype (float64 under jax_enable_x64). replicates: R interleaved
+    independent streams (module doc); 1 (default) is one stream."""
     _check_sampler(sampler)
     dtype = jnp.result_type(float)
     i = jnp.asarray(index).astype(jnp.uint32)
@@ -197,7 +212,7 @@ def pixel_samples(seed: UInt32[Array, "2"], pixel: Int[Array, ""], index: Int[Ar
         h = _mix(_pixel_key(seed, pixel, _INDEPENDENT), i)
         cols = [_fmix32(h ^ _u32(_fmix32_host(d + 1))) for d in range(DIM)]
     else:
-        key = _pixel_key(seed, pixel, _STRATIFIED)
+        key, i = _replicate(_pixel_key(seed, pixel, _STRATIFIED), i, replicates)
         r = _reverse_bits(i)
         cols = [None] * DIM
         for tag, sl in enumerate(_PAIRS):
@@ -207,10 +222,11 @@ def pixel_samples(seed: UInt32[Array, "2"], pixel: Int[Array, ""], index: Int[Ar
     return _to_unit(jnp.stack(cols, axis=-1), dtype)
 
 
-def allocation_uniforms(seed: UInt32[Array, "2"], pixel: Int[Array, ""], index: Int[Array, " S"]) -> Float[Array, " S"]:
+def allocation_uniforms(seed: UInt32[Array, "2"], pixel: Int[Array, ""], index: Int[Array, " S"],
+                        replicates: int = 1) -> Float[Array, " S"]:
     """A progressive stratified 1-D stream for MCV's stratified cluster allocation: an
     Owen-scrambled van der Corput of the shuffled index, like a 1-D dimension of the stratified
-    sampler but with its own seed (independent of every dimension of both samplers)."""
-    i = jnp.asarray(index).astype(jnp.uint32)
-    key = _pixel_key(seed, pixel, _ALLOCATION)
+    sampler but with its own seed (independent of every dimension of both samplers); with
+    ``replicates`` R, one such stream per replicate (module doc)."""
+    key, i = _replicate(_pixel_key(seed, pixel, _ALLOCATION), jnp.asarray(index).astype(jnp.uint32), replicates)
     return _to_unit(_scrambled_vdc(_reverse_bits(i), key, 0), jnp.result_type(float))

@@ -140,6 +140,14 @@ class Estimator(eqx.Module):
         return any(isinstance(getattr(self, n), jax.core.Tracer) for n in self.domains)
 
     @property
+    def replicates(self) -> int:
+        """How many independent streams the samples interleave (`jaxmcv.Replicates`; default 1)."""
+        return 1
+
+    def check_budget(self, spp: int) -> None:
+        """Host-side checks of a sample budget before a render (default: none)."""
+
+    @property
     def stream_block(self) -> int:
         """Passes must hold a multiple of this many samples (e.g. an SGD's batch size)."""
         return 1
