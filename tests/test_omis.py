@@ -1,11 +1,13 @@
 """Optimal MIS (estimators._omis) against oracles: the balance heuristic sample for sample where no
 coefficient is fitted, an exhaustive sum over lights where the coefficients act, the features' known
-mean, and bad input."""
+mean, and bad input; for two light selectors ("A+B", Fig. 11) their balance heuristic written out,
+one distribution twice, the exhaustive sum, and an exact technique in a synthetic pixel."""
 
 from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,6 +19,11 @@ from jaxmcv import MC, OptimalMIS, render
 from jaxmcv.cli import main
 from jaxmcv.errors import RenderError
 from jaxmcv.sampling import pixel_samples, stream_seed
+from jaxmcv.estimators._moments import moments_update
+from jaxmcv.integrand import light_contribution, primary, raster_positions
+from jaxmcv.lights._select import select, selection_pmf
+from jaxmcv.sampling import BSDF_DIR, BSDF_LOBE, LIGHT_CHOICE, LIGHT_POS
+from test_render_mc import _assert_within_se, exhaustive_reference
 
 
 @pytest.fixture(scope="module")
@@ -88,15 +95,24 @@ def test_scenes_it_cannot_render_are_refused(box):
     from test_extra_lights import POINT, _scene
     with pytest.raises(RenderError, match="area lights only"):
         render(_scene([POINT]), OptimalMIS(), spp=2, key=jax.random.key(0))
+    with pytest.raises(RenderError, match=r"two light selections of area lights only.*MC\(mis='none'\)"):
+        render(_scene([POINT]), OptimalMIS(techniques="uniform+tree"), spp=2, key=jax.random.key(0))
 
 
 @pytest.mark.parametrize("kw, message", [
     (dict(techniques="all"), "techniques"), (dict(light_sampler="magic"), "light_sampler"),
     (dict(sampler="sobol"), "sampler"), (dict(cross_fit="yes"), "cross_fit"), (dict(min_hits=-1), "min_hits"),
     (dict(min_hits=2.5), "min_hits"),
+    (dict(techniques="tree+uniform"), r"techniques='tree\+uniform'; .*in this order: 'uniform\+tree'"),
+    (dict(techniques="tree+tree"), r"techniques='tree\+tree'; .*one technique: MC\(light_sampler='tree'"),
+    (dict(techniques="tree+bsdf"), r"techniques='tree\+bsdf'; .*techniques='light\+bsdf', light_sampler='tree'"),
+    (dict(techniques="uniform+tree+bsdf"), r"techniques=.*BSDF sampling combines with one light strategy only"),
+    (dict(techniques="uniform+tree", light_sampler="tree"), "light_sampler='tree' does not apply to techniques="),
 ])
 def test_bad_arguments_are_refused(kw, message):
-    with pytest.raises(ValueError, match=f"OptimalMIS: {message}="):
+    """A bad value names its argument (and for a technique set that names selectors or the BSDF
+    but is not one of `TECHNIQUES`, what to write instead)."""
+    with pytest.raises(ValueError, match=f"OptimalMIS: {message if '=' in message else message + '='}"):
         OptimalMIS(**kw)
 
 
@@ -109,3 +125,123 @@ def test_cli(capsys, tmp_path):
     assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "2", "--estimator", "omis",
                  "--mis", "power", "--out", str(tmp_path / "p.exr")]) == 2
     assert "--mis: does not apply to --estimator omis" in capsys.readouterr().err
+    # the selector pairs are --techniques choices; --light-sampler does not go with them
+    from jaxmcv.cli import build_parser, make_estimator
+    args = build_parser().parse_args(["render", "cornell-box", "--estimator", "omis", "--techniques", "uniform+tree",
+                                     "--spp", "2", "--out", str(tmp_path / "r.exr")])
+    assert make_estimator(args) == OptimalMIS(techniques="uniform+tree")
+    assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "2", "--estimator", "omis",
+                 "--techniques", "power+tree", "--light-sampler", "tree", "--out", str(tmp_path / "q.exr")]) == 2
+    assert "light_sampler='tree' does not apply to techniques='power+tree'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ two light selectors ("A+B", Fig. 11)
+
+
+def _pair_oracle(scene, surf, a, b, u):
+    """The balance heuristic of selectors a and b, one light sample by each (a from u[LIGHT_CHOICE],
+    u[LIGHT_POS]; b from u[BSDF_LOBE], u[BSDF_DIR]), per sample (N, 3), written from its definition
+    with the public selection and integrand functions: Le + Σ_t F̂(X_t) / (p_a(l_t) + p_b(l_t))."""
+    total = surf.Le
+    for own, uc, up in ((a, u[:, LIGHT_CHOICE], u[:, LIGHT_POS]), (b, u[:, BSDF_LOBE], u[:, BSDF_DIR])):
+        light, _ = jax.vmap(lambda p, n, c, own=own: select(scene, own, p, n, c))(surf.p, surf.ns, uc)
+        pa, pb = (jax.vmap(lambda p, n, l, s=s: selection_pmf(scene, s, p, n, l))(surf.p, surf.ns, light)
+                  for s in (a, b))
+        total = total + light_contribution(scene, surf, light, u.at[:, LIGHT_POS].set(up)).F / (pa + pb)[:, None]
+    return total
+
+
+@pytest.fixture(scope="module")
+def pair_reference(box):
+    """The exhaustive sum over the box's 8 lights at 256 spp (key 7): its mean and variance of the
+    mean (jitted as a whole: a third of the eager call's time, which compiles op by op)."""
+    return tuple(np.asarray(a) for a in eqx.filter_jit(exhaustive_reference)(box, 256, jax.random.key(7)))
+
+
+def test_selector_pair_is_unbiased_against_the_exhaustive_sum(box, pair_reference):
+    """Uniform + tree with its fitted coefficients (the default ``min_hits``; they act in most
+    halves, checked) against the exhaustive sum over the 8 lights at 256 spp, as
+    tests/test_render_mc.py judges MC: aggregate within 3 SE, every pixel-channel within 5 SE (192
+    pixel-channels: a correct estimator exceeds 5 SE somewhere with probability ≈ 1e-4). The SE
+    is the render's own variance estimate (each half's residual variance; a cross-fitted β is
+    independent of the half it corrects, so that is the usual estimate of a mean's variance) plus
+    the reference's; the render's key differs from the reference's, so the two are independent."""
+    ref, ref_var = pair_reference
+    est = render(box, OptimalMIS(techniques="uniform+tree"), spp=128, key=jax.random.key(3))
+    assert np.mean(np.asarray(est.stats["fits_used"])) / 2 > 0.5
+    diff = np.asarray(est.rgb) - ref
+    var = np.asarray(est.variance) + ref_var
+    _assert_within_se("uniform+tree", diff, var, diff.sum() / math.sqrt(var.sum()))
+
+
+@eqx.filter_jit
+def _pair_values_and_oracle(scene, pix, u):
+    """`OptimalMIS(techniques="uniform+power").sample_values` and `_pair_oracle` of the same samples,
+    in one program (the scene an argument, so a scene of the same shapes reuses it): compiled
+    apart, the two programs' fusions differ, and float32 spherical-triangle sampling turns a hit
+    point's last-ulp differences into up to 1e-3 relative on 2% of the samples."""
+    flat = u.reshape(-1, u.shape[-1])
+    surf = primary(scene, raster_positions(jnp.repeat(pix, u.shape[1]), flat, scene.resolution[0]))
+    return (OptimalMIS(techniques="uniform+power").sample_values(scene, pix, u),
+            _pair_oracle(scene, surf, "uniform", "power", flat))
+
+
+@pytest.mark.parametrize("powers", ["as built", "equal"])
+def test_selector_pair_without_coefficients_is_their_balance_heuristic(box, powers):
+    """β = 0 leaves mean(z), and z is the balance heuristic of the two selectors sample for sample
+    (`_pair_oracle`, to 1e-5 relative: float32 rounding of the differently grouped ratios), with
+    ψ bounded by ±1 (g_A ∈ [0, 2]). Uniform against power selection on the 8-light box: as built
+    its lights differ in power and ψ varies; with a uniform power table the two selectors are one
+    distribution, so g_A ≡ 1, ψ ≡ 0 exactly, nothing is fitted (the ψ ≡ 0 pixel of
+    `test_selector_pair_where_one_technique_is_exact_the_combination_is_exact`) and z is the
+    two-sample MC estimate ½ (F̂(X_A) + F̂(X_B)) / p. (The tree's pmfs: the unbiasedness test.)"""
+    scene = box
+    if powers == "equal":
+        n = box.num_lights
+        flat = jnp.full(n, 1.0 / n, box.power_table.pmf.dtype)
+        scene = eqx.tree_at(lambda s: (s.power_table.cdf, s.power_table.pmf), box,
+                            (jnp.cumsum(flat).at[-1].set(1.0), flat))
+    pix = jnp.arange(0, 64, 4)
+    u = jax.vmap(lambda p: pixel_samples(stream_seed(jax.random.key(6)), p, jnp.arange(32)))(pix)
+    (z, psi, hit), ref = jax.tree.map(np.asarray, _pair_values_and_oracle(scene, pix, u))
+    np.testing.assert_allclose(z, ref, rtol=1e-5, atol=1e-7)
+    assert psi.shape == hit.shape == (z.shape[0], 1) and np.all(np.abs(psi) <= 1 + 1e-6)
+    assert 0 < hit.mean() < 1   # some samples' light samples were all occluded or faced away
+    if powers == "equal":
+        assert np.all(psi == 0)
+    else:
+        assert np.std(psi) > 0.05
+
+
+def test_selector_pair_where_one_technique_is_exact_the_combination_is_exact(box):
+    """If selector A were exact (F̂ / p_A ≡ F), every sample's value would be z = F·(1 + ψ) (module
+    doc): a synthetic pixel with that z over ψ drawn as the pair draws it (uniform against a
+    skewed pmf over 4 lights), through the estimator's own `finalize`. The fitted β is F in every
+    channel and both halves, so the estimate is F with zero variance (float rounding: 1e-5
+    relative), as technique A alone would give; the balance heuristic (β = 0, ``min_hits`` out
+    of reach) is mean(z), off by F·mean(ψ). Where ψ ≡ 0 (one distribution twice) nothing is
+    fitted and the estimate is mean(z)."""
+    rng = np.random.default_rng(0)
+    p_a, p_b = np.full(4, 0.25), np.array([0.7, 0.2, 0.07, 0.03])
+    g_a = p_a / (0.5 * (p_a + p_b))
+    S, F = 256, np.array([0.3, 0.5, 0.2])
+    psi = 0.5 * (g_a[rng.choice(4, S, p=p_a)] + g_a[rng.choice(4, S, p=p_b)]) - 1
+    noisy = F * (1 + rng.normal(0, 0.3, (S, 3)))
+    xs = np.stack([np.concatenate([z, p[:, None], np.ones((S, 1))], axis=1)
+                   for z, p in ((F * (1 + psi[:, None]), psi), (noisy, np.zeros(S)))]).astype(np.float32)
+    masks = jnp.asarray(np.stack([np.arange(S) % 2 == 0, np.arange(S) % 2 == 1]))
+    pixels = jnp.arange(2)
+    fitted, balance = (OptimalMIS(techniques="uniform+tree", min_hits=m) for m in (16, 10**6))
+
+    def run(xs):
+        state = jax.vmap(lambda m, x: jax.vmap(moments_update, in_axes=(0, None, 0))(m, x, masks))(
+            fitted.init(box, pixels), xs)
+        return fitted.finalize(box, state, pixels), balance.finalize(box, state, pixels)
+
+    ((rgb, var, st), (rgb0, var0, st0)) = jax.tree.map(np.asarray, jax.jit(run)(jnp.asarray(xs)))
+    np.testing.assert_allclose(rgb[0], F, rtol=1e-5)
+    assert np.all(var[0] <= 1e-10 * F ** 2) and st["fits_used"][0] == 2
+    np.testing.assert_allclose(rgb0[0], xs[0, :, :3].mean(0), rtol=1e-5)
+    assert np.all(var0[0] > 1e-6 * F ** 2) and st0["fits_used"][0] == 0 and abs(psi.mean()) > 1e-3
+    np.testing.assert_allclose(rgb[1], xs[1, :, :3].mean(0), rtol=1e-5)   # ψ ≡ 0: nothing to fit
+    assert st["fits_used"][1] == 0

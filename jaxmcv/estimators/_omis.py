@@ -40,7 +40,31 @@ stream index and corrects each half with the other half's β: unbiased for the i
 estimate is each half's residual variance z − βᵀψ at the β it was corrected with; a half with fewer
 than T + 2 samples uses β = 0. stats: ``fits_used`` (H, W), how many of the pixel's two halves (0–2)
 were corrected with nonzero coefficients (the same-sample form: 2 or 0). Area lights only: a point, spot, distant or infinite light is refused
-(`check`).
+(`check`), and so is a scene with no area light.
+
+Two light-selection techniques (Fig. 11): ``techniques="A+B"``, A before B in `SELECTORS` order
+("uniform+power", "uniform+tree", "power+tree"; `SELECTOR_PAIRS`). Each primary sample takes one
+light sample by each: selector A from u[LIGHT_CHOICE] with its point from u[LIGHT_POS], selector B
+from u[BSDF_LOBE] with its point from u[BSDF_DIR]. No new dimension: these two are the BSDF
+sample's, free here because this technique set takes no BSDF sample (light sampling only, as in
+Fig. 11 (c) and ``MC(mis="none")``; both samplers stratify them as they do the first pair). Any
+two of the three selectors make a pair, rather than the one "uniform+tree" pairing: the code is
+the same, and "uniform+power" is the non-spatial analogue of the paper's Uniform + Trained. The
+tree stands in for pbrt's grid-trained selection, which jaxmcv does not have: it too is spatial,
+good where its importance follows the unoccluded contribution and blind to shadows. Both share
+the point sampler, so the point density p(y | l, x) is common to both techniques and cancels
+from every ratio: with m(l) = ½ (p_A(l | x) + p_B(l | x)), y = F̂(x, l, y) / m(l), the balance
+heuristic is mean(z), z = ½ (y(X_A) + y(X_B)), and the one feature is g_A(l) = p_A(l | x) / m(l)
+(T = 1; g_B = 2 − g_A; E[½ (g_A(X_A) + g_A(X_B))] = Σ_l (p_A + p_B) p_A / (2m) = 1), a function of
+the two light choices only. A selection that draws no light (pmf 0) is a null sample with g_A =
+1 / c_A = 2 for A's and 0 for B's, as above. β = 0 is the balance heuristic of the two selectors;
+where A is exact (F̂ / p_A ≡ F) z = F (1 + ψ) and β = F leaves F itself. Every sample draws a light
+by each selector, so every sample informs g_A's known mean and the light+bsdf fits' rare-sample
+problem is absent here; ``min_hits`` guards the other small-sample risk: a half's β is fitted only
+where at least that many of its samples had a light sample that contributed (an unoccluded F̂ >
+0), so that a pixel lit by a handful of samples keeps the balance heuristic rather than a β fitted
+to them. Two light samples and two shadow rays per primary sample; ``light_sampler`` does not
+apply (refused unless left at its default).
 """
 
 from __future__ import annotations
@@ -53,14 +77,16 @@ import numpy as np
 from ..errors import RenderError
 from ..integrand import blocked_by, bsdf_contribution, light_sample, primary, raster_positions, without
 from ..lights._select import SELECTORS, select, selection_pmf
-from ..sampling import LIGHT_CHOICE, SAMPLERS
+from ..sampling import BSDF_DIR, BSDF_LOBE, LIGHT_CHOICE, LIGHT_POS, SAMPLERS
 from ._base import Estimator
 from ._mis import bsdf_pdf_towards, light_pdf_at_hit
 from ._moments import moments_init, moments_merge, moments_update
 from ._registry import option, register, value
 from ._regression import _cho_solve, _cholesky, _safe_div
 
-TECHNIQUES = ("light+bsdf", "per-light")
+SELECTOR_PAIRS = tuple(f"{a}+{b}" for i, a in enumerate(SELECTORS) for b in SELECTORS[i + 1:])
+"""The two-selector technique sets (module doc): "uniform+power", "uniform+tree", "power+tree"."""
+TECHNIQUES = ("light+bsdf", "per-light") + SELECTOR_PAIRS
 MAX_PER_LIGHT = 16
 """The most lights ``techniques="per-light"`` takes (one feature, and one row of each pixel's
 normal equations, per light)."""
@@ -113,12 +139,15 @@ def _corrected(m, beta):
 class OptimalMIS(Estimator):
     """Light sampling and BSDF sampling combined with per-pixel optimal MIS weights (module doc).
 
-    techniques: "light+bsdf" (the light strategy against the BSDF, default) or "per-light" (one
-    technique per light; at most `MAX_PER_LIGHT` lights). light_sampler: how the light sample picks
-    its light ("uniform", "power" (default) or "tree"). sampler: "independent" or "stratified".
+    techniques: "light+bsdf" (the light strategy against the BSDF, default), "per-light" (one
+    technique per light; at most `MAX_PER_LIGHT` lights) or two light selectors "A+B" (one of
+    `SELECTOR_PAIRS`, e.g. "uniform+tree": one light sample by each, no BSDF sample; module doc).
+    light_sampler: how the light sample picks its light ("uniform", "power" (default) or "tree";
+    not with "A+B", which names its selectors). sampler: "independent" or "stratified".
     cross_fit: each half of a pixel's samples corrected by the other half's coefficients (default;
-    unbiased) or by its own (KVG19). min_hits: the BSDF samples reaching a technique's lights a half
-    needs before its coefficient is fitted (module doc).
+    unbiased) or by its own (KVG19). min_hits: the BSDF samples reaching a technique's lights
+    (with "A+B": the samples with a contributing light sample) a half needs before its coefficient
+    is fitted (module doc).
     """
 
     techniques: str = eqx.field(static=True, default="light+bsdf")
@@ -129,9 +158,13 @@ class OptimalMIS(Estimator):
 
     def __check_init__(self):
         if self.techniques not in TECHNIQUES:
-            raise ValueError(f"OptimalMIS: techniques={self.techniques!r}; expected one of {', '.join(TECHNIQUES)}")
+            raise ValueError(f"OptimalMIS: techniques={self.techniques!r}; expected one of {', '.join(TECHNIQUES)}"
+                             + _technique_hint(self.techniques))
         if self.light_sampler not in SELECTORS:
             raise ValueError(f"OptimalMIS: light_sampler={self.light_sampler!r}; expected one of {', '.join(SELECTORS)}")
+        if self.pair is not None and self.light_sampler != "power":
+            raise ValueError(f"OptimalMIS: light_sampler={self.light_sampler!r} does not apply to "
+                             f"techniques={self.techniques!r}, which names the two selectors it combines")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"OptimalMIS: sampler={self.sampler!r}; expected one of {', '.join(SAMPLERS)}")
         if not isinstance(self.cross_fit, (bool, np.bool_)):
@@ -139,25 +172,36 @@ class OptimalMIS(Estimator):
         if isinstance(self.min_hits, bool) or not isinstance(self.min_hits, (int, np.integer)) or self.min_hits < 0:
             raise ValueError(f"OptimalMIS: min_hits={self.min_hits!r}; expected an integer >= 0")
 
+    @property
+    def pair(self) -> tuple[str, str] | None:
+        """The two selectors (A, B) of a technique set "A+B"; None for "light+bsdf" and "per-light"."""
+        return tuple(self.techniques.split("+")) if self.techniques in SELECTOR_PAIRS else None
+
     def check(self, scene) -> None:
         source = scene.info.source
+        what, mis = ("two light selections", "none") if self.pair else ("light and BSDF sampling", "balance")
         if scene.extra_lights is not None:
-            raise RenderError(f"{source}: OptimalMIS combines light and BSDF sampling of area lights only; this scene "
-                              "has point, spot, distant or infinite lights (render it with MC(mis='balance'))")
+            raise RenderError(f"{source}: OptimalMIS combines {what} of area lights only; this scene has point, spot, "
+                              f"distant or infinite lights (render it with MC(mis={mis!r}))")
+        if scene.num_lights == 0:
+            raise RenderError(f"{source}: OptimalMIS combines {what} of area lights; this scene has none")
         if self.techniques == "per-light" and scene.num_lights > MAX_PER_LIGHT:
             raise RenderError(f"{source}: OptimalMIS(techniques='per-light') takes at most {MAX_PER_LIGHT} lights "
                               f"(one feature per light); this scene has {scene.num_lights}: use techniques='light+bsdf'")
 
     def num_features(self, scene) -> int:
-        return 1 if self.techniques == "light+bsdf" else scene.num_lights
+        return scene.num_lights if self.techniques == "per-light" else 1
 
     def sample_values(self, scene, pixels, u):
         """(z (P·S, 3), ψ (P·S, T), hits (P·S, T)): each primary sample's balance-heuristic value, its
-        centred features, and which technique's points its BSDF sample reached (module doc)."""
+        centred features, and which technique's points its BSDF sample reached (with "A+B": whether
+        a light sample contributed; module doc)."""
         P, S, D = u.shape
         T = self.num_features(scene)
         u = u.reshape(P * S, D)
         surf = primary(scene, raster_positions(jnp.repeat(pixels, S), u, scene.resolution[0]))
+        if self.pair is not None:
+            return self._pair_values(scene, surf, u)
         light, pmf = jax.vmap(lambda p, n, uc: select(scene, self.light_sampler, p, n, uc))(
             surf.p, surf.ns, u[:, LIGHT_CHOICE])
         ls, ray = light_sample(scene, surf, light, u)
@@ -186,6 +230,33 @@ class OptimalMIS(Estimator):
         z = surf.Le + 0.5 * (y_L + y_B)
         psi = 0.5 * (_features(T, light, g_L) + _features(T, lc, g_B)) - 1.0
         return z, jnp.where(surf.valid[:, None], psi, 0.0), _features(T, lc, hit.astype(z.dtype))
+
+    def _pair_values(self, scene, surf, u):
+        """`sample_values` of a selector pair "A+B" (module doc): (z, ψ (N, 1), hits (N, 1))."""
+        a, b = self.pair
+        # B's light sample reads the BSDF sample's dimensions, which this technique set leaves free
+        u_b = u.at[:, LIGHT_CHOICE].set(u[:, BSDF_LOBE]).at[:, LIGHT_POS].set(u[:, BSDF_DIR])
+
+        def pmfs(uc, own, other):
+            light, p_own = jax.vmap(lambda p, n, c: select(scene, own, p, n, c))(surf.p, surf.ns, uc)
+            p_other = jax.vmap(lambda p, n, l: selection_pmf(scene, other, p, n, l))(surf.p, surf.ns, light)
+            return light, p_own, p_other
+
+        l_a, pa_a, pb_a = pmfs(u[:, LIGHT_CHOICE], a, b)
+        l_b, pb_b, pa_b = pmfs(u_b[:, LIGHT_CHOICE], b, a)
+        (ls_a, ray_a), (ls_b, ray_b) = light_sample(scene, surf, l_a, u), light_sample(scene, surf, l_b, u_b)
+        blocked = blocked_by(scene, jax.tree.map(lambda x, y: jnp.concatenate([x, y]), ray_a, ray_b))
+        N = u.shape[0]
+        F_a, F_b = without(ls_a, blocked[:N]).F, without(ls_b, blocked[N:]).F
+        drawn_a, drawn_b = surf.valid & (pa_a > 0), surf.valid & (pb_b > 0)
+        m_a, m_b = 0.5 * (pa_a + pb_a), 0.5 * (pa_b + pb_b)
+        inv_a = jnp.where(drawn_a, 1.0 / jnp.where(drawn_a, m_a, 1.0), 0.0)
+        inv_b = jnp.where(drawn_b, 1.0 / jnp.where(drawn_b, m_b, 1.0), 0.0)
+        z = surf.Le + 0.5 * (F_a * inv_a[:, None] + F_b * inv_b[:, None])
+        g_a = jnp.where(drawn_a, pa_a * inv_a, 2.0) + pa_b * inv_b    # A's null sample: 1 / c_A; B's: 0
+        psi = jnp.where(surf.valid, 0.5 * g_a - 1.0, 0.0)
+        hit = jnp.any(F_a > 0, axis=-1) | jnp.any(F_b > 0, axis=-1)
+        return z, psi[:, None], hit.astype(z.dtype)[:, None]
 
     def init(self, scene, pixels):
         """State: two `Moments` per pixel (P, 2), one per half (parity of the stream index), of the
@@ -228,13 +299,29 @@ class OptimalMIS(Estimator):
         return rgb, var, {"fits_used": fits}
 
 
+def _technique_hint(t: str) -> str:
+    """A hint for a technique set that is not one of `TECHNIQUES` but names selectors or the BSDF."""
+    parts = t.split("+") if isinstance(t, str) else []
+    if len(parts) == 2 and all(x in SELECTORS for x in parts):
+        if parts[0] == parts[1]:
+            return f" (one selector twice is one technique: MC(light_sampler={parts[0]!r}, mis='none'))"
+        return f" (write the pair in this order: {'+'.join(sorted(parts, key=SELECTORS.index))!r})"
+    if "bsdf" in parts and len(parts) == 2 and any(x in SELECTORS for x in parts):
+        sel = next(x for x in parts if x in SELECTORS)
+        return f" (BSDF sampling against one selector is techniques='light+bsdf', light_sampler={sel!r})"
+    if "bsdf" in parts:
+        return " (BSDF sampling combines with one light strategy only: techniques='light+bsdf' or 'per-light')"
+    return ""
+
+
 def _from_args(a):
     return OptimalMIS(techniques=a.techniques, light_sampler=a.light_sampler, sampler=a.sampler,
                       cross_fit=bool(value(a, "cross_fit")))
 
 
 option("techniques", choices=TECHNIQUES, default="light+bsdf",
-       help="the techniques whose weights are optimised: the light strategy against the BSDF (default), or one "
-            f"technique per light (at most {MAX_PER_LIGHT} lights)")
-register("omis", help="optimal MIS of light and BSDF sampling (Kondapaneni et al. 2019)", build=_from_args,
-         defaults={"cross_fit": True}, takes=("techniques", "light_sampler", "sampler", "cross_fit"))
+       help="the techniques whose weights are optimised: the light strategy against the BSDF (default), one "
+            f"technique per light (at most {MAX_PER_LIGHT} lights), or two light selectors, one light sample by "
+            "each and no BSDF sample (uniform+power, uniform+tree, power+tree; not with --light-sampler)")
+register("omis", help="optimal MIS of light and BSDF sampling, or of two light selectors (Kondapaneni et al. 2019)",
+         build=_from_args, defaults={"cross_fit": True}, takes=("techniques", "light_sampler", "sampler", "cross_fit"))
