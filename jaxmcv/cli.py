@@ -283,8 +283,19 @@ def _writable(path, option: str) -> None:
 
 
 def _os_reason(e: Exception) -> str:
-    """What the system said, without the paths (the message names them)."""
-    return getattr(e, "strerror", None) or str(e).splitlines()[0][:200]
+    """What the system said, without the paths (the message names them): an OSError's strerror, or
+    the system's words inside a library's message (OpenEXR's RuntimeError quotes them after its own
+    temporary file's name), else the message's first line."""
+    import errno
+    import os
+
+    if getattr(e, "strerror", None):
+        return e.strerror
+    text = str(e)
+    for code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EIO):
+        if os.strerror(code) in text:
+            return os.strerror(code)
+    return text.splitlines()[0][:200]
 
 
 def _short(path, most: int = 200) -> str:
