@@ -225,7 +225,7 @@ def fig8_table(result) -> list[str]:
                       C.ratio(ratio) + (f" ± {s['efficiency_ratio_se']:.2g}" if math.isfinite(ratio)
                                         and s["label"] != result.baseline else "")])
     return C.markdown_table(["budget", "estimator", "spp (median)", "seconds spent", "relMSE (mean ± s.e.)",
-                             "median", "mean − floor", "vs MC tree at equal time"], cells, "llrrrrrr")
+                             "median", "mean − floor", f"vs {result.baseline} at equal time"], cells, "llrrrrrr")
 
 
 def _span(values) -> str:
@@ -285,7 +285,7 @@ def fig8_findings(result) -> list[str]:
         se = [by[label, b]["efficiency_ratio_se"] for b in result.budgets]
         above = sum(1 for x, e in zip(r, se) if math.isfinite(x) and x - 2 * e > 1)
         below = sum(1 for x, e in zip(r, se) if math.isfinite(x) and x + 2 * e < 1)
-        out.append(f"{label} vs MC tree at equal time: {', '.join(C.ratio(x) for x in r)} at "
+        out.append(f"{label} vs {result.baseline} at equal time: {', '.join(C.ratio(x) for x in r)} at "
                    f"{', '.join(f'{b:g}' for b in result.budgets)} s (more than 2 s.e. above 1 at {above}, below at "
                    f"{below} of {len(r)} budgets)")
     return out

@@ -39,6 +39,13 @@ ESTIMATORS = {
 }
 
 
+def lights_drawn(scene, est, spp: int) -> float:
+    """A TreeSplit's lights drawn per shading point (`stats["light_samples"]`), the mean over the
+    image of one render at min(spp, 8) spp and a fixed key."""
+    st = jaxmcv.render(scene, est, spp=min(spp, 8), key=jax.random.key(12345)).stats
+    return float(np.mean(np.asarray(st["light_samples"])))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scenes", nargs="*", help=f"scene specs (default: {', '.join(C.scene_label(s) for s in SCENES)})")
@@ -76,8 +83,7 @@ def main(argv=None):
         ests = {n: ESTIMATORS[n]().prepare(scene) for n in names}
         for n, est in ests.items():
             if isinstance(est, jaxmcv.TreeSplit):
-                st = jaxmcv.render(scene, est, spp=min(spp, 8), key=jax.random.key(12345)).stats
-                drawn.append([label, n, f"{float(np.mean(np.asarray(st['light_samples']))):.2f}", str(est.max_cut)])
+                drawn.append([label, n, f"{lights_drawn(scene, est, spp):.2f}", str(est.max_cut)])
                 print(f"  {n}: {drawn[-1][2]} lights per shading point (of {est.max_cut} evaluated)", flush=True)
         rows += C.compare(label, scene, ests, ref, spps=[spp], reps=reps, seconds=seconds, time_reps=time_reps,
                           seed=args.seed, free=free, pass_spp=min(spp, 32))
