@@ -154,8 +154,8 @@ def reference_estimator(spec):
     """(estimator, label) of the reference for `spec`: MC tree with independent samples, plus MIS
     with BSDF sampling (power heuristic) on the scenes of MIS_REFERENCE."""
     if scene_label(spec) in MIS_REFERENCE:
-        return jaxmcv.MC(light_sampler="tree", mis="power"), "MC tree, independent, MIS power"
-    return jaxmcv.MC(light_sampler="tree", mis="none"), "MC tree, independent"   # light sampling only, as cached
+        return jaxmcv.MC(light_sampler="tree", mis="power", sampler="independent"), "MC tree, independent, MIS power"
+    return jaxmcv.MC(light_sampler="tree", mis="none", sampler="independent"), "MC tree, independent"   # light sampling only, as cached
 
 
 @dataclasses.dataclass

@@ -38,8 +38,8 @@ FIGURE = C.REPO / "benchmarks" / "figures" / "blocks.png"
 
 def study(scene, ref, spp: int, keys, lrs, orders) -> tuple[list[list[str]], dict]:
     """The sweep of issue 31 for the three forms: rows of the table, and {form: {order: fitted}}."""
-    forms = {"per pixel (SGD)": jaxmcv.MCV(), "block 4 (SGD)": jaxmcv.MCV(block=4),
-             "block 4 (LS)": jaxmcv.MCV(block=4, solver="ls")}
+    forms = {"per pixel (SGD)": jaxmcv.MCV(sampler="independent"), "block 4 (SGD)": jaxmcv.MCV(block=4, sampler="independent"),
+             "block 4 (LS)": jaxmcv.MCV(block=4, solver="ls", sampler="independent")}
     rows, fitted = [], {}
     for name, est in forms.items():
         t0 = time.perf_counter()
@@ -95,7 +95,7 @@ def cluster_pass(spec: str, tracer: str, runs) -> list[list[str]]:
     out = []
     for res, b in runs:
         scene = jaxmcv.load_scene(spec, resolution=res, tracer=tracer)
-        est = jaxmcv.MCV(block=b)
+        est = jaxmcv.MCV(block=b, sampler="independent")
         t0 = time.perf_counter()
         cap = est.prepare(scene).max_clusters
         first = time.perf_counter() - t0
@@ -123,7 +123,7 @@ def explained(specs, tracer: str, res, spp: int, orders) -> list[list[str]]:
     for spec in specs:
         scene = jaxmcv.load_scene(spec, resolution=res, tracer=tracer)
         for order in orders:
-            est = jaxmcv.MCV(block=4, solver="ls", order=order).prepare(scene)
+            est = jaxmcv.MCV(block=4, solver="ls", order=order, sampler="independent").prepare(scene)
             pix = jnp.asarray(est.pixel_layout(scene.resolution))
 
             @jax.jit

@@ -83,7 +83,7 @@ def main(argv=None):
         refs.append(ref.describe(f"{label} ({scene.num_lights} lights)"))
         print(refs[-1], flush=True)
         for order in orders:
-            base = jaxmcv.MCV(order=order)
+            base = jaxmcv.MCV(order=order, sampler="independent")
             for spp in spps:
                 ests = dict(zip(NAMES, (base.prepare(scene), base.prepare(scene, spp=spp))))
                 caps = {n: ("per light" if e.per_light(scene) else f"{e.max_clusters}") for n, e in ests.items()}

@@ -77,7 +77,7 @@ def main(argv=None):
                       for n, c in ex.by_kind().items()]
         rows.append([name, f"{scene.num_triangles:,}", ", ".join(kinds) or "none", str(len(group_warnings(scene.info.warnings))),
                      "", f"{t_raw:.2f}", f"{t_build:.2f}", f"{t_bvh:.2f}",
-                     _render_ms(scene, jaxmcv.MC(light_sampler="tree")), _render_ms(scene, jaxmcv.MCV())])
+                     _render_ms(scene, jaxmcv.MC(light_sampler="tree", sampler="independent")), _render_ms(scene, jaxmcv.MCV(sampler="independent"))])
         print("  " + " | ".join(rows[-1]), flush=True)
         C.release()
     out = ["### Corpus scenes", "",

@@ -32,10 +32,10 @@ SCENES = ["cornell-box:lights=1494", str(C.STAIRCASE),
           str(C.REPO.parent / "shared" / "scenes" / "corpus" / "coffee" / "pbrt-v4" / "scene-v4.pbrt"),
           "lamp-panel:lights=200"]
 ESTIMATORS = {
-    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform"),
+    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform", sampler="independent"),
     "MC tree strat.": lambda: jaxmcv.MC(light_sampler="tree", sampler="stratified"),
-    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls"),
-    "MCV": lambda: jaxmcv.MCV(order=1),
+    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls", sampler="independent"),
+    "MCV": lambda: jaxmcv.MCV(order=1, sampler="independent"),
     "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified"),
     # issue 31: clusters per 4x4 block, each pixel's CVs fitted on its block's samples but its own
     "MCV pooled strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified", block=4, solver="ls"),

@@ -42,21 +42,21 @@ DEFAULT_SCENES = ["lamp-panel:lights=200", "cornell-box:lights=1494", "lit-plane
                   str(SHARED / "staircase2" / "pbrt-v4" / "scene-v4.pbrt"),
                   *[str(p) for p in sorted((SHARED / "corpus").glob("*/pbrt-v4/scene-v4.pbrt"))]]
 QUICK_SCENES = ["lamp-panel:lights=200", "cornell-box:lights=1494"]
-SAMPLERS = {"MC uniform": jaxmcv.MC(light_sampler="uniform"), "MC power": jaxmcv.MC(light_sampler="power"),
-            "MC tree": jaxmcv.MC(light_sampler="tree")}
+SAMPLERS = {"MC uniform": jaxmcv.MC(light_sampler="uniform", sampler="independent"), "MC power": jaxmcv.MC(light_sampler="power", sampler="independent"),
+            "MC tree": jaxmcv.MC(light_sampler="tree", sampler="independent")}
 # (CV estimator, the same samples without the CV): RMC adds its CV to MC's samples; MCV with alpha = 0
 # keeps its allocation and samples and takes each cluster's plain mean.
-SAME_SAMPLES = {"RMC O1 / MC power": (jaxmcv.RMC(order=1), jaxmcv.MC(light_sampler="power")),
+SAME_SAMPLES = {"RMC O1 / MC power": (jaxmcv.RMC(order=1, sampler="independent"), jaxmcv.MC(light_sampler="power", sampler="independent")),
                 # the paper's same-sample fit (RMC's default before issue 30's cross-fit and fit test)
-                "RMC O1 same-sample / MC power": (jaxmcv.RMC(order=1, cross_fit=False), jaxmcv.MC(light_sampler="power")),
-                "MCV / MCV alpha=0": (jaxmcv.MCV(), jaxmcv.MCV(alpha=0.0)),
+                "RMC O1 same-sample / MC power": (jaxmcv.RMC(order=1, cross_fit=False, sampler="independent"), jaxmcv.MC(light_sampler="power", sampler="independent")),
+                "MCV / MCV alpha=0": (jaxmcv.MCV(sampler="independent"), jaxmcv.MCV(alpha=0.0, sampler="independent")),
                 "MCV strat. / alpha=0": (jaxmcv.MCV(sampler="stratified"), jaxmcv.MCV(sampler="stratified", alpha=0.0)),
                 # issue 31: fits pooled over 4x4 blocks (the others' samples), so the CVs are fitted at 64 spp
                 "MCV pooled strat. / alpha=0": (jaxmcv.MCV(sampler="stratified", block=4, solver="ls"),
                                                 jaxmcv.MCV(sampler="stratified", block=4, solver="ls", alpha=0.0))}
-ESTIMATORS = {"MC uniform": jaxmcv.MC(light_sampler="uniform"),
+ESTIMATORS = {"MC uniform": jaxmcv.MC(light_sampler="uniform", sampler="independent"),
               "MC tree strat.": jaxmcv.MC(light_sampler="tree", sampler="stratified"),
-              "RMC O1": jaxmcv.RMC(order=1), "MCV": jaxmcv.MCV(), "MCV strat.": jaxmcv.MCV(sampler="stratified"),
+              "RMC O1": jaxmcv.RMC(order=1, sampler="independent"), "MCV": jaxmcv.MCV(sampler="independent"), "MCV strat.": jaxmcv.MCV(sampler="stratified"),
               "MCV pooled strat.": jaxmcv.MCV(sampler="stratified", block=4, solver="ls")}
 
 

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
                      f"median of {REPS} renders"])
     print("\n".join(head), flush=True)
     scene = jaxmcv.load_scene(SPEC, resolution=res, tracer="jax")
-    ests = {"MC power": jaxmcv.MC(light_sampler="power"),
+    ests = {"MC power": jaxmcv.MC(light_sampler="power", sampler="independent"),
             "MC tree strat.": jaxmcv.MC(light_sampler="tree", sampler="stratified"),
             "MCV strat.": jaxmcv.MCV(sampler="stratified").prepare(scene)}
     rows, ms = [], {}

@@ -42,8 +42,8 @@ from jaxmcv.model import for_jit as _for_jit
 from jaxmcv._rendering import _render, compile_render, default_tile  # noqa: E402
 
 SECTION = "## Batches of keys (benchmarks/key_batch.py)"
-ESTIMATORS = {"MC tree": lambda scene: jaxmcv.MC(light_sampler="tree"),
-              "MCV": lambda scene: jaxmcv.MCV().prepare(scene)}
+ESTIMATORS = {"MC tree": lambda scene: jaxmcv.MC(light_sampler="tree", sampler="independent"),
+              "MCV": lambda scene: jaxmcv.MCV(sampler="independent").prepare(scene)}
 TARGET = 2.0  # batched keys within this factor of a loop
 
 

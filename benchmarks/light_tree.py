@@ -307,7 +307,7 @@ def tails_table(args, res) -> list[str]:
     errs = {}  # (spp, name) -> relMSE of render k, k = 0..reps-1
     for spp, name, cfg, reps in plan:
         t0 = time.perf_counter()
-        run, cs = compile_render(scene, jaxmcv.MC(**cfg), spp=spp)
+        run, cs = compile_render(scene, jaxmcv.MC(**{"sampler": "independent", **cfg}), spp=spp)
         k_spp = jax.random.fold_in(key, spp)
         e = []
         for k in range(reps):
@@ -460,7 +460,7 @@ def main(argv=None):
         out += ["### Light cuts (Table 1 analogue)", ""] + cut_table(args) + [""]
     if "error" in parts:
         rows, floors, refs = [], {}, []
-        ests = {f"MC {n}": jaxmcv.MC(**cfg) for n, cfg in ESTIMATORS.items()}
+        ests = {f"MC {n}": jaxmcv.MC(**{"sampler": "independent", **cfg}) for n, cfg in ESTIMATORS.items()}
         for spec, label, scene, free, ref, _ in C.scenes_with_references(
                 args.scenes, lambda spec: res, args.tracer, args.ref_spp, args.seed, floors=floors, notes=refs,
                 reuse_stale=args.reuse_stale_reference, progress=not args.quick):

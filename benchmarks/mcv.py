@@ -46,34 +46,34 @@ SECTION = "## Multiple control variates (benchmarks/mcv.py)"
 SCENES = {"veach-mis": (48, 32), str(C.STAIRCASE): (48, 48), "cornell-box:lights=40": (48, 48),
           "cornell-box:lights=1494": (48, 48)}
 ESTIMATORS = {
-    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform", mis="none"),
-    "MC power": lambda: jaxmcv.MC(light_sampler="power", mis="none"),
-    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", mis="none"),
+    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform", mis="none", sampler="independent"),
+    "MC power": lambda: jaxmcv.MC(light_sampler="power", mis="none", sampler="independent"),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", mis="none", sampler="independent"),
     "MC tree strat.": lambda: jaxmcv.MC(light_sampler="tree", sampler="stratified", mis="none"),
-    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls", mis="none"),
-    "RMC O3": lambda: jaxmcv.RMC(order=3, solver="ls", mis="none"),
+    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls", mis="none", sampler="independent"),
+    "RMC O3": lambda: jaxmcv.RMC(order=3, solver="ls", mis="none", sampler="independent"),
     # the gain split: order 0 is each cluster's plain mean (stratification over clusters, no CV)
-    "MCV O0": lambda: jaxmcv.MCV(order=0, emission_cv=False, mis="none"),
+    "MCV O0": lambda: jaxmcv.MCV(order=0, emission_cv=False, mis="none", sampler="independent"),
     # the paper's estimator: one SGD pass at lr 0.01 from zero, same-sample fit, random allocation
-    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random", sgd_init="zero", emission_cv=False, mis="none"),
+    "MCV paper": lambda: jaxmcv.MCV(order=1, allocation="random", sgd_init="zero", emission_cv=False, mis="none", sampler="independent"),
     # the paper's, from zero, with stratified allocation
-    "MCV zero": lambda: jaxmcv.MCV(order=1, sgd_init="zero", emission_cv=False, mis="none"),
+    "MCV zero": lambda: jaxmcv.MCV(order=1, sgd_init="zero", emission_cv=False, mis="none", sampler="independent"),
     # the defaults without the emission CV (beyond the paper), then the defaults: stratified
     # allocation, SGD from the cluster mean, same-sample fit, the rep points' emission as a CV
-    "MCV no em. CV": lambda: jaxmcv.MCV(order=1, emission_cv=False, mis="none"),
-    "MCV": lambda: jaxmcv.MCV(order=1, mis="none"),
-    "MCV cross-fit": lambda: jaxmcv.MCV(order=1, cross_fit=True, mis="none"),
+    "MCV no em. CV": lambda: jaxmcv.MCV(order=1, emission_cv=False, mis="none", sampler="independent"),
+    "MCV": lambda: jaxmcv.MCV(order=1, mis="none", sampler="independent"),
+    "MCV cross-fit": lambda: jaxmcv.MCV(order=1, cross_fit=True, mis="none", sampler="independent"),
     # the direct solve in place of the single SGD pass
-    "MCV ls": lambda: jaxmcv.MCV(order=1, solver="ls", mis="none"),
-    "MCV ls cross-fit": lambda: jaxmcv.MCV(order=1, solver="ls", cross_fit=True, mis="none"),
+    "MCV ls": lambda: jaxmcv.MCV(order=1, solver="ls", mis="none", sampler="independent"),
+    "MCV ls cross-fit": lambda: jaxmcv.MCV(order=1, solver="ls", cross_fit=True, mis="none", sampler="independent"),
     "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified", mis="none"),
     # 4 rep points (2x2) instead of the paper's 16: a quarter of the cluster pass
-    "MCV M=4": lambda: jaxmcv.MCV(order=1, rep_points=4, mis="none"),
+    "MCV M=4": lambda: jaxmcv.MCV(order=1, rep_points=4, mis="none", sampler="independent"),
     # MIS with one BSDF sample per sample (power heuristic), only on the glossy scenes (MIS_ONLY)
-    "MC tree MIS": lambda: jaxmcv.MC(light_sampler="tree", mis="power"),
-    "MCV MIS": lambda: jaxmcv.MCV(order=1, mis="power"),
-    "MC power MIS": lambda: jaxmcv.MC(light_sampler="power", mis="power"),
-    "RMC O1 MIS": lambda: jaxmcv.RMC(order=1, solver="ls", mis="power"),
+    "MC tree MIS": lambda: jaxmcv.MC(light_sampler="tree", mis="power", sampler="independent"),
+    "MCV MIS": lambda: jaxmcv.MCV(order=1, mis="power", sampler="independent"),
+    "MC power MIS": lambda: jaxmcv.MC(light_sampler="power", mis="power", sampler="independent"),
+    "RMC O1 MIS": lambda: jaxmcv.RMC(order=1, solver="ls", mis="power", sampler="independent"),
 }
 # Equal time runs the CLI's path: `render_passes(seconds=)` in passes of the CLI's default size.
 PASS_SPP = 32

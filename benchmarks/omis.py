@@ -38,18 +38,18 @@ import jaxmcv  # noqa: E402
 SECTION = "## Balance heuristic against optimal MIS and MCV (benchmarks/omis.py)"
 SCENES = ["veach-mis", "cornell-box:lights=8", str(C.STAIRCASE)]
 ESTIMATORS = {
-    "MC balance uniform": lambda: jaxmcv.MC(light_sampler="uniform", mis="balance"),
-    "MC balance power": lambda: jaxmcv.MC(light_sampler="power", mis="balance"),
-    "OMIS light+bsdf": lambda: jaxmcv.OptimalMIS(light_sampler="power"),
-    "OMIS per light uniform": lambda: jaxmcv.OptimalMIS(techniques="per-light", light_sampler="uniform"),
-    "MCV per light balance": lambda: jaxmcv.MCV(order=1, per_light_max=16, mis="balance"),
+    "MC balance uniform": lambda: jaxmcv.MC(light_sampler="uniform", mis="balance", sampler="independent"),
+    "MC balance power": lambda: jaxmcv.MC(light_sampler="power", mis="balance", sampler="independent"),
+    "OMIS light+bsdf": lambda: jaxmcv.OptimalMIS(light_sampler="power", sampler="independent"),
+    "OMIS per light uniform": lambda: jaxmcv.OptimalMIS(techniques="per-light", light_sampler="uniform", sampler="independent"),
+    "MCV per light balance": lambda: jaxmcv.MCV(order=1, per_light_max=16, mis="balance", sampler="independent"),
 }
 PER_LIGHT = ("OMIS per light uniform", "MCV per light balance")
 FIG11 = {
-    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform", mis="none"),
-    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", mis="none"),
-    "OMIS uniform+tree": lambda: jaxmcv.OptimalMIS(techniques="uniform+tree"),
-    "MCV O1 light only": lambda: jaxmcv.MCV(order=1, per_light_max=16, mis="none"),
+    "MC uniform": lambda: jaxmcv.MC(light_sampler="uniform", mis="none", sampler="independent"),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", mis="none", sampler="independent"),
+    "OMIS uniform+tree": lambda: jaxmcv.OptimalMIS(techniques="uniform+tree", sampler="independent"),
+    "MCV O1 light only": lambda: jaxmcv.MCV(order=1, per_light_max=16, mis="none", sampler="independent"),
 }
 HALF = "OMIS uniform+tree ½ spp"   # the paper's equal total: N/2 spp of the combination against N
 BLOCKS = ("fig10", "fig11")

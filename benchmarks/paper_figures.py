@@ -61,18 +61,18 @@ SECTION = "## Paper figures: Fig. 2 and Fig. 8 (benchmarks/paper_figures.py)"
 FIGURES = C.HERE / "figures"
 BASELINE = "MC uniform"
 FIG2 = {  # label -> estimator factory(scene); None: the same as another row at this N (skipped)
-    "MC uniform": lambda sc: jaxmcv.MC(light_sampler="uniform"),
+    "MC uniform": lambda sc: jaxmcv.MC(light_sampler="uniform", sampler="independent"),
     # the paper's comparator: Salaün et al.'s same-sample fit (RMC's default is cross-fitted, issue 30)
-    "RMC O1": lambda sc: jaxmcv.RMC(order=1, solver="ls", light_sampler="uniform", cross_fit=False),
-    "RMC O3": lambda sc: jaxmcv.RMC(order=3, solver="ls", light_sampler="uniform", cross_fit=False),
-    "MCV per light": lambda sc: jaxmcv.MCV(order=1, per_light_max=max(sc.num_lights, 8)),
-    "MCV O0 per light": lambda sc: jaxmcv.MCV(order=0, per_light_max=max(sc.num_lights, 8)),
-    "MCV default": lambda sc: None if jaxmcv.MCV().per_light(sc) else jaxmcv.MCV().prepare(sc),
+    "RMC O1": lambda sc: jaxmcv.RMC(order=1, solver="ls", light_sampler="uniform", cross_fit=False, sampler="independent"),
+    "RMC O3": lambda sc: jaxmcv.RMC(order=3, solver="ls", light_sampler="uniform", cross_fit=False, sampler="independent"),
+    "MCV per light": lambda sc: jaxmcv.MCV(order=1, per_light_max=max(sc.num_lights, 8), sampler="independent"),
+    "MCV O0 per light": lambda sc: jaxmcv.MCV(order=0, per_light_max=max(sc.num_lights, 8), sampler="independent"),
+    "MCV default": lambda sc: None if jaxmcv.MCV(sampler="independent").per_light(sc) else jaxmcv.MCV(sampler="independent").prepare(sc),
 }
 FIG8 = {
-    "MC tree": lambda: jaxmcv.MC(light_sampler="tree"),
-    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls", light_sampler="tree", cross_fit=False),
-    "MCV": lambda: jaxmcv.MCV(),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", sampler="independent"),
+    "RMC O1": lambda: jaxmcv.RMC(order=1, solver="ls", light_sampler="tree", cross_fit=False, sampler="independent"),
+    "MCV": lambda: jaxmcv.MCV(sampler="independent"),
 }
 COLOURS = {"MC uniform": "0.4", "RMC O1": "tab:orange", "RMC O3": "tab:red", "MCV per light": "tab:blue",
            "MCV O0 per light": "tab:cyan", "MCV default": "tab:green", "MC tree": "0.4", "MCV": "tab:blue"}

@@ -37,9 +37,9 @@ from jaxmcv.progressive import render_passes  # noqa: E402
 SECTION = "## Renders in passes (benchmarks/passes.py)"
 FIT_CASES = [("lit-plane:lights=4", (16, 16), 1024), ("cornell-box:lights=1494", (32, 32), 256)]
 FIT_ESTIMATORS = {
-    "MC tree": lambda: jaxmcv.MC(light_sampler="tree"),
-    "RMC O1": lambda: jaxmcv.RMC(order=1),
-    "MCV": lambda: jaxmcv.MCV(),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", sampler="independent"),
+    "RMC O1": lambda: jaxmcv.RMC(order=1, sampler="independent"),
+    "MCV": lambda: jaxmcv.MCV(sampler="independent"),
     "MCV strat.": lambda: jaxmcv.MCV(sampler="stratified"),
 }
 # The pass-cost timing, run by this file's `_time_passes` in this process and, for the old

@@ -54,14 +54,14 @@ SECTION = "## Regression MC (benchmarks/rmc.py)"
 SCENES = {"veach-mis": (48, 32), "cornell-box": (48, 48), "cornell-box:lights=1494": (48, 48)}
 BIAS_SCENES = ("veach-mis", "cornell-box")
 ESTIMATORS = {
-    "MC power": lambda: jaxmcv.MC(light_sampler="power"),
-    "MC tree": lambda: jaxmcv.MC(light_sampler="tree"),
-    "RMC O1 ls": lambda: jaxmcv.RMC(order=1, solver="ls"),
-    "RMC O3 ls": lambda: jaxmcv.RMC(order=3, solver="ls"),
-    "RMC O1 sgd": lambda: jaxmcv.RMC(order=1, solver="sgd", lr=0.01, passes=1),
+    "MC power": lambda: jaxmcv.MC(light_sampler="power", sampler="independent"),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", sampler="independent"),
+    "RMC O1 ls": lambda: jaxmcv.RMC(order=1, solver="ls", sampler="independent"),
+    "RMC O3 ls": lambda: jaxmcv.RMC(order=3, solver="ls", sampler="independent"),
+    "RMC O1 sgd": lambda: jaxmcv.RMC(order=1, solver="sgd", lr=0.01, passes=1, sampler="independent"),
     # not in the paper: the same O1 fit over all five dimensions of u (jitter too), to show what the
     # 2-D basis leaves out
-    "RMC O1 ls 5-D": lambda: jaxmcv.RMC(order=1, solver="ls", basis_dims="full"),
+    "RMC O1 ls 5-D": lambda: jaxmcv.RMC(order=1, solver="ls", basis_dims="full", sampler="independent"),
 }
 BIAS_ESTIMATORS = ("MC power", "RMC O1 ls", "RMC O3 ls")
 

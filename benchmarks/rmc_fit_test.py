@@ -40,14 +40,14 @@ CORPUS = C.REPO.parent / "shared" / "scenes" / "corpus"
 SCENES = [str(C.STAIRCASE), str(CORPUS / "veach-bidir" / "pbrt-v4" / "scene-v4.pbrt"),
           "lamp-panel:lights=200", "cornell-box:lights=1494"]
 FORMS = {
-    "MC power": lambda o: jaxmcv.MC(light_sampler="power"),
-    "same-sample": lambda o: jaxmcv.RMC(order=o, cross_fit=False),
-    "cross-fit": lambda o: jaxmcv.RMC(order=o, fit_test=0.0),
-    "cross-fit, T=1": lambda o: jaxmcv.RMC(order=o, fit_test=1.0),
-    "cross-fit, T=2 (default)": lambda o: jaxmcv.RMC(order=o),
+    "MC power": lambda o: jaxmcv.MC(light_sampler="power", sampler="independent"),
+    "same-sample": lambda o: jaxmcv.RMC(order=o, cross_fit=False, sampler="independent"),
+    "cross-fit": lambda o: jaxmcv.RMC(order=o, fit_test=0.0, sampler="independent"),
+    "cross-fit, T=1": lambda o: jaxmcv.RMC(order=o, fit_test=1.0, sampler="independent"),
+    "cross-fit, T=2 (default)": lambda o: jaxmcv.RMC(order=o, sampler="independent"),
     # the fits without each half's largest sample (robust=True); the test's bound is then T (K - 1)
-    "robust": lambda o: jaxmcv.RMC(order=o, fit_test=0.0, robust=True),
-    "robust, T=2": lambda o: jaxmcv.RMC(order=o, robust=True),
+    "robust": lambda o: jaxmcv.RMC(order=o, fit_test=0.0, robust=True, sampler="independent"),
+    "robust, T=2": lambda o: jaxmcv.RMC(order=o, robust=True, sampler="independent"),
 }
 
 

@@ -92,7 +92,7 @@ def reference(spec, res, spp, tracer, seed, progress, mis="none"):
     config = dict(spec=spec, resolution=res, spp=spp, seed=seed, tracer=tracer, estimator="MC tree independent",
                   mis=mis, source=src)
     t0 = time.perf_counter()
-    rep = render_reference(scene, jaxmcv.MC(light_sampler="tree", mis=mis), key=jax.random.key(seed), spp=spp,
+    rep = render_reference(scene, jaxmcv.MC(light_sampler="tree", mis=mis, sampler="independent"), key=jax.random.key(seed), spp=spp,
                            out=path.with_suffix(""), config=config, pass_spp=min(spp, 256), progress=progress)
     seconds = time.perf_counter() - t0
     from jaxmcv import io

@@ -60,8 +60,8 @@ def main(argv=None) -> None:
         t = time.perf_counter()
         scene = jaxmcv.load_scene(f"lit-plane:lights={n}", resolution=RES)
         build = time.perf_counter() - t
-        mc, mc_c = _ns_per_sample(scene, jaxmcv.MC(light_sampler="tree"))
-        mcv_est = jaxmcv.MCV().prepare(scene)
+        mc, mc_c = _ns_per_sample(scene, jaxmcv.MC(light_sampler="tree", sampler="independent"))
+        mcv_est = jaxmcv.MCV(sampler="independent").prepare(scene)
         mcv, mcv_c = _ns_per_sample(scene, mcv_est)
         rows_l.append([f"{n:,}", f"{build:.2f}", f"{mc:.0f}", f"{mc_c:.1f}", f"{mcv:.0f}", f"{mcv_c:.1f}",
                        f"{mcv / mc:.2f}"])
@@ -70,7 +70,7 @@ def main(argv=None) -> None:
     rows_t = []
     for k in subdiv:
         scene, build = with_sphere(k)
-        mc, mc_c = _ns_per_sample(scene, jaxmcv.MC(light_sampler="tree"))
+        mc, mc_c = _ns_per_sample(scene, jaxmcv.MC(light_sampler="tree", sampler="independent"))
         rows_t.append([f"{scene.num_triangles:,}", f"{build:.2f}", f"{mc:.0f}", f"{mc_c:.1f}"])
         print(rows_t[-1], flush=True)
     out = (["### Lights (lit-plane)", ""]

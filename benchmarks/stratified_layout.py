@@ -68,7 +68,7 @@ def main(argv=None):
                      f"reference MC tree {ref_spp} spp, key(5)"])
     print("\n".join(head), flush=True)
     scene = jaxmcv.load_scene(SCENE, resolution=(res, res))
-    ref = np.asarray(jaxmcv.render(scene, jaxmcv.MC(light_sampler="tree"), spp=ref_spp, key=jax.random.key(5)).rgb)
+    ref = np.asarray(jaxmcv.render(scene, jaxmcv.MC(light_sampler="tree", sampler="independent"), spp=ref_spp, key=jax.random.key(5)).rgb)
     with tempfile.TemporaryDirectory() as tmp:
         ref_path = Path(tmp) / "ref.npy"
         np.save(ref_path, ref)

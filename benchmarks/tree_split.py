@@ -29,12 +29,12 @@ import jaxmcv  # noqa: E402
 SECTION = "## Adaptive tree splitting against MCV (benchmarks/tree_split.py)"
 SCENES = ["cornell-box:lights=1494", "lamp-panel:lights=200", str(C.STAIRCASE)]
 ESTIMATORS = {
-    "MC tree": lambda: jaxmcv.MC(light_sampler="tree"),
+    "MC tree": lambda: jaxmcv.MC(light_sampler="tree", sampler="independent"),
     "MC tree strat.": lambda: jaxmcv.MC(light_sampler="tree", sampler="stratified"),
-    "split 0.1/4": lambda: jaxmcv.TreeSplit(threshold=0.1, max_cut=4),
-    "split 0.02/16": lambda: jaxmcv.TreeSplit(threshold=0.02, max_cut=16),
+    "split 0.1/4": lambda: jaxmcv.TreeSplit(threshold=0.1, max_cut=4, sampler="independent"),
+    "split 0.02/16": lambda: jaxmcv.TreeSplit(threshold=0.02, max_cut=16, sampler="independent"),
     "split 0.02/16 strat.": lambda: jaxmcv.TreeSplit(threshold=0.02, max_cut=16, sampler="stratified"),
-    "MCV": lambda: jaxmcv.MCV(order=1),
+    "MCV": lambda: jaxmcv.MCV(order=1, sampler="independent"),
     "MCV strat.": lambda: jaxmcv.MCV(order=1, sampler="stratified"),
 }
 

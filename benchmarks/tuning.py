@@ -93,7 +93,7 @@ def main(argv=None):
             refs.append(f"- {label}: skipped, {spec} is not there")
             continue
         settings = SCENES.get(spec, {})
-        mcv = jaxmcv.MCV(**settings)
+        mcv = jaxmcv.MCV(**{"sampler": "independent", **settings})
         if mcv.per_light(scene):
             refs.append(f"- {label}: skipped, {scene.num_lights} lights is MCV's per-light regime (no weights to tune)")
             print(refs[-1], flush=True)

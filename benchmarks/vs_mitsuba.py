@@ -612,7 +612,7 @@ def main(argv=None):
                 None)]
     for t in tracers:
         for mis in ("none", "balance"):
-            est = jaxmcv.MC(light_sampler="power", mis=mis)
+            est = jaxmcv.MC(light_sampler="power", mis=mis, sampler="independent")
             run, cs = compile_render(jx[t], est, spp=args.spp)
             fn = (lambda run: lambda seed: np.asarray(run(jax.random.key(seed)).rgb, np.float64))(run)
             label = f"jaxmcv {t}, MC power" + (", MIS balance" if mis != "none" else ", light only")

@@ -46,8 +46,8 @@ def main(argv=None):
         if C.load(spec, (res, res), tracer) is None:
             continue
         sc = _for_jit(jaxmcv.load_scene(spec, resolution=(res, res), tracer=tracer))
-        est = {"MC uniform": jaxmcv.MC(light_sampler="uniform"), "MC power": jaxmcv.MC(light_sampler="power"),
-               "MC tree": jaxmcv.MC(light_sampler="tree"), "MCV": jaxmcv.MCV().prepare(sc)}
+        est = {"MC uniform": jaxmcv.MC(light_sampler="uniform", sampler="independent"), "MC power": jaxmcv.MC(light_sampler="power", sampler="independent"),
+               "MC tree": jaxmcv.MC(light_sampler="tree", sampler="independent"), "MCV": jaxmcv.MCV(sampler="independent").prepare(sc)}
         tile = min(res * res, 768)
         runs = {}
         plain = jax.jit(_render.__wrapped__, static_argnames=("spp", "tile"))   # XLA's defaults

@@ -54,13 +54,13 @@ def _estimators():
 
     # name -> (label, estimator). RMC uses the light tree, like the MC tree rows it builds on.
     return {
-        "mc-uniform": ("MC uniform", MC(light_sampler="uniform")),
-        "mc-power": ("MC power", MC(light_sampler="power")),
-        "mc-tree": ("MC tree", MC(light_sampler="tree")),
+        "mc-uniform": ("MC uniform", MC(light_sampler="uniform", sampler="independent")),
+        "mc-power": ("MC power", MC(light_sampler="power", sampler="independent")),
+        "mc-tree": ("MC tree", MC(light_sampler="tree", sampler="independent")),
         "mc-tree-stratified": ("MC tree stratified", MC(light_sampler="tree", sampler="stratified")),
-        "rmc-o1": ("RMC O1 (tree)", RMC(order=1, light_sampler="tree")),
-        "rmc-o3": ("RMC O3 (tree)", RMC(order=3, light_sampler="tree")),
-        "mcv": ("MCV", MCV()),
+        "rmc-o1": ("RMC O1 (tree)", RMC(order=1, light_sampler="tree", sampler="independent")),
+        "rmc-o3": ("RMC O3 (tree)", RMC(order=3, light_sampler="tree", sampler="independent")),
+        "mcv": ("MCV", MCV(sampler="independent")),
         # the configuration benchmarks/mcv.py measures best at equal time on many-light scenes
         "mcv-stratified": ("MCV stratified", MCV(sampler="stratified")),
     }

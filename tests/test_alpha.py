@@ -112,12 +112,12 @@ def renders(scene):
     """Ours: MC with MIS (camera, shadow and BSDF rays through the cut-outs); the reference: MC
     without MIS (its compile is half as long) on the brute-force tracer, another key. Both estimate
     the same image."""
-    ours = jaxmcv.render(scene, jaxmcv.MC(mis="balance"), spp=SPP, key=jax.random.key(KEY))
+    ours = jaxmcv.render(scene, jaxmcv.MC(mis="balance", sampler="independent"), spp=SPP, key=jax.random.key(KEY))
     saved = integrand.trace, integrand.occluded
     jax.clear_caches()  # the render's jit cache would hand back the program with our tracer
     integrand.trace, integrand.occluded = brute_trace, brute_occluded
     try:
-        ref = jaxmcv.render(scene, jaxmcv.MC(), spp=SPP, key=jax.random.key(KEY + 1))
+        ref = jaxmcv.render(scene, jaxmcv.MC(sampler="independent"), spp=SPP, key=jax.random.key(KEY + 1))
     finally:
         integrand.trace, integrand.occluded = saved
         jax.clear_caches()

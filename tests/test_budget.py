@@ -26,23 +26,23 @@ def many():
 
 
 def test_budget_clusters_is_the_spp_over_what_a_fit_needs():
-    assert MCV(order=1).min_samples == 12
-    assert MCV(order=1).budget_clusters(64) == 5             # 64 // 12
-    assert MCV(order=1, cross_fit=True).budget_clusters(64) == 2  # 64 // 24
-    assert MCV(order=2).budget_clusters(8) == 1              # at least one cluster
-    assert MCV(min_samples_factor=0).budget_clusters(64) is None
+    assert MCV(order=1, sampler="independent").min_samples == 12
+    assert MCV(order=1, sampler="independent").budget_clusters(64) == 5             # 64 // 12
+    assert MCV(order=1, cross_fit=True, sampler="independent").budget_clusters(64) == 2  # 64 // 24
+    assert MCV(order=2, sampler="independent").budget_clusters(8) == 1              # at least one cluster
+    assert MCV(min_samples_factor=0, sampler="independent").budget_clusters(64) is None
 
 
 def test_prepare_with_spp_caps_the_clusters_and_leaves_the_per_light_regime(many):
-    plain, sized = MCV().prepare(many), MCV().prepare(many, spp=64)
+    plain, sized = MCV(sampler="independent").prepare(many), MCV(sampler="independent").prepare(many, spp=64)
     assert plain.max_clusters > 5 and sized.max_clusters == 5
-    assert MCV().prepare(many, spp=100_000).max_clusters == plain.max_clusters  # the scene's cap binds
-    assert MCV(max_clusters=9).prepare(many, spp=64).max_clusters == 9          # a cap the user set is kept
+    assert MCV(sampler="independent").prepare(many, spp=100_000).max_clusters == plain.max_clusters  # the scene's cap binds
+    assert MCV(max_clusters=9, sampler="independent").prepare(many, spp=64).max_clusters == 9          # a cap the user set is kept
     four = jaxmcv.load_scene("lit-plane:lights=4", resolution=(4, 4))
-    assert MCV(order=2).per_light(four)
-    moved = MCV(order=2).prepare(four, spp=64)    # 64 // 30 = 2 clusters < 4 lights
+    assert MCV(order=2, sampler="independent").per_light(four)
+    moved = MCV(order=2, sampler="independent").prepare(four, spp=64)    # 64 // 30 = 2 clusters < 4 lights
     assert not moved.per_light(four) and moved.max_clusters <= 2
-    assert MCV(order=1).prepare(four, spp=64).per_light(four)  # 64 // 12 = 5 >= 4: stays per light
+    assert MCV(order=1, sampler="independent").prepare(four, spp=64).per_light(four)  # 64 // 12 = 5 >= 4: stays per light
 
 
 def _render_recording(scene, est, spp):
@@ -62,20 +62,20 @@ def test_a_budget_that_fits_nothing_says_so_before_rendering(many):
     # compile or run) runs the same check as a render would, at a small part of its cost
     with pytest.warns(UnfittedWarning, match=r"MCV order 1 needs 12 samples per cluster .* but spp=8 gives at most "
                                              r"8: no CV is fitted"):
-        jax.jit(lambda k: jaxmcv.render(many, MCV(), spp=8, key=k).rgb).lower(KEY)
+        jax.jit(lambda k: jaxmcv.render(many, MCV(sampler="independent"), spp=8, key=k).rgb).lower(KEY)
     with pytest.warns(UnfittedWarning, match="needs 12 samples per cluster and cross-fit half"):
-        jax.jit(lambda k: jaxmcv.render(many, MCV(cross_fit=True), spp=16, key=k).rgb).lower(KEY)  # at trace time
+        jax.jit(lambda k: jaxmcv.render(many, MCV(cross_fit=True, sampler="independent"), spp=16, key=k).rgb).lower(KEY)  # at trace time
 
 
 def test_unfitted_clusters_are_reported_and_sizing_fits_them(many):
     """At 64 spp the ~30 clusters of a pixel of cornell-box:lights=1494 get about 2 samples each,
     below the 12 a fit needs: the render warns with the share fitted. Sized to the budget (5
     clusters, about 13 samples each on average) most are fitted and nothing is said."""
-    default = MCV().prepare(many)
+    default = MCV(sampler="independent").prepare(many)
     r, said = _render_recording(many, default, 64)
     share = _fitted_share(default, many, r)
     assert share < 0.5 and len(said) == 1 and f"only {share:.1%} of the" in said[0], said
-    sized = MCV().prepare(many, spp=64)
+    sized = MCV(sampler="independent").prepare(many, spp=64)
     r, said = _render_recording(many, sized, 64)
     assert _fitted_share(sized, many, r) >= 0.5 and said == [], said
 

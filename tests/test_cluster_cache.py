@@ -30,7 +30,7 @@ def scene():
 
 @pytest.fixture(scope="module")
 def mcv(scene):
-    return MCV().prepare(scene)
+    return MCV(sampler="independent").prepare(scene)
 
 
 def uncached(est):
@@ -66,7 +66,7 @@ def test_prepare_keeps_the_image_clusters(scene, mcv):
 @pytest.mark.parametrize("kw", [{}, dict(allocation="random", solver="ls", cross_fit=True)])   # the clusters feed
 # the allocation and the fits alike: one default and one far from it (each is two programs to compile)
 def test_cached_render_is_the_uncached_one(scene, kw):
-    est = MCV(**kw).prepare(scene)
+    est = MCV(**{"sampler": "independent", **kw}).prepare(scene)
     same(render(scene, est), render(scene, uncached(est)))
 
 
@@ -104,9 +104,9 @@ def test_replace_keeps_the_cache_only_where_clusters_cannot_change(scene, mcv):
 
 
 def test_no_cache_where_pixels_merge(scene, mcv):
-    capped = MCV().prepare(scene, spp=12)     # budget_clusters(12) = 4 < the image's need
+    capped = MCV(sampler="independent").prepare(scene, spp=12)     # budget_clusters(12) = 4 < the image's need
     assert capped.max_clusters < mcv.max_clusters and capped.cache is None
-    assert MCV(per_light_max=64).prepare(scene).cache is None     # per-light regime: no cuts
+    assert MCV(per_light_max=64, sampler="independent").prepare(scene).cache is None     # per-light regime: no cuts
 
 
 def test_gradients_match_without_the_cache(scene, mcv):
@@ -139,10 +139,10 @@ def test_a_sweep_keeps_the_cache_where_clusters_cannot_change(scene, mcv):
     est = table[0].estimator
     assert est.order == 0 and est.max_clusters == mcv.max_clusters and est.cache is mcv.cache
     reshaped = _resolve(scene, rebuild(mcv, keep_cap=True, max_cut=8), None, 4, False)
-    want = MCV(max_cut=8).prepare(scene)
+    want = MCV(max_cut=8, sampler="independent").prepare(scene)
     assert reshaped.max_clusters == want.max_clusters
     np.testing.assert_array_equal(np.asarray(reshaped.cache.nodes), np.asarray(want.cache.nodes))
-    capped = MCV().prepare(scene, spp=12)
+    capped = MCV(sampler="independent").prepare(scene, spp=12)
     again = _resolve(scene, rebuild(capped, keep_cap=False, order=0), None, 12, True)
-    want = MCV(order=0).prepare(scene, spp=12)
+    want = MCV(order=0, sampler="independent").prepare(scene, spp=12)
     assert again.max_clusters == want.max_clusters < mcv.max_clusters and again.cache is None

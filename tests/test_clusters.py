@@ -153,7 +153,7 @@ def _clusters_from_cuts(tree, cuts, hit, p, n, power, floor, max_clusters):
 @pytest.fixture(scope="module")
 def rep_cuts(scene):
     """Rep points and cuts of every pixel of the 6x6 cornell box (one compile)."""
-    mcv = MCV()
+    mcv = MCV(sampler="independent")
     pixels = jnp.arange(36, dtype=jnp.int32)
     f = jax.jit(lambda s, m: m.rep_cuts(s, primary(s, m.rep_raster(s, pixels))))
     return f(scene, mcv)
@@ -247,13 +247,13 @@ def test_resolve_max_clusters_and_memory(scene, rep_cuts):
     explicit cap); the per-light regime needs N. Prints the coefficient memory it saves."""
     nodes_mc, _, hit, p, n, _ = rep_cuts
     full = _clusters_from_cuts(scene.light_tree, nodes_mc, hit, p, n, 1.0, 0.02, None)
-    mcv = MCV()
+    mcv = MCV(sampler="independent")
     got = resolve_max_clusters(scene, mcv)
     assert got == int(np.asarray(full.count).max())
     assert mcv.prepare(scene).max_clusters == got
-    assert MCV(max_clusters=5).prepare(scene).max_clusters == 5
-    assert resolve_max_clusters(scene, MCV(per_light_max=64)) == scene.num_lights
-    assert MCV(per_light_max=64).prepare(scene).max_clusters is None
+    assert MCV(max_clusters=5, sampler="independent").prepare(scene).max_clusters == 5
+    assert resolve_max_clusters(scene, MCV(per_light_max=64, sampler="independent")) == scene.num_lights
+    assert MCV(per_light_max=64, sampler="independent").prepare(scene).max_clusters is None
     bound = cl.max_clusters_bound(scene.num_lights, 16, 16)
     K = mcv.basis.num_coeffs
     W, H = scene.resolution

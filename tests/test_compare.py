@@ -137,7 +137,7 @@ def test_other_argument_errors(capsys, tmp_path):
 ])
 def test_api_arguments_are_checked_before_anything_is_loaded(kwargs, message):
     with pytest.raises(RenderError, match=re.escape(message)):
-        compare("no-such-scene", {"a": MC()}, **kwargs)
+        compare("no-such-scene", {"a": MC(sampler="independent")}, **kwargs)
     with pytest.raises(RenderError, match="must be a jaxmcv estimator"):
         compare("no-such-scene", {"a": "mc"})
     with pytest.raises(RenderError, match="non-empty dict"):
@@ -318,7 +318,7 @@ def test_api_on_a_tiny_scene(cli_run, tmp_path):
     layers = io.read_exr_layers(out / "images" / "reference.exr")
     ref = Reference.from_halves(layers["half_a"], layers["half_b"], spp=64)
     scene = jaxmcv.load_scene(SCENE, resolution=(8, 8))
-    result = compare(scene, {"uniform": MC(light_sampler="uniform"), "tree": MC(light_sampler="tree")},
+    result = compare(scene, {"uniform": MC(light_sampler="uniform", sampler="independent"), "tree": MC(light_sampler="tree", sampler="independent")},
                      budgets=[0.1, 0.05], reps=2, seed=3, reference=ref, baseline="tree", progress=False)
     assert result.budgets == [0.05, 0.1] and result.baseline == "tree" and result.labels == ["uniform", "tree"]
     assert [(r["label"], r["budget"], r["rep"]) for r in result.rows] == [

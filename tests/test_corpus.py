@@ -27,7 +27,7 @@ from jaxmcv.errors import SceneError
 
 CORPUS = SHARED_SCENES / "corpus"
 SCENES = sorted(p.parent.parent.name for p in CORPUS.glob("*/pbrt-v4/scene-v4.pbrt")) if CORPUS.is_dir() else []
-ESTIMATORS = {"MC tree": jaxmcv.MC(light_sampler="tree"), "MCV": jaxmcv.MCV()}
+ESTIMATORS = {"MC tree": jaxmcv.MC(light_sampler="tree", sampler="independent"), "MCV": jaxmcv.MCV(sampler="independent")}
 MODELLED = ("infinite", "distant", "point", "spot")
 
 

@@ -93,9 +93,9 @@ def test_one_device_here_and_its_errors(capsys):
     """In this (1-device) process the default is the one device, and a bad count names the argument."""
     scene = jaxmcv.load_scene("cornell-box", resolution=(4, 4))
     with pytest.raises(jaxmcv.RenderError, match=r"devices must be an integer 1 \.\. 1"):
-        jaxmcv.render(scene, jaxmcv.MC(), spp=2, key=jax.random.key(0), devices=2)
+        jaxmcv.render(scene, jaxmcv.MC(sampler="independent"), spp=2, key=jax.random.key(0), devices=2)
     with pytest.raises(jaxmcv.RenderError, match="devices must be"):
-        jaxmcv.render(scene, jaxmcv.MC(), spp=2, key=jax.random.key(0), devices=0)
+        jaxmcv.render(scene, jaxmcv.MC(sampler="independent"), spp=2, key=jax.random.key(0), devices=0)
     from jaxmcv.cli import main
 
     assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "2", "--devices", "2", "--out", "x.exr"]) == 2

@@ -325,7 +325,7 @@ def touching_ratios():
         pix = jnp.arange(W * H)
         u = jax.vmap(lambda p: pixel_samples(stream_seed(jax.random.key(21)), p, jnp.arange(S)))(pix)
         for sel in sels:
-            v = np.asarray(jax.jit(MC(light_sampler=sel).sample_values)(scene, pix, u), float)
+            v = np.asarray(jax.jit(MC(light_sampler=sel, sampler="independent").sample_values)(scene, pix, u), float)
             y = v.mean(-1).reshape(W * H, S)
             mean = y.mean(1)
             ok = mean > 1e-3 * mean.max()
@@ -335,7 +335,7 @@ def touching_ratios():
     # not one cluster each): a 1-spp render is one sample, y / (V_c p(l | c)) in the Horvitz–Thompson
     # form (no CV can be fitted from one sample), so S keys give the pixel's S sample weights.
     scene = touching_scene("solid_angle")
-    render1 = jax.jit(jax.vmap(lambda k: luminance(jaxmcv.render(scene, MCV(per_light_max=0), spp=1, key=k).rgb)))
+    render1 = jax.jit(jax.vmap(lambda k: luminance(jaxmcv.render(scene, MCV(per_light_max=0, sampler="independent"), spp=1, key=k).rgb)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")   # no CV fitted, no variance at 1 spp: known, not under test
         y = np.asarray(render1(jax.random.split(jax.random.key(21), S)), float).reshape(S, -1).T

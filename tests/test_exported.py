@@ -50,7 +50,7 @@ def kept(folder):
     return sorted(p.name.split("-")[0] for p in folder.glob("*.exp"))
 
 
-@pytest.mark.parametrize("make", [lambda s: jaxmcv.MCV().prepare(s), lambda s: jaxmcv.MC(light_sampler="tree")],
+@pytest.mark.parametrize("make", [lambda s: jaxmcv.MCV(sampler="independent").prepare(s), lambda s: jaxmcv.MC(light_sampler="tree", sampler="independent")],
                          ids=["MCV", "MC tree"])
 def test_kept_programs_give_the_traced_image(scene, folder, monkeypatch, make):
     est = make(scene)
@@ -64,13 +64,13 @@ def test_kept_programs_give_the_traced_image(scene, folder, monkeypatch, make):
 
 
 def test_another_configuration_gets_its_own_entries(scene, folder):
-    image(scene, jaxmcv.MCV().prepare(scene))
-    image(scene, jaxmcv.MCV(order=2).prepare(scene))    # a static field: another treedef, another key
+    image(scene, jaxmcv.MCV(sampler="independent").prepare(scene))
+    image(scene, jaxmcv.MCV(order=2, sampler="independent").prepare(scene))    # a static field: another treedef, another key
     assert kept(folder) == ["final", "final", "init", "init", "pass", "pass"]
 
 
 def test_an_unreadable_entry_is_exported_again(scene, folder, monkeypatch):
-    est = jaxmcv.MC(light_sampler="power")
+    est = jaxmcv.MC(light_sampler="power", sampler="independent")
     want = traced_image(scene, est, monkeypatch)
     image(scene, est)
     for p in folder.glob("*.exp"):
@@ -84,8 +84,8 @@ def test_an_unreadable_entry_is_exported_again(scene, folder, monkeypatch):
 def test_callbacks_and_guards_take_the_traced_path(folder):
     pytest.importorskip("embreex")
     sc = jaxmcv.load_scene("cornell-box:lights=40,seed=1", resolution=(4, 4), tracer="embree")
-    image(sc, jaxmcv.MC(light_sampler="power"))          # the pass casts rays through host callbacks
+    image(sc, jaxmcv.MC(light_sampler="power", sampler="independent"))          # the pass casts rays through host callbacks
     assert kept(folder) == ["final", "init"] and len(_exported._unexportable) == 1
-    prog = _exported.prepare(jaxmcv.progressive._INIT, "guarded", (sc, jaxmcv.MC()), dict(tile=4, guard=True,
+    prog = _exported.prepare(jaxmcv.progressive._INIT, "guarded", (sc, jaxmcv.MC(sampler="independent")), dict(tile=4, guard=True,
                                                                                             devices=1))
     assert not prog.exported

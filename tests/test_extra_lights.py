@@ -75,8 +75,8 @@ def all_kinds():
     return scene, truth
 
 
-@pytest.mark.parametrize("est", [jaxmcv.MC(light_sampler="tree", mis="balance"), jaxmcv.RMC(),
-                                 jaxmcv.TreeSplit(threshold=0.0, max_cut=2, mis="balance")],
+@pytest.mark.parametrize("est", [jaxmcv.MC(light_sampler="tree", mis="balance", sampler="independent"), jaxmcv.RMC(sampler="independent"),
+                                 jaxmcv.TreeSplit(threshold=0.0, max_cut=2, mis="balance", sampler="independent")],
                          ids=["MC tree MIS", "RMC", "split MIS"])
 def test_every_light_kind_with_an_area_light_matches_the_closed_forms(all_kinds, est):
     scene, truth = all_kinds
@@ -114,7 +114,7 @@ def image_sky():
 
 def test_image_infinite_light_matches_quadrature(image_sky):
     scene, truth = image_sky
-    for i, est in enumerate([jaxmcv.MC(light_sampler="uniform"), jaxmcv.MC(light_sampler="power", mis="power")]):
+    for i, est in enumerate([jaxmcv.MC(light_sampler="uniform", sampler="independent"), jaxmcv.MC(light_sampler="power", mis="power", sampler="independent")]):
         assert_matches(jaxmcv.render(scene, est, spp=256, key=jax.random.key(9 + i)), truth, f"image sky {i}")
 
 
@@ -140,7 +140,7 @@ def test_embree_casts_the_same_shadow_rays_to_infinity(all_kinds):
     scene, _ = all_kinds
     raw_lights = [DISTANT, POINT, SPOT, RawLight("infinite", image=np.asarray(L_ENV, float).reshape(1, 1, 3))]
     embree = _scene(raw_lights, tracer="embree")
-    est = jaxmcv.MC(light_sampler="tree", mis="balance")
+    est = jaxmcv.MC(light_sampler="tree", mis="balance", sampler="independent")
     a, b = (np.asarray(jaxmcv.render(s, est, spp=16, key=jax.random.key(2)).rgb) for s in (scene, embree))
     close = np.isclose(a, b, rtol=1e-4, atol=1e-6)
     assert close.sum() >= close.size - 2, np.abs(a - b).max()
@@ -178,7 +178,7 @@ def _mean_matches(scene, est, truth, what, spp=256):
     return out[0]
 
 
-@pytest.mark.parametrize("est", [jaxmcv.MCV(), jaxmcv.MCV(mis="power", per_light_max=0)],
+@pytest.mark.parametrize("est", [jaxmcv.MCV(sampler="independent"), jaxmcv.MCV(mis="power", per_light_max=0, sampler="independent")],
                          ids=["MCV default (per light)", "MCV power MIS (light tree)"])
 def test_mcv_every_light_kind_with_an_area_light_matches_the_closed_forms(all_kinds, est):
     """Each of the 4 extra lights is a cluster beside the quad's (2 triangles): per light, 2 + 4
@@ -204,7 +204,7 @@ def test_mcv_with_the_sky_alone_matches_quadrature(image_sky):
     MCV program costs 10-20 s to compile.)"""
     scene, truth = image_sky
     assert scene.num_lights == 0 and scene.light_tree is None
-    est = jaxmcv.MCV(mis="power").prepare(scene)
+    est = jaxmcv.MCV(mis="power", sampler="independent").prepare(scene)
     first = _mean_matches(scene, est, truth, "MCV sky alone, mis=power")
     assert np.all(np.asarray(first.stats["num_clusters"]) == 1)
 
@@ -213,12 +213,12 @@ def test_mcv_stats_of_a_scene_with_extra_lights_only(all_kinds, tmp_path, capsys
     """`cut_stats` / `jaxmcv stats` on a scene lit by a point light alone: one cluster per pixel
     (it used to refuse: MCV's clusters were made of area lights). And the area clusters' budget
     (`prepare(scene, spp=...)`) is that of their share 1 − p_extra of the samples."""
-    mcv = jaxmcv.MCV()   # order 1 over 3 dims: K = 4, 12 samples per fit
+    mcv = jaxmcv.MCV(sampler="independent")   # order 1 over 3 dims: K = 4, 12 samples per fit
     assert mcv.budget_clusters(256) == 21 and mcv.budget_clusters(256, all_kinds[0]) == 51 // 12
     only = _scene([POINT], quad=False)
     assert only.num_lights == 0 and only.has_lights  # a point light alone is something to render
     assert float(only.extra_lights.p_extra) == 1.0
-    st = cut_stats(only, jaxmcv.MCV())
+    st = cut_stats(only, jaxmcv.MCV(sampler="independent"))
     assert (st["lights"], st["extra_lights"], st["regime"], st["cv_range"]) == (0, 1, "per-light", [1, 1])
     assert st["coefficient_bytes_per_pixel"] == 1 * 4 * 4
     path = tmp_path / "point.pbrt"

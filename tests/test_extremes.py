@@ -157,7 +157,7 @@ SWEEP_64 = [("MCV SGD", 3), ("MCV LS", 0), ("RMC SGD", 0)]
 @functools.lru_cache(maxsize=None)
 def _reference():
     """The finite-difference loss's fixed reference image: a 1024-spp MC render."""
-    return render(_scene(FD_SCENE, FD_RES), MC(light_sampler="tree"), spp=FD_REF_SPP, key=jax.random.key(12345)).rgb
+    return render(_scene(FD_SCENE, FD_RES), MC(light_sampler="tree", sampler="independent"), spp=FD_REF_SPP, key=jax.random.key(12345)).rgb
 
 
 def fd_case(name: str) -> dict:
@@ -197,10 +197,10 @@ def sweep_case(name: str, order: int) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     scene = _scene(SWEEP_SCENE, SWEEP_RES)
     if name == "RMC SGD":
-        est = RMC(order=order, solver="sgd", fit_test=0.0)   # the fits used (as FD_CONFIGS' RMC SGD)
+        est = RMC(order=order, solver="sgd", fit_test=0.0, sampler="independent")   # the fits used (as FD_CONFIGS' RMC SGD)
     else:
         est = MCV(order=order, solver=name.split()[1].lower(), min_samples_factor=0.25,
-                  emission_cv=False).prepare(scene)
+                  emission_cv=False, sampler="independent").prepare(scene)
     assert not isinstance(est, MCV) or est.per_light(scene)
     v, r, g = value_and_grad(scene, est, SWEEP_SPP)
     rgb, var = np.asarray(r.rgb), np.asarray(r.variance)
@@ -288,11 +288,11 @@ def _check(label, r, g, variance="finite"):
 
 
 LIGHT_ESTIMATORS = {
-    "MC uniform": lambda: MC(light_sampler="uniform"),
-    "MC power": lambda: MC(light_sampler="power"),
-    "MC tree": lambda: MC(light_sampler="tree"),
-    "RMC SGD": lambda: RMC(solver="sgd"),
-    "MCV": lambda: MCV(),
+    "MC uniform": lambda: MC(light_sampler="uniform", sampler="independent"),
+    "MC power": lambda: MC(light_sampler="power", sampler="independent"),
+    "MC tree": lambda: MC(light_sampler="tree", sampler="independent"),
+    "RMC SGD": lambda: RMC(solver="sgd", sampler="independent"),
+    "MCV": lambda: MCV(sampler="independent"),
 }
 
 
@@ -348,13 +348,13 @@ def test_hundred_thousand_lights(many_lights, name):   # (uniform selection has 
 
 
 SPP1_ESTIMATORS = {
-    "MC tree": lambda: MC(light_sampler="tree"),
-    "RMC LS": lambda: RMC(solver="ls"),
-    "RMC SGD": lambda: RMC(solver="sgd"),
-    "MCV SGD": lambda: MCV(),
+    "MC tree": lambda: MC(light_sampler="tree", sampler="independent"),
+    "RMC LS": lambda: RMC(solver="ls", sampler="independent"),
+    "RMC SGD": lambda: RMC(solver="sgd", sampler="independent"),
+    "MCV SGD": lambda: MCV(sampler="independent"),
     # random allocation: every cluster with a sample is in the CV form, and with
     # min_samples_factor=0 it is fitted from its one sample (n − 1 = 0 in the variance)
-    "MCV LS random, fits from 1 sample": lambda: MCV(solver="ls", allocation="random", min_samples_factor=0),
+    "MCV LS random, fits from 1 sample": lambda: MCV(solver="ls", allocation="random", min_samples_factor=0, sampler="independent"),
 }
 
 
@@ -385,7 +385,7 @@ def test_empty_cluster_of_tiny_weight_has_finite_gradients(allocation):
 
     S = 16
     u = jax.random.uniform(jax.random.key(0), (S, DIM))
-    m = MCV(solver="ls", allocation=allocation, min_samples_factor=1, emission_cv=False)
+    m = MCV(solver="ls", allocation=allocation, min_samples_factor=1, emission_cv=False, sampler="independent")
     phi = jax.vmap(features, in_axes=(None, 0))(m.basis, u[:, jnp.array([2, 3, 4])])
     y = 1 + u[:, 2] + jnp.sin(20 * u[:, 5])            # u[5] is outside the basis: a residual
 

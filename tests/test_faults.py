@@ -131,9 +131,9 @@ def test_spp_beyond_int32_is_refused_in_python():
     scene = jaxmcv.load_scene("lit-plane:lights=4", resolution=(4, 4))
     for spp in (2**31, 2**30 + 1):
         with pytest.raises(RenderError, match=r"at most 1073741824 \(2\^30\) samples per pixel"):
-            jaxmcv.render(scene, jaxmcv.MC(), spp=spp, key=jax.random.key(0))
+            jaxmcv.render(scene, jaxmcv.MC(sampler="independent"), spp=spp, key=jax.random.key(0))
     with pytest.raises(RenderError, match="checkpoint_every must be a finite number"):
-        render_passes(scene, jaxmcv.MC(), key=jax.random.key(0), spp=4, checkpoint_every=float("nan"))
+        render_passes(scene, jaxmcv.MC(sampler="independent"), key=jax.random.key(0), spp=4, checkpoint_every=float("nan"))
 
 
 @pytest.mark.parametrize("out", ["a" * 251 + ".exr", "a" * 240 + ".exr", "d/" * 2100 + "a.exr"],
@@ -195,7 +195,7 @@ CRAFTED = {
 @pytest.mark.parametrize("case", list(CRAFTED))
 def test_a_crafted_checkpoint_is_refused_naming_the_file(small, tmp_path, case):
     ckpt = tmp_path / "c.partial.npz"
-    render_passes(small, jaxmcv.MC(), **_kw(ckpt))
+    render_passes(small, jaxmcv.MC(sampler="independent"), **_kw(ckpt))
     with np.load(ckpt) as z:
         first = z["leaf0"]
     changes, fragment = CRAFTED[case]
@@ -203,7 +203,7 @@ def test_a_crafted_checkpoint_is_refused_naming_the_file(small, tmp_path, case):
         pytest.skip("the state's first leaf is not a float array")
     _rewrite(ckpt, **changes)
     with pytest.raises(RenderError) as e:
-        render_passes(small, jaxmcv.MC(), **_kw(ckpt))
+        render_passes(small, jaxmcv.MC(sampler="independent"), **_kw(ckpt))
     msg = str(e.value)
     assert msg.startswith(f"{ckpt}: ") and "delete it" in msg, msg
     assert fragment is None or fragment in msg, msg
@@ -215,11 +215,11 @@ def test_another_estimators_checkpoint_is_another_render(small, tmp_path):
     """An MC checkpoint resumed as MCV (whose state has other arrays) names what differs, instead
     of calling the file truncated or corrupt."""
     ckpt = tmp_path / "c.partial.npz"
-    render_passes(small, jaxmcv.MC(), **_kw(ckpt))
+    render_passes(small, jaxmcv.MC(sampler="independent"), **_kw(ckpt))
     with pytest.raises(RenderError, match=r"belongs to another render \(the estimator or its options differ\)"):
-        render_passes(small, jaxmcv.MCV(), **_kw(ckpt))
+        render_passes(small, jaxmcv.MCV(sampler="independent"), **_kw(ckpt))
     with pytest.raises(RenderError, match=r"another render \(the seed differ"):
-        render_passes(small, jaxmcv.MC(), **{**_kw(ckpt), "config": {"scene": "small", "seed": 3}})
+        render_passes(small, jaxmcv.MC(sampler="independent"), **{**_kw(ckpt), "config": {"scene": "small", "seed": 3}})
 
 
 # ------------------------------------------------------------------------------------------------
@@ -357,7 +357,7 @@ def test_a_signal_during_a_pass_saves_or_finishes(small, tmp_path, monkeypatch, 
     with interrupt.handled():
         if at == 0:
             with pytest.raises(KeyboardInterrupt):
-                render_passes(small, jaxmcv.MC(), **kw)
+                render_passes(small, jaxmcv.MC(sampler="independent"), **kw)
             assert interrupt.signal_number() == signal.SIGTERM and _samples(ckpt) == 8
         else:
-            assert render_passes(small, jaxmcv.MC(), **kw).spp == 16
+            assert render_passes(small, jaxmcv.MC(sampler="independent"), **kw).spp == 16

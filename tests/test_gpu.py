@@ -19,7 +19,7 @@ def test_gpu_render_agrees_with_the_cpu():
     independent, the channels of one pixel are not; |mean z| < 4/sqrt(n); spread within 25%: loose,
     as n = 64)."""
     scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(8, 8))
-    est = jaxmcv.MC(light_sampler="tree")
+    est = jaxmcv.MC(light_sampler="tree", sampler="independent")
     gpu = jaxmcv.render(scene, est, spp=256, key=jax.random.key(1), devices=1)
     with jax.default_device(jax.devices("cpu")[0]):
         cpu = jaxmcv.render(jax.device_put(scene, jax.devices("cpu")[0]), est, spp=256, key=jax.random.key(2),

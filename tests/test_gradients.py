@@ -39,25 +39,25 @@ def _set(est, values):
 
 
 def test_out_of_domain_parameters_are_refused_on_the_host_and_under_jit(scene):
-    run = jax.jit(lambda values: jaxmcv.render(scene, _set(MCV(), values), spp=2, key=KEY).rgb)
+    run = jax.jit(lambda values: jaxmcv.render(scene, _set(MCV(sampler="independent"), values), spp=2, key=KEY).rgb)
     assert np.isfinite(np.asarray(run(GOOD))).all()
     for name, value, message in BAD:
         bad = {**GOOD, name: value}
         with pytest.raises(RenderError, match=message):  # concrete: before anything is compiled
-            jaxmcv.render(scene, _set(MCV(), bad), spp=2, key=KEY)
+            jaxmcv.render(scene, _set(MCV(sampler="independent"), bad), spp=2, key=KEY)
         with pytest.raises(Exception, match=message):    # traced: eqx.error_if stops the program
             run(bad).block_until_ready()
-    rmc = _set(RMC(solver="sgd"), {"lr": -1.0})
+    rmc = _set(RMC(solver="sgd", sampler="independent"), {"lr": -1.0})
     with pytest.raises(RenderError, match="RMC: lr must be a finite number > 0"):
         jaxmcv.render(scene, rmc, spp=2, key=KEY)
 
 
 CONFIGS = {  # between them: both allocations, both solvers, both samplers, cross-fit, the
     # emission CV on and off, MIS, both regimes (float64: tests/test_float64.py)
-    "MCV stratified LS": MCV(solver="ls"),
+    "MCV stratified LS": MCV(solver="ls", sampler="independent"),
     "MCV random SGD, cross-fit, stratified sampler, no emission CV": MCV(
         solver="sgd", allocation="random", sampler="stratified", cross_fit=True, emission_cv=False),
-    "MCV per-light LS, MIS": MCV(solver="ls", per_light_max=64, mis="balance"),
+    "MCV per-light LS, MIS": MCV(solver="ls", per_light_max=64, mis="balance", sampler="independent"),
 }
 
 
@@ -93,7 +93,7 @@ def test_gradients_through_discrete_choices_are_refused(scene, name, value):
     """floor, importance_power and threshold act through discrete choices (issue 33: the render's
     gradient in floor and importance_power had the wrong sign against finite differences): jax.grad
     and jax.jvp through render raise at trace time, naming the parameter and what to use."""
-    mcv = MCV().prepare(scene)
+    mcv = MCV(sampler="independent").prepare(scene)
 
     def loss(v, which=name):
         m = eqx.tree_at(lambda e: getattr(e, which), mcv, v)
@@ -110,7 +110,7 @@ def test_refused_parameters_stay_traced_beside_a_gradient_and_vmap(scene):
     """With floor, importance_power and threshold all traced by jit beside lr, the gradient in lr
     still runs; a vmap over the three together runs too (one program each: a refusal is per
     parameter, at trace time, so one program checks all three)."""
-    mcv = MCV().prepare(scene)
+    mcv = MCV(sampler="independent").prepare(scene)
     names = tuple(REFUSED)
     values = jnp.asarray([REFUSED[n] for n in names], jnp.float32)
 
@@ -126,7 +126,7 @@ def test_refused_parameters_stay_traced_beside_a_gradient_and_vmap(scene):
 @pytest.mark.slow
 def test_rmc_gradients_are_finite():
     scene = jaxmcv.load_scene("cornell-box", resolution=(4, 4))
-    rmc = RMC(solver="sgd")
+    rmc = RMC(solver="sgd", sampler="independent")
 
     def loss(lr, alpha):
         est = jaxmcv.render(scene, eqx.tree_at(lambda e: (e.lr, e.alpha), rmc, (lr, alpha)), spp=8, key=KEY)
@@ -138,9 +138,9 @@ def test_rmc_gradients_are_finite():
 
 def test_mcv_prepared_for_another_resolution_is_refused(scene):
     """Prepared at 4x4 its cluster cap fits those pixels; a 6x6 render could need more and merge."""
-    mcv = MCV().prepare(scene)
+    mcv = MCV(sampler="independent").prepare(scene)
     other = jaxmcv.load_scene("cornell-box:lights=32", resolution=(6, 6))
     with pytest.raises(RenderError, match=r"prepared \(max_clusters=\d+\) for cornell-box.* at 4x4 .* at 6x6"):
         jaxmcv.render(other, mcv, spp=1, key=KEY)
-    MCV(max_clusters=mcv.max_clusters).check(other)  # a cap the user set: their choice, not refused
+    MCV(max_clusters=mcv.max_clusters, sampler="independent").check(other)  # a cap the user set: their choice, not refused
     mcv.check(scene)

@@ -44,7 +44,7 @@ def scene():
 @pytest.fixture(scope="module")
 def reference(scene):
     """MC with power selection (which takes the bright light in proportion: no tail), 8192 spp."""
-    imgs = [np.asarray(jaxmcv.render(scene, jaxmcv.MC(light_sampler="power"), spp=4096,
+    imgs = [np.asarray(jaxmcv.render(scene, jaxmcv.MC(light_sampler="power", sampler="independent"), spp=4096,
                                      key=jax.random.key(7000 + i)).rgb) for i in range(2)]
     return np.asarray(luminance(np.mean(imgs, 0)), np.float64)
 
@@ -61,7 +61,7 @@ def _errors(scene, est, ref):
 
 
 PAIRS = {
-    "RMC O1 / MC": (jaxmcv.RMC(order=1, light_sampler="uniform"), jaxmcv.MC(light_sampler="uniform")),
+    "RMC O1 / MC": (jaxmcv.RMC(order=1, light_sampler="uniform", sampler="independent"), jaxmcv.MC(light_sampler="uniform", sampler="independent")),
 }
 
 

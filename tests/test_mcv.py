@@ -194,7 +194,7 @@ def reference(cornell):
 @pytest.fixture(scope="module")
 def crossfit_runs(cornell):
     """Cross-fitted LS, stratified allocation, KEYS renders at SPP."""
-    est = MCV(solver="ls", cross_fit=True, **STAT)     # unresolved: the bound (40 = N) slots
+    est = MCV(solver="ls", cross_fit=True, **{"sampler": "independent", **STAT})     # unresolved: the bound (40 = N) slots
     rgb, first = renders(cornell, est, SPP, range(KEYS))
     return est, rgb, first
 
@@ -237,7 +237,7 @@ def test_unbiased_crossfit_over_four_passes(cornell, reference):
     aggregate, 5 SE worst pixel-channel, `check_unbiased`)."""
     from jaxmcv.progressive import Passes, render_passes
 
-    est = MCV(solver="ls", cross_fit=True, **STAT).prepare(cornell)
+    est = MCV(solver="ls", cross_fit=True, **{"sampler": "independent", **STAT}).prepare(cornell)
     programs = Passes(cornell, est, pass_spp=SPP // 4)
     reps = [render_passes(cornell, est, key=jax.random.key(3000 + k), spp=SPP, pass_spp=SPP // 4, progress=False,
                           programs=programs) for k in range(64)]
@@ -253,7 +253,7 @@ def test_same_sample_bias_is_measured(cornell, reference, crossfit_runs):
     (which only fitted clusters make: the others are identical) resolves it; printed next to the
     RMSE of one render, and asserted finite and below that RMSE."""
     ref = reference[0]
-    rgb, _ = renders(cornell, MCV(**STAT), SPP, range(KEYS))          # the same keys as cross-fit
+    rgb, _ = renders(cornell, MCV(**{"sampler": "independent", **STAT}), SPP, range(KEYS))          # the same keys as cross-fit
     cf = crossfit_runs[1]
     R, scale = rgb.shape[0], ref.sum()
     rel = lambda x: x.sum(axis=(1, 2, 3)) / scale  # noqa: E731   per key, relative to the image sum
@@ -351,7 +351,7 @@ def test_kernel_unbiased_for_both_allocations():
     keys = jax.random.split(jax.random.key(5), 4096)
     # (At S = 1 every stratified cluster is in the Horvitz–Thompson form, and P(n_c >= 1) = V_c = π_c.)
     configs = (("stratified", True, 16), ("random", True, 16), ("stratified", True, 1), ("stratified", False, 16))
-    models = [MCV(solver="ls", allocation=a, cross_fit=x, min_samples_factor=1) for a, x, _ in configs]
+    models = [MCV(solver="ls", allocation=a, cross_fit=x, min_samples_factor=1, sampler="independent") for a, x, _ in configs]
 
     # One program per model, run one after another: with all four in one program XLA ran their
     # batched Cholesky custom calls concurrently, and twice in CI that left two XLA threads blocked
@@ -387,7 +387,7 @@ def test_stratified_layout_pools_the_horvitz_thompson_clusters():
     V = jnp.array([0.125, 0.025] * 6) / 0.9
     F = V * (1 + 0.2 * jnp.cos(jnp.arange(12.0)))
     L = float(F.sum())
-    m = MCV(order=0, solver="ls", emission_cv=False)
+    m = MCV(order=0, solver="ls", emission_cv=False, sampler="independent")
     keys = jax.random.split(jax.random.key(11), 4096)
 
     def one(S, key, layout):
@@ -416,7 +416,7 @@ def test_sgd_started_at_the_mean_keeps_a_constant_exact():
     paper's start) one pass at lr 0.01 over 24 samples moves the constant only part of the way
     (1 − 0.99^24 ≈ 21% if the features were constant 1) and picks up slopes on the way."""
     u = jax.random.uniform(jax.random.key(2), (24, 3))
-    phi = jax.vmap(features, in_axes=(None, 0))(MCV().basis, u)
+    phi = jax.vmap(features, in_axes=(None, 0))(MCV(sampler="independent").basis, u)
     y = jnp.full((24,), 2.0)
     c = jnp.zeros((24,), jnp.int32)
     mask = jnp.ones((24,), bool)
@@ -439,8 +439,8 @@ def test_one_cluster_reduces_to_rmc_with_ten_thousand_lights():
     P, S = 16, 16
     key = jax.random.key(3)
     # sgd_init="zero": RMC's SGD starts at 0 (Salaün's), MCV's default starts at the mean
-    mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light", sgd_init="zero")
-    rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree", cross_fit=False)   # MCV's same-sample fit
+    mcv = MCV(order=1, solver="sgd", max_clusters=1, basis_dims="light", sgd_init="zero", sampler="independent")
+    rmc = RMC(order=1, solver="sgd", basis_dims="light", light_sampler="tree", cross_fit=False, sampler="independent")   # MCV's same-sample fit
     ra, rb = render(scene, mcv, spp=S, key=key), render(scene, rmc, spp=S, key=key)   # the same samples
     (a, va, stats), (b, vb) = (ra.rgb, ra.variance, ra.stats), (rb.rgb, rb.variance)
     assert np.all(np.asarray(stats["num_clusters"]) == 1) and np.asarray(stats["merged"]).all()
@@ -456,7 +456,7 @@ def test_per_light_order0_is_stratified_mc(cornell, reference):
     exhaustive per-light values of the reference run (same key, same spp); emission by its plain
     mean (emission_cv=False), as stratified MC has it."""
     key = jax.random.key(REF_KEY)
-    est = render(cornell, MCV(order=0, per_light_max=64, emission_cv=False), spp=REF_SPP, key=key)
+    est = render(cornell, MCV(order=0, per_light_max=64, emission_cv=False, sampler="independent"), spp=REF_SPP, key=key)
     F, Le = reference[3], reference[4]
     P, S, N, _ = F.shape
     t = np.asarray(jax.vmap(lambda p: allocation_uniforms(stream_seed(key), p, jnp.arange(S)))(jnp.arange(P)))
@@ -495,7 +495,7 @@ def test_mis_crossfit_unbiased_many_lights(cornell, reference):
     w_light + w_bsdf = 1 and biases the image. Cross-fitted LS, so the estimate is unbiased; 3 SE
     aggregate, 5 SE worst pixel-channel (`check_unbiased`), over 64 keys (half of the other
     unbiasedness tests' KEYS, for the suite's time; the SE comes from the same keys)."""
-    est = MCV(solver="ls", cross_fit=True, mis="balance", **STAT)
+    est = MCV(solver="ls", cross_fit=True, mis="balance", **{"sampler": "independent", **STAT})
     rgb, first = renders(cornell, est, SPP, range(1000, 1064))
     assert np.all(np.isfinite(np.asarray(first.variance)))
     check_unbiased(rgb, reference, "cross-fit LS + MIS balance")
@@ -518,7 +518,7 @@ def glossy():
     # test_mis_crossfit_unbiased_many_lights.
     for regime, plm, modes in (("per light", 8, ("none", "power")), ("tree", 0, ("power",))):
         for mis in modes:
-            est = MCV(solver="ls", cross_fit=True, per_light_max=plm, mis=mis, **STAT)
+            est = MCV(solver="ls", cross_fit=True, per_light_max=plm, mis=mis, **{"sampler": "independent", **STAT})
             runs[regime, mis] = renders(scene, est, 128, keys)[0]
     return scene, ref, runs
 
@@ -576,7 +576,7 @@ def _blocked_scene(block_y):
 def test_one_light_two_spp_all_occluded():
     """One light, 2 spp (the fewest with a variance): with every shadow ray blocked the image is
     exactly 0 with variance 0; without the blocker it is positive and finite."""
-    est = MCV()
+    est = MCV(sampler="independent")
     for block_y, lit in ((1.0, False), (-3.0, True)):
         scene = _blocked_scene(block_y)
         assert scene.num_lights == 1
@@ -637,12 +637,12 @@ def test_render_grad_lr_float64(x64_result):
     (dict(sgd_init="random"), "sgd_init"), (dict(mis="always"), "mis")])
 def test_bad_arguments(kw, match):
     with pytest.raises(ValueError, match=match):
-        MCV(**kw)
+        MCV(**{"sampler": "independent", **kw})
 
 
 def test_pytree_and_static_fields():
     """Continuous knobs are traced leaves; what fixes a shape is static."""
-    m = MCV()
+    m = MCV(sampler="independent")
     leaves = jax.tree_util.tree_leaves(m)
     assert len(leaves) == 5 and all(x.shape == () for x in leaves)
     assert m.basis.num_coeffs == 4 and m.min_samples == 12

@@ -125,7 +125,7 @@ def test_pooled_fits_are_unbiased(plane, kw):
     1024-spp exhaustive reference, both variances counted), with most CVs fitted from the blocks'
     samples (a same-sample fit at this budget fits almost none)."""
     scene, ref = plane
-    rgb, stats = _renders(scene, MCV(**kw).prepare(scene), range(KEYS))
+    rgb, stats = _renders(scene, MCV(**{"sampler": "independent", **kw}).prepare(scene), range(KEYS))
     assert stats["pooled"].mean() > 0.9, stats["pooled"]
     fitted = stats["fitted_clusters"].sum() / stats["num_clusters"].sum()
     assert fitted > 0.3, fitted
@@ -161,7 +161,7 @@ def test_blocks_across_an_edge_fall_back_and_stay_close_to_per_pixel():
     over 3 s.e. above parity."""
     scene = edge_scene()
     ref = _reference(scene)[0]
-    est = MCV(block=4, solver="ls").prepare(scene)
+    est = MCV(block=4, solver="ls", sampler="independent").prepare(scene)
     W, H = scene.resolution
     rgb, stats = _renders(scene, est, range(16))
     pooled = stats["pooled"].astype(bool)
@@ -174,7 +174,7 @@ def test_blocks_across_an_edge_fall_back_and_stay_close_to_per_pixel():
             nn = n[by:by + 4, bx:bx + 4][m]
             if len(nn) > 1:
                 assert (nn @ nn.T).min() >= np.cos(2 * np.arccos(POOL_COS)) - 1e-6, (by, bx)
-    base, _ = _renders(scene, MCV(solver="ls").prepare(scene), range(16))
+    base, _ = _renders(scene, MCV(solver="ls", sampler="independent").prepare(scene), range(16))
     rel = lambda x: ((x - ref) ** 2 / (ref ** 2 + 1e-2)).mean(axis=(1, 2, 3))  # noqa: E731
     ratio = rel(rgb).mean() / rel(base).mean()
     print(f"\npooled / per-pixel relMSE: {ratio:.3f} (pooled share {pooled.mean():.2f})")
@@ -191,7 +191,7 @@ def test_tiles_and_passes_give_the_one_call_image():
     from jaxmcv.progressive import render_passes
 
     scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(7, 5))
-    est = MCV(block=2, solver="ls").prepare(scene)
+    est = MCV(block=2, solver="ls", sampler="independent").prepare(scene)
     key = jax.random.key(7)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -201,8 +201,8 @@ def test_tiles_and_passes_give_the_one_call_image():
     np.testing.assert_allclose(tiled, one, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(passes.rgb, one, rtol=1e-4, atol=1e-6)
     assert passes.passes == 4
-    assert eqx.tree_equal(MCV(block=1), MCV()) and MCV(block=1).pixel_layout((7, 5)) is None
-    assert MCV(block=1).tile_group == 1 and est.tile_group == 4
+    assert eqx.tree_equal(MCV(block=1, sampler="independent"), MCV(sampler="independent")) and MCV(block=1, sampler="independent").pixel_layout((7, 5)) is None
+    assert MCV(block=1, sampler="independent").tile_group == 1 and est.tile_group == 4
 
 
 # --- bad input ------------------------------------------------------------------------------------
@@ -211,12 +211,12 @@ def test_tiles_and_passes_give_the_one_call_image():
 @pytest.mark.parametrize("block", [0, -2, 1.5, True, "4"])
 def test_bad_block_is_refused_naming_it(block):
     with pytest.raises(ValueError, match="block="):
-        MCV(block=block)
+        MCV(block=block, sampler="independent")
 
 
 def test_block_with_cross_fit_is_refused():
     with pytest.raises(ValueError, match="cross_fit"):
-        MCV(block=4, cross_fit=True)
+        MCV(block=4, cross_fit=True, sampler="independent")
 
 
 def test_cli_refuses_a_block_of_zero(capsys):
@@ -232,7 +232,7 @@ def test_a_block_larger_than_the_image_renders():
     scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(3, 2))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        e = jaxmcv.render(scene, MCV(block=8).prepare(scene), spp=8, key=jax.random.key(0))
+        e = jaxmcv.render(scene, MCV(block=8, sampler="independent").prepare(scene), spp=8, key=jax.random.key(0))
     assert np.isfinite(np.asarray(e.rgb)).all() and e.rgb.shape == (2, 3, 3)
     assert np.asarray(luminance(e.rgb)).min() > 0
 
@@ -244,7 +244,7 @@ def test_tune_refuses_the_block_form_naming_it():
 
     scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(4, 4))
     with pytest.raises(RenderError, match=r"block=2"):
-        jaxmcv.tune(scene, MCV(block=2), spp=4)
+        jaxmcv.tune(scene, MCV(block=2, sampler="independent"), spp=4)
 
 
 def test_cluster_maps_and_the_cap_come_from_the_blocks():
@@ -253,7 +253,7 @@ def test_cluster_maps_and_the_cap_come_from_the_blocks():
     from jaxmcv.estimators._prepass import cluster_maps
 
     scene = jaxmcv.load_scene("cornell-box:lights=40,seed=5", resolution=(7, 5))
-    est = MCV(block=3)
+    est = MCV(block=3, sampler="independent")
     maps = cluster_maps(scene, est)
     n = maps["num_clusters"]
     assert n.shape == (5, 7)
@@ -270,6 +270,6 @@ def test_a_sweep_of_unfitted_cvs_says_so_after_the_render():
 
     scene = jaxmcv.load_scene("lit-plane:lights=40,seed=2", resolution=(4, 4))
     with pytest.warns(UnfittedWarning, match=r"sweep: MCV order 2.*% of the CVs were fitted at spp=16"):
-        table = jaxmcv.sweep(scene, MCV(order=2).prepare(scene), spp=16, keys=jax.random.split(jax.random.key(0), 2),
+        table = jaxmcv.sweep(scene, MCV(order=2, sampler="independent").prepare(scene), spp=16, keys=jax.random.split(jax.random.key(0), 2),
                              params={"lr": [0.01]}, calibration=False, progress=False)
     assert table[0].fitted < 0.5

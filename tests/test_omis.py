@@ -41,8 +41,8 @@ def test_without_fitted_coefficients_it_is_the_balance_heuristic(box):
     estimate on the same samples (module doc), to float rounding (1e-5 relative: a few float32 ulp
     of the differently ordered sums)."""
     key = jax.random.key(4)
-    bal = render(box, MC(mis="balance"), spp=16, key=key)
-    om = render(box, OptimalMIS(min_hits=10**6), spp=16, key=key)
+    bal = render(box, MC(mis="balance", sampler="independent"), spp=16, key=key)
+    om = render(box, OptimalMIS(min_hits=10**6, sampler="independent"), spp=16, key=key)
     np.testing.assert_allclose(np.asarray(om.rgb), np.asarray(bal.rgb), rtol=1e-5, atol=1e-7)
     assert np.all(np.asarray(om.stats["fits_used"]) == 0)
 
@@ -53,7 +53,7 @@ def test_the_features_have_mean_zero(box):
     holds at this n; 4 SE over 4 + 8 features: a false alarm below 1e-3)."""
     pix = jnp.array([9, 27, 36, 50])
     u = jax.vmap(lambda p: pixel_samples(stream_seed(jax.random.key(2)), p, jnp.arange(4096)))(pix)
-    for est in (OptimalMIS(), OptimalMIS(techniques="per-light", light_sampler="uniform")):
+    for est in (OptimalMIS(sampler="independent"), OptimalMIS(techniques="per-light", light_sampler="uniform", sampler="independent")):
         _, psi, _ = jax.jit(lambda u, est=est: est.sample_values(box, pix, u))(u)
         psi = np.asarray(psi, np.float64)
         z = psi.mean(0) / (psi.std(0, ddof=1) / math.sqrt(psi.shape[0]) + 1e-12)
@@ -79,8 +79,8 @@ def test_same_mean_as_the_balance_heuristic_where_the_coefficients_act(glossy, k
     light sampling on the glossy floor is heavy-tailed, and they were seen 3.5x below the spread
     over keys for the balance heuristic itself (as in test_render_mc's MIS test)."""
     scene = glossy
-    est = OptimalMIS(min_hits=2, **kw)
-    bal = MC(mis="balance", light_sampler=est.light_sampler)
+    est = OptimalMIS(min_hits=2, **{"sampler": "independent", **kw})
+    bal = MC(mis="balance", light_sampler=est.light_sampler, sampler="independent")
     fits = np.asarray(render(scene, est, spp=256, key=jax.random.key(3)).stats["fits_used"])
     assert np.mean(fits) / 2 > 0.3, np.mean(fits) / 2   # the share of halves corrected by a fit
     got, ref = _image_sums(scene, est, 100), _image_sums(scene, bal, 200)
@@ -90,13 +90,13 @@ def test_same_mean_as_the_balance_heuristic_where_the_coefficients_act(glossy, k
 
 def test_scenes_it_cannot_render_are_refused(box):
     with pytest.raises(RenderError, match="at most 16 lights"):
-        render(jaxmcv.load_scene("cornell-box:lights=40", resolution=(4, 4)), OptimalMIS(techniques="per-light"),
+        render(jaxmcv.load_scene("cornell-box:lights=40", resolution=(4, 4)), OptimalMIS(techniques="per-light", sampler="independent"),
                spp=2, key=jax.random.key(0))
     from test_extra_lights import POINT, _scene
     with pytest.raises(RenderError, match="area lights only"):
-        render(_scene([POINT]), OptimalMIS(), spp=2, key=jax.random.key(0))
+        render(_scene([POINT]), OptimalMIS(sampler="independent"), spp=2, key=jax.random.key(0))
     with pytest.raises(RenderError, match=r"two light selections of area lights only.*MC\(mis='none'\)"):
-        render(_scene([POINT]), OptimalMIS(techniques="uniform+tree"), spp=2, key=jax.random.key(0))
+        render(_scene([POINT]), OptimalMIS(techniques="uniform+tree", sampler="independent"), spp=2, key=jax.random.key(0))
 
 
 @pytest.mark.parametrize("kw, message", [
@@ -113,7 +113,7 @@ def test_bad_arguments_are_refused(kw, message):
     """A bad value names its argument (and for a technique set that names selectors or the BSDF
     but is not one of `TECHNIQUES`, what to write instead)."""
     with pytest.raises(ValueError, match=f"OptimalMIS: {message if '=' in message else message + '='}"):
-        OptimalMIS(**kw)
+        OptimalMIS(**{"sampler": "independent", **kw})
 
 
 def test_cli(capsys, tmp_path):
@@ -129,7 +129,7 @@ def test_cli(capsys, tmp_path):
     from jaxmcv.cli import build_parser, make_estimator
     args = build_parser().parse_args(["render", "cornell-box", "--estimator", "omis", "--techniques", "uniform+tree",
                                      "--spp", "2", "--out", str(tmp_path / "r.exr")])
-    assert make_estimator(args) == OptimalMIS(techniques="uniform+tree")
+    assert make_estimator(args) == OptimalMIS(techniques="uniform+tree", sampler="independent")
     assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "2", "--estimator", "omis",
                  "--techniques", "power+tree", "--light-sampler", "tree", "--out", str(tmp_path / "q.exr")]) == 2
     assert "light_sampler='tree' does not apply to techniques='power+tree'" in capsys.readouterr().err
@@ -167,7 +167,7 @@ def test_selector_pair_is_unbiased_against_the_exhaustive_sum(box, pair_referenc
     independent of the half it corrects, so that is the usual estimate of a mean's variance) plus
     the reference's; the render's key differs from the reference's, so the two are independent."""
     ref, ref_var = pair_reference
-    est = render(box, OptimalMIS(techniques="uniform+tree"), spp=128, key=jax.random.key(3))
+    est = render(box, OptimalMIS(techniques="uniform+tree", sampler="independent"), spp=128, key=jax.random.key(3))
     assert np.mean(np.asarray(est.stats["fits_used"])) / 2 > 0.5
     diff = np.asarray(est.rgb) - ref
     var = np.asarray(est.variance) + ref_var
@@ -182,7 +182,7 @@ def _pair_values_and_oracle(scene, pix, u):
     point's last-ulp differences into up to 1e-3 relative on 2% of the samples."""
     flat = u.reshape(-1, u.shape[-1])
     surf = primary(scene, raster_positions(jnp.repeat(pix, u.shape[1]), flat, scene.resolution[0]))
-    return (OptimalMIS(techniques="uniform+power").sample_values(scene, pix, u),
+    return (OptimalMIS(techniques="uniform+power", sampler="independent").sample_values(scene, pix, u),
             _pair_oracle(scene, surf, "uniform", "power", flat))
 
 
@@ -231,7 +231,7 @@ def test_selector_pair_where_one_technique_is_exact_the_combination_is_exact(box
                    for z, p in ((F * (1 + psi[:, None]), psi), (noisy, np.zeros(S)))]).astype(np.float32)
     masks = jnp.asarray(np.stack([np.arange(S) % 2 == 0, np.arange(S) % 2 == 1]))
     pixels = jnp.arange(2)
-    fitted, balance = (OptimalMIS(techniques="uniform+tree", min_hits=m) for m in (16, 10**6))
+    fitted, balance = (OptimalMIS(techniques="uniform+tree", min_hits=m, sampler="independent") for m in (16, 10**6))
 
     def run(xs):
         state = jax.vmap(lambda m, x: jax.vmap(moments_update, in_axes=(0, None, 0))(m, x, masks))(

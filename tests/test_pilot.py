@@ -20,7 +20,7 @@ def test_pick_lowest_cost_and_ties_go_to_the_lower_order():
 
 def test_choose_order_measures_every_candidate():
     scene = jaxmcv.load_scene("lit-plane:lights=2", resolution=(4, 4))  # per-light regime: cheap to compile
-    order, rows = choose_order(scene, jaxmcv.MCV(), key=jax.random.key(1), pilot_spp=32, orders=(0, 1))
+    order, rows = choose_order(scene, jaxmcv.MCV(sampler="independent"), key=jax.random.key(1), pilot_spp=32, orders=(0, 1))
     assert [r.order for r in rows] == [0, 1]
     assert all(math.isfinite(r.relvar) and r.relvar > 0 and r.seconds > 0 for r in rows)
     assert all(r.cost == pytest.approx(r.relvar * r.seconds) for r in rows)
@@ -31,7 +31,7 @@ def test_choose_order_measures_every_candidate():
 def test_bad_orders(orders):
     scene = jaxmcv.load_scene("lit-plane:lights=2", resolution=(2, 2))
     with pytest.raises(ValueError, match="orders"):
-        choose_order(scene, jaxmcv.MCV(), key=jax.random.key(0), orders=orders)
+        choose_order(scene, jaxmcv.MCV(sampler="independent"), key=jax.random.key(0), orders=orders)
 
 
 def test_one_cluster_pre_pass_serves_every_order(monkeypatch):
@@ -54,7 +54,7 @@ def test_one_cluster_pre_pass_serves_every_order(monkeypatch):
         return (lambda key: out), 0.0
 
     monkeypatch.setattr(pilot, "compile_render", compile_render)
-    _, rows = choose_order(scene, jaxmcv.MCV(), key=jax.random.key(1), pilot_spp=4, orders=(0, 1, 2))
+    _, rows = choose_order(scene, jaxmcv.MCV(sampler="independent"), key=jax.random.key(1), pilot_spp=4, orders=(0, 1, 2))
     assert len(passes) == 1 and [e.order for e in given] == [0, 1, 2]
     first = given[0]
     assert first.cache is not None and all(e.cache is first.cache and e.cross_fit for e in given)

@@ -40,17 +40,17 @@ def few():
 
 
 CONFIGS = {
-    "mc tree": (lambda: jaxmcv.MC(light_sampler="tree"), "many"),
-    "rmc ls": (lambda: jaxmcv.RMC(order=1), "few"),
-    "rmc sgd mis": (lambda: jaxmcv.RMC(order=1, solver="sgd", lr=0.05, mis="balance"), "few"),
-    "mcv sgd": (lambda: jaxmcv.MCV(min_samples_factor=1), "many"),
+    "mc tree": (lambda: jaxmcv.MC(light_sampler="tree", sampler="independent"), "many"),
+    "rmc ls": (lambda: jaxmcv.RMC(order=1, sampler="independent"), "few"),
+    "rmc sgd mis": (lambda: jaxmcv.RMC(order=1, solver="sgd", lr=0.05, mis="balance", sampler="independent"), "few"),
+    "mcv sgd": (lambda: jaxmcv.MCV(min_samples_factor=1, sampler="independent"), "many"),
     "mcv ls cross-fit random strat.": (lambda: jaxmcv.MCV(solver="ls", cross_fit=True, allocation="random",
                                                           sampler="stratified", min_samples_factor=1), "many"),
     # the paper's SGD from zero and the plain emission mean ride along here (one compile fewer):
     # the state they carry is the same in either regime
     "mcv per-light sgd zero cross-fit mis, no emission cv": (
         lambda: jaxmcv.MCV(cross_fit=True, mis="power", lr=0.05, sgd_init="zero", emission_cv=False,
-                           min_samples_factor=1), "few"),
+                           min_samples_factor=1, sampler="independent"), "few"),
 }
 
 
@@ -90,7 +90,7 @@ def test_pass_schedule():
 
 
 def test_time_budget_spends_the_budget_and_refuses_infinity(few):
-    est = jaxmcv.MC()
+    est = jaxmcv.MC(sampler="independent")
     rep = render_passes(few, est, key=jax.random.key(0), seconds=0.3, pass_spp=8, progress=False)
     assert rep.passes >= 1 and rep.spp == 8 * rep.passes and np.isfinite(rep.rgb).all()
     # it stops once the time plus half a mean pass reaches the budget (1e-9: rounding)
@@ -102,7 +102,7 @@ def test_time_budget_spends_the_budget_and_refuses_infinity(few):
 
 def test_multi_epoch_sgd_is_refused_in_passes(few):
     with pytest.raises(RenderError, match="one call"):
-        render_passes(few, jaxmcv.RMC(solver="sgd", passes=3), key=jax.random.key(0), spp=32, pass_spp=16,
+        render_passes(few, jaxmcv.RMC(solver="sgd", passes=3, sampler="independent"), key=jax.random.key(0), spp=32, pass_spp=16,
                       progress=False)
 
 
@@ -111,7 +111,7 @@ def test_memory_is_checked_before_compiling(few, monkeypatch):
 
     monkeypatch.setattr(prog, "machine_memory", lambda: 1000)
     with pytest.raises(RenderError, match=r"needs .* GB .* B per pixel"):
-        Passes(few, jaxmcv.MCV(), pass_spp=8)
+        Passes(few, jaxmcv.MCV(sampler="independent"), pass_spp=8)
 
 
 def test_a_memory_budget_sizes_the_tile_or_refuses_with_the_estimate(capsys, tmp_path):
@@ -119,7 +119,7 @@ def test_a_memory_budget_sizes_the_tile_or_refuses_with_the_estimate(capsys, tmp
     image: tiles do not change it), one under the state alone is refused naming the budget and the
     bytes per pixel, on the API and through the CLI's --memory."""
     scene = jaxmcv.load_scene("cornell-box", resolution=(16, 16))
-    est = jaxmcv.MC(light_sampler="tree")
+    est = jaxmcv.MC(light_sampler="tree", sampler="independent")
     full = Passes(scene, est, pass_spp=16)
     assert full.tile == 256 and full.work_bytes > 0
     budget = full.state_bytes + full.work_bytes // 2
@@ -151,7 +151,7 @@ def test_mcv_is_refused_from_a_sample_of_its_pixels_before_its_pre_pass():
     from jaxmcv.progressive import state_bytes
 
     scene = jaxmcv.load_scene("cornell-box:lights=40", resolution=(96, 96))
-    mcv = jaxmcv.MCV()
+    mcv = jaxmcv.MCV(sampler="independent")
     k = sampled_max_clusters(scene, mcv, SAMPLED_PIXELS)
     one, many = state_bytes(scene, mcv.with_max_clusters(1)), state_bytes(scene, mcv.with_max_clusters(k))
     assert 1 < k <= resolve_max_clusters(scene, mcv) and one < many
@@ -170,7 +170,7 @@ def test_large_and_long_renders_say_so_before_committing(few, monkeypatch):
     monkeypatch.setattr(prog, "MEMORY_NOTE", 0)
     monkeypatch.setattr(prog, "LONG_RENDER", 0.0)
     lines = []
-    render_passes(few, jaxmcv.MC(), key=jax.random.key(0), spp=16, pass_spp=8, progress=False, log=lines.append)
+    render_passes(few, jaxmcv.MC(sampler="independent"), key=jax.random.key(0), spp=16, pass_spp=8, progress=False, log=lines.append)
     assert len(lines) == 2, lines
     assert re.search(r"needs about .*B of memory \(state .*B, a pass's working set .*B; this machine has", lines[0])
     assert re.search(r"expected to take .* hours \(.* s per pass of 8 spp\); Ctrl-C stops it", lines[1])
@@ -179,7 +179,7 @@ def test_large_and_long_renders_say_so_before_committing(few, monkeypatch):
 def test_checkpoint_refusals(few, tmp_path):
     """A checkpoint from another render is refused, and a corrupt or truncated one gets one line
     naming the file and saying to delete it; nothing is mixed in."""
-    est = jaxmcv.MC()
+    est = jaxmcv.MC(sampler="independent")
     ckpt = tmp_path / "x.partial.npz"
     kw = dict(key=jax.random.key(0), pass_spp=8, progress=False, checkpoint=ckpt, checkpoint_every=0.0)
     render_passes(few, est, spp=32, config={"scene": "few"}, **kw)

@@ -62,11 +62,11 @@ def test_radiance_outside_the_float_range_is_refused_naming_the_limit():
 
 
 ESTIMATORS = {
-    "MC tree": jaxmcv.MC(light_sampler="tree"),
-    "RMC SGD": jaxmcv.RMC(solver="sgd"),
+    "MC tree": jaxmcv.MC(light_sampler="tree", sampler="independent"),
+    "RMC SGD": jaxmcv.RMC(solver="sgd", sampler="independent"),
     # max_clusters set: a prepared MCV would (rightly) refuse the rescaled scenes, whose sources differ.
     # (MCV with LS, random allocation and cross-fit was linear too, measured; left out for CI's time.)
-    "MCV SGD": jaxmcv.MCV(max_clusters=16),
+    "MCV SGD": jaxmcv.MCV(max_clusters=16, sampler="independent"),
 }
 # the parameters a render differentiates (floor, importance_power and threshold are refused: test_gradients.py)
 TRACED = {"RMC SGD": ("lr", "alpha"), "MCV SGD": ("lr", "alpha")}
@@ -124,7 +124,7 @@ def small():
 def test_spp_1_variance_is_nan_with_a_warning_on_every_path(small):
     """The rule lives in the shared render paths, so one estimator covers them; RMC and MCV
     (their own variance formulas) are checked through `render` below."""
-    est = jaxmcv.MC()
+    est = jaxmcv.MC(sampler="independent")
     with pytest.warns(VarianceUnavailableWarning, match="spp=1: a variance needs at least 2 samples"):
         one = jaxmcv.render(small, est, spp=1, key=KEY)
     assert np.isfinite(np.asarray(one.rgb)).all() and np.isnan(np.asarray(one.variance)).all()
@@ -140,7 +140,7 @@ def test_spp_1_variance_is_nan_with_a_warning_on_every_path(small):
     assert np.isfinite(np.asarray(two.variance)).all() and (np.asarray(two.variance) > 0).any()
 
 
-@pytest.mark.parametrize("est", [jaxmcv.RMC(), jaxmcv.MCV(per_light_max=64)], ids=["RMC", "MCV"])
+@pytest.mark.parametrize("est", [jaxmcv.RMC(sampler="independent"), jaxmcv.MCV(per_light_max=64, sampler="independent")], ids=["RMC", "MCV"])
 def test_spp_1_variance_is_nan_for_the_cv_estimators(small, est):
     with pytest.warns(VarianceUnavailableWarning):
         one = jaxmcv.render(small, est, spp=1, key=KEY)
@@ -161,4 +161,4 @@ def test_order_pilot_refuses_one_sample(small):
     from jaxmcv.pilot import choose_order
 
     with pytest.raises(ValueError, match="pilot_spp=1; the pilot compares variance estimates"):
-        choose_order(small, jaxmcv.MCV(), key=KEY, pilot_spp=1)
+        choose_order(small, jaxmcv.MCV(sampler="independent"), key=KEY, pilot_spp=1)

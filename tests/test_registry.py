@@ -67,7 +67,7 @@ def test_a_registered_estimator_renders_through_the_cli(registered, capsys, tmp_
     assert code == 0, err
     # The oracle: the same samples through MC uniform, times the exposure (exact in float: x2).
     scene = jaxmcv.load_scene("cornell-box", resolution=(6, 6))
-    ref = jaxmcv.render(scene, MC(light_sampler="uniform"), spp=8, key=jax.random.key(3)).rgb
+    ref = jaxmcv.render(scene, MC(light_sampler="uniform", sampler="independent"), spp=8, key=jax.random.key(3)).rgb
     np.testing.assert_array_equal(io.read_exr(out), 2 * np.asarray(ref))
 
 

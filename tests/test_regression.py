@@ -447,9 +447,9 @@ def lr_sweep_arrays(path):
 
     scene = jaxmcv.load_scene("cornell-box:lights=32", resolution=(8, 8))
     spp, keys = 32, [jax.random.key(100 + k) for k in range(8)]
-    mc = jax.jit(lambda key: render(scene, MC(light_sampler="tree"), spp=spp, key=key).rgb)
+    mc = jax.jit(lambda key: render(scene, MC(light_sampler="tree", sampler="independent"), spp=spp, key=key).rgb)
     out = {"MC": np.stack([np.asarray(mc(k)) for k in keys])}
-    for name, est in (("RMC", RMC(solver="sgd", light_sampler="tree")), ("MCV", MCV(solver="sgd"))):
+    for name, est in (("RMC", RMC(solver="sgd", light_sampler="tree", sampler="independent")), ("MCV", MCV(solver="sgd", sampler="independent"))):
         def loss(lr, key, est=est):
             r = render(scene, eqx.tree_at(lambda e: e.lr, est, lr), spp=spp, key=key)
             return jnp.mean(r.rgb), (r.rgb, r.variance, r.stats["diverged"])

@@ -89,7 +89,7 @@ def test_lambert_polygon_oracle(half_size):
     verts = np.array([[-s, 1, -s], [s, 1, -s], [s, 1, s], [-s, 1, s]], float) + [0.3, 0, 0.1]
     truth = oracle_image(scene, verts)
     for sampler in ("uniform", "power"):
-        est = render(scene, MC(light_sampler=sampler), spp=256, key=jax.random.key(1))
+        est = render(scene, MC(light_sampler=sampler, sampler="independent"), spp=256, key=jax.random.key(1))
         assert_matches(est, truth, f"{sampler}, half size {half_size}")
 
 
@@ -124,7 +124,7 @@ def test_unbiased_against_exhaustive_sum(many_light_scene):
     # The box has occluders and one-sided emitters that many shading points see from behind or
     # edge-on (wall and ceiling emitters from their own surfaces), where the tree's importance is 0.
     for sampler in ("uniform", "power", "tree"):
-        est = render(scene, MC(light_sampler=sampler), spp=512, key=jax.random.key(3))
+        est = render(scene, MC(light_sampler=sampler, sampler="independent"), spp=512, key=jax.random.key(3))
         diff = np.asarray(est.rgb) - np.asarray(ref)
         var = np.asarray(est.variance) + np.asarray(ref_var)
         _assert_within_se(sampler, diff, var, diff.sum() / math.sqrt(var.sum()))
@@ -151,10 +151,10 @@ def _assert_within_se(what, diff, var, agg):
 
 def test_determinism_and_tile_independence(many_light_scene):
     scene = many_light_scene
-    a = render(scene, MC(), spp=4, key=jax.random.key(0))
-    b = render(scene, MC(), spp=4, key=jax.random.key(0))
-    c = render(scene, MC(), spp=4, key=jax.random.key(0), tile=5)
-    d = render(scene, MC(), spp=4, key=jax.random.key(1))
+    a = render(scene, MC(sampler="independent"), spp=4, key=jax.random.key(0))
+    b = render(scene, MC(sampler="independent"), spp=4, key=jax.random.key(0))
+    c = render(scene, MC(sampler="independent"), spp=4, key=jax.random.key(0), tile=5)
+    d = render(scene, MC(sampler="independent"), spp=4, key=jax.random.key(1))
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_allclose(a.rgb, c.rgb, rtol=1e-6, atol=1e-7)
     assert not np.array_equal(a.rgb, d.rgb)
@@ -167,13 +167,13 @@ def test_mis_auto_is_power_on_glossy_scenes_and_none_on_diffuse_ones():
     assert resolve_mis("auto", box) == "none" and resolve_mis("auto", plates) == "power"
     assert resolve_mis("auto", glossy_scene()) == "power"
     assert all(resolve_mis(m, plates) == m for m in ("none", "balance", "power"))
-    assert MC().mis == "auto" and jaxmcv.RMC().mis == "auto" and jaxmcv.MCV().mis == "auto"
+    assert MC(sampler="independent").mis == "auto" and jaxmcv.RMC(sampler="independent").mis == "auto" and jaxmcv.MCV(sampler="independent").mis == "auto"
     key = jax.random.key(4)
     for scene, mode in ((box, "none"), (plates, "power")):
-        auto = render(scene, MC(), spp=4, key=key).rgb
-        np.testing.assert_array_equal(np.asarray(auto), np.asarray(render(scene, MC(mis=mode), spp=4, key=key).rgb))
+        auto = render(scene, MC(sampler="independent"), spp=4, key=key).rgb
+        np.testing.assert_array_equal(np.asarray(auto), np.asarray(render(scene, MC(mis=mode, sampler="independent"), spp=4, key=key).rgb))
     with pytest.raises(ValueError, match="mis='sometimes'; expected one of auto, none, balance, power"):
-        MC(mis="sometimes")
+        MC(mis="sometimes", sampler="independent")
 
 
 def test_mis_weights_sum_to_one():
@@ -200,8 +200,8 @@ def mis_sums(out):
     # the power heuristic only: the balance heuristic's weights are checked to sum to 1 above, and
     # its renders cost the suite a compile and 16 renders for the same unbiasedness claim
     area = dataclasses.replace(scene, lights=dataclasses.replace(scene.lights, emitter_sampling="area"))
-    np.savez(out, plain=sums(MC(mis="none"), 1000), mis=sums(MC(mis="power"), 2000),
-             plain_area=sums(MC(mis="none"), 1000, area), mis_area=sums(MC(mis="power"), 2000, area))
+    np.savez(out, plain=sums(MC(mis="none", sampler="independent"), 1000), mis=sums(MC(mis="power", sampler="independent"), 2000),
+             plain_area=sums(MC(mis="none", sampler="independent"), 1000, area), mis_area=sums(MC(mis="power", sampler="independent"), 2000, area))
 
 
 @pytest.mark.slow
@@ -249,28 +249,28 @@ def test_bad_render_arguments(many_light_scene):
     scene = many_light_scene
     for spp in (0, -1, 1.5, True):
         with pytest.raises(RenderError, match="spp"):
-            render(scene, MC(), spp=spp, key=jax.random.key(0))
+            render(scene, MC(sampler="independent"), spp=spp, key=jax.random.key(0))
     with pytest.raises(RenderError, match="tile"):
-        render(scene, MC(), spp=1, key=jax.random.key(0), tile=0)
+        render(scene, MC(sampler="independent"), spp=1, key=jax.random.key(0), tile=0)
     with pytest.raises(ValueError, match="light_sampler"):
-        MC(light_sampler="magic")
+        MC(light_sampler="magic", sampler="independent")
     with pytest.raises(ValueError, match="sampler"):
         MC(sampler="sobol-ish")
     with pytest.raises(ValueError, match="mis"):
-        MC(mis="maybe")
+        MC(mis="maybe", sampler="independent")
     with pytest.raises(RenderError, match="jaxmcv.Scene"):
-        render("cornell-box", MC(), spp=1, key=jax.random.key(0))
+        render("cornell-box", MC(sampler="independent"), spp=1, key=jax.random.key(0))
     for key in (None, 0, "abc", jnp.zeros((3,), jnp.uint32)):
         with pytest.raises(RenderError, match="key must be a jax.random key"):
-            render(scene, MC(), spp=1, key=key)
+            render(scene, MC(sampler="independent"), spp=1, key=key)
     for est in (None, "mc"):
         with pytest.raises(RenderError, match="estimator must be"):
             render(scene, est, spp=1, key=jax.random.key(0))
-    assert render(scene, MC(), spp=np.int64(2), key=jax.random.key(0)).rgb.shape[-1] == 3   # numpy integers
+    assert render(scene, MC(sampler="independent"), spp=np.int64(2), key=jax.random.key(0)).rgb.shape[-1] == 3   # numpy integers
 
 
 def test_scene_without_lights_cannot_be_rendered():
     plane = RawMesh(np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1]], float), np.array([[0, 2, 1]]), 0)
     scene = build_scene(RawScene([plane], [RawMaterial("diffuse")], None, source="dark.obj"))
     with pytest.raises(RenderError, match="dark.obj: the scene has no lights"):
-        render(scene, MC(), spp=1, key=jax.random.key(0))
+        render(scene, MC(sampler="independent"), spp=1, key=jax.random.key(0))

@@ -81,7 +81,7 @@ def test_mean_of_the_samples_in_any_passes(box):
     of R means of equal counts is its mean of all samples (to float rounding); and passes of 8
     samples (2 per replicate) give the image and variance of one call."""
     key = jax.random.key(5)
-    mc = jaxmcv.MC(light_sampler="tree")
+    mc = jaxmcv.MC(light_sampler="tree", sampler="independent")
     est = jaxmcv.Replicates(mc, R)
     a, b = jaxmcv.render(box, mc, key=key, spp=32), jaxmcv.render(box, est, key=key, spp=32)
     np.testing.assert_allclose(np.asarray(b.rgb), np.asarray(a.rgb), rtol=2e-6, atol=1e-7)
@@ -111,16 +111,16 @@ def test_calibrated_with_the_stratified_sampler(box, make):
 @pytest.mark.parametrize("count", [1, 0, -2, 2.5, True])
 def test_bad_count(count):
     with pytest.raises(ValueError, match="count must be an integer >= 2"):
-        jaxmcv.Replicates(jaxmcv.MC(), count)
+        jaxmcv.Replicates(jaxmcv.MC(sampler="independent"), count)
 
 
 def test_bad_estimator_and_budget(box):
     with pytest.raises(ValueError, match="estimator must be a jaxmcv estimator"):
         jaxmcv.Replicates("mc", 2)
     with pytest.raises(ValueError, match="not itself replicated"):
-        jaxmcv.Replicates(jaxmcv.Replicates(jaxmcv.MC(), 2), 2)
+        jaxmcv.Replicates(jaxmcv.Replicates(jaxmcv.MC(sampler="independent"), 2), 2)
     with pytest.raises(RenderError, match=r"spp=6 must be a multiple of the count"):
-        jaxmcv.render(box, jaxmcv.Replicates(jaxmcv.MC(), 4), key=jax.random.key(0), spp=6)
+        jaxmcv.render(box, jaxmcv.Replicates(jaxmcv.MC(sampler="independent"), 4), key=jax.random.key(0), spp=6)
 
 
 def test_cli_replicates_and_rgb_variance(capsys, tmp_path):
@@ -134,3 +134,15 @@ def test_cli_replicates_and_rgb_variance(capsys, tmp_path):
     assert main(["render", "cornell-box:lights=4", "--resolution", "4x4", "--spp", "6", "--replicates", "4",
                  "--out", str(out), "--quiet"]) != 0
     assert "multiple of the count" in capsys.readouterr().err
+
+
+def test_defaults_and_cross_fit_streams():
+    """Every estimator defaults to the stratified sampler; RMC's and OptimalMIS's cross-fit halves
+    (the parity of the stream index) are then two independent streams, and a Replicates of them
+    keeps that split inside each replicate (count × 2 streams)."""
+    for est in (jaxmcv.MC(), jaxmcv.RMC(), jaxmcv.MCV(), jaxmcv.TreeSplit(), jaxmcv.OptimalMIS()):
+        assert est.sampler == "stratified", est
+    assert jaxmcv.RMC().replicates == 2 and jaxmcv.OptimalMIS().replicates == 2
+    assert jaxmcv.RMC(cross_fit=False).replicates == 1 and jaxmcv.RMC(sampler="independent").replicates == 1
+    assert jaxmcv.MC().replicates == 1 and jaxmcv.MCV(cross_fit=True).replicates == 1
+    assert jaxmcv.Replicates(jaxmcv.RMC(), 3).replicates == 6

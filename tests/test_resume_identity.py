@@ -122,7 +122,7 @@ def _render(path: Path, ckpt: Path, **load):
     """16 spp in passes of 8 with a checkpoint after the first, left behind as by a kill (the
     caller of `render_passes` deletes it once its outputs are written)."""
     scene = jaxmcv.load_scene(path, resolution=(8, 8), **load)
-    return render_passes(scene, jaxmcv.MC(light_sampler="tree"), key=jax.random.key(0), spp=16, pass_spp=8,
+    return render_passes(scene, jaxmcv.MC(light_sampler="tree", sampler="independent"), key=jax.random.key(0), spp=16, pass_spp=8,
                          progress=False, checkpoint=ckpt, checkpoint_every=0.0, config={"scene": str(path)})
 
 

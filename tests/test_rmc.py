@@ -30,7 +30,7 @@ def scene():
 @pytest.fixture(scope="module")
 def mc(scene):
     """MC with the same light selection on the same samples (the same key and spp): (rgb, variance)."""
-    r = jaxmcv.render(scene, MC(), spp=SPP, key=KEY)
+    r = jaxmcv.render(scene, MC(sampler="independent"), spp=SPP, key=KEY)
     return np.asarray(r.rgb), np.asarray(r.variance)
 
 
@@ -41,7 +41,7 @@ def rmc(scene, est, spp=SPP):
 
 def test_order_0_is_mc(scene, mc):
     for solver in ("ls", "sgd"):
-        rgb, _ = rmc(scene, RMC(order=0, solver=solver, passes=50, lr=0.5))
+        rgb, _ = rmc(scene, RMC(order=0, solver=solver, passes=50, lr=0.5, sampler="independent"))
         # order 0: the CV estimate is the mean exactly in theory; 2e-3 covers the colour ratio's
         # float32 rounding of Y(mean rgb) (unchanged from before the protocol)
         np.testing.assert_allclose(rgb, mc[0], rtol=2e-3, atol=1e-6)
@@ -49,8 +49,8 @@ def test_order_0_is_mc(scene, mc):
 
 def test_orders_and_solvers_are_finite_and_close_to_mc(scene, mc):
     mc, var = mc
-    for est in (RMC(order=1), RMC(order=3), RMC(order=1, solver="sgd"), RMC(order=1, alpha="optimal"),
-                RMC(order=2, basis_dims="full"), RMC(order=1, mis="power")):
+    for est in (RMC(order=1, sampler="independent"), RMC(order=3, sampler="independent"), RMC(order=1, solver="sgd", sampler="independent"), RMC(order=1, alpha="optimal", sampler="independent"),
+                RMC(order=2, basis_dims="full", sampler="independent"), RMC(order=1, mis="power", sampler="independent")):
         rgb, v = rmc(scene, est)
         assert np.isfinite(rgb).all() and np.isfinite(v).all() and (v >= 0).all()
         # Same samples: the CV moves the image by at most a few of MC's standard errors (with MIS
@@ -61,7 +61,7 @@ def test_orders_and_solvers_are_finite_and_close_to_mc(scene, mc):
 def test_one_sample_per_pixel_is_finite(scene):
     """The image is finite; the variance is unavailable at 1 spp, NaN by rule (tests/test_radiance.py)."""
     with pytest.warns(VarianceUnavailableWarning):
-        rgb, v = rmc(scene, RMC(order=3), spp=1)
+        rgb, v = rmc(scene, RMC(order=3, sampler="independent"), spp=1)
     assert np.isfinite(rgb).all() and np.isnan(v).all()
 
 
@@ -71,7 +71,7 @@ def test_gradients_match_finite_differences(scene):
 
     # One program: the differences take the value from the gradient's program (the same render).
     vg = jax.jit(jax.value_and_grad(
-        lambda alpha, lr: jaxmcv.render(scene, RMC(order=1, solver="sgd", lr=lr, alpha=alpha), spp=SPP,
+        lambda alpha, lr: jaxmcv.render(scene, RMC(order=1, solver="sgd", lr=lr, alpha=alpha, sampler="independent"), spp=SPP,
                                         key=KEY).rgb.mean(), argnums=(0, 1)))
     loss = lambda alpha, lr: vg(alpha, lr)[0]  # noqa: E731
     g_alpha, g_lr = vg(0.7, 0.05)[1]
@@ -86,7 +86,7 @@ def test_render_through_the_public_api(scene):
     # RMC(order=1) at SPP with KEY: the program test_orders_and_solvers_are_finite_and_close_to_mc compiled.
     # At 64 spp the fit test keeps few of these pixels' CVs, and the render says so after it.
     with pytest.warns(UnfittedWarning, match=r"RMC order 1 .* at spp=64 only [0-9.]+% of the pixels' halves used"):
-        est = jaxmcv.render(scene, RMC(order=1), spp=SPP, key=KEY)
+        est = jaxmcv.render(scene, RMC(order=1, sampler="independent"), spp=SPP, key=KEY)
     assert est.rgb.shape == (6, 6, 3) and np.isfinite(est.rgb).all()
     used = np.asarray(est.stats["cv_used"])
     assert used.shape == (6, 6) and used.min() >= 0 and used.max() <= 2 and 0 < used.sum() < used.size
@@ -94,22 +94,22 @@ def test_render_through_the_public_api(scene):
 
 def test_a_budget_where_the_fit_test_cannot_pass_is_said_before_the_render(scene):
     """Order 3 (L = 69, T L = 138): a half of 32 spp has 16 samples and n R² ≤ n < 138."""
-    assert RMC(order=3).leverage_bound == 69 and RMC(order=1).leverage_bound == 6
+    assert RMC(order=3, sampler="independent").leverage_bound == 69 and RMC(order=1, sampler="independent").leverage_bound == 6
     with pytest.warns(UnfittedWarning, match=r"RMC order 3 .* spp=32 gives a half at most 16 samples: no CV is used"):
-        r = jaxmcv.render(scene, RMC(order=3), spp=32, key=KEY)
+        r = jaxmcv.render(scene, RMC(order=3, sampler="independent"), spp=32, key=KEY)
     assert not np.asarray(r.stats["cv_used"]).any()
 
 
 def _pixel_luminance_samples(scene, pixels, spp, key):
     """(φ (P, S, K), Y (P, S)): the samples RMC(order=1)'s render draws for `pixels` with `key`,
     computed here from the sampler and MC(light_sampler="power")'s sample values."""
-    basis = RMC(order=1).basis
+    basis = RMC(order=1, sampler="independent").basis
 
     @jax.jit
     def draw(key):
         seed = stream_seed(key)
         u = jax.vmap(lambda p: pixel_samples(seed, p, jnp.arange(spp)))(pixels)
-        values = MC(light_sampler="power").sample_values(scene, pixels, u).reshape(len(pixels), spp, 3)
+        values = MC(light_sampler="power", sampler="independent").sample_values(scene, pixels, u).reshape(len(pixels), spp, 3)
         phi = jax.vmap(jax.vmap(lambda x: features(basis, x)))(u[:, :, jnp.array(BASIS_DIMS["salaun"])])
         return phi, luminance(values)
 
@@ -124,7 +124,7 @@ def test_cross_fit_matches_a_hand_computed_cross_fit(scene):
     phi, Y, basis = _pixel_luminance_samples(scene, pixels, SPP, KEY)
     hand = jax.jit(jax.vmap(lambda f, y: crossfit_estimate(lambda *a: fit_ls(*a[:2], a[2], 1, a[3]), basis, f, y,
                                                            None, 1)[0]))(phi, Y)
-    r = jaxmcv.render(scene, RMC(order=1, fit_test=0), spp=SPP, key=KEY)
+    r = jaxmcv.render(scene, RMC(order=1, fit_test=0, sampler="independent"), spp=SPP, key=KEY)
     got = np.asarray(luminance(r.rgb)).reshape(-1)
     # float32: streamed centred statistics against per-sample masked sums, two summation orders
     # (about 1e-6 relative each); atol for the pixels near 0
@@ -157,11 +157,11 @@ def test_robust_fit_leaves_each_half_largest_sample_out(scene):
             total = total + jnp.sum(other) * cv_estimate(c, basis, f, y, 1.0, None, other)[0]
         return total / SPP
 
-    r = render_passes(scene, RMC(order=1, fit_test=0, robust=True), key=KEY, spp=SPP, pass_spp=16, progress=False)
+    r = render_passes(scene, RMC(order=1, fit_test=0, robust=True, sampler="independent"), key=KEY, spp=SPP, pass_spp=16, progress=False)
     got = np.asarray(luminance(r.rgb)).reshape(-1)
     # float32, as above, plus the passes' merges of the statistics (another summation order)
     np.testing.assert_allclose(got, np.asarray(hand(phi, Y)), rtol=1e-4, atol=1e-6)
-    plain = jaxmcv.render(scene, RMC(order=1, fit_test=0), spp=SPP, key=KEY)
+    plain = jaxmcv.render(scene, RMC(order=1, fit_test=0, sampler="independent"), spp=SPP, key=KEY)
     assert np.abs(got - np.asarray(luminance(plain.rgb)).reshape(-1)).max() > 1e-5   # another fit
 
 
@@ -176,7 +176,7 @@ def test_robust_fit_leaves_each_half_largest_sample_out(scene):
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        RMC(**kwargs)
+        RMC(**{"sampler": "independent", **kwargs})
 
 
 def test_fit_test_without_cross_fit_is_refused_on_the_command_line():
@@ -208,16 +208,17 @@ def exhaustive():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kwargs", [dict(fit_test=0.5), dict(fit_test=0.0), dict(solver="sgd", lr=0.05, fit_test=0.5),
-                                    dict(robust=True, fit_test=0.5)])
+                                    dict(robust=True, fit_test=0.5), dict(fit_test=0.5, sampler="stratified")])
 def test_cross_fit_with_its_fit_test_is_unbiased(exhaustive, kwargs):
     """The cross-fitted estimate, with the test deciding per half (T = 0.5 at 32 spp: n R² > 3, which
     about half of the halves pass here; robust, n R² > 1 without the half's largest sample) and
     without it, matches the exhaustive sum over 128 keys
-    (`test_mcv.check_unbiased`: 3 SE aggregate, 5 SE worst pixel-channel)."""
+    (`test_mcv.check_unbiased`: 3 SE aggregate, 5 SE worst pixel-channel); with the stratified
+    sampler too, whose two halves are then two independent streams (`RMC.replicates`)."""
     from test_mcv import check_unbiased
 
     box, ref = exhaustive
-    est = RMC(order=1, **kwargs)
+    est = RMC(order=1, **{"sampler": "independent", **kwargs})
     run = jax.jit(lambda k: jaxmcv.render(box, est, spp=32, key=k))
     out = [run(jax.random.key(5000 + k)) for k in range(128)]
     if kwargs["fit_test"] > 0:   # the test both kept and rejected fits

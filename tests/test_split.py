@@ -35,8 +35,8 @@ def test_threshold_one_is_plain_tree_mc_sample_for_sample(scene):
     1e-6 of the image's largest (a pixel of variance 8e-6 was 3e-4 off in relative terms under
     XLA's legacy emitters, 2.4e-9 absolute)."""
     key = jax.random.key(11)
-    tree = render(scene, MC(light_sampler="tree", mis="none"), spp=8, key=key)
-    split = render(scene, TreeSplit(threshold=1.0, max_cut=4, mis="none"), spp=8, key=key)
+    tree = render(scene, MC(light_sampler="tree", mis="none", sampler="independent"), spp=8, key=key)
+    split = render(scene, TreeSplit(threshold=1.0, max_cut=4, mis="none", sampler="independent"), spp=8, key=key)
     np.testing.assert_allclose(np.asarray(split.rgb), np.asarray(tree.rgb), rtol=1e-6, atol=1e-6)
     v = np.asarray(tree.variance)
     np.testing.assert_allclose(np.asarray(split.variance), v, rtol=1e-5, atol=1e-6 * v.max())
@@ -55,12 +55,12 @@ def test_unbiased_against_exhaustive_sum(scene, reference, kw):
     standard error is the renders' own i.i.d. estimate, which is conservative for that sampler
     (benchmarks/RESULTS.md, calibration), so the check stays valid."""
     ref, ref_var = reference
-    est = render(scene, TreeSplit(**kw), spp=128, key=jax.random.key(3))
+    est = render(scene, TreeSplit(**{"sampler": "independent", **kw}), spp=128, key=jax.random.key(3))
     diff = np.asarray(est.rgb) - np.asarray(ref)
     var = np.asarray(est.variance) + np.asarray(ref_var)
     _assert_within_se(str(kw), diff, var, diff.sum() / math.sqrt(var.sum()))
     drawn = np.asarray(est.stats["light_samples"])
-    assert np.all((drawn >= 1) & (drawn <= TreeSplit(**kw).max_cut))
+    assert np.all((drawn >= 1) & (drawn <= TreeSplit(**{"sampler": "independent", **kw}).max_cut))
     if kw.get("threshold") == 0.0:   # every pixel of the box sees a surface: all 40 lights, every sample
         assert np.all(drawn == scene.num_lights)
 
@@ -68,7 +68,7 @@ def test_unbiased_against_exhaustive_sum(scene, reference, kw):
 def test_gradient_in_threshold_is_refused(scene):
     """threshold acts only through the cut's discrete splits: its gradient is refused at trace time."""
     def loss(t):
-        return render(scene, TreeSplit(threshold=t, max_cut=2), spp=1, key=jax.random.key(0)).rgb.sum()
+        return render(scene, TreeSplit(threshold=t, max_cut=2, sampler="independent"), spp=1, key=jax.random.key(0)).rgb.sum()
 
     with pytest.raises(RenderError, match="no gradient in threshold"):
         jax.grad(loss)(0.5)
@@ -81,7 +81,7 @@ def test_gradient_in_threshold_is_refused(scene):
 ])
 def test_bad_arguments_are_refused(kw, message):
     with pytest.raises(ValueError, match=f"TreeSplit: {message}="):
-        TreeSplit(**kw)
+        TreeSplit(**{"sampler": "independent", **kw})
 
 
 def test_cli_renders_and_refuses_options_it_does_not_take(capsys, tmp_path):

@@ -29,7 +29,7 @@ def scene():
 @pytest.fixture(scope="module")
 def reference(scene):
     """An MC tree render: the same program as the tree configuration's separate renders below."""
-    return jaxmcv.render(scene, jaxmcv.MC(light_sampler="tree"), spp=8, key=jax.random.key(99))
+    return jaxmcv.render(scene, jaxmcv.MC(light_sampler="tree", sampler="independent"), spp=8, key=jax.random.key(99))
 
 
 def _keys(n, seed=1):
@@ -64,12 +64,12 @@ def test_static_rows_equal_separate_renders(scene, reference):
     `jaxmcv.render` per configuration and key."""
     spp, keys, ref = 8, _keys(3), reference
     floor = float(np.mean(np.asarray(ref.variance, np.float64) / (np.asarray(ref.rgb, np.float64) ** 2 + EPSILON)))
-    table = jaxmcv.sweep(scene, jaxmcv.MC(), spp=spp, keys=keys, static={"light_sampler": ["uniform", "tree"]},
+    table = jaxmcv.sweep(scene, jaxmcv.MC(sampler="independent"), spp=spp, keys=keys, static={"light_sampler": ["uniform", "tree"]},
                          reference=ref, progress=False)
     assert [r.static for r in table] == [{"light_sampler": "uniform"}, {"light_sampler": "tree"}]
     assert table.meta["floor"] == pytest.approx(floor) and table.meta["floor_from"] == "its variance estimate"
     for row in table:
-        est = jaxmcv.MC(light_sampler=row.static["light_sampler"])
+        est = jaxmcv.MC(light_sampler=row.static["light_sampler"], sampler="independent")
         renders = [jaxmcv.render(scene, est, spp=spp, key=k) for k in keys]
         _check_row(row, _expected(renders, ref.rgb, floor))
         assert np.isnan(row.fitted) and np.isnan(row.diverged)  # MC fits nothing
@@ -91,13 +91,13 @@ def test_traced_grid_rows_equal_separate_renders(scene, reference, tmp_path):
     base = dict(solver="ls", order=0, emission_cv=False, rep_points=4, max_cut=4)
     ref = np.asarray(reference.rgb)
     grid = {"floor": [0.02, 0.5], "threshold": [0.02, 0.3]}
-    table = jaxmcv.sweep(scene, jaxmcv.MCV(**base).prepare(scene), spp=spp, keys=keys, params=grid, reference=ref,
+    table = jaxmcv.sweep(scene, jaxmcv.MCV(**{"sampler": "independent", **base}).prepare(scene), spp=spp, keys=keys, params=grid, reference=ref,
                          reference_floor=1e-3, progress=False)
     assert [tuple(r.params.values()) for r in table] == [(0.02, 0.02), (0.02, 0.3), (0.5, 0.02), (0.5, 0.3)]
     assert len({r.compile_s for r in table}) == 1  # one program for the grid
-    cap = max(resolve_max_clusters(scene, jaxmcv.MCV(**base, threshold=t)) for t in grid["threshold"])
+    cap = max(resolve_max_clusters(scene, jaxmcv.MCV(**{"sampler": "independent", **base}, threshold=t)) for t in grid["threshold"])
     for row in table:
-        est = jaxmcv.MCV(**base, **row.params, max_clusters=cap)
+        est = jaxmcv.MCV(**{"sampler": "independent", **base}, **row.params, max_clusters=cap)
         assert row.estimator.max_clusters == cap
         renders = [jaxmcv.render(scene, est, spp=spp, key=k) for k in keys]
         _check_row(row, _expected(renders, ref, 1e-3))
@@ -186,24 +186,24 @@ def test_half_references_give_the_floor(scene):
 def test_errors_name_the_argument(scene, kwargs, match):
     args = dict(spp=8, keys=_keys(2), progress=False) | kwargs
     with pytest.raises(RenderError, match=match):
-        jaxmcv.sweep(scene, jaxmcv.MCV(), **args)
+        jaxmcv.sweep(scene, jaxmcv.MCV(sampler="independent"), **args)
 
 
 def test_errors_for_mc_and_rmc(scene):
     with pytest.raises(RenderError, match=r"'lr' is not a parameter of MC \(its traced parameters: none\)"):
-        jaxmcv.sweep(scene, jaxmcv.MC(), spp=8, keys=_keys(2), params={"lr": [0.1]})
+        jaxmcv.sweep(scene, jaxmcv.MC(sampler="independent"), spp=8, keys=_keys(2), params={"lr": [0.1]})
     with pytest.raises(RenderError, match=r"static: 'alpha' is traced in RMC"):
-        jaxmcv.sweep(scene, jaxmcv.RMC(), spp=8, keys=_keys(2), static={"alpha": [1.0]})
+        jaxmcv.sweep(scene, jaxmcv.RMC(sampler="independent"), spp=8, keys=_keys(2), static={"alpha": [1.0]})
 
 
 def test_rebuild_keeps_the_constructor_arguments():
     from jaxmcv._sweeping import rebuild
 
-    rmc = jaxmcv.RMC(order=2, alpha="optimal", solver="sgd", lr=0.05)
+    rmc = jaxmcv.RMC(order=2, alpha="optimal", solver="sgd", lr=0.05, sampler="independent")
     new = rebuild(rmc, basis_dims="light")
     assert (new.order, new.alpha_mode, new.solver, new.basis_dims) == (2, "optimal", "sgd", "light")
     assert float(new.lr) == pytest.approx(0.05)
-    mcv = jaxmcv.MCV(max_cut=8, floor=0.1, max_clusters=7)
+    mcv = jaxmcv.MCV(max_cut=8, floor=0.1, max_clusters=7, sampler="independent")
     new = rebuild(mcv, order=0)
     assert (new.order, new.max_cut, float(new.floor), new.max_clusters) == (0, 8, pytest.approx(0.1), 7)
 

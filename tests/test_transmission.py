@@ -46,8 +46,8 @@ def _truth(scene, quad, albedo):
 
 
 # MC with MIS covers light and BSDF sampling; MCV with per_light_max=1 takes the light-cut path.
-ESTIMATORS = {"MC tree MIS": jaxmcv.MC(light_sampler="tree", mis="balance"), "RMC": jaxmcv.RMC(),
-              "MCV cut": jaxmcv.MCV(per_light_max=1)}
+ESTIMATORS = {"MC tree MIS": jaxmcv.MC(light_sampler="tree", mis="balance", sampler="independent"), "RMC": jaxmcv.RMC(sampler="independent"),
+              "MCV cut": jaxmcv.MCV(per_light_max=1, sampler="independent")}
 
 
 @pytest.mark.parametrize("below", [True, False], ids=["transmitted", "reflected"])

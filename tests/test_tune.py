@@ -50,7 +50,7 @@ def test_objective_gradient_matches_central_differences(scene, allocation):
     ε J / h ≈ 1e-4 J and the truncation error O(h²), so 2% of the gradient plus 1e-3 of J/h·h
     covers both with a wide margin; a wrong gradient (e.g. a dropped chain-rule term) is off by
     O(1)."""
-    mcv = MCV(solver="ls", emission_cv=False, allocation=allocation, min_samples_factor=0).prepare(scene)
+    mcv = MCV(solver="ls", emission_cv=False, allocation=allocation, min_samples_factor=0, sampler="independent").prepare(scene)
     J = VarianceObjective(scene, mcv, spp=SPP, keys=[jax.random.key(3)], pilot_spp=256)
     x0 = {"importance_power": 0.8, "floor": 0.05, "alpha": 0.9}
     # One program for J and its gradient: the differences evaluate J with it too (the same rounding).
@@ -77,7 +77,7 @@ def test_tune_beats_the_defaults_on_fresh_keys_and_nears_the_neyman_limit(scene)
     a relative standard error of sqrt(2/63) = 18%, so a mean over 64 independent pixels about 2.2%
     and a ratio of two about 3.2%: a required drop of 5% (measured 18%) is 4 standard errors from
     the measured ratio."""
-    mcv = MCV(solver="ls", emission_cv=False)
+    mcv = MCV(solver="ls", emission_cv=False, sampler="independent")
     with warnings.catch_warnings():
         warnings.simplefilter("error", TuningWarning)  # the check agrees with the model here
         tuned, h = jaxmcv.tune(scene, mcv, spp=SPP, steps=30, params=("importance_power", "floor"),
@@ -109,26 +109,26 @@ def test_the_check_warns_when_the_model_is_wrong(scene, monkeypatch):
     right = tuning.variance_model
     monkeypatch.setattr(tuning, "variance_model", lambda *a: -right(*a))
     with pytest.warns(TuningWarning, match="the tuned weights render worse than the defaults on 8 fresh keys"):
-        _, h = jaxmcv.tune(scene, MCV(solver="ls", emission_cv=False), spp=SPP, steps=10, pilot_spp=256, verify=8)
+        _, h = jaxmcv.tune(scene, MCV(solver="ls", emission_cv=False, sampler="independent"), spp=SPP, steps=10, pilot_spp=256, verify=8)
     assert h.measured["gain"] < 1 and h.measured["z"] > tuning.WORSE_Z
 
 
 def test_bad_requests_name_what_was_expected(scene):
     with pytest.raises(RenderError, match="must be a jaxmcv.MCV"):
-        jaxmcv.tune(scene, jaxmcv.MC(), spp=4)
+        jaxmcv.tune(scene, jaxmcv.MC(sampler="independent"), spp=4)
     with pytest.raises(RenderError, match="expected some of importance_power, floor, alpha"):
-        jaxmcv.tune(scene, MCV(), params=("lr",), spp=4)
+        jaxmcv.tune(scene, MCV(sampler="independent"), params=("lr",), spp=4)
     with pytest.raises(RenderError, match="objective='mse'"):
-        jaxmcv.tune(scene, MCV(), objective="mse", spp=4)
+        jaxmcv.tune(scene, MCV(sampler="independent"), objective="mse", spp=4)
     with pytest.raises(RenderError, match="steps=-1"):
-        jaxmcv.tune(scene, MCV(), steps=-1, spp=4)
+        jaxmcv.tune(scene, MCV(sampler="independent"), steps=-1, spp=4)
     with pytest.raises(RenderError, match="verify=1; expected 0 \\(no check\\) or a number of renders >= 2"):
-        jaxmcv.tune(scene, MCV(), verify=1, spp=4)
+        jaxmcv.tune(scene, MCV(sampler="independent"), verify=1, spp=4)
     small = jaxmcv.load_scene("veach-mis", resolution=(4, 4))
     with pytest.raises(RenderError, match="per-light regime"):
-        jaxmcv.tune(small, MCV(), spp=4)
+        jaxmcv.tune(small, MCV(sampler="independent"), spp=4)
 
 
 def test_with_sets_traced_values_without_touching_the_rest(scene):
-    m = _with(MCV(order=2), {"floor": 0.5})
+    m = _with(MCV(order=2, sampler="independent"), {"floor": 0.5})
     assert float(m.floor) == 0.5 and m.order == 2 and float(m.importance_power) == 1.0

@@ -37,13 +37,14 @@ def pixel_moments_update(m, values, valid):
 class MC(Estimator):
     """Plain MC with light selection `light_sampler` ("uniform", "power" or "tree").
 
-    sampler: "independent" (default) or "stratified" (jaxmcv.sampling). mis: "auto" (default:
+    sampler: "stratified" (default) or "independent" (jaxmcv.sampling); with "stratified" the
+    variance estimate is conservative (`jaxmcv.Replicates` gives an unbiased one). mis: "auto" (default:
     "power" on a scene with glossy materials, else "none"; `_mis.resolve_mis`), "none" (light
     sampling only, as in Salaün et al. and the paper), "balance" or "power".
     """
 
     light_sampler: str = eqx.field(static=True, default="power")
-    sampler: str = eqx.field(static=True, default="independent")
+    sampler: str = eqx.field(static=True, default="stratified")
     mis: str = eqx.field(static=True, default="auto")
 
     def __check_init__(self):

@@ -50,7 +50,7 @@ the per-pixel kernels are vmapped):
      (1/(S V_c)) Σ_{s∈c} y_s, which is unbiased for any V_c.
    Each CV_c is unbiased given n_c with cross_fit (exactly) and nearly so without (the paper's
    same-sample fit; its bias is measured in tests/test_mcv.py). "Exactly" needs the two halves
-   to be independent, i.e. ``sampler="independent"`` (the default): the stratified sampler
+   to be independent, i.e. ``sampler="independent"``: the stratified sampler (the default)
    places the samples of a pixel jointly, so a half's fit depends a little on the other half's
    points and cross_fit is then only nearly unbiased (like the same-sample fit, not measured).
 6. RGB (paper §6): rgb = (plain / Y(plain)) · L̂ + mean Le, where plain is the same HT / stratified
@@ -219,7 +219,7 @@ class MCV(Estimator):
     this many lights use one cluster per light. min_samples_factor: fit a cluster only with
     ≥ factor · K samples in the fit. floor: share of V spread uniformly over the pixel's clusters
     (0.02: each of C clusters keeps ≥ 2%/C). basis_dims: as for `RMC` ("light": u[LIGHT_CHOICE],
-    u[LIGHT_POS]). sampler: "independent" or "stratified". alpha: CV coefficient (1, fixed).
+    u[LIGHT_POS]). sampler: "stratified" (default) or "independent". alpha: CV coefficient (1, fixed).
     importance_power: γ in w^γ (Eq. 25 has γ = 1; a differentiable hook for tuning V). sgd_init:
     "mean" or "zero" (the paper), the SGD's starting coefficients (module doc). emission_cv: the
     rep points' emission as a control variate for the emission the camera sees (module doc, 8). mis:
@@ -257,7 +257,7 @@ class MCV(Estimator):
     def __init__(self, order: int = 1, solver: str = "sgd", lr=0.01, rep_points: int = 16, max_cut: int = 16,
                  threshold=0.02, max_clusters: int | None = None, allocation: str = "stratified",
                  cross_fit: bool = False, per_light_max: int = 8, min_samples_factor: float = 3,
-                 floor=0.02, basis_dims: str = "light", sampler: str = "independent", alpha=1.0,
+                 floor=0.02, basis_dims: str = "light", sampler: str = "stratified", alpha=1.0,
                  importance_power=1.0, ridge: float = DEFAULT_RIDGE, sgd_init: str = "mean",
                  emission_cv: bool = True, mis: str = "auto", block: int = 1):
         if not _is_int(order) or not 0 <= order <= 6:

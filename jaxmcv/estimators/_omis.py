@@ -35,7 +35,9 @@ the estimate is the balance heuristic (benchmarks/RESULTS.md, "Issue 32: reading
 and optimal-MIS runs").
 
 Bias: ``cross_fit=True`` (default) splits a pixel's samples into two halves by the parity of their
-stream index and corrects each half with the other half's β: unbiased for the independent sampler.
+stream index and corrects each half with the other half's β: unbiased, as the halves are
+independent (with the stratified sampler, the default, two independently scrambled streams:
+``replicates`` 2, as `RMC`'s).
 ``cross_fit=False`` fits and evaluates on the same samples (KVG19's form; O(1/n) bias). The variance
 estimate is each half's residual variance z − βᵀψ at the β it was corrected with; a half with fewer
 than T + 2 samples uses β = 0. stats: ``fits_used`` (H, W), how many of the pixel's two halves (0–2)
@@ -143,7 +145,7 @@ class OptimalMIS(Estimator):
     technique per light; at most `MAX_PER_LIGHT` lights) or two light selectors "A+B" (one of
     `SELECTOR_PAIRS`, e.g. "uniform+tree": one light sample by each, no BSDF sample; module doc).
     light_sampler: how the light sample picks its light ("uniform", "power" (default) or "tree";
-    not with "A+B", which names its selectors). sampler: "independent" or "stratified".
+    not with "A+B", which names its selectors). sampler: "stratified" (default) or "independent".
     cross_fit: each half of a pixel's samples corrected by the other half's coefficients (default;
     unbiased) or by its own (KVG19). min_hits: the BSDF samples reaching a technique's lights
     (with "A+B": the samples with a contributing light sample) a half needs before its coefficient
@@ -152,7 +154,7 @@ class OptimalMIS(Estimator):
 
     techniques: str = eqx.field(static=True, default="light+bsdf")
     light_sampler: str = eqx.field(static=True, default="power")
-    sampler: str = eqx.field(static=True, default="independent")
+    sampler: str = eqx.field(static=True, default="stratified")
     cross_fit: bool = eqx.field(static=True, default=True)
     min_hits: int = eqx.field(static=True, default=MIN_HITS)
 
@@ -176,6 +178,11 @@ class OptimalMIS(Estimator):
     def pair(self) -> tuple[str, str] | None:
         """The two selectors (A, B) of a technique set "A+B"; None for "light+bsdf" and "per-light"."""
         return tuple(self.techniques.split("+")) if self.techniques in SELECTOR_PAIRS else None
+
+    @property
+    def replicates(self) -> int:
+        """The cross-fit's halves as two independent streams with the stratified sampler (module doc)."""
+        return 2 if self.cross_fit and self.sampler == "stratified" else 1
 
     def check(self, scene) -> None:
         source = scene.info.source

@@ -145,8 +145,8 @@ option("cross_fit", action=argparse.BooleanOptionalAction, default=None,
             "unbiased (default: off for mcv, on for rmc)")
 option("light_sampler", choices=("uniform", "power", "tree"), default="power",
        help="how a light is chosen (default power)")
-option("sampler", choices=("independent", "stratified"), default="independent",
-       help="primary samples: independent or stratified (default independent)")
+option("sampler", choices=("independent", "stratified"), default="stratified",
+       help="primary samples: stratified (progressive scrambled Sobol', default) or independent")
 option("mis", choices=("auto", "none", "balance", "power"), default="auto",
        help="combine light sampling with BSDF sampling (one BSDF ray per sample); default auto: power on a scene "
             "with glossy materials (conductor, coated diffuse), none where every material is diffuse")

@@ -57,7 +57,9 @@ class Replicates(Estimator):
 
     @property
     def replicates(self) -> int:
-        return self.count
+        """count streams, each split as the estimator splits its own (RMC's cross-fit halves: two):
+        sample i's stream, i mod (count · r), fixes both its replicate and the estimator's stream."""
+        return self.count * self.estimator.replicates
 
     @property
     def stream_block(self) -> int:

@@ -13,8 +13,10 @@ Y(mean rgb) ≈ 0. Order 0 reduces to MC (g is the sample mean).
 Cross-fitting and the fit test (issue 30; both on by default). A pixel's samples are split into two
 halves by the parity of their rank in its stream (over every pass), and each half is corrected by
 the CV fitted on the other: ⟨F⟩* = Σ_h (n_h / n) [α G_h̄ + mean_{i∈h}(Y_i − α g_h̄(u_i))], which is
-unbiased for any fit when the samples are independent (``sampler="independent"``; the stratified
-sampler places a pixel's samples jointly, so there it is only nearly so). Cross-fitting alone does
+unbiased for any fit when the two halves are independent: with ``sampler="independent"`` they
+are, and with the stratified sampler (the default) they are two independently scrambled streams
+(``replicates`` 2, `jaxmcv.sampling`: sample i is sample i div 2 of stream i mod 2), so each half is
+stratified on its own and neither depends on the other's points. Cross-fitting alone does
 not stop a firefly from growing: a spike H among the n_h samples of the fitting half pulls c' by
 about (H / n_h) A⁻¹ φ'(u*) (A = XᵀX / n_h ≈ I), which adds about (H / n_h) ‖φ'(u*)‖ / √n_h̄ to the
 other half's estimate, as large as the spike's own H / n at a corner of the cube. So a half's fit
@@ -104,7 +106,7 @@ class RMC(Estimator):
 
     def __init__(self, order: int = 1, basis_dims: str = "salaun", solver: str = "ls", lr=0.01, passes: int = 1,
                  batch_size: int = 1, alpha=1.0, ridge: float = DEFAULT_RIDGE, light_sampler: str = "power",
-                 sampler: str = "independent", mis: str = "auto", cross_fit: bool = True, fit_test: float | None = None,
+                 sampler: str = "stratified", mis: str = "auto", cross_fit: bool = True, fit_test: float | None = None,
                  robust: bool = False):
         if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= 6:
             raise ValueError(f"order={order!r}; expected an integer 0..6")
@@ -163,6 +165,11 @@ class RMC(Estimator):
 
     def num_halves(self) -> int:
         return 2 if self.cross_fit else 1
+
+    @property
+    def replicates(self) -> int:
+        """The cross-fit's halves as two independent streams with the stratified sampler (module doc)."""
+        return 2 if self.cross_fit and self.sampler == "stratified" else 1
 
     @property
     def leverage_bound(self) -> float:
@@ -228,6 +235,8 @@ class RMC(Estimator):
         before = (jnp.sum(state["stats"].n, axis=-1) + held).astype(jnp.int32)               # (P,)
         rank = jnp.cumsum(valid, axis=1, dtype=jnp.int32) - 1
         half = (before[:, None] + rank) % H                                                  # (P, S)
+        if self.replicates == 2:   # the halves are the two streams (module doc): i mod 2
+            half = jnp.broadcast_to(batch.index % 2, (P, S)).astype(half.dtype)
         out = {}
         if self.robust:
             out, valid_fit, (phi_old, y_old, displaced) = _hold_largest(state["top_y"], state["top_phi"], phi, Y,

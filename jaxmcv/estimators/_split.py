@@ -96,7 +96,7 @@ class TreeSplit(Estimator):
     sampler: str = eqx.field(static=True)
     mis: str = eqx.field(static=True)
 
-    def __init__(self, threshold=0.02, max_cut: int = 16, sampler: str = "independent", mis: str = "auto"):
+    def __init__(self, threshold=0.02, max_cut: int = 16, sampler: str = "stratified", mis: str = "auto"):
         if isinstance(max_cut, bool) or not isinstance(max_cut, (int, np.integer)) or max_cut < 1:
             raise ValueError(f"TreeSplit: max_cut={max_cut!r}; expected an integer >= 1")
         if sampler not in SAMPLERS:
