@@ -129,7 +129,7 @@ def explained(specs, tracer: str, res, spp: int, orders) -> list[list[str]]:
             @jax.jit
             def go(pix, est=est):
                 st = est.init(scene, pix)
-                batch = draw(stream_seed(jax.random.key(3)), pix, jnp.arange(spp), jnp.ones(spp, bool), est.sampler)
+                batch = draw(stream_seed(jax.random.key(3)), pix, jnp.arange(spp), jnp.ones(spp, bool), est)
                 st = est.accumulate(scene, st, pix, batch)
                 own = jax.tree_util.tree_map(lambda a: a[:, 0], st["stats"])
                 g = lambda a: a.reshape((-1, 16) + a.shape[1:])  # noqa: E731

@@ -34,7 +34,11 @@ PART_NAMES = {
     "seconds": "the time budget",
     "pass_spp": "the pass size",
     "x64": "float64 (JAX_ENABLE_X64)",
+    "streams": "the sample streams (their number, or the version of the sampler that made them)",
 }
+# Bumped when a sampler's stream changes for the same estimator (2: RMC's and OptimalMIS's
+# cross-fit halves as two streams with the stratified sampler), so an older checkpoint is refused.
+STREAM_VERSION = 2
 
 
 def _update_tree(h, tree) -> None:

@@ -331,7 +331,11 @@ def _sidecar(args, scene, estimator, report) -> dict:
     import jax
     import numpy as np
 
+    replicates = getattr(estimator, "count", None)   # a Replicates: its estimator's configuration
+    estimator = getattr(estimator, "estimator", estimator)
     config = {f.name: getattr(estimator, f.name) for f in dataclasses.fields(estimator)}
+    if replicates is not None:
+        config["replicates"] = replicates
     if config.get("mis") == "auto":   # what "auto" chose for this scene (`estimators._mis.resolve_mis`)
         from .estimators._mis import resolve_mis
 
@@ -377,18 +381,19 @@ def _write_outputs(args, scene, estimator, report):
                           f"there is intact{keep}") from None
     print(f"wrote {', '.join(map(str, written + [sidecar]))}: {report.spp} spp in {report.seconds:.2f} s "
           f"(+ {report.compile_seconds:.1f} s compile)")
+    inner = getattr(estimator, "estimator", estimator)   # a Replicates' estimator
     if "num_clusters" in report.stats:
         fitted = np.asarray(report.stats["fitted_clusters"])
         print(f"{cv_png}: control variates per pixel, mean {np.mean(n):.2f}, range {np.min(n):g}–{np.max(n):g} "
               f"(colour scale {lo:g}–{hi:g}, viridis; also the EXR layer stats.num_clusters); fitted "
-              f"{fitted.sum() / max(np.minimum(n, estimator.num_slots(scene)).sum(), 1):.1%} of them "
+              f"{fitted.sum() / max(np.minimum(n, inner.num_slots(scene)).sum(), 1):.1%} of them "
               "(stats.fitted_clusters; the others use their plain mean)")
     if "cv_used" in report.stats:   # RMC's fit test (estimators._rmc module doc)
         print(f"{exr}: the fit test kept the CV of {np.mean(np.asarray(report.stats['cv_used'])) / 2:.1%} of the "
               "pixels' cross-fit halves (stats.cv_used; the others use their plain mean)")
     if "pooled" in report.stats:
         print(f"{exr}: {np.mean(np.asarray(report.stats['pooled'])):.1%} of the pixels fit their CVs on their "
-              f"{estimator.block}x{estimator.block} block's samples (stats.pooled; the others, at an edge, on their own)")
+              f"{inner.block}x{inner.block} block's samples (stats.pooled; the others, at an edge, on their own)")
 
 
 def _run_passes(args, *, spp, seconds, reference: bool) -> int:
@@ -427,11 +432,17 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
     for w in group_warnings(scene.info.warnings):
         print(f"jaxmcv: warning: {w}", file=sys.stderr)
     interrupt.check()
+    if args.replicates > 1:
+        for flag, given in (("--order auto", getattr(args, "order", None) == "auto"),
+                            ("--size-to-budget", getattr(args, "size_to_budget", False))):
+            if given:   # both size the estimator to the whole spp, where each replicate has spp / R
+                raise SceneError("--replicates", f"does not combine with {flag} yet: choose the order or the "
+                                                 "cluster cap explicitly")
     estimator = _prepared(make_estimator(args), scene, args)
-    if args.replicates > 1:   # after the pre-pass and any pilot, which size the estimator itself
+    if args.replicates > 1:   # after the pre-pass, which prepares the estimator itself
         from .estimators import Replicates
 
-        estimator = Replicates(estimator, args.replicates)
+        estimator = Replicates(estimator, args.replicates)   # render_passes checks its R states' memory
     from ._rendering import resolve_devices
 
     try:
@@ -449,11 +460,12 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
                            config={**_render_config(args, scene), "devices": devices}, checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
     merged = int(np.count_nonzero(report.stats.get("merged", 0)))
+    inner = getattr(estimator, "estimator", estimator)   # a Replicates' estimator
     if merged and getattr(args, "size_to_budget", False):
-        print(f"{merged} pixels merged clusters down to --size-to-budget's {estimator.max_clusters} "
+        print(f"{merged} pixels merged clusters down to --size-to-budget's {inner.max_clusters} "
               "(the stats.merged layer shows where)")
     elif merged:
-        print(f"jaxmcv: warning: {merged} pixels had more clusters than --max-clusters {estimator.max_clusters} and "
+        print(f"jaxmcv: warning: {merged} pixels had more clusters than --max-clusters {inner.max_clusters} and "
               "merged some (their CVs are coarser; the stats.merged layer shows where)", file=sys.stderr)
     if main_process:   # a distributed render: every process has the image, process 0 writes it
         with interrupt.deferred():   # a signal now does not cut the output set short: the work is done

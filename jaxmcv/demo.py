@@ -131,7 +131,7 @@ def _reference(scene, scene_spec, *, out_dir, spp, pass_spp, seed, progress):
             "noise_floor": noise_floor(report.rgb, report.variance),
             "mean_rgb": [float(x) for x in np.asarray(report.rgb).reshape(-1, 3).mean(0)]}
     with io.OutputSet(sidecar) as files:
-        io.write_exr(files.stage(exr), report.rgb, channels={"variance": report.variance.mean(axis=-1)}, atomic=False)
+        io.write_exr(files.stage(exr), report.rgb, channels={"variance": report.variance}, atomic=False)
         files.commit(meta)
     Path(str(exr) + ".partial.npz").unlink(missing_ok=True)
     return report.rgb, {**meta, "path": str(exr), "reused": False}
@@ -263,7 +263,7 @@ def run_demo(out_dir="jaxmcv-demo", seconds_per_estimator: float = DEFAULT_SECON
             outl = metrics.outliers(report.rgb, ref_rgb)
             eff = float(metrics.efficiency(err, report.seconds)) if err > 0 else float("inf")
             exr, png = out / f"{name}.exr", out / f"{name}.png"
-            io.write_exr(files.stage(exr), report.rgb, channels={"variance": np.asarray(report.variance).mean(axis=-1)},
+            io.write_exr(files.stage(exr), report.rgb, channels={"variance": np.asarray(report.variance)},
                          atomic=False)
             io.write_png(files.stage(png), report.rgb, atomic=False)
             rows.append({"name": name, "label": label, "estimator": repr(estimator), "spp": report.spp,

@@ -196,7 +196,7 @@ def _as_image(rgb, what: str) -> np.ndarray:
 
 
 def write_exr(path, rgb, channels: dict | None = None, *, atomic: bool = True) -> None:
-    """Write linear RGB (H, W, 3) as a float32 EXR (ZIP). `channels`: extra (H, W) float layers."""
+    """Write linear RGB (H, W, 3) as a float32 EXR (ZIP). `channels`: extra float layers, (H, W) or (H, W, 3) (e.g. the RGB variance)."""
     import OpenEXR
 
     img = _as_image(rgb, str(path))
@@ -226,8 +226,8 @@ def read_exr(path) -> np.ndarray:
 
 
 def read_exr_layers(path) -> dict[str, np.ndarray]:
-    """Every layer of an EXR as float32 arrays: "RGB" (H, W, 3) and each extra layer (H, W), e.g.
-    a render's "variance" and "stats.*" layers."""
+    """Every layer of an EXR as float32 arrays: "RGB" (H, W, 3) and each extra layer, (H, W) or (H, W, 3):
+    e.g. a render's "variance" (RGB) and "stats.*" (one channel) layers."""
     import OpenEXR
 
     path = Path(path)

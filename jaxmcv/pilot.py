@@ -8,7 +8,10 @@ over-fitting, which the same-sample residuals are, more so the more coefficients
 
     cost_k = relvar_k · t_k,   relvar_k = mean over pixels and channels of Var̂ / (L̂² + ε)
 
-with Var̂ the render's variance estimate, L̂ its pixel estimate, ε = 1e-2 (the relMSE metric's),
+with Var̂ the render's variance estimate (with the stratified sampler, the default, a conservative
+one whose excess depends on the integrand rather than on the order, so it ranks the orders as
+the true variance would only as far as that excess is the same for each: benchmarks/RESULTS.md,
+"Calibration of the variance estimates"), L̂ its pixel estimate, ε = 1e-2 (the relMSE metric's),
 and t_k the wall time of the compiled render (compilation excluded). relvar · t is the inverse of
 the Monte Carlo efficiency (docs/design.md §5), so the chosen order is the one expected to reach the lowest
 error at equal time. Ties (within ``tolerance``) go to the lower order: fewer coefficients,

@@ -427,7 +427,8 @@ def render_passes(scene, estimator, *, key, spp: int | None = None, seconds: flo
     if ckpt is not None:   # what identifies this render (jaxmcv._fingerprint): the scene by its content
         digests = {**_fingerprint.part_digests({**(config or {}), "key": _key_words(key), "spp": spp,
                                                 "seconds": seconds, "pass_spp": pass_spp,
-                                                "x64": jax.config.jax_enable_x64}),
+                                                "x64": jax.config.jax_enable_x64,
+                                                "streams": [_fingerprint.STREAM_VERSION, estimator.replicates]}),
                    "estimator": _fingerprint.tree_digest(estimator),
                    "scene_content": _fingerprint.scene_digest(scene)}
     done, elapsed = 0, 0.0

@@ -19,7 +19,7 @@ turns a jax.random key into the two seed words.
 Samplers:
 - "independent": u[i, d] = the top 24 bits (float64: 32) of a murmur3-style hash (fmix32 chain) of
   (seed, pixel, i, d): i.i.d.-looking uniforms; the default for unbiasedness tests.
-- "stratified": padded, scrambled Sobol' (Burley 2020, "Practical Hash-based Owen Scrambling"; the
+- "stratified" (every estimator's default): padded, scrambled Sobol' (Burley 2020, "Practical Hash-based Owen Scrambling"; the
   construction of pbrt-v4's PaddedSobol made progressive). Each 2-D pair (JITTER, LIGHT_POS,
   BSDF_DIR) is Sobol' dimensions 0 and 1 (van der Corput and the x+1 polynomial, a (0,2)-sequence)
   at the shuffled index i' = owen(i), each coordinate then Owen-scrambled with its own seed; each
@@ -43,8 +43,9 @@ allocation; independent of every dimension of both samplers.
 Replicates (``replicates=R``, `jaxmcv.Replicates`): sample i belongs to replicate r = i mod R and
 is sample j = i div R of that replicate's own stream, whose per-pixel key is mixed with r; for the
 stratified sampler the R streams are then independently scrambled sequences (R independent
-randomised QMC estimates, whose spread gives an unbiased variance), for the independent sampler
-nothing changes. R = 1 is the stream above, bit for bit.
+randomised QMC estimates, whose spread gives an unbiased variance); the independent sampler's
+u is unchanged (its samples are i.i.d. already), while `allocation_uniforms` becomes R streams for
+either sampler. R = 1 is the stream above, bit for bit.
 """
 
 from __future__ import annotations

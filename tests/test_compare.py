@@ -60,7 +60,7 @@ def test_spec_grammar_shorthands_and_labels():
     assert s.options == {"light_sampler": "tree", "sampler": "stratified"}
     assert (s.estimator.light_sampler, s.estimator.sampler, s.estimator.mis) == ("tree", "stratified", "auto")
     long = parse_spec("mc:light_sampler=tree,sampler=stratified").estimator
-    assert repr(long) == repr(s.estimator)
+    assert long == s.estimator   # (not their reprs: a repr leaves out a field holding its default object)
     m = parse_spec("fast=mcv:sampler=stratified,order=2,cross_fit,no_emission_cv,max_cut=8")
     assert m.label == "fast" and isinstance(m.estimator, MCV)
     e = m.estimator

@@ -281,7 +281,7 @@ def test_output_write_failure_in_process_keeps_the_checkpoint(tmp_path, monkeypa
     code = cli.main(["render", "lit-plane:lights=4", "--resolution", "4x4", "--spp", "16", "--out", str(out),
                      "--quiet", "--no-compile-cache"])
     err = capsys.readouterr().err
-    assert code == 2 and "the outputs could not be written (Failed to write pixel data" in err, err
+    assert code == 2 and "the outputs could not be written (No space left on device)" in err, err
     assert not out.exists() and not out.with_suffix(".json").exists()
 
 

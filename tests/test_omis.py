@@ -129,7 +129,7 @@ def test_cli(capsys, tmp_path):
     from jaxmcv.cli import build_parser, make_estimator
     args = build_parser().parse_args(["render", "cornell-box", "--estimator", "omis", "--techniques", "uniform+tree",
                                      "--spp", "2", "--out", str(tmp_path / "r.exr")])
-    assert make_estimator(args) == OptimalMIS(techniques="uniform+tree", sampler="independent")
+    assert make_estimator(args) == OptimalMIS(techniques="uniform+tree")
     assert main(["render", "cornell-box", "--resolution", "4x4", "--spp", "2", "--estimator", "omis",
                  "--techniques", "power+tree", "--light-sampler", "tree", "--out", str(tmp_path / "q.exr")]) == 2
     assert "light_sampler='tree' does not apply to techniques='power+tree'" in capsys.readouterr().err

@@ -63,7 +63,8 @@ def run(capsys, *argv):
 def test_a_registered_estimator_renders_through_the_cli(registered, capsys, tmp_path):
     out = tmp_path / "x.exr"
     code, _, err = run(capsys, "render", "cornell-box", "--resolution", "6x6", "--spp", "8", "--seed", "3",
-                       "--estimator", "exposed", "--exposure", "2", "--out", str(out), "--quiet")
+                       "--estimator", "exposed", "--exposure", "2", "--sampler", "independent", "--out", str(out),
+                       "--quiet")
     assert code == 0, err
     # The oracle: the same samples through MC uniform, times the exposure (exact in float: x2).
     scene = jaxmcv.load_scene("cornell-box", resolution=(6, 6))

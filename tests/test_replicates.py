@@ -84,11 +84,16 @@ def test_mean_of_the_samples_in_any_passes(box):
     mc = jaxmcv.MC(light_sampler="tree", sampler="independent")
     est = jaxmcv.Replicates(mc, R)
     a, b = jaxmcv.render(box, mc, key=key, spp=32), jaxmcv.render(box, est, key=key, spp=32)
-    np.testing.assert_allclose(np.asarray(b.rgb), np.asarray(a.rgb), rtol=2e-6, atol=1e-7)
+    # float32: the same 32 samples summed in another order (4 streamed means, then their mean), so the
+    # difference scales with the largest sample (up to 10x a pixel's mean here), not with the mean:
+    # atol 1e-6 is about 16 ulps of 1.0 (the legacy emitters differed by 1.5e-7 on a pixel of 0.019)
+    np.testing.assert_allclose(np.asarray(b.rgb), np.asarray(a.rgb), rtol=2e-6, atol=1e-6)
     assert np.all(np.isfinite(np.asarray(b.variance))) and np.all(np.asarray(b.variance) >= 0)
     passes = jaxmcv.render_passes(box, est, key=key, spp=32, pass_spp=8, progress=False)
-    np.testing.assert_allclose(passes.rgb, np.asarray(b.rgb), rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(passes.variance, np.asarray(b.variance), rtol=1e-5, atol=1e-9)
+    # passes merge the streamed moments in another order (equal up to float rounding, as above); the
+    # variance is a difference of the replicates' means, so their rounding weighs more in it
+    np.testing.assert_allclose(passes.rgb, np.asarray(b.rgb), rtol=2e-6, atol=1e-6)
+    np.testing.assert_allclose(passes.variance, np.asarray(b.variance), rtol=1e-4, atol=1e-9)
 
 
 @pytest.mark.parametrize("make", [lambda: jaxmcv.MC(light_sampler="tree", sampler="stratified"),
@@ -134,6 +139,38 @@ def test_cli_replicates_and_rgb_variance(capsys, tmp_path):
     assert main(["render", "cornell-box:lights=4", "--resolution", "4x4", "--spp", "6", "--replicates", "4",
                  "--out", str(out), "--quiet"]) != 0
     assert "multiple of the count" in capsys.readouterr().err
+    assert main(["render", "cornell-box:lights=4", "--resolution", "4x4", "--spp", "8", "--replicates", "2",
+                 "--estimator", "mcv", "--order", "auto", "--out", str(out), "--quiet"]) == 2
+    assert "--replicates: does not combine with --order auto" in capsys.readouterr().err
+
+
+def test_a_batch_may_start_anywhere_in_the_stream(box):
+    """The protocol lets a batch start at any index (here after a batch with padding): the state
+    is then the one of the aligned batches, each sample in its own replicate's state (MC's sums,
+    to float rounding)."""
+    from jaxmcv._rendering import draw
+
+    est = jaxmcv.Replicates(jaxmcv.MC(light_sampler="tree", sampler="stratified"), R)
+    pix, seed = jnp.arange(16, dtype=jnp.int32), stream_seed(jax.random.key(4))
+
+    @jax.jit
+    def run():
+        def add(st, i0, S, n):   # samples [i0, i0 + n) in a batch of S
+            index = i0 + jnp.arange(S, dtype=jnp.int32)
+            return est.accumulate(box, st, pix, draw(seed, pix, index, jnp.arange(S) < n, est))
+        one = add(est.init(box, pix), 0, 16, 16)
+        parts = add(add(est.init(box, pix), 0, 8, 6), 6, 12, 10)   # starts at 6: 6 mod 4 = 2
+        return one, parts
+
+    one, parts = run()
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(parts)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+
+
+def test_sweep_refuses_params_of_a_replicates(box):
+    with pytest.raises(RenderError, match=r"params and static of a Replicates\(MCV"):
+        jaxmcv.sweep(box, jaxmcv.Replicates(jaxmcv.MCV(), 2), spp=8, keys=[jax.random.key(0), jax.random.key(1)],
+                     params={"lr": [0.01, 0.1]}, progress=False)
 
 
 def test_defaults_and_cross_fit_streams():

@@ -26,6 +26,8 @@ of R, so each replicate gets the same number of samples.
 
 from __future__ import annotations
 
+import inspect
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -98,7 +100,9 @@ class Replicates(Estimator):
 
     def prepare(self, scene, spp: int | None = None) -> "Replicates":
         """The estimator prepared for `scene` (and, where it sizes to a budget, for spp / R each)."""
-        inner = self.estimator.prepare(scene) if spp is None else self.estimator.prepare(scene, spp=spp // self.count)
+        takes_spp = "spp" in inspect.signature(self.estimator.prepare).parameters
+        inner = (self.estimator.prepare(scene, spp=spp // self.count) if spp is not None and takes_spp
+                 else self.estimator.prepare(scene))
         return self._with(inner)
 
     def check(self, scene) -> None:
@@ -122,11 +126,14 @@ class Replicates(Estimator):
         if S % R:
             raise RenderError(f"Replicates(count={R}): a batch of {S} samples is not a multiple of the count")
 
-        def split(x):   # (P, S, ...) -> (R, P, S / R, ...): replicate r takes samples i ≡ r (mod R)
-            return jnp.moveaxis(x.reshape((P, S // R, R) + x.shape[2:]), 2, 0)
+        shift = batch.index[0] % R   # position c of the batch holds replicate (i0 + c) mod R
 
-        sub = Batch(u=split(batch.u), t=split(batch.t), index=batch.index.reshape(S // R, R).T // R,
-                    valid=batch.valid.reshape(S // R, R).T)
+        def split(x, axis):   # (..., S, ...) -> (R, ..., S / R, ...): slot r takes samples i ≡ r (mod R)
+            x = jnp.moveaxis(x.reshape(x.shape[:axis] + (S // R, R) + x.shape[axis + 1:]), axis + 1, 0)
+            return jnp.roll(x, shift, axis=0)
+
+        sub = Batch(u=split(batch.u, 1), t=split(batch.t, 1), index=split(batch.index, 0) // R,
+                    valid=split(batch.valid, 0))
         return jax.vmap(lambda st, b: self.estimator.accumulate(scene, st, pixels, b),
                         in_axes=(1, 0), out_axes=1)(state, sub)
 

@@ -11,7 +11,8 @@ and RGB follows the paper's §6: rgb = (mean rgb / Y(mean rgb)) · ⟨F⟩*, wit
 Y(mean rgb) ≈ 0. Order 0 reduces to MC (g is the sample mean).
 
 Cross-fitting and the fit test (issue 30; both on by default). A pixel's samples are split into two
-halves by the parity of their rank in its stream (over every pass), and each half is corrected by
+halves by the parity of their rank in its stream (over every pass; with the stratified sampler the
+parity of the sample index, which is the stream it came from), and each half is corrected by
 the CV fitted on the other: ⟨F⟩* = Σ_h (n_h / n) [α G_h̄ + mean_{i∈h}(Y_i − α g_h̄(u_i))], which is
 unbiased for any fit when the two halves are independent: with ``sampler="independent"`` they
 are, and with the stratified sampler (the default) they are two independently scrambled streams

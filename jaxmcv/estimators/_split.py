@@ -86,8 +86,8 @@ class TreeSplit(Estimator):
 
     threshold: the cut's error threshold relative to its total importance (traced; 0: split while
     possible, 1: never, i.e. plain tree MC). max_cut: the most lights a shading point draws (static,
-    ≥ 1; every shading point evaluates this many light samples). sampler: "independent" or
-    "stratified". mis: "auto" (power on a scene with glossy materials, else "none"), "none",
+    ≥ 1; every shading point evaluates this many light samples). sampler: "stratified" (default) or
+    "independent". mis: "auto" (power on a scene with glossy materials, else "none"), "none",
     "balance" or "power".
     """
 
