@@ -88,6 +88,7 @@ FIG10_FULL = ["MC balance uniform", "MC balance power", "OMIS light+bsdf", *OM.P
 FIG12_FULL = ["MC tree", "split 0.1/4", "split 0.02/16", "MCV"]
 FIG12_QUICK = ["split 0.02/16", "MCV"]
 FIG11_QUICK = ["MC uniform", "OMIS uniform+tree"]
+FIG1_QUICK = [BASELINE, "RMC O1", "MCV"]   # --quick: a smoke test of every figure, not every row
 MANY_LIGHTS = 100   # the paper's line between "fewer than 100 lights" and "many lights" (§6.1)
 # The paper's Table 1: lights, average cut size (None: "/"), CVs per pixel.
 PAPER_TABLE1 = {"staircase1": (2, None, "2"), "veach-mis": (5, None, "5"), "staircase2": (21, 7.9, "0–12"),
@@ -355,7 +356,8 @@ def measure(run: Run, spec) -> None:
     print(run.notes[-1], flush=True)
 
     run.log(f"{label}: Figs. 1/6/7 and 8, equal time")
-    ests = usable(scene, {n: (lambda f=f: f(scene)) for n, f in FIG1.items()}, run.notes, label)
+    ests = usable(scene, {n: (lambda f=f: f(scene)) for n, f in FIG1.items() if not q or n in FIG1_QUICK},
+                  run.notes, label)
     result = jcompare.compare(scene, ests, budgets=run.budgets, reps=run.reps, seed=a.seed, reference=jref,
                               baseline=BASELINE, progress=False)
     result.scene = label

@@ -30,11 +30,13 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # either (their checks are tolerances, or identities within one program). A run without xdist, or
 # JAXMCV_TEST_EMITTERS=fusion, uses the default emitters everywhere; JAXMCV_TEST_EMITTERS=legacy
 # the legacy ones everywhere (how the list below was found: the modules that fail with them).
+# test_trace passes under both but is here for time: its BVH loops run 4x slower with the legacy
+# emitters (118 s against 28 s), far more than their compile saves.
 EXACT = frozenset({
     "tests/test_cluster_cache.py", "tests/test_devices.py", "tests/test_distributed.py",
     "tests/test_emitter_sampling.py", "tests/test_exported.py", "tests/test_light_select.py",
     "tests/test_mcv_blocks.py", "tests/test_progressive.py", "tests/test_registry.py", "tests/test_render_mc.py",
-    "tests/test_resume_identity.py", "tests/test_sweep.py",
+    "tests/test_resume_identity.py", "tests/test_sweep.py", "tests/test_trace.py",
 })
 _EMITTERS = os.environ.get("JAXMCV_TEST_EMITTERS", "")
 
