@@ -314,6 +314,24 @@ def add_common_args(ap) -> None:
                     help="write the tables into benchmarks/RESULTS.md (default: yes unless --quick)")
 
 
+def key_sweep_args(ap, argv, spps: str = "64,256"):
+    """The options of a benchmark of `jaxmcv.sweep`s over keys without a reference (--quick,
+    --resolution, --spps, --keys, --write), parsed: (args, resolution, spps, keys, write), --quick
+    being 8x8, 8 keys, 64 spp and nothing written."""
+    import argparse
+
+    ap.add_argument("--quick", action="store_true", help="smoke run: 8x8, 8 keys, 64 spp, nothing written")
+    ap.add_argument("--resolution", type=int, default=16, help="width = height (default 16)")
+    ap.add_argument("--spps", default=spps, help=f"comma list of spp (default {spps})")
+    ap.add_argument("--keys", type=int, default=32, help="keys per configuration (default 32)")
+    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
+                    help="write the table into benchmarks/RESULTS.md (default: yes unless --quick)")
+    args = ap.parse_args(argv)
+    q = args.quick
+    return (args, 8 if q else args.resolution, [64] if q else [int(v) for v in args.spps.split(",")],
+            8 if q else args.keys, args.write if args.write is not None else not q)
+
+
 def finish(script: str, argv, section: str, head: list[str], out: list[str], t_start: float, write: bool) -> None:
     """Close the header (load at the end, whole run time), print the section, write it if asked."""
     head.append(f"- load average at end: {loadavg()} · whole run {time.perf_counter() - t_start:.0f} s")

@@ -42,19 +42,9 @@ SAMPLERS = ("independent", "stratified")
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="smoke run: 8x8, 8 keys, 64 spp, nothing written")
-    ap.add_argument("--resolution", type=int, default=16, help="width = height (default 16)")
-    ap.add_argument("--spps", default="64,256", help="comma list of spp (default 64,256)")
     ap.add_argument("--replicates", type=int, default=4, help="R of the replicated rows (default 4)")
-    ap.add_argument("--keys", type=int, default=32, help="keys per configuration (default 32)")
-    ap.add_argument("--write", action=argparse.BooleanOptionalAction, default=None,
-                    help="write the table into benchmarks/RESULTS.md (default: yes unless --quick)")
-    args = ap.parse_args(argv)
+    args, res, spps, n_keys, write = C.key_sweep_args(ap, argv)
     t_start = time.perf_counter()
-    res = 8 if args.quick else args.resolution
-    spps = [64] if args.quick else [int(s) for s in args.spps.split(",")]
-    n_keys = 8 if args.quick else args.keys
-    write = args.write if args.write is not None else not args.quick
     head = C.header([f"- tracer=jax · {res}x{res} · {n_keys} keys per configuration · no reference: "
                      "calibration needs none (r in the weights is the mean of the renders)"])
     print("\n".join(head), flush=True)
