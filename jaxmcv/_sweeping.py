@@ -451,7 +451,7 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
     if calibration and spp < MIN_VARIANCE_SPP:
         raise RenderError(f"spp={spp}: the calibration needs the estimator's variance estimate, which needs at "
                           f"least {MIN_VARIANCE_SPP} samples per pixel (or pass calibration=False)")
-    inner = getattr(estimator, "estimator", estimator)   # a Replicates' estimator names the fits
+    inner = estimator.base   # a Replicates' estimator names the fits
     cls = type(inner).__name__
     if inner is not estimator and (params or static):
         raise RenderError(f"sweep: params and static of a Replicates({cls}(...)) are not swept yet: sweep {cls} "
@@ -539,7 +539,7 @@ def sweep(scene, estimator, *, spp: int, keys, params: Mapping[str, Sequence] | 
             where, share = low[0]
             verb, rest, fix = (("used", "the plain mean of their half", "a lower fit_test") if cls == "RMC" else
                                ("fitted", "each cluster's plain mean", "MCV(block=...) (pooled fits)"))
-            warnings.warn(f"sweep: {cls} order {getattr(est, 'estimator', est).order}{' (static ' + str(sdict) + ')' if sdict else ''}"
+            warnings.warn(f"sweep: {cls} order {est.base.order}{' (static ' + str(sdict) + ')' if sdict else ''}"
                           f"{' at ' + str(where) if where else ''}"
                           f"{f' (and {len(low) - 1} more grid points)' if len(low) > 1 else ''}: only {share:.1%} of "
                           f"the CVs were {verb} at spp={spp}, the others are {rest}, so rows that differ only in the "

@@ -331,8 +331,8 @@ def _sidecar(args, scene, estimator, report) -> dict:
     import jax
     import numpy as np
 
-    replicates = getattr(estimator, "count", None)   # a Replicates: its estimator's configuration
-    estimator = getattr(estimator, "estimator", estimator)
+    replicates = estimator.count if estimator.base is not estimator else None   # a Replicates
+    estimator = estimator.base
     config = {f.name: getattr(estimator, f.name) for f in dataclasses.fields(estimator)}
     if replicates is not None:
         config["replicates"] = replicates
@@ -381,7 +381,7 @@ def _write_outputs(args, scene, estimator, report):
                           f"there is intact{keep}") from None
     print(f"wrote {', '.join(map(str, written + [sidecar]))}: {report.spp} spp in {report.seconds:.2f} s "
           f"(+ {report.compile_seconds:.1f} s compile)")
-    inner = getattr(estimator, "estimator", estimator)   # a Replicates' estimator
+    inner = estimator.base   # a Replicates' estimator
     if "num_clusters" in report.stats:
         fitted = np.asarray(report.stats["fitted_clusters"])
         print(f"{cv_png}: control variates per pixel, mean {np.mean(n):.2f}, range {np.min(n):g}–{np.max(n):g} "
@@ -460,7 +460,7 @@ def _run_passes(args, *, spp, seconds, reference: bool) -> int:
                            config={**_render_config(args, scene), "devices": devices}, checkpoint_every=0.0 if reference else args.checkpoint_every,
                            log=lambda m: print(m, file=sys.stderr))
     merged = int(np.count_nonzero(report.stats.get("merged", 0)))
-    inner = getattr(estimator, "estimator", estimator)   # a Replicates' estimator
+    inner = estimator.base   # a Replicates' estimator
     if merged and getattr(args, "size_to_budget", False):
         print(f"{merged} pixels merged clusters down to --size-to-budget's {inner.max_clusters} "
               "(the stats.merged layer shows where)")

@@ -140,6 +140,12 @@ class Estimator(eqx.Module):
         return any(isinstance(getattr(self, n), jax.core.Tracer) for n in self.domains)
 
     @property
+    def base(self) -> "Estimator":
+        """The estimator whose fits and options a render reports: itself, or the one a wrapper
+        (`jaxmcv.Replicates`) runs."""
+        return self
+
+    @property
     def replicates(self) -> int:
         """How many independent streams the samples interleave (`jaxmcv.Replicates`; default 1)."""
         return 1

@@ -58,6 +58,10 @@ class Replicates(Estimator):
         self.estimator, self.count, self.sampler = estimator, count, estimator.sampler
 
     @property
+    def base(self) -> Estimator:
+        return self.estimator
+
+    @property
     def replicates(self) -> int:
         """count streams, each split as the estimator splits its own (RMC's cross-fit halves: two):
         sample i's stream, i mod (count · r), fixes both its replicate and the estimator's stream."""
